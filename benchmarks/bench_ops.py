@@ -1,0 +1,202 @@
+"""Microbenchmarks of the msdc_ext ops against their PyTorch formulations.
+
+For each op and shape: forward, backward and forward+backward, each as the median of many
+timed runs (CUDA events on the GPU) over rotated input sets, in ms, GB/s of the bytes the op
+must move (inputs read once, outputs written once), % of a device-to-device copy measured in
+the same run, and the peak memory allocated beyond the inputs (CUDA only).
+
+    python benchmarks/bench_ops.py --device cpu --json cpu.json
+    python benchmarks/bench_ops.py --device cuda --dtype float32 --json $OUT/ops_cuda.json
+"""
+import argparse
+import json
+import platform
+import statistics
+import time
+
+import torch
+
+import msdc_ext
+from msdc_ext import reference
+
+# name -> (op, shape). Cost-volume shapes are (B, C, D, H, W); soft-argmin shapes (B, D, H, W).
+SHAPES = {
+    "cuda": [
+        ("cost_volume", "train B8 C32 D48 64x128", (8, 32, 48, 64, 128)),
+        ("cost_volume", "kitti B1 C32 D48 96x312", (1, 32, 48, 96, 312)),
+        ("soft_argmin", "full-res B8 D192 256x512", (8, 192, 256, 512)),
+        ("soft_argmin", "kitti B1 D192 384x1248", (1, 192, 384, 1248)),
+    ],
+    "cpu": [
+        ("cost_volume", "train/4 B2 C32 D48 64x128", (2, 32, 48, 64, 128)),
+        ("soft_argmin", "B2 D192 128x256", (2, 192, 128, 256)),
+    ],
+}
+
+
+def synchronize(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def median_ms(run, input_sets, device, warmup, repeats):
+    """Median time of run(inputs) over `repeats` calls, cycling through the input sets."""
+    for i in range(warmup):
+        run(input_sets[i % len(input_sets)])
+    synchronize(device)
+    times = []
+    for i in range(repeats):
+        inputs = input_sets[i % len(input_sets)]
+        if device.type == "cuda":
+            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            start.record()
+            run(inputs)
+            end.record()
+            end.synchronize()
+            times.append(start.elapsed_time(end))
+        else:
+            t0 = time.perf_counter()
+            run(inputs)
+            times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def copy_bandwidth(nbytes, device, warmup, repeats):
+    """GB/s of a device-to-device copy of nbytes (bytes read + bytes written)."""
+    sets = [(torch.empty(nbytes // 4, device=device).uniform_(), torch.empty(nbytes // 4, device=device))
+            for _ in range(2)]
+    ms = median_ms(lambda s: s[1].copy_(s[0]), sets, device, warmup, repeats)
+    return 2 * nbytes / ms / 1e6
+
+
+def peak_extra_mb(run, inputs, device):
+    if device.type != "cuda":
+        return None
+    synchronize(device)
+    torch.cuda.reset_peak_memory_stats(device)
+    baseline = torch.cuda.memory_allocated(device)
+    run(inputs)
+    synchronize(device)
+    return (torch.cuda.max_memory_allocated(device) - baseline) / 2**20
+
+
+class Case:
+    """One op at one shape: its input sets, the implementations and the bytes each mode must move."""
+
+    def __init__(self, op, shape, dtype, device, n_sets, compile_reference):
+        self.op, self.shape, self.dtype, self.device = op, shape, dtype, device
+        element = torch.finfo(dtype).bits // 8
+        if op == "cost_volume":
+            B, C, D, H, W = shape
+            feature, volume = B * C * H * W * element, B * 2 * C * D * H * W * element
+            self.bytes = {"fwd": 2 * feature + volume, "bwd": volume + 2 * feature}
+            self.input_sets = [self._features(B, C, H, W) for _ in range(n_sets)]
+            self.impls = {
+                "msdc_ext": lambda l, r: msdc_ext.cost_volume(l, r, D),
+                "loop (PSMNet)": lambda l, r: reference.cost_volume_loop(l, r, D),
+                "vectorized": lambda l, r: reference.cost_volume(l, r, D),
+            }
+            if compile_reference:
+                compiled = torch.compile(reference.cost_volume, dynamic=False)
+                self.impls["compile(vectorized)"] = lambda l, r: compiled(l, r, D)
+        else:
+            B, D, H, W = shape
+            cost, pixel = B * D * H * W * element, B * H * W * 4
+            # forward: cost in, disparity + log-sum-exp out; backward: cost and 3 per-pixel
+            # tensors in, the cost gradient out.
+            self.bytes = {"fwd": cost + 2 * pixel, "bwd": 2 * cost + 3 * pixel}
+            self.input_sets = [(torch.randn(shape, device=device, dtype=dtype).requires_grad_(),)
+                               for _ in range(n_sets)]
+            self.impls = {"msdc_ext": msdc_ext.soft_argmin, "softmax+sum (PSMNet)": reference.soft_argmin}
+            if compile_reference:
+                self.impls["compile(reference)"] = torch.compile(reference.soft_argmin, dynamic=False)
+        self.bytes["fwd+bwd"] = self.bytes["fwd"] + self.bytes["bwd"]
+
+    def _features(self, B, C, H, W):
+        return tuple(torch.randn(B, C, H, W, device=self.device, dtype=self.dtype).requires_grad_()
+                     for _ in range(2))
+
+    def runners(self, impl):
+        """(mode -> run(inputs)) for one implementation; bwd replays a graph built once per set."""
+        fn = self.impls[impl]
+
+        def forward(inputs):
+            with torch.no_grad():
+                fn(*inputs)
+
+        def forward_backward(inputs):
+            out = fn(*inputs)
+            torch.autograd.grad(out, inputs, torch.ones_like(out))
+
+        graphs = {}
+
+        def backward(inputs):
+            key = id(inputs)
+            if key not in graphs:
+                out = fn(*inputs)
+                graphs[key] = (out, torch.ones_like(out))
+            out, grad = graphs[key]
+            torch.autograd.grad(out, inputs, grad, retain_graph=True)
+
+        return {"fwd": forward, "bwd": backward, "fwd+bwd": forward_backward}, graphs
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--dtype", default="float32", choices=["float32", "float64", "float16", "bfloat16"])
+    parser.add_argument("--ops", nargs="*", default=["cost_volume", "soft_argmin"])
+    parser.add_argument("--repeats", type=int, default=None, help="timed runs per measurement")
+    parser.add_argument("--no-compile", action="store_true", help="skip torch.compile(reference)")
+    parser.add_argument("--json", help="write the results here")
+    args = parser.parse_args()
+
+    device = torch.device(args.device)
+    dtype = getattr(torch, args.dtype)
+    cuda = device.type == "cuda"
+    repeats = args.repeats or (50 if cuda else 5)
+    warmup = 5 if cuda else 1
+    n_sets = 3 if cuda else 1
+    env = {
+        "device": torch.cuda.get_device_name(device) if cuda else platform.processor() or platform.machine(),
+        "torch": torch.__version__, "cuda": torch.version.cuda, "threads": torch.get_num_threads(),
+        "dtype": args.dtype, "date": time.strftime("%Y-%m-%d"),
+    }
+    print("# " + ", ".join(f"{k}={v}" for k, v in env.items()), flush=True)
+
+    results = []
+    for op, label, shape in SHAPES["cuda" if cuda else "cpu"]:
+        if op not in args.ops:
+            continue
+        case = Case(op, shape, dtype, device, n_sets, compile_reference=not args.no_compile)
+        copy_gbs = copy_bandwidth(case.bytes["fwd"], device, warmup, repeats)
+        print(f"\n## {op} {label} {args.dtype}: copy {copy_gbs:.0f} GB/s", flush=True)
+        print(f"{'impl':<22}{'mode':<9}{'ms':>10}{'GB/s':>9}{'% copy':>8}{'peak MB':>10}{'speedup':>9}")
+        ext_ms = {}
+        for impl in case.impls:
+            runs, graphs = case.runners(impl)
+            for mode, run in runs.items():
+                ms = median_ms(run, case.input_sets, device, warmup, repeats)
+                peak = peak_extra_mb(run, case.input_sets[0], device) if mode != "bwd" else None
+                gbs = case.bytes[mode] / ms / 1e6
+                if impl == "msdc_ext":
+                    ext_ms[mode] = ms
+                row = {"op": op, "shape": label, "dims": shape, "dtype": args.dtype, "impl": impl, "mode": mode,
+                       "ms": ms, "GB/s": gbs, "pct_copy": 100 * gbs / copy_gbs, "copy_GB/s": copy_gbs,
+                       "peak_extra_MB": peak, "ext_speedup": ms / ext_ms[mode]}
+                results.append(row)
+                peak_text = f"{peak:10.0f}" if peak is not None else f"{'-':>10}"
+                print(f"{impl:<22}{mode:<9}{ms:10.3f}{gbs:9.0f}{row['pct_copy']:7.0f}%{peak_text}"
+                      f"{row['ext_speedup']:8.1f}x", flush=True)
+            graphs.clear()
+        del case
+        if cuda:
+            torch.cuda.empty_cache()
+    print("\nspeedup = that implementation's time / msdc_ext's time (above 1: msdc_ext is faster)")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"env": env, "results": results}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,69 @@
+// Argument checks shared by the CPU and CUDA kernels, so both backends reject bad input
+// with the same message.
+#pragma once
+#include <ATen/ATen.h>
+#include <ATen/OpMathType.h>
+
+#include <vector>
+
+namespace msdc_ext {
+
+inline void check_floating(const at::Tensor& t, const char* name) {
+  TORCH_CHECK(
+      at::isFloatingType(t.scalar_type()),
+      name, " must be a floating-point tensor (float32, float64, float16 or bfloat16), got ",
+      t.scalar_type());
+}
+
+inline void check_cost_volume_inputs(
+    const at::Tensor& left, const at::Tensor& right, int64_t max_disp) {
+  TORCH_CHECK(left.dim() == 4, "left must be a 4-D tensor [B, C, H, W], got ", left.dim(), "-D");
+  TORCH_CHECK(right.dim() == 4, "right must be a 4-D tensor [B, C, H, W], got ", right.dim(), "-D");
+  TORCH_CHECK(
+      left.sizes() == right.sizes(), "left and right must have the same shape, got ",
+      left.sizes(), " and ", right.sizes());
+  TORCH_CHECK(
+      left.device() == right.device(), "left and right must be on the same device, got ",
+      left.device(), " and ", right.device());
+  TORCH_CHECK(
+      left.scalar_type() == right.scalar_type(), "left and right must have the same dtype, got ",
+      left.scalar_type(), " and ", right.scalar_type());
+  check_floating(left, "left");
+  TORCH_CHECK(max_disp > 0, "max_disp must be a positive integer, got ", max_disp);
+}
+
+inline void check_cost_volume_grad(const at::Tensor& grad) {
+  TORCH_CHECK(
+      grad.dim() == 5 && grad.size(1) % 2 == 0,
+      "grad_volume must be a 5-D tensor [B, 2C, D, H, W], got ", grad.sizes());
+  check_floating(grad, "grad_volume");
+}
+
+// fp16 cannot hold 130.3 px to 0.1 px, so reduced-precision costs give a float32 disparity.
+inline at::ScalarType soft_argmin_output_type(at::ScalarType cost_type) {
+  return at::toOpMathType(cost_type);
+}
+
+inline void check_soft_argmin_input(const at::Tensor& cost) {
+  TORCH_CHECK(cost.dim() == 4, "cost must be a 4-D tensor [B, D, H, W], got ", cost.dim(), "-D");
+  TORCH_CHECK(cost.size(1) > 0, "cost must have at least one disparity (dim 1), got shape ", cost.sizes());
+  check_floating(cost, "cost");
+}
+
+inline void check_soft_argmin_backward_inputs(
+    const at::Tensor& grad, const at::Tensor& cost, const at::Tensor& disparity,
+    const at::Tensor& logsumexp) {
+  check_soft_argmin_input(cost);
+  const std::vector<int64_t> pixels{cost.size(0), cost.size(2), cost.size(3)};
+  TORCH_CHECK(grad.sizes() == at::IntArrayRef(pixels), "grad_disparity must have shape ", pixels, ", got ", grad.sizes());
+  TORCH_CHECK(disparity.sizes() == at::IntArrayRef(pixels), "disparity must have shape ", pixels, ", got ", disparity.sizes());
+  TORCH_CHECK(logsumexp.sizes() == at::IntArrayRef(pixels), "logsumexp must have shape ", pixels, ", got ", logsumexp.sizes());
+  const auto stat_type = soft_argmin_output_type(cost.scalar_type());
+  for (const at::Tensor* t : {&grad, &disparity, &logsumexp}) {
+    TORCH_CHECK(t->device() == cost.device(), "soft_argmin backward tensors must be on ", cost.device());
+    TORCH_CHECK(t->scalar_type() == stat_type, "grad_disparity, disparity and logsumexp must be ",
+                stat_type, " for a ", cost.scalar_type(), " cost, got ", t->scalar_type());
+  }
+}
+
+}  // namespace msdc_ext

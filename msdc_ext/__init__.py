@@ -1,0 +1,15 @@
+"""msdc_ext: fused stereo-matching ops for PyTorch and the MSDC-Net model built on them."""
+import torch  # noqa: F401  (loads libc10 and libtorch, which _C links against)
+
+try:
+    from . import _C  # noqa: F401  (loading the library registers the ops with torch.library)
+except ImportError as error:  # pragma: no cover - only hit on a broken install
+    raise ImportError(
+        "msdc_ext._C is not built. Install with `pip install --no-build-isolation -e .` "
+        f"against the torch you use ({error})"
+    ) from error
+
+from .ops import CostVolume, SoftArgmin, cost_volume, soft_argmin  # noqa: E402
+
+__all__ = ["cost_volume", "soft_argmin", "CostVolume", "SoftArgmin"]
+__version__ = "0.1.0"

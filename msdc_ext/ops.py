@@ -1,0 +1,182 @@
+"""Public stereo ops, their fake (meta) kernels and autograd formulas.
+
+The schemas and the CPU/CUDA kernels live in csrc/; this module makes them usable from
+Python: typed wrappers with shapes in their docstrings, nn.Module forms, fake kernels for
+torch.compile, and backward formulas that call the separate backward ops.
+"""
+import torch
+from torch import Tensor, nn
+
+__all__ = ["cost_volume", "soft_argmin", "CostVolume", "SoftArgmin"]
+
+_ops = torch.ops.msdc_ext
+
+
+def cost_volume(left: Tensor, right: Tensor, max_disp: int, *, mask_left: bool = True) -> Tensor:
+    """Concatenation cost volume (GC-Net, PSMNet, MSDC-Net).
+
+    Args:
+        left, right: features ``[B, C, H, W]`` of the left and right views, same dtype and device.
+        max_disp: number of disparities D (> 0). A left pixel (h, w) matches right pixel
+            (h, w - d) for 0 <= d < D.
+        mask_left: zero the left half where w < d, as PSMNet, GwcNet and GC-Net do. With
+            ``False`` the left features are kept everywhere (FoundationStereo, Fast-ACVNet).
+
+    Returns:
+        ``[B, 2C, D, H, W]``: ``out[:, :C, d, h, w] = left[:, :, h, w]`` and
+        ``out[:, C:, d, h, w] = right[:, :, h, w - d]``, zero where w < d.
+        The backward is a gather, so gradients are bitwise deterministic.
+    """
+    return _ops.cost_volume(left, right, max_disp, mask_left=mask_left)
+
+
+def soft_argmin(cost: Tensor, *, negate: bool = True) -> Tensor:
+    """Soft-argmin disparity regression, ``sum_d d * softmax(-cost)_d`` (MSDC-Net eq. 1).
+
+    Args:
+        cost: ``[B, D, H, W]`` matching costs.
+        negate: ``True`` takes the softmax of ``-cost`` (GC-Net, MSDC-Net); ``False`` of
+            ``cost`` (PSMNet, GwcNet, whose volumes hold similarities).
+
+    Returns:
+        ``[B, H, W]`` disparity, float32 for float16/bfloat16 costs (fp16 cannot hold 130.3 px
+        to 0.1 px) and the cost's dtype otherwise. The probability volume is never stored:
+        autograd keeps the cost and a per-pixel log-sum-exp. A +inf score takes all the
+        probability (shared among ties), a pixel whose scores are all -inf gets the uniform
+        distribution, and NaN propagates.
+    """
+    return _ops.soft_argmin(cost, negate=negate)[0]
+
+
+class CostVolume(nn.Module):
+    """Module form of :func:`cost_volume`: ``(left, right) -> [B, 2C, max_disp, H, W]``."""
+
+    def __init__(self, max_disp: int, *, mask_left: bool = True):
+        super().__init__()
+        if isinstance(max_disp, bool) or not isinstance(max_disp, int) or max_disp <= 0:
+            raise ValueError(f"max_disp must be a positive int, got {max_disp!r}")
+        self.max_disp = max_disp
+        self.mask_left = mask_left
+
+    def forward(self, left: Tensor, right: Tensor) -> Tensor:
+        return cost_volume(left, right, self.max_disp, mask_left=self.mask_left)
+
+    def extra_repr(self) -> str:
+        return f"max_disp={self.max_disp}, mask_left={self.mask_left}"
+
+
+class SoftArgmin(nn.Module):
+    """Module form of :func:`soft_argmin`: ``[B, D, H, W] -> [B, H, W]``."""
+
+    def __init__(self, *, negate: bool = True):
+        super().__init__()
+        self.negate = negate
+
+    def forward(self, cost: Tensor) -> Tensor:
+        return soft_argmin(cost, negate=self.negate)
+
+    def extra_repr(self) -> str:
+        return f"negate={self.negate}"
+
+
+# Fake kernels: shapes and dtypes for torch.compile, with the same argument checks as C++.
+
+def _check_features(left: Tensor, right: Tensor, max_disp: int) -> None:
+    torch._check(left.dim() == 4, lambda: f"left must be a 4-D tensor [B, C, H, W], got {left.dim()}-D")
+    torch._check(left.shape == right.shape,
+                 lambda: f"left and right must have the same shape, got {tuple(left.shape)} and {tuple(right.shape)}")
+    torch._check(left.dtype == right.dtype,
+                 lambda: f"left and right must have the same dtype, got {left.dtype} and {right.dtype}")
+    torch._check(left.device == right.device,
+                 lambda: f"left and right must be on the same device, got {left.device} and {right.device}")
+    torch._check(left.dtype.is_floating_point, lambda: f"left must be a floating-point tensor, got {left.dtype}")
+    torch._check(max_disp > 0, lambda: f"max_disp must be a positive integer, got {max_disp}")
+
+
+def _disparity_dtype(cost_dtype: torch.dtype) -> torch.dtype:
+    return torch.float32 if cost_dtype in (torch.float16, torch.bfloat16) else cost_dtype
+
+
+@torch.library.register_fake("msdc_ext::cost_volume")
+def _cost_volume_fake(left, right, max_disp, *, mask_left=True):
+    _check_features(left, right, max_disp)
+    B, C, H, W = left.shape
+    return left.new_empty((B, 2 * C, max_disp, H, W))
+
+
+@torch.library.register_fake("msdc_ext::_cost_volume_backward")
+def _cost_volume_backward_fake(grad_volume, mask_left):
+    torch._check(grad_volume.dim() == 5 and grad_volume.shape[1] % 2 == 0,
+                 lambda: f"grad_volume must be a 5-D tensor [B, 2C, D, H, W], got {tuple(grad_volume.shape)}")
+    B, C2, _, H, W = grad_volume.shape
+    return grad_volume.new_empty((B, C2 // 2, H, W)), grad_volume.new_empty((B, C2 // 2, H, W))
+
+
+@torch.library.register_fake("msdc_ext::soft_argmin")
+def _soft_argmin_fake(cost, *, negate=True):
+    torch._check(cost.dim() == 4, lambda: f"cost must be a 4-D tensor [B, D, H, W], got {cost.dim()}-D")
+    torch._check(cost.dtype.is_floating_point, lambda: f"cost must be a floating-point tensor, got {cost.dtype}")
+    torch._check(cost.shape[1] > 0, lambda: f"cost must have at least one disparity (dim 1), got {tuple(cost.shape)}")
+    B, _, H, W = cost.shape
+    dtype = _disparity_dtype(cost.dtype)
+    return cost.new_empty((B, H, W), dtype=dtype), cost.new_empty((B, H, W), dtype=dtype)
+
+
+@torch.library.register_fake("msdc_ext::_soft_argmin_backward")
+def _soft_argmin_backward_fake(grad_disparity, cost, disparity, logsumexp, negate):
+    torch._check(cost.dim() == 4, lambda: f"cost must be a 4-D tensor [B, D, H, W], got {cost.dim()}-D")
+    return cost.new_empty(cost.shape)
+
+
+# Autograd. Each backward calls its own op, so it is itself traceable by torch.compile.
+
+def _cost_volume_setup_context(ctx, inputs, keyword_only_inputs, output):
+    ctx.mask_left = keyword_only_inputs.get("mask_left", True)
+
+
+def _cost_volume_backward(ctx, grad_volume):
+    need_left, need_right = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+    if not (need_left or need_right):
+        return None, None, None
+    grad_left, grad_right = _ops._cost_volume_backward(grad_volume, ctx.mask_left)
+    return grad_left if need_left else None, grad_right if need_right else None, None
+
+
+torch.library.register_autograd(
+    "msdc_ext::cost_volume", _cost_volume_backward, setup_context=_cost_volume_setup_context)
+
+
+# The volume is linear in its inputs and its backward is the adjoint, so the backward of the
+# backward is the forward again: double backward (gradgradcheck, gradient penalties) for free.
+def _cost_volume_adjoint_setup_context(ctx, inputs, output):
+    ctx.max_disp = inputs[0].shape[2]
+    ctx.mask_left = inputs[1]
+
+
+def _cost_volume_adjoint_backward(ctx, grad_grad_left, grad_grad_right):
+    if not ctx.needs_input_grad[0]:
+        return None, None
+    return _ops.cost_volume(grad_grad_left, grad_grad_right, ctx.max_disp, mask_left=ctx.mask_left), None
+
+
+torch.library.register_autograd(
+    "msdc_ext::_cost_volume_backward", _cost_volume_adjoint_backward,
+    setup_context=_cost_volume_adjoint_setup_context)
+
+
+def _soft_argmin_setup_context(ctx, inputs, keyword_only_inputs, output):
+    disparity, logsumexp = output
+    ctx.mark_non_differentiable(logsumexp)
+    ctx.negate = keyword_only_inputs.get("negate", True)
+    ctx.save_for_backward(inputs[0], disparity, logsumexp)
+
+
+def _soft_argmin_backward(ctx, grad_disparity, _grad_logsumexp):
+    if not ctx.needs_input_grad[0]:
+        return None
+    cost, disparity, logsumexp = ctx.saved_tensors
+    return _ops._soft_argmin_backward(grad_disparity, cost, disparity, logsumexp, ctx.negate)
+
+
+torch.library.register_autograd(
+    "msdc_ext::soft_argmin", _soft_argmin_backward, setup_context=_soft_argmin_setup_context)

@@ -1,0 +1,41 @@
+"""Pure-PyTorch versions of every msdc_ext op: the truth for the tests and the baseline for
+the benchmarks. They are written the way stereo repos write them, not for speed."""
+import torch
+from torch import Tensor
+
+__all__ = ["cost_volume_loop", "cost_volume", "soft_argmin"]
+
+
+def cost_volume_loop(left: Tensor, right: Tensor, max_disp: int, *, mask_left: bool = True) -> Tensor:
+    """The PSMNet/GC-Net loop: one slice assignment per disparity into a zeroed volume."""
+    B, C, H, W = left.shape
+    volume = left.new_zeros(B, 2 * C, max_disp, H, W)
+    for d in range(max_disp):
+        if mask_left:
+            volume[:, :C, d, :, d:] = left[:, :, :, d:]
+        else:
+            volume[:, :C, d] = left
+        if d < W:
+            volume[:, C:, d, :, d:] = right[:, :, :, : W - d]
+    return volume
+
+
+def cost_volume(left: Tensor, right: Tensor, max_disp: int, *, mask_left: bool = True) -> Tensor:
+    """Vectorized volume: one gather of the right features at w - d, no Python loop."""
+    B, C, H, W = left.shape
+    disparities = torch.arange(max_disp, device=left.device)
+    source_w = torch.arange(W, device=left.device)[None, :] - disparities[:, None]  # [D, W]
+    valid = (source_w >= 0)[:, None, :]  # [D, 1, W], broadcasts over H
+    shifted = right[..., source_w.clamp(min=0)].permute(0, 1, 3, 2, 4)  # [B, C, D, H, W]
+    zero = left.new_zeros(())
+    left_volume = left[:, :, None].expand(B, C, max_disp, H, W)
+    if mask_left:
+        left_volume = torch.where(valid, left_volume, zero)
+    return torch.cat([left_volume, torch.where(valid, shifted, zero)], dim=1)
+
+
+def soft_argmin(cost: Tensor, *, negate: bool = True) -> Tensor:
+    """softmax over disparities, then the expectation of d (the GC-Net/PSMNet head)."""
+    probability = torch.softmax(-cost if negate else cost, dim=1)
+    disparities = torch.arange(cost.shape[1], dtype=probability.dtype, device=cost.device)
+    return (probability * disparities.view(1, -1, 1, 1)).sum(dim=1)

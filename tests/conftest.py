@@ -1,0 +1,18 @@
+import pytest
+import torch
+
+import msdc_ext  # noqa: F401  (registers the ops)
+
+_cuda = pytest.param(
+    "cuda", marks=[pytest.mark.cuda, pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")])
+
+
+@pytest.fixture(params=["cpu", _cuda])
+def device(request):
+    """Every op test runs on the CPU, and on CUDA where a GPU is present."""
+    return torch.device(request.param)
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)
