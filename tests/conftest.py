@@ -16,3 +16,12 @@ def device(request):
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)
+
+
+def misaligned(tensor):
+    """The same values, contiguous but starting one element past a 16-byte boundary, so the
+    kernels must take their scalar (unpacked) path."""
+    storage = torch.empty(tensor.numel() + 1, dtype=tensor.dtype, device=tensor.device)
+    view = storage[1:].view(tensor.shape)
+    view.copy_(tensor)
+    return view

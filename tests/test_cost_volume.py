@@ -2,6 +2,7 @@ import pytest
 import torch
 
 import msdc_ext
+from conftest import misaligned
 from msdc_ext import reference
 
 # (B, C, H, W, D), edge shapes included: D > W, D = 1, W = 1, H = 1, B = 1.
@@ -187,3 +188,56 @@ def test_mismatched_devices():
     left = torch.randn(1, 2, 3, 4)
     with pytest.raises(RuntimeError, match="same device"):
         msdc_ext.cost_volume(left, left.cuda(), 2)
+
+
+@pytest.mark.parametrize("aligned", [True, False])
+def test_misaligned_storage_offset(device, aligned):
+    left, right = features((2, 3, 4, 16, 6), device, torch.float32)
+    if not aligned:
+        left, right = misaligned(left), misaligned(right)
+        assert left.is_contiguous() and left.data_ptr() % 16 != 0
+    left.requires_grad_(True)
+    right.requires_grad_(True)
+    ours = msdc_ext.cost_volume(left, right, 6)
+    assert torch.equal(ours, reference.cost_volume_loop(left, right, 6))
+    grad = misaligned(torch.randn_like(ours)) if not aligned else torch.randn_like(ours)
+    for got, want in zip(torch.autograd.grad(ours, (left, right), grad),
+                         torch.autograd.grad(reference.cost_volume_loop(left, right, 6), (left, right), grad)):
+        torch.testing.assert_close(got, want)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("shape", [(2, 8, 16, 64, 24), (1, 5, 7, 37, 40), (3, 16, 9, 128, 48)])
+@pytest.mark.parametrize("mask_left", [True, False])
+def test_cpu_cuda_parity(dtype, shape, mask_left):
+    left, right = features(shape, "cpu", dtype, requires_grad=True)
+    left_cuda = left.detach().cuda().requires_grad_(True)
+    right_cuda = right.detach().cuda().requires_grad_(True)
+    cpu = msdc_ext.cost_volume(left, right, shape[-1], mask_left=mask_left)
+    cuda = msdc_ext.cost_volume(left_cuda, right_cuda, shape[-1], mask_left=mask_left)
+    assert torch.equal(cpu, cuda.cpu())
+    grad = torch.randn_like(cpu)
+    cpu_grads = torch.autograd.grad(cpu, (left, right), grad)
+    cuda_grads = torch.autograd.grad(cuda, (left_cuda, right_cuda), grad.cuda())
+    for a, b in zip(cpu_grads, cuda_grads):  # same fp32/fp64 accumulation order over d
+        torch.testing.assert_close(a, b.cpu(), rtol=1e-6 if dtype == torch.float32 else None,
+                                   atol=1e-5 if dtype == torch.float32 else None)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_graphs_reduce_overhead_match_eager():
+    def head(left, right):
+        return msdc_ext.cost_volume(left, right, 12).square().mean(dim=1)
+
+    left, right = features((2, 4, 8, 32, 12), "cuda", torch.float32, requires_grad=True)
+    compiled = torch.compile(head, mode="reduce-overhead", fullgraph=True)
+    for _ in range(3):  # warm-up, record, replay
+        out = compiled(left, right)
+        grads = torch.autograd.grad(out.sum(), (left, right))
+    eager = head(left, right)
+    torch.testing.assert_close(out, eager)
+    for got, want in zip(grads, torch.autograd.grad(eager.sum(), (left, right))):
+        torch.testing.assert_close(got, want)

@@ -2,6 +2,7 @@ import pytest
 import torch
 
 import msdc_ext
+from conftest import misaligned
 from msdc_ext import reference
 
 # (B, D, H, W), edge shapes included: D = 1, W = 1, H = 1, B = 1, pixel counts off the tile size.
@@ -182,3 +183,54 @@ def test_bad_inputs(device):
         torch.ops.msdc_ext._soft_argmin_backward(disparity[:, :1], cost, disparity, logsumexp, True)
     with pytest.raises(RuntimeError, match="must be Double"):
         torch.ops.msdc_ext._soft_argmin_backward(disparity.float(), cost, disparity, logsumexp, True)
+
+
+@pytest.mark.parametrize("aligned", [True, False])
+def test_misaligned_storage_offset(device, aligned):
+    cost = costs((2, 10, 4, 16), device, torch.float32)
+    if not aligned:
+        cost = misaligned(cost)
+        assert cost.is_contiguous() and cost.data_ptr() % 16 != 0
+    cost.requires_grad_(True)
+    ours = msdc_ext.soft_argmin(cost)
+    want = reference.soft_argmin(cost)
+    torch.testing.assert_close(ours, want)
+    grad = torch.randn_like(ours)
+    torch.testing.assert_close(torch.autograd.grad(ours, cost, grad)[0], torch.autograd.grad(want, cost, grad)[0])
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("shape", [(2, 48, 16, 64), (1, 192, 7, 37), (3, 5, 9, 128)])
+@pytest.mark.parametrize("negate", [True, False])
+def test_cpu_cuda_parity(dtype, shape, negate):
+    cost = costs(shape, "cpu", dtype, requires_grad=True)
+    cost_cuda = cost.detach().cuda().requires_grad_(True)
+    cpu = msdc_ext.soft_argmin(cost, negate=negate)
+    cuda = msdc_ext.soft_argmin(cost_cuda, negate=negate)
+    assert cuda.dtype == cpu.dtype
+    tolerance = {"rtol": 1e-10, "atol": 1e-10} if dtype == torch.float64 else {"rtol": 1e-5, "atol": 1e-4}
+    torch.testing.assert_close(cuda.cpu(), cpu, **tolerance)
+    grad = torch.randn_like(cpu)
+    cpu_grad = torch.autograd.grad(cpu, cost, grad)[0]
+    cuda_grad = torch.autograd.grad(cuda, cost_cuda, grad.cuda())[0]
+    if dtype in (torch.float16, torch.bfloat16):  # one rounding to the storage dtype
+        tolerance = {"rtol": 2 ** -7, "atol": 1e-3}
+    torch.testing.assert_close(cuda_grad.cpu(), cpu_grad, **tolerance)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_graphs_reduce_overhead_match_eager():
+    def head(cost):
+        return msdc_ext.soft_argmin(cost.tanh() * 5) + 1
+
+    cost = costs((2, 24, 16, 32), "cuda", torch.float32, requires_grad=True)
+    compiled = torch.compile(head, mode="reduce-overhead", fullgraph=True)
+    for _ in range(3):  # warm-up, record, replay
+        out = compiled(cost)
+        (grad,) = torch.autograd.grad(out.sum(), cost)
+    eager = head(cost)
+    torch.testing.assert_close(out, eager)
+    torch.testing.assert_close(grad, torch.autograd.grad(eager.sum(), cost)[0])

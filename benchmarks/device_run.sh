@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# Everything the GPU machine is for, in one call: build once for sm_90, run the whole test
+# suite (CUDA included), compute-sanitizer memcheck and racecheck over the CUDA op tests, then
+# the GPU microbenchmarks. Logs and JSON go under $OUT; a summary prints last.
+#   usage (on the device machine): bash benchmarks/device_run.sh [build] [test] [bench] [sanitize]
+set -uo pipefail
+OUT=${OUT:-/tmp/msdc_out}
+mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1 TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0} MAX_JOBS=${MAX_JOBS:-16}
+steps=${*:-build test bench sanitize}
+summary=()
+note() { summary+=("$1"); echo "== $1"; }
+
+{ nvidia-smi; python -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)"; nvcc --version; } \
+  > "$OUT/build.log" 2>&1
+grep -E "H100|H200|torch|release" "$OUT/build.log"
+
+for step in $steps; do
+  start=$SECONDS
+  case $step in
+    build)
+      FORCE_CUDA=1 python setup.py build_ext --inplace >> "$OUT/build.log" 2>&1
+      rc=$?; grep -E "msdc_ext:|error" "$OUT/build.log" | head -20
+      [ $rc -ne 0 ] && { tail -40 "$OUT/build.log"; note "build FAILED"; break; } ;;
+    test)
+      timeout 240 python -m pytest -q -rs tests > "$OUT/pytest.log" 2>&1
+      rc=$?; tail -15 "$OUT/pytest.log" ;;
+    sanitize)
+      for tool in memcheck racecheck; do
+        # gradcheck and opcheck launch thousands of tiny kernels: too slow under the sanitizer.
+        timeout 150 compute-sanitizer --tool $tool --error-exitcode 3 python -m pytest -q -x -m cuda \
+          -k "not compile and not reduce_overhead and not gradcheck and not opcheck" \
+          tests/test_cost_volume.py tests/test_soft_argmin.py \
+          > "$OUT/sanitizer_$tool.log" 2>&1
+        rc=$?; tail -4 "$OUT/sanitizer_$tool.log"; note "compute-sanitizer $tool rc=$rc ($((SECONDS - start)) s)"
+      done ;;
+    bench)
+      timeout 300 python benchmarks/bench_ops.py --device cuda --dtype float32 \
+        --json "$OUT/ops_cuda_float32.json" 2>&1 | tee "$OUT/bench.log"
+      rc=$?
+      timeout 120 python benchmarks/bench_ops.py --device cuda --dtype bfloat16 --no-compile --repeats 30 \
+        --json "$OUT/ops_cuda_bfloat16.json" 2>&1 | tee -a "$OUT/bench.log" ;;
+    *) echo "unknown step $step"; rc=2 ;;
+  esac
+  note "$step rc=$rc ($((SECONDS - start)) s)"
+done
+printf '%s\n' "${summary[@]}"
