@@ -14,6 +14,14 @@ def costs(shape, device, dtype=torch.float64, scale=3.0, requires_grad=False):
     return cost.requires_grad_(requires_grad)
 
 
+def assert_matches_reference(cost):
+    ours = msdc_ext.soft_argmin(cost)
+    want = reference.soft_argmin(cost)
+    torch.testing.assert_close(ours, want)
+    grad = torch.randn_like(ours)
+    torch.testing.assert_close(torch.autograd.grad(ours, cost, grad)[0], torch.autograd.grad(want, cost, grad)[0])
+
+
 @pytest.mark.parametrize("shape", SHAPES)
 @pytest.mark.parametrize("negate", [True, False])
 def test_forward_backward_match_reference_float64(device, shape, negate):
@@ -101,11 +109,7 @@ def test_non_contiguous_inputs(device, layout):
         cost = costs((2, 9, 6, 11), device).to(memory_format=torch.channels_last)
     assert not cost.is_contiguous()
     cost.requires_grad_(True)
-    ours = msdc_ext.soft_argmin(cost)
-    want = reference.soft_argmin(cost)
-    torch.testing.assert_close(ours, want)
-    grad = torch.randn_like(ours)
-    torch.testing.assert_close(torch.autograd.grad(ours, cost, grad)[0], torch.autograd.grad(want, cost, grad)[0])
+    assert_matches_reference(cost)
 
 
 @pytest.mark.parametrize("shape", [(0, 4, 3, 3), (2, 4, 0, 3), (2, 4, 3, 0)])
@@ -192,11 +196,7 @@ def test_misaligned_storage_offset(device, aligned):
         cost = misaligned(cost)
         assert cost.is_contiguous() and cost.data_ptr() % 16 != 0
     cost.requires_grad_(True)
-    ours = msdc_ext.soft_argmin(cost)
-    want = reference.soft_argmin(cost)
-    torch.testing.assert_close(ours, want)
-    grad = torch.randn_like(ours)
-    torch.testing.assert_close(torch.autograd.grad(ours, cost, grad)[0], torch.autograd.grad(want, cost, grad)[0])
+    assert_matches_reference(cost)
 
 
 @pytest.mark.cuda

@@ -18,6 +18,18 @@ namespace {
 // is read from memory once.
 constexpr int64_t kTile = 256;
 
+// Calls fn(b, p0, n) for every tile of n <= kTile pixels starting at pixel p0 of batch b.
+template <typename Fn>
+void for_each_tile(int64_t B, int64_t P, const Fn& fn) {
+  const int64_t tiles = (P + kTile - 1) / kTile;
+  at::parallel_for(0, B * tiles, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t tile = begin; tile < end; ++tile) {
+      const int64_t p0 = (tile % tiles) * kTile;
+      fn(tile / tiles, p0, std::min(kTile, P - p0));
+    }
+  });
+}
+
 // Scores are s = -cost (negate) or s = cost. A +inf score takes all the probability (shared
 // among ties); a pixel whose scores are all -inf gets the uniform distribution; NaN propagates.
 template <typename scalar_t>
@@ -26,36 +38,32 @@ void soft_argmin_tiles(
     int64_t B, int64_t D, int64_t P, bool negate) {
   using acc_t = at::opmath_type<scalar_t>;
   const acc_t sign = negate ? acc_t(-1) : acc_t(1);
-  const int64_t tiles = (P + kTile - 1) / kTile;
-  at::parallel_for(0, B * tiles, 1, [&](int64_t begin, int64_t end) {
+  for_each_tile(B, P, [&](int64_t b, int64_t p0, int64_t n) {
     acc_t max_score[kTile], sum_exp[kTile], sum_d_exp[kTile];
-    for (int64_t tile = begin; tile < end; ++tile) {
-      const int64_t b = tile / tiles, p0 = (tile % tiles) * kTile, n = std::min(kTile, P - p0);
-      const scalar_t* base = cost + b * D * P + p0;
-      std::fill(max_score, max_score + n, -std::numeric_limits<acc_t>::infinity());
-      std::fill(sum_exp, sum_exp + n, acc_t(0));
-      std::fill(sum_d_exp, sum_d_exp + n, acc_t(0));
-      for (int64_t d = 0; d < D; ++d) {
-        const scalar_t* row = base + d * P;
-        for (int64_t i = 0; i < n; ++i) {
-          const acc_t s = sign * acc_t(row[i]);
-          max_score[i] = (s > max_score[i] || s != s) ? s : max_score[i];
-        }
-      }
-      for (int64_t d = 0; d < D; ++d) {
-        const scalar_t* row = base + d * P;
-        for (int64_t i = 0; i < n; ++i) {
-          const acc_t s = sign * acc_t(row[i]);
-          const acc_t e = s == max_score[i] ? acc_t(1) : exp_vectorizable(s - max_score[i]);
-          sum_exp[i] += e;
-          sum_d_exp[i] += acc_t(d) * e;
-        }
-      }
-      const int64_t out = b * P + p0;
+    const scalar_t* base = cost + b * D * P + p0;
+    std::fill(max_score, max_score + n, -std::numeric_limits<acc_t>::infinity());
+    std::fill(sum_exp, sum_exp + n, acc_t(0));
+    std::fill(sum_d_exp, sum_d_exp + n, acc_t(0));
+    for (int64_t d = 0; d < D; ++d) {
+      const scalar_t* row = base + d * P;
       for (int64_t i = 0; i < n; ++i) {
-        disparity[out + i] = sum_d_exp[i] / sum_exp[i];
-        logsumexp[out + i] = max_score[i] + std::log(sum_exp[i]);
+        const acc_t s = sign * acc_t(row[i]);
+        max_score[i] = (s > max_score[i] || s != s) ? s : max_score[i];
       }
+    }
+    for (int64_t d = 0; d < D; ++d) {
+      const scalar_t* row = base + d * P;
+      for (int64_t i = 0; i < n; ++i) {
+        const acc_t s = sign * acc_t(row[i]);
+        const acc_t e = s == max_score[i] ? acc_t(1) : exp_vectorizable(s - max_score[i]);
+        sum_exp[i] += e;
+        sum_d_exp[i] += acc_t(d) * e;
+      }
+    }
+    const int64_t out = b * P + p0;
+    for (int64_t i = 0; i < n; ++i) {
+      disparity[out + i] = sum_d_exp[i] / sum_exp[i];
+      logsumexp[out + i] = max_score[i] + std::log(sum_exp[i]);
     }
   });
 }
@@ -68,26 +76,22 @@ void soft_argmin_grad_tiles(
     scalar_t* grad_cost, int64_t B, int64_t D, int64_t P, bool negate) {
   using acc_t = at::opmath_type<scalar_t>;
   const acc_t sign = negate ? acc_t(-1) : acc_t(1);
-  const int64_t tiles = (P + kTile - 1) / kTile;
-  at::parallel_for(0, B * tiles, 1, [&](int64_t begin, int64_t end) {
+  for_each_tile(B, P, [&](int64_t b, int64_t p0, int64_t n) {
     acc_t coef[kTile], lse[kTile], disp[kTile];
-    for (int64_t tile = begin; tile < end; ++tile) {
-      const int64_t b = tile / tiles, p0 = (tile % tiles) * kTile, n = std::min(kTile, P - p0);
-      const int64_t pix = b * P + p0;
+    const int64_t pix = b * P + p0;
+    for (int64_t i = 0; i < n; ++i) {
+      // Where a score is infinite the output is locally constant: zero gradient.
+      const bool infinite = std::isinf(logsumexp[pix + i]);
+      coef[i] = infinite ? acc_t(0) : sign * grad_disparity[pix + i];
+      lse[i] = infinite ? acc_t(0) : logsumexp[pix + i];
+      disp[i] = disparity[pix + i];
+    }
+    for (int64_t d = 0; d < D; ++d) {
+      const scalar_t* row = cost + b * D * P + d * P + p0;
+      scalar_t* grad_row = grad_cost + b * D * P + d * P + p0;
       for (int64_t i = 0; i < n; ++i) {
-        // Where a score is infinite the output is locally constant: zero gradient.
-        const bool infinite = std::isinf(logsumexp[pix + i]);
-        coef[i] = infinite ? acc_t(0) : sign * grad_disparity[pix + i];
-        lse[i] = infinite ? acc_t(0) : logsumexp[pix + i];
-        disp[i] = disparity[pix + i];
-      }
-      for (int64_t d = 0; d < D; ++d) {
-        const scalar_t* row = cost + b * D * P + d * P + p0;
-        scalar_t* grad_row = grad_cost + b * D * P + d * P + p0;
-        for (int64_t i = 0; i < n; ++i) {
-          const acc_t p = exp_vectorizable(sign * acc_t(row[i]) - lse[i]);
-          grad_row[i] = scalar_t(coef[i] * p * (acc_t(d) - disp[i]));
-        }
+        const acc_t p = exp_vectorizable(sign * acc_t(row[i]) - lse[i]);
+        grad_row[i] = scalar_t(coef[i] * p * (acc_t(d) - disp[i]));
       }
     }
   });

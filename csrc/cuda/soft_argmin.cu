@@ -25,9 +25,8 @@ __global__ void soft_argmin_forward_cuda_kernel(
   using acc_t = at::opmath_type<scalar_t>;
   const int64_t index = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
   if (index >= packs) return;
-  const int64_t packs_per_batch = P / N;
-  const int64_t b = index / packs_per_batch;
-  const int64_t p0 = (index - b * packs_per_batch) * N;
+  const int64_t b = index / (P / N);
+  const int64_t p0 = (index - b * (P / N)) * N;  // first of this thread's N pixels in batch b
   const scalar_t* base = cost + b * D * P + p0;
   const acc_t sign = negate ? acc_t(-1) : acc_t(1);
   acc_t max_score[N], sum_exp[N], sum_d_exp[N];
@@ -74,9 +73,8 @@ __global__ void soft_argmin_backward_cuda_kernel(
   using acc_t = at::opmath_type<scalar_t>;
   const int64_t index = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
   if (index >= packs) return;
-  const int64_t packs_per_batch = P / N;
-  const int64_t b = index / packs_per_batch;
-  const int64_t p0 = (index - b * packs_per_batch) * N;
+  const int64_t b = index / (P / N);
+  const int64_t p0 = (index - b * (P / N)) * N;  // first of this thread's N pixels in batch b
   const acc_t sign = negate ? acc_t(-1) : acc_t(1);
   acc_t coef[N], lse[N], disp[N];
 #pragma unroll
