@@ -117,8 +117,16 @@ class Case:
                      for _ in range(2))
 
     def runners(self, impl):
-        """(mode -> run(inputs)) for one implementation; bwd replays a graph built once per set."""
+        """(mode -> run(inputs)) for one implementation. The upstream gradient is made once per
+        input set, outside the timing (it is not part of the op's bytes); bwd replays a graph
+        built once per set."""
         fn = self.impls[impl]
+        cache = {}
+
+        def upstream(inputs, out):
+            if id(inputs) not in cache:
+                cache[id(inputs)] = torch.ones_like(out)
+            return cache[id(inputs)]
 
         def forward(inputs):
             with torch.no_grad():
@@ -126,17 +134,15 @@ class Case:
 
         def forward_backward(inputs):
             out = fn(*inputs)
-            torch.autograd.grad(out, inputs, torch.ones_like(out))
+            torch.autograd.grad(out, inputs, upstream(inputs, out))
 
         graphs = {}
 
         def backward(inputs):
-            key = id(inputs)
-            if key not in graphs:
-                out = fn(*inputs)
-                graphs[key] = (out, torch.ones_like(out))
-            out, grad = graphs[key]
-            torch.autograd.grad(out, inputs, grad, retain_graph=True)
+            if id(inputs) not in graphs:
+                graphs[id(inputs)] = fn(*inputs)
+            out = graphs[id(inputs)]
+            torch.autograd.grad(out, inputs, upstream(inputs, out), retain_graph=True)
 
         return {"fwd": forward, "bwd": backward, "fwd+bwd": forward_backward}, graphs
 
@@ -188,7 +194,7 @@ def main():
                 peak_text = f"{peak:10.0f}" if peak is not None else f"{'-':>10}"
                 print(f"{impl:<22}{mode:<9}{ms:10.3f}{gbs:9.0f}{row['pct_copy']:7.0f}%{peak_text}"
                       f"{row['ext_speedup']:8.1f}x", flush=True)
-            graphs.clear()
+            graphs.clear()  # frees the retained autograd graphs before the next implementation
         del case
         if cuda:
             torch.cuda.empty_cache()

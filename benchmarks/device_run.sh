@@ -6,7 +6,8 @@
 set -uo pipefail
 OUT=${OUT:-/tmp/msdc_out}
 mkdir -p "$OUT"
-export PYTHONUNBUFFERED=1 TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0} MAX_JOBS=${MAX_JOBS:-16}
+# The in-place build is imported from the repo root (benchmarks/ scripts need it on the path).
+export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD TORCH_CUDA_ARCH_LIST=9.0 MAX_JOBS=${MAX_JOBS:-16}
 steps=${*:-build test bench sanitize}
 summary=()
 note() { summary+=("$1"); echo "== $1"; }
