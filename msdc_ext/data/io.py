@@ -1,0 +1,125 @@
+"""Readers and writers for the disparity formats of Scene Flow, KITTI and Middlebury.
+
+Every reader raises an error that names the file when it is missing or corrupt.
+"""
+import os
+import re
+
+import numpy as np
+
+__all__ = [
+    "read_pfm", "write_pfm", "read_kitti_disparity", "write_kitti_disparity",
+    "read_middlebury_disparity", "read_image",
+]
+
+_KITTI_SCALE = 256.0
+
+
+def _cv2():
+    import cv2  # imported lazily: only the image readers need OpenCV
+
+    return cv2
+
+
+def _require_file(path):
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no such file: {path}")
+
+
+def read_pfm(path):
+    """Read a PFM file: ``PF`` (3 channels) or ``Pf`` (1 channel) header, width and height, then a
+    scale whose sign gives the byte order (negative = little-endian), then rows bottom to top.
+
+    Returns float32 ``[H, W]`` or ``[H, W, 3]``, top row first.
+    """
+    _require_file(path)
+    with open(path, "rb") as f:
+        try:
+            kind = f.readline().strip()
+            dims = f.readline().decode("ascii")
+            scale = float(f.readline().decode("ascii").strip())
+        except (UnicodeDecodeError, ValueError) as error:
+            raise ValueError(f"{path}: not a PFM file ({error})") from None
+        if kind not in (b"PF", b"Pf"):
+            raise ValueError(f"{path}: not a PFM file (header {kind[:8]!r}, expected b'PF' or b'Pf')")
+        match = re.fullmatch(r"\s*(\d+)\s+(\d+)\s*", dims)
+        if not match:
+            raise ValueError(f"{path}: bad PFM dimensions line {dims!r}")
+        width, height = int(match.group(1)), int(match.group(2))
+        channels = 3 if kind == b"PF" else 1
+        dtype = "<f4" if scale < 0 else ">f4"
+        data = np.frombuffer(f.read(), dtype=dtype)
+    expected = width * height * channels
+    if data.size < expected:
+        raise ValueError(f"{path}: truncated PFM, {data.size} of {expected} values")
+    shape = (height, width, 3) if channels == 3 else (height, width)
+    return np.ascontiguousarray(np.flipud(data[:expected].reshape(shape))).astype(np.float32)
+
+
+def write_pfm(path, array):
+    """Write a float32 ``[H, W]`` or ``[H, W, 3]`` array as little-endian PFM (scale -1)."""
+    array = np.asarray(array, dtype=np.float32)
+    if array.ndim not in (2, 3) or (array.ndim == 3 and array.shape[2] != 3):
+        raise ValueError(f"write_pfm: array must be [H, W] or [H, W, 3], got shape {array.shape}")
+    kind = b"PF" if array.ndim == 3 else b"Pf"
+    height, width = array.shape[:2]
+    with open(path, "wb") as f:
+        f.write(kind + b"\n" + f"{width} {height}\n".encode() + b"-1\n")
+        f.write(np.flipud(array).astype("<f4").tobytes())
+
+
+def read_kitti_disparity(path):
+    """Read a KITTI disparity PNG (uint16, disparity * 256, 0 = no ground truth).
+
+    Returns ``(disparity float32 [H, W], valid bool [H, W])``; invalid pixels hold 0.
+    """
+    _require_file(path)
+    image = _cv2().imread(path, _cv2().IMREAD_UNCHANGED)
+    if image is None:
+        raise ValueError(f"{path}: not a readable PNG")
+    if image.dtype != np.uint16 or image.ndim != 2:
+        raise ValueError(f"{path}: a KITTI disparity map is a 1-channel uint16 PNG, got {image.dtype} {image.shape}")
+    valid = image > 0
+    return image.astype(np.float32) / _KITTI_SCALE, valid
+
+
+def write_kitti_disparity(path, disparity, valid=None):
+    """Write a KITTI submission PNG. Valid pixels are stored as max(1, round(d * 256)) so that a
+    valid 0 px disparity is not read back as missing; pixels outside ``valid`` are stored as 0."""
+    disparity = np.asarray(disparity, dtype=np.float64)
+    if disparity.ndim != 2:
+        raise ValueError(f"write_kitti_disparity: disparity must be [H, W], got shape {disparity.shape}")
+    valid = np.isfinite(disparity) if valid is None else (np.asarray(valid, dtype=bool) & np.isfinite(disparity))
+    encoded = np.clip(np.round(np.where(valid, disparity, 0) * _KITTI_SCALE), 1, 65535)
+    encoded = np.where(valid, encoded, 0).astype(np.uint16)
+    if not _cv2().imwrite(path, encoded):
+        raise OSError(f"could not write {path}")
+
+
+def read_middlebury_disparity(path):
+    """Read a Middlebury ``disp0.pfm``: inf marks pixels without ground truth.
+
+    Returns ``(disparity float32 [H, W], valid bool [H, W])``; invalid pixels hold 0.
+    """
+    disparity = read_pfm(path)
+    if disparity.ndim != 2:
+        raise ValueError(f"{path}: a disparity PFM has one channel (Pf), got shape {disparity.shape}")
+    valid = np.isfinite(disparity)
+    return np.where(valid, disparity, 0).astype(np.float32), valid
+
+
+def read_image(path):
+    """Read an image as float32 RGB ``[H, W, 3]`` in [0, 1] (8- or 16-bit, grey or colour)."""
+    _require_file(path)
+    cv2 = _cv2()
+    image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise ValueError(f"{path}: not a readable image")
+    scale = 65535.0 if image.dtype == np.uint16 else 255.0
+    if image.ndim == 2:
+        image = cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
+    elif image.shape[2] == 4:
+        image = cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
+    else:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return image.astype(np.float32) / scale
