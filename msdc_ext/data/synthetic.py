@@ -1,0 +1,322 @@
+"""Procedural stereo pairs with exact, occlusion-correct ground truth: the data MSDC-Net trains on here.
+
+A scene is a stack of layers, each defined in the left camera's image coordinates by
+- a disparity field d(x, y): a slanted plane, optionally curved (quadratic bowl or ripple);
+  |dd/dx| < 1 keeps every surface a monotonic map between the views, so it cannot fold;
+- a support mask: the whole frame (background), a ground plane below a horizon, or an object
+  (ellipse, rotated rectangle, convex polygon, noise blob);
+- a texture fixed to the surface: multi-octave procedural noise, stripes, or a crop of one of
+  scikit-image's sample photographs (never the Middlebury Motorcycle pair, which is for evaluation).
+
+The left view shows, at every pixel, the layer with the largest disparity there (a z-buffer). A
+right pixel x' sees the surface point x with x - d(x, y) = x', found per layer by fixed-point
+iteration, and again the nearest layer wins. Both views sample the same continuous texture at the
+same surface point, so the disparity is exact and sub-pixel. A left pixel is occluded when, at its
+match x - d in the right view, another layer is nearer; it is out of frame when x - d < 0.
+Photometric differences between the views (gain, gamma, noise, blur) are applied last.
+"""
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+__all__ = ["SyntheticConfig", "render_stereo_pair", "NATURAL_TEXTURES"]
+
+# scikit-image's bundled photographs used as textures. The stereo_motorcycle pair is excluded: it
+# is the evaluation set.
+NATURAL_TEXTURES = (
+    "astronaut", "brick", "camera", "cell", "chelsea", "clock", "coffee", "coins", "grass", "gravel",
+    "hubble_deep_field", "immunohistochemistry", "moon", "page", "rocket", "text",
+)
+_natural_cache = {}
+
+
+@dataclass
+class SyntheticConfig:
+    height: int = 256
+    width: int = 512
+    max_disp: int = 192
+    objects: tuple = (3, 9)  # inclusive range of foreground objects
+    natural_texture_prob: float = 0.5
+    curved_prob: float = 0.4
+    ground_plane_prob: float = 0.5
+    photometric: bool = True  # view-dependent gain, gamma, noise and blur
+
+    def __post_init__(self):
+        if self.height < 8 or self.width < 8:
+            raise ValueError(f"height and width must be at least 8, got {self.height}x{self.width}")
+        if self.max_disp < 2:
+            raise ValueError(f"max_disp must be at least 2, got {self.max_disp}")
+        if not (0 <= self.objects[0] <= self.objects[1]):
+            raise ValueError(f"objects must be a (min, max) range with 0 <= min <= max, got {self.objects}")
+
+
+def _uniform(g, lo, hi):
+    return lo + (hi - lo) * torch.rand((), generator=g).item()
+
+
+def _natural_texture(name):
+    if name not in _natural_cache:
+        import skimage.data
+
+        image = torch.from_numpy(getattr(skimage.data, name)()).float() / 255.0
+        image = image[..., None].expand(*image.shape, 3) if image.ndim == 2 else image[..., :3]
+        _natural_cache[name] = image.permute(2, 0, 1).contiguous()
+    return _natural_cache[name]
+
+
+def _noise_texture(g, height, width):
+    """Multi-octave value noise, coloured by a random 3x3 mix; sometimes with stripes."""
+    octaves = torch.zeros(3, height, width)
+    amplitude, cells = 1.0, _uniform(g, 2, 8)
+    for _ in range(5):
+        grid = torch.rand(1, 3, max(2, int(cells * height / width)), max(2, int(cells)), generator=g)
+        octaves += amplitude * F.interpolate(grid, size=(height, width), mode="bilinear", align_corners=False)[0]
+        amplitude *= _uniform(g, 0.45, 0.75)
+        cells *= 2
+    if torch.rand((), generator=g).item() < 0.25:
+        period, angle = _uniform(g, 4, 40), _uniform(g, 0, math.pi)
+        y, x = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
+        octaves += torch.sin((x * math.cos(angle) + y * math.sin(angle)) * 2 * math.pi / period)
+    mix = torch.rand(3, 3, generator=g) + torch.eye(3) * _uniform(g, 0, 2)
+    texture = torch.einsum("ij,jhw->ihw", mix, octaves)
+    low, high = texture.amin(), texture.amax()
+    return (texture - low) / (high - low + 1e-6)
+
+
+class _Layer:
+    """One surface: disparity field, support mask and texture, all functions of left-view (x, y)."""
+
+    def __init__(self, g, config, kind, disparity_range, texture):
+        W, H = config.width, config.height
+        self.kind, self.texture = kind, texture
+        self.cx, self.cy = _uniform(g, 0, W), _uniform(g, 0, H)
+        self.rx, self.ry = _uniform(g, 0.04, 0.25) * W, _uniform(g, 0.06, 0.4) * H
+        self.angle = _uniform(g, 0, math.pi)
+        lo, hi = disparity_range
+        self.d0 = _uniform(g, lo, hi)
+        # Slants bounded (|gx| <= 0.3, curvature terms <= 0.3, so |dd/dx| <= 0.6 < 1) and the layer
+        # stays near its disparity range.
+        extent = W if kind in ("background", "ground") else 2 * self.rx
+        self.gx = _uniform(g, -1, 1) * min(0.3, 0.5 * (hi - lo + 1) / extent)
+        self.gy = _uniform(g, -1, 1) * min(0.3, 0.5 * (hi - lo + 1) / H)
+        if kind == "ground":  # nearer towards the bottom of the image
+            self.horizon = _uniform(g, 0.35, 0.7) * H
+            self.gy = _uniform(g, 0.1, 0.6) * (config.max_disp * 0.9 - self.d0) / max(1.0, H - self.horizon)
+            self.cy = self.horizon
+        self.curve = None
+        if torch.rand((), generator=g).item() < config.curved_prob:
+            if torch.rand((), generator=g).item() < 0.5:  # bowl/dome: max slope 2 * k * extent / 2 <= 0.3
+                self.curve = ("bowl", _uniform(g, -1, 1) * 0.3 / max(extent, 1.0))
+            else:  # ripple: max slope amplitude * 2 pi / period <= 0.3
+                period = _uniform(g, 0.2, 1.0) * extent + 8
+                self.curve = ("ripple", _uniform(g, 0.1, 1) * 0.3 * period / (2 * math.pi), period,
+                              _uniform(g, 0, 2 * math.pi))
+        self.max_disp = config.max_disp
+        if kind == "polygon":
+            sides = int(_uniform(g, 3, 8))
+            self.normals = torch.sort(torch.rand(sides, generator=g) * 2 * math.pi).values
+            self.offsets = torch.rand(sides, generator=g) * 0.5 + 0.5
+        if kind == "blob":
+            self.blob = torch.rand(1, 1, 6, 6, generator=g)
+        self.tex_scale = _uniform(g, 0.4, 1.6)
+        self.tex_offset = (_uniform(g, 0, texture.shape[2]), _uniform(g, 0, texture.shape[1]))
+
+    def left_box(self, height, width):
+        """(rows, cols) slices of the left view outside which the mask is empty."""
+        if self.kind in ("background", "ground"):
+            return slice(0, height), slice(0, width)
+        c, s = abs(math.cos(self.angle)), abs(math.sin(self.angle))
+        half_w, half_h = 1.2 * (self.rx * c + self.ry * s), 1.2 * (self.rx * s + self.ry * c)
+        rows = slice(max(0, int(self.cy - half_h)), max(0, min(height, int(self.cy + half_h) + 2)))
+        cols = slice(max(0, int(self.cx - half_w)), max(0, min(width, int(self.cx + half_w) + 2)))
+        return rows, cols
+
+    def disparity(self, x, y):
+        return self.disparity_and_slope(x, y)[0]
+
+    def disparity_and_slope(self, x, y):
+        """d(x, y) and dd/dx (zero where d is clamped to [0, max_disp - 1])."""
+        dx, dy = x - self.cx, y - self.cy
+        d = self.d0 + self.gx * dx + self.gy * dy
+        slope = torch.full_like(x, self.gx)
+        if self.curve is not None and self.curve[0] == "bowl":
+            d = d + self.curve[1] * (dx.square() + dy.square()) / 2
+            slope = slope + self.curve[1] * dx
+        elif self.curve is not None:
+            _, amplitude, period, phase = self.curve
+            angle = 2 * math.pi * (dx + 0.5 * dy) / period + phase
+            d = d + amplitude * torch.sin(angle)
+            slope = slope + amplitude * 2 * math.pi / period * torch.cos(angle)
+        inside = (d > 0.0) & (d < self.max_disp - 1.0)
+        return d.clamp(0.0, self.max_disp - 1.0), torch.where(inside, slope, torch.zeros_like(slope))
+
+    def mask(self, x, y):
+        if self.kind == "background":
+            return torch.ones_like(x, dtype=torch.bool)
+        if self.kind == "ground":
+            return y >= self.horizon
+        dx, dy = x - self.cx, y - self.cy
+        u = dx * math.cos(self.angle) + dy * math.sin(self.angle)
+        v = -dx * math.sin(self.angle) + dy * math.cos(self.angle)
+        if self.kind == "ellipse":
+            return (u / self.rx).square() + (v / self.ry).square() <= 1
+        if self.kind == "rectangle":
+            return (u.abs() <= self.rx) & (v.abs() <= self.ry)
+        if self.kind == "polygon":
+            un, vn = u / self.rx, v / self.ry
+            inside = (un.abs() <= 1.2) & (vn.abs() <= 1.2)  # bounded even if the normals leave a gap
+            for normal, offset in zip(self.normals.tolist(), self.offsets.tolist()):
+                inside &= un * math.cos(normal) + vn * math.sin(normal) <= offset
+            return inside
+        # blob: thresholded smooth noise inside an elliptical window
+        grid = torch.stack([(u / self.rx).clamp(-1, 1), (v / self.ry).clamp(-1, 1)], dim=-1).view(1, 1, -1, 2)
+        field = F.grid_sample(self.blob, grid, mode="bicubic", align_corners=True).view(x.shape)
+        return (field > 0.5) & ((u / self.rx).square() + (v / self.ry).square() <= 1)
+
+    def colour(self, x, y):
+        """Texture colours [3, N] at the N surface points (x, y) (1-D tensors)."""
+        th, tw = self.texture.shape[1:]
+        u = (x * self.tex_scale + self.tex_offset[0]) / (tw - 1) * 2 - 1
+        v = (y * self.tex_scale + self.tex_offset[1]) / (th - 1) * 2 - 1
+        grid = torch.stack([u, v], dim=-1).view(1, 1, -1, 2)
+        return F.grid_sample(self.texture[None], grid, mode="bilinear", padding_mode="reflection",
+                             align_corners=True)[0, :, 0]
+
+    def source_x(self, x_right, y, iterations=4):
+        """Left-view x of the surface point that the right view sees at x_right, the root of
+        f(x) = x - d(x, y) - x_right. f' = 1 - dd/dx >= 0.4, so Newton converges fast."""
+        x = x_right + self.disparity(x_right, y)
+        for _ in range(iterations):
+            d, slope = self.disparity_and_slope(x, y)
+            x = x - (x - d - x_right) / (1 - slope)
+        return x
+
+
+def _make_layers(g, config):
+    max_disp = config.max_disp
+    layers = []
+
+    def texture():
+        if torch.rand((), generator=g).item() < config.natural_texture_prob:
+            return _natural_texture(NATURAL_TEXTURES[int(torch.randint(len(NATURAL_TEXTURES), (), generator=g))])
+        return _noise_texture(g, 144, 288)
+
+    far = _uniform(g, 0, 0.25) * max_disp
+    layers.append(_Layer(g, config, "background", (0.0, far), texture()))
+    if torch.rand((), generator=g).item() < config.ground_plane_prob:
+        layers.append(_Layer(g, config, "ground", (far, far + 0.1 * max_disp), texture()))
+    count = int(torch.randint(config.objects[0], config.objects[1] + 1, (), generator=g))
+    for _ in range(count):
+        kind = ("ellipse", "rectangle", "polygon", "blob")[int(torch.randint(4, (), generator=g))]
+        near = _uniform(g, far, 0.97 * max_disp)
+        layers.append(_Layer(g, config, kind, (max(far, near - 0.1 * max_disp), near), texture()))
+    return layers
+
+
+def _front(layers, x, y, view):
+    """z-buffer over one view: per pixel, the index of the nearest (largest-disparity) layer that
+    covers it, that layer's disparity, and the left-view x of the surface point seen. Each layer
+    is evaluated only inside its bounding box (shifted by its disparities in the right view)."""
+    best_d = torch.full_like(y, -1.0)
+    best_k = torch.zeros_like(y, dtype=torch.long)
+    best_x = torch.zeros_like(y)
+    H, W = y.shape
+    for k, layer in enumerate(layers):
+        rows, cols = layer.left_box(H, W)
+        if view == "right" and layer.kind not in ("background", "ground"):
+            if rows.stop <= rows.start or cols.stop <= cols.start:
+                continue
+            d_box = layer.disparity(x[rows, cols], y[rows, cols])
+            cols = slice(max(0, cols.start - int(d_box.max()) - 2), max(0, cols.stop - int(d_box.min()) + 1))
+        xs, ys = x[rows, cols], y[rows, cols]
+        if xs.numel() == 0:
+            continue
+        source = xs if view == "left" else layer.source_x(xs, ys)
+        d = layer.disparity(source, ys)
+        wins = layer.mask(source, ys) & (d > best_d[rows, cols])
+        best_d[rows, cols] = torch.where(wins, d, best_d[rows, cols])
+        best_k[rows, cols] = torch.where(wins, k, best_k[rows, cols])
+        best_x[rows, cols] = torch.where(wins, source, best_x[rows, cols])
+    return best_k, best_d, best_x
+
+
+def _hidden(layers, front_k, front_d, x_other, y, view_of_other):
+    """Pixels whose surface point is covered by a nearer layer in the other view: x_other is
+    where they land there (right: x - d, left: x' + d)."""
+    hidden = torch.zeros_like(front_k, dtype=torch.bool)
+    H, W = y.shape
+    for k, layer in enumerate(layers):
+        rows, cols = layer.left_box(H, W)
+        near = (y >= rows.start) & (y < rows.stop) & (front_k != k)
+        if view_of_other == "left":
+            near &= (x_other >= cols.start - 1) & (x_other < cols.stop + 1)
+        idx = near.nonzero(as_tuple=True)
+        if idx[0].numel() == 0:
+            continue
+        xs, ys = x_other[idx], y[idx]
+        source = xs if view_of_other == "left" else layer.source_x(xs, ys)
+        hidden[idx] |= layer.mask(source, ys) & (layer.disparity(source, ys) > front_d[idx] + 1e-3)
+    return hidden
+
+
+def _shade(layers, winner, x, y):
+    """Each pixel takes the colour of its winning layer; every layer shades only its own pixels."""
+    image = torch.zeros(3, y.numel())
+    winner, x, y = winner.flatten(), x.flatten(), y.flatten()
+    for k, layer in enumerate(layers):
+        where = (winner == k).nonzero()[:, 0]
+        if where.numel():
+            image[:, where] = layer.colour(x[where], y[where])
+    return image
+
+
+def _photometric(g, image):
+    gain = _uniform(g, 0.8, 1.2)
+    gamma = _uniform(g, 0.8, 1.25)
+    image = (image.clamp(0, 1) * gain).clamp(0, 1) ** gamma
+    if torch.rand((), generator=g).item() < 0.3:
+        sigma = _uniform(g, 0.3, 1.2)
+        taps = torch.arange(-2, 3, dtype=torch.float32)
+        kernel = torch.exp(-taps.square() / (2 * sigma**2))
+        kernel = kernel / kernel.sum()
+        image = F.conv2d(F.pad(image[:, None], (2, 2, 0, 0), mode="replicate"), kernel.view(1, 1, 1, 5))
+        image = F.conv2d(F.pad(image, (0, 0, 2, 2), mode="replicate"), kernel.view(1, 1, 5, 1))[:, 0]
+    noise = _uniform(g, 0, 0.02)
+    return (image + noise * torch.randn(image.shape, generator=g)).clamp(0, 1)
+
+
+def render_stereo_pair(seed, config=None):
+    """Render the pair for ``seed`` (the same seed always gives the same pair).
+
+    Returns a dict of float32 ``left``, ``right`` ``[3, H, W]`` in [0, 1], ``disparity`` ``[H, W]``
+    (left view, exact), and bool ``[H, W]`` masks ``occluded`` (hidden in the right view),
+    ``out_of_frame`` (x - d < 0) and ``valid`` (neither, and 0 < d < max_disp); and the right
+    view's ``right_disparity`` and ``right_valid``, which a view-swapping flip needs.
+    """
+    config = config or SyntheticConfig()
+    g = torch.Generator().manual_seed(int(seed))
+    layers = _make_layers(g, config)
+    H, W = config.height, config.width
+    y, x = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+
+    left_k, disparity, left_x = _front(layers, x, y, "left")
+    left = _shade(layers, left_k, left_x, y).view(3, H, W)
+    right_k, right_disparity, right_x = _front(layers, x, y, "right")
+    right = _shade(layers, right_k, right_x, y).view(3, H, W)
+
+    # A left pixel is visible in the right view iff, at its match x - d, no other layer is nearer;
+    # symmetrically for right pixels at x' + d in the left view.
+    out_of_frame = x - disparity < 0
+    occluded = _hidden(layers, left_k, disparity, x - disparity, y, "right") & ~out_of_frame
+    valid = ~occluded & ~out_of_frame & (disparity > 0) & (disparity < config.max_disp)
+    right_out = x + right_disparity > W - 1
+    right_valid = ~_hidden(layers, right_k, right_disparity, x + right_disparity, y, "left") & ~right_out
+    right_valid &= (right_disparity > 0) & (right_disparity < config.max_disp)
+
+    if config.photometric:
+        left, right = _photometric(g, left), _photometric(g, right)
+    return {"left": left.contiguous(), "right": right.contiguous(), "disparity": disparity,
+            "occluded": occluded, "out_of_frame": out_of_frame, "valid": valid,
+            "right_disparity": right_disparity, "right_valid": right_valid}
