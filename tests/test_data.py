@@ -72,3 +72,185 @@ def test_read_image_rgb_in_unit_range(tmp_path):
     with pytest.raises(ValueError, match="garbage.png"):
         (tmp_path / "garbage.png").write_bytes(b"not an image")
         io.read_image(str(tmp_path / "garbage.png"))
+
+
+# ---- datasets, on tiny trees written in the real formats -------------------------------------
+
+import os  # noqa: E402
+
+import torch  # noqa: E402
+
+from msdc_ext.data import datasets, transforms  # noqa: E402
+from msdc_ext.data.synthetic import SyntheticConfig, render_stereo_pair  # noqa: E402
+
+
+def _png(path, height=6, width=8, value=None):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    image = np.full((height, width, 3), value, np.uint8) if value is not None else \
+        np.random.randint(0, 255, (height, width, 3), np.uint8)
+    io._cv2().imwrite(str(path), image)
+
+
+def _pfm(path, array):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    io.write_pfm(str(path), array)
+
+
+def _scene_flow_tree(root):
+    for split, scene, frame in (("TRAIN", "A/0000", "0006"), ("TRAIN", "B/0001", "0007"), ("TEST", "A/0002", "0006")):
+        for view in ("left", "right"):
+            _png(root / "FlyingThings3D" / "frames_cleanpass" / split / scene / view / f"{frame}.png")
+            _pfm(root / "FlyingThings3D" / "disparity" / split / scene / view / f"{frame}.pfm",
+                 np.full((6, 8), 3.5 if view == "left" else 2.5, np.float32))
+    for view in ("left", "right"):
+        _png(root / "Driving" / "frames_cleanpass" / "15mm_focallength" / "scene_forwards" / "fast" / view / "0001.png")
+        _pfm(root / "Driving" / "disparity" / "15mm_focallength" / "scene_forwards" / "fast" / view / "0001.pfm",
+             np.full((6, 8), 9.0, np.float32))
+        _png(root / "Monkaa" / "frames_cleanpass" / "eating_x2" / view / "0000.png")
+        _pfm(root / "Monkaa" / "disparity" / "eating_x2" / view / "0000.pfm", np.full((6, 8), 1.0, np.float32))
+
+
+def test_scene_flow_official_split(tmp_path):
+    _scene_flow_tree(tmp_path)
+    train = datasets.SceneFlow(str(tmp_path), split="train")
+    test = datasets.SceneFlow(str(tmp_path), split="test")
+    assert len(train) == 4 and len(test) == 1  # FT3D TRAIN x2 + Driving + Monkaa; FT3D TEST
+    left, right, disparity, valid = train[0]
+    assert left.shape == (3, 6, 8) and left.dtype == torch.float32 and 0 <= left.min() and left.max() <= 1
+    assert disparity.shape == (6, 8) and torch.all(disparity == 3.5) and valid.dtype == torch.float32
+    assert torch.all(valid == 1)
+    flipped = datasets.SceneFlow(str(tmp_path), split="test", flip_prob=1.0)[0]
+    assert torch.all(flipped[2] == 2.5)  # the right view's disparity, mirrored: never negated
+    assert torch.equal(flipped[0], test[0][1].flip(-1))
+    with pytest.raises(FileNotFoundError, match="frames_finalpass"):
+        datasets.SceneFlow(str(tmp_path), passes="finalpass")
+
+
+def test_missing_roots_name_the_expected_layout(tmp_path):
+    for make in (datasets.SceneFlow, datasets.KITTI2015, datasets.KITTI2012, datasets.Middlebury2014):
+        with pytest.raises(FileNotFoundError, match="expected"):
+            make(str(tmp_path / "nowhere"))
+
+
+def _kitti_tree(root, left_dir, right_dir, disp_dir, frames=10):
+    for i in range(frames):
+        name = f"{i:06d}_10.png"
+        _png(root / "training" / left_dir / name, value=i)
+        _png(root / "training" / right_dir / name)
+        disparity = np.zeros((6, 8), np.float32)
+        disparity[:, 2:] = i + 1  # value tells which frame was read; columns 0-1 invalid
+        os.makedirs(root / "training" / disp_dir, exist_ok=True)
+        io.write_kitti_disparity(str(root / "training" / disp_dir / name), disparity, disparity > 0)
+    _png(root / "testing" / left_dir / "000000_10.png")
+    _png(root / "testing" / right_dir / "000000_10.png")
+
+
+@pytest.mark.parametrize("cls,dirs", [(datasets.KITTI2015, ("image_2", "image_3", "disp_occ_0")),
+                                      (datasets.KITTI2012, ("colored_0", "colored_1", "disp_occ"))])
+def test_kitti_deterministic_split_matched_by_name(tmp_path, cls, dirs):
+    _kitti_tree(tmp_path, *dirs)
+    train, val = cls(str(tmp_path), split="train"), cls(str(tmp_path), split="val")
+    assert len(train) == 8 and len(val) == 2
+    assert [os.path.basename(p[0]) for p in val.items] == ["000004_10.png", "000009_10.png"]
+    for dataset in (train, val):
+        for (left_path, _, _), (left, _, disparity, valid) in zip(dataset.items, dataset):
+            frame = int(os.path.basename(left_path)[:6])
+            assert disparity[0, 5] == frame + 1  # the disparity of the same frame, by name
+            assert torch.all(valid[:, :2] == 0) and torch.all(valid[:, 2:] == 1)
+    left, right, disparity, valid = cls(str(tmp_path), split="test")[0]
+    assert left.shape == (3, 6, 8) and torch.all(valid == 0)
+
+
+def test_kitti_missing_right_image_names_the_file(tmp_path):
+    _kitti_tree(tmp_path, "image_2", "image_3", "disp_occ_0", frames=5)
+    os.remove(tmp_path / "training" / "image_3" / "000001_10.png")
+    dataset = datasets.KITTI2015(str(tmp_path), split="all")
+    with pytest.raises(FileNotFoundError, match="000001_10.png"):
+        dataset[1]
+
+
+def test_middlebury_scenes_and_ndisp(tmp_path):
+    for scene, ndisp in (("Adirondack", 290), ("Motorcycle", 280)):
+        _png(tmp_path / scene / "im0.png")
+        _png(tmp_path / scene / "im1.png")
+        disparity = np.full((6, 8), 40.0, np.float32)
+        disparity[0, 0] = np.inf
+        _pfm(tmp_path / scene / "disp0.pfm", disparity)
+        (tmp_path / scene / "calib.txt").write_text(f"cam0=[1 0 0]\ndoffs=0\nbaseline=193\nwidth=8\nheight=6\nndisp={ndisp}\n")
+    dataset = datasets.Middlebury2014(str(tmp_path))
+    assert len(dataset) == 2 and dataset.ndisp == [290, 280]
+    _, _, disparity, valid = dataset[0]
+    assert valid[0, 0] == 0 and disparity[0, 0] == 0 and valid[1, 1] == 1 and disparity[1, 1] == 40
+
+
+# ---- synthetic generator ---------------------------------------------------------------------
+
+SMALL = SyntheticConfig(height=64, width=128, max_disp=48, objects=(2, 5))
+
+
+def _warp(source, disparity, sign):
+    H, W = disparity.shape
+    y, x = torch.meshgrid(torch.arange(H).float(), torch.arange(W).float(), indexing="ij")
+    grid = torch.stack([(x + sign * disparity) / (W - 1) * 2 - 1, y / (H - 1) * 2 - 1], -1)
+    return torch.nn.functional.grid_sample(source[None], grid[None], align_corners=True)[0]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_synthetic_ground_truth_is_exact(seed):
+    """Warping the right view by the GT disparity reproduces the left at every visible pixel, up
+    to bilinear interpolation error (which only the layer boundaries make large)."""
+    config = SyntheticConfig(height=64, width=128, max_disp=48, objects=(2, 5), photometric=False)
+    pair = render_stereo_pair(seed, config)
+    for source, target, disparity, valid, sign in (
+            (pair["right"], pair["left"], pair["disparity"], pair["valid"], -1),
+            (pair["left"], pair["right"], pair["right_disparity"], pair["right_valid"], 1)):
+        error = (_warp(source, disparity, sign) - target).abs().amax(0)[valid]
+        assert valid.float().mean() > 0.3
+        # Bilinear samples that straddle a layer boundary mix two surfaces: a thin band of pixels.
+        assert error.median() < 0.005 and (error < 0.05).float().mean() > 0.93
+
+
+def test_synthetic_masks_partition_the_pixels():
+    pair = render_stereo_pair(3, SMALL)
+    d = pair["disparity"]
+    labelled = pair["valid"] | pair["occluded"] | pair["out_of_frame"]
+    invalid_range = (d <= 0) | (d >= SMALL.max_disp)
+    assert torch.all(labelled | invalid_range)  # every pixel: valid GT, occluded or invalid
+    assert not torch.any(pair["valid"] & (pair["occluded"] | pair["out_of_frame"]))
+    assert torch.all(pair["out_of_frame"] == (torch.arange(SMALL.width)[None, :] - d < 0))
+    assert pair["occluded"].any() and d.max() > 20  # objects stand out and hide the background
+    assert (d - d.round()).abs().max() > 0.1  # sub-pixel disparities
+
+
+def test_synthetic_is_deterministic_by_seed():
+    a, b, c = render_stereo_pair(7, SMALL), render_stereo_pair(7, SMALL), render_stereo_pair(8, SMALL)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not torch.equal(a["left"], c["left"])
+
+
+def test_synthetic_dataset_cache_and_flip(tmp_path):
+    fresh = datasets.Synthetic(3, SMALL, seed=1)
+    cached = datasets.Synthetic(3, SMALL, seed=1, cache_dir=str(tmp_path))
+    first = cached[2]
+    assert len(list(tmp_path.glob("*.npz"))) == 1
+    again = cached[2]  # read back from the cache
+    for x, y in zip(fresh[2], first):
+        assert torch.equal(x, y)  # the first read renders
+    for image in (0, 1):  # the cache keeps images in fp16, disparity and masks exactly
+        assert torch.equal(again[image], first[image].half().float())
+    assert torch.equal(again[2], first[2]) and torch.equal(again[3], first[3])
+    flipped = datasets.Synthetic(3, SMALL, seed=1, flip_prob=1.0)[2]
+    pair = render_stereo_pair(1 * 1_000_003 + 2, SMALL)
+    assert torch.equal(flipped[0], pair["right"].flip(-1)) and torch.equal(flipped[2], pair["right_disparity"].flip(-1))
+    assert flipped[2].min() >= 0
+    with pytest.raises(IndexError):
+        fresh[3]
+
+
+def test_random_crop_and_transform():
+    sample = datasets.Synthetic(1, SMALL)[0]
+    out = transforms.StereoTransform(crop=(32, 64), photometric=True, seed=0)(sample)
+    assert out[0].shape == (3, 32, 64) and out[2].shape == (32, 64)
+    assert 0 <= out[0].min() and out[0].max() <= 1
+    with pytest.raises(ValueError, match="smaller than the crop"):
+        transforms.random_crop(sample, 128, 64)

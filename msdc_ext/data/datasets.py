@@ -1,0 +1,218 @@
+"""Stereo datasets: each item is ``(left, right, disparity, valid)`` as float tensors, images
+``[3, H, W]`` in [0, 1], disparity and valid (1 = labelled) ``[H, W]``.
+
+- ``SceneFlow``: FlyingThings3D, Driving and Monkaa in their released layout, cleanpass or finalpass,
+  train/test by the official split (FlyingThings3D TRAIN, Driving and Monkaa train; FlyingThings3D TEST).
+- ``KITTI2012`` / ``KITTI2015``: the ``training/`` folders, split 80/20 into train/val deterministically
+  (sorted frame ids, every fifth one to val); ``testing/`` as split "test" (no ground truth).
+- ``Middlebury2014``: scene folders with im0.png, im1.png, disp0.pfm and calib.txt.
+- ``Synthetic``: the procedural generator of msdc_ext.data.synthetic, optionally cached on disk.
+"""
+import glob
+import os
+import re
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from . import io
+from .synthetic import SyntheticConfig, render_stereo_pair
+from .transforms import horizontal_flip_swap
+
+__all__ = ["SceneFlow", "KITTI2012", "KITTI2015", "Middlebury2014", "Synthetic"]
+
+
+def _image(path):
+    return torch.from_numpy(io.read_image(path)).permute(2, 0, 1).contiguous()
+
+
+def _require_root(root, expected):
+    if not os.path.isdir(root):
+        raise FileNotFoundError(f"dataset root {root!r} does not exist; expected the layout {expected}")
+
+
+def _sample(left, right, disparity, valid):
+    return left, right, torch.as_tensor(disparity, dtype=torch.float32), torch.as_tensor(valid, dtype=torch.float32)
+
+
+class _StereoFiles(Dataset):
+    """Lists of (left, right, disparity-or-None) paths, read lazily, with an optional transform."""
+
+    def __init__(self, transform=None):
+        self.transform = transform
+        self.items = []
+
+    def __len__(self):
+        return len(self.items)
+
+    def load(self, index):
+        raise NotImplementedError
+
+    def __getitem__(self, index):
+        sample = self.load(index)
+        return self.transform(sample) if self.transform is not None else sample
+
+
+class SceneFlow(_StereoFiles):
+    LAYOUT = ("<root>/{FlyingThings3D,Driving,Monkaa}/frames_{cleanpass,finalpass}/.../{left,right}/NNNN.png "
+              "and <root>/<subset>/disparity/.../{left,right}/NNNN.pfm")
+    SUBSETS = ("FlyingThings3D", "Driving", "Monkaa")
+
+    def __init__(self, root, split="train", passes="cleanpass", subsets=SUBSETS, transform=None, flip_prob=0.0):
+        super().__init__(transform)
+        if split not in ("train", "test"):
+            raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+        if passes not in ("cleanpass", "finalpass"):
+            raise ValueError(f"passes must be 'cleanpass' or 'finalpass', got {passes!r}")
+        _require_root(root, self.LAYOUT)
+        self.flip_prob = flip_prob
+        for subset in subsets:
+            if subset not in self.SUBSETS:
+                raise ValueError(f"unknown Scene Flow subset {subset!r}; expected one of {self.SUBSETS}")
+            if subset != "FlyingThings3D" and split == "test":
+                continue  # Driving and Monkaa have no official test split
+            frames = os.path.join(root, subset, f"frames_{passes}")
+            if not os.path.isdir(frames):
+                raise FileNotFoundError(f"{frames} is missing; expected the layout {self.LAYOUT}")
+            pattern = os.path.join(frames, "TRAIN" if split == "train" else "TEST", "*", "*", "left", "*.png") \
+                if subset == "FlyingThings3D" else os.path.join(frames, "**", "left", "*.png")
+            for left in sorted(glob.glob(pattern, recursive=True)):
+                rel = os.path.relpath(left, frames)
+                right = os.path.join(frames, rel.replace(f"left{os.sep}", f"right{os.sep}"))
+                disparity = os.path.join(root, subset, "disparity", rel[:-4] + ".pfm")
+                self.items.append((left, right, disparity))
+        if not self.items:
+            raise FileNotFoundError(f"no Scene Flow {split} frames under {root}; expected the layout {self.LAYOUT}")
+
+    def load(self, index):
+        left, right, disparity = self.items[index]
+        disp = torch.from_numpy(io.read_pfm(disparity))
+        left_image, right_image = _image(left), _image(right)
+        if self.flip_prob > 0 and torch.rand(()) < self.flip_prob:
+            right_disp = torch.from_numpy(io.read_pfm(disparity.replace(f"{os.sep}left{os.sep}", f"{os.sep}right{os.sep}")))
+            return _sample(*horizontal_flip_swap(left_image, right_image, right_disp, torch.isfinite(right_disp)))
+        return _sample(left_image, right_image, disp, torch.isfinite(disp) & (disp > 0))
+
+
+class _KITTI(_StereoFiles):
+    def __init__(self, root, split, left_dir, right_dir, disp_dir, transform):
+        super().__init__(transform)
+        layout = f"<root>/training/{{{left_dir},{right_dir},{disp_dir}}}/NNNNNN_10.png and <root>/testing/..."
+        _require_root(root, layout)
+        if split not in ("train", "val", "all", "test"):
+            raise ValueError(f"split must be 'train', 'val', 'all' or 'test', got {split!r}")
+        folder = os.path.join(root, "testing" if split == "test" else "training")
+        lefts = sorted(glob.glob(os.path.join(folder, left_dir, "*_10.png")))
+        if not lefts:
+            raise FileNotFoundError(f"no frames in {os.path.join(folder, left_dir)}; expected the layout {layout}")
+        frames = [os.path.basename(p) for p in lefts]  # matched by name, not listing order
+        if split in ("train", "val"):
+            frames = [f for i, f in enumerate(frames) if (i % 5 == 4) == (split == "val")]
+        for name in frames:
+            disparity = None if split == "test" else os.path.join(folder, disp_dir, name)
+            self.items.append((os.path.join(folder, left_dir, name), os.path.join(folder, right_dir, name), disparity))
+
+    def load(self, index):
+        left, right, disparity = self.items[index]
+        left_image, right_image = _image(left), _image(right)
+        if disparity is None:
+            shape = left_image.shape[1:]
+            return _sample(left_image, right_image, torch.zeros(shape), torch.zeros(shape))
+        disp, valid = io.read_kitti_disparity(disparity)
+        return _sample(left_image, right_image, torch.from_numpy(disp), torch.from_numpy(valid))
+
+
+class KITTI2015(_KITTI):
+    """KITTI 2015: image_2 / image_3 / disp_occ_0 (``occluded="noc"`` reads disp_noc_0)."""
+
+    def __init__(self, root, split="train", occluded="occ", transform=None):
+        super().__init__(root, split, "image_2", "image_3", f"disp_{occluded}_0", transform)
+
+
+class KITTI2012(_KITTI):
+    """KITTI 2012: colored_0 / colored_1 / disp_occ (``occluded="noc"`` reads disp_noc)."""
+
+    def __init__(self, root, split="train", occluded="occ", transform=None):
+        super().__init__(root, split, "colored_0", "colored_1", f"disp_{occluded}", transform)
+
+
+class Middlebury2014(_StereoFiles):
+    """Scene folders ``<root>/<scene>/{im0.png, im1.png, disp0.pfm, calib.txt}``; inf = no ground
+    truth. ``ndisp[i]`` holds each scene's disparity range from calib.txt."""
+
+    LAYOUT = "<root>/<scene>/{im0.png,im1.png,disp0.pfm,calib.txt}"
+
+    def __init__(self, root, transform=None):
+        super().__init__(transform)
+        _require_root(root, self.LAYOUT)
+        self.ndisp = []
+        for scene in sorted(os.listdir(root)):
+            folder = os.path.join(root, scene)
+            if not os.path.isfile(os.path.join(folder, "im0.png")):
+                continue
+            self.items.append(tuple(os.path.join(folder, f) for f in ("im0.png", "im1.png", "disp0.pfm")))
+            self.ndisp.append(self._read_ndisp(os.path.join(folder, "calib.txt")))
+        if not self.items:
+            raise FileNotFoundError(f"no scene folders with im0.png under {root}; expected {self.LAYOUT}")
+
+    @staticmethod
+    def _read_ndisp(path):
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"no such file: {path}")
+        with open(path) as f:
+            match = re.search(r"^ndisp\s*=\s*(\d+)", f.read(), re.MULTILINE)
+        if not match:
+            raise ValueError(f"{path}: no 'ndisp=' line")
+        return int(match.group(1))
+
+    def load(self, index):
+        left, right, disparity = self.items[index]
+        disp, valid = io.read_middlebury_disparity(disparity)
+        return _sample(_image(left), _image(right), torch.from_numpy(disp), torch.from_numpy(valid))
+
+
+class Synthetic(Dataset):
+    """``length`` procedural pairs; item i is rendered from seed ``seed * 1_000_003 + i``, so the set
+    is fixed by (seed, length, config). With ``cache_dir`` each pair is written once (fp16 images,
+    atomically) and read back afterwards: the pre-generated mode for slow CPUs."""
+
+    def __init__(self, length, config=None, seed=0, transform=None, flip_prob=0.0, cache_dir=None):
+        if length <= 0:
+            raise ValueError(f"length must be positive, got {length}")
+        self.length, self.config, self.seed = length, config or SyntheticConfig(), seed
+        self.transform, self.flip_prob, self.cache_dir = transform, flip_prob, cache_dir
+        if cache_dir:
+            os.makedirs(cache_dir, exist_ok=True)
+
+    def __len__(self):
+        return self.length
+
+    def _render(self, index):
+        seed = self.seed * 1_000_003 + index
+        if not self.cache_dir:
+            return render_stereo_pair(seed, self.config)
+        c = self.config
+        path = os.path.join(self.cache_dir, f"pair_{c.height}x{c.width}_d{c.max_disp}_{seed}.npz")
+        if os.path.isfile(path):
+            with np.load(path) as f:
+                return {k: torch.from_numpy(f[k]).float() if f[k].dtype == np.float16 else torch.from_numpy(f[k])
+                        for k in f.files}
+        pair = render_stereo_pair(seed, self.config)
+        keep = ("left", "right", "disparity", "valid", "right_disparity", "right_valid")
+        arrays = {k: pair[k].numpy().astype(np.float16) if k in ("left", "right") else pair[k].numpy() for k in keep}
+        temporary = f"{path}.{os.getpid()}.tmp.npz"
+        np.savez(temporary, **arrays)
+        os.replace(temporary, path)
+        return pair
+
+    def __getitem__(self, index):
+        if not 0 <= index < self.length:
+            raise IndexError(f"index {index} out of range for {self.length} pairs")
+        pair = self._render(index)
+        if self.flip_prob > 0 and torch.rand(()) < self.flip_prob:
+            sample = horizontal_flip_swap(pair["left"], pair["right"], pair["right_disparity"], pair["right_valid"])
+        else:
+            sample = (pair["left"], pair["right"], pair["disparity"], pair["valid"])
+        sample = _sample(*sample)
+        return self.transform(sample) if self.transform is not None else sample
