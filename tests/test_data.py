@@ -254,3 +254,18 @@ def test_random_crop_and_transform():
     assert 0 <= out[0].min() and out[0].max() <= 1
     with pytest.raises(ValueError, match="smaller than the crop"):
         transforms.random_crop(sample, 128, 64)
+
+
+def test_output_writers(tmp_path):
+    disparity = np.linspace(0, 50, 6 * 8, dtype=np.float32).reshape(6, 8)
+    valid = np.ones((6, 8), bool)
+    valid[0, 0] = False
+    io.write_npy(tmp_path / "d.npy", disparity)
+    np.testing.assert_array_equal(np.load(tmp_path / "d.npy"), disparity)
+    colour = io.colorize_disparity(disparity, max_disp=50, valid=valid)
+    assert colour.shape == (6, 8, 3) and colour.dtype == np.uint8 and not colour[0, 0].any()
+    assert not np.array_equal(colour[1, 0], colour[5, 7])  # near and far differ
+    error = io.colorize_error(disparity + np.where(np.arange(8) > 3, 10, 0), disparity, valid)
+    assert not error[0, 0].any() and not np.array_equal(error[2, 1], error[2, 6])
+    io.write_png(tmp_path / "c.png", colour)
+    np.testing.assert_array_equal(io._cv2().imread(str(tmp_path / "c.png")), colour)

@@ -9,7 +9,7 @@ import numpy as np
 
 __all__ = [
     "read_pfm", "write_pfm", "read_kitti_disparity", "write_kitti_disparity",
-    "read_middlebury_disparity", "read_image",
+    "read_middlebury_disparity", "read_image", "write_npy", "colorize_disparity", "colorize_error", "write_png",
 ]
 
 _KITTI_SCALE = 256.0
@@ -123,3 +123,37 @@ def read_image(path):
     else:
         image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
     return image.astype(np.float32) / scale
+
+
+def write_npy(path, disparity):
+    """Save a disparity map as a float32 ``.npy``."""
+    np.save(path, np.asarray(disparity, dtype=np.float32))
+
+
+def colorize_disparity(disparity, max_disp=None, valid=None):
+    """BGR uint8 image of a disparity map (OpenCV's turbo colormap: near = red); invalid = black."""
+    cv2 = _cv2()
+    disparity = np.asarray(disparity, dtype=np.float32)
+    valid = np.isfinite(disparity) if valid is None else (np.asarray(valid, dtype=bool) & np.isfinite(disparity))
+    top = max_disp if max_disp is not None else (float(disparity[valid].max()) if valid.any() else 1.0)
+    scaled = np.clip(np.where(valid, disparity, 0) / max(top, 1e-6) * 255, 0, 255).astype(np.uint8)
+    image = cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO)
+    image[~valid] = 0
+    return image
+
+
+def colorize_error(pred, gt, valid, max_error=5.0):
+    """BGR uint8 error map: |pred - gt| on OpenCV's jet colormap, saturating at ``max_error`` px
+    (blue = exact, red = >= max_error); pixels without ground truth are black."""
+    cv2 = _cv2()
+    valid = np.asarray(valid, dtype=bool)
+    error = np.abs(np.asarray(pred, np.float32) - np.where(valid, np.asarray(gt, np.float32), 0))
+    scaled = np.clip(error / max_error * 255, 0, 255).astype(np.uint8)
+    image = cv2.applyColorMap(scaled, cv2.COLORMAP_JET)
+    image[~valid] = 0
+    return image
+
+
+def write_png(path, image_bgr):
+    if not _cv2().imwrite(str(path), image_bgr):
+        raise OSError(f"could not write {path}")
