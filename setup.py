@@ -65,7 +65,7 @@ setup(
     description="Fused C++/CUDA stereo-matching ops (cost volumes, soft-argmin) and the MSDC-Net model",
     packages=find_packages(include=["msdc_ext", "msdc_ext.*"]),
     python_requires=">=3.9",
-    install_requires=["torch>=2.4", "numpy", "opencv-python-headless"],
+    install_requires=["torch>=2.4", "numpy", "opencv-python-headless", "scikit-image"],
     extras_require={"test": ["pytest", "expecttest"]},
     ext_modules=[extension()],
     cmdclass={"build_ext": BuildExtension},
