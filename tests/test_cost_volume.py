@@ -182,6 +182,12 @@ def test_bad_inputs(device):
         torch.ops.msdc_ext._cost_volume_backward(torch.zeros(1, 3, 2, 2, 2, device=device), True)
 
 
+def test_mismatched_devices_without_a_gpu():
+    left = torch.randn(1, 2, 3, 4)
+    with pytest.raises(RuntimeError, match="same device, got cpu and meta"):
+        msdc_ext.cost_volume(left, left.to("meta"), 2)
+
+
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_mismatched_devices():
