@@ -18,8 +18,18 @@ TORCH_LIBRARY(msdc_ext, m) {
   // Returns (disparity [B, H, W], logsumexp [B, H, W]). The second output is the per-pixel
   // statistic autograd keeps instead of the probability volume (as torchvision's roi_pool
   // returns its argmax); the Python wrapper returns only the disparity.
+  // Group-wise correlation [B, G, D, H, W]: the mean over each group's C/G channels of
+  // left * right shifted by d (GwcNet); G = 1 is the correlation volume.
+  m.def("gwc_volume(Tensor left, Tensor right, int max_disp, int groups) -> Tensor");
+  m.def("_gwc_volume_backward(Tensor grad_volume, Tensor left, Tensor right) -> (Tensor, Tensor)");
   m.def("soft_argmin(Tensor cost, *, bool negate=True) -> (Tensor, Tensor)");
   m.def(
       "_soft_argmin_backward(Tensor grad_disparity, Tensor cost, Tensor disparity, "
       "Tensor logsumexp, bool negate) -> Tensor");
+  // soft_argmin(trilinear upsample by `scale` of cost [B, D', H', W']) -> [B, sH', sW'], without
+  // the [B, sD', sH', sW'] volume. Returns (disparity, logsumexp) like soft_argmin.
+  m.def("upsample_soft_argmin(Tensor cost, int scale=4, *, bool negate=True) -> (Tensor, Tensor)");
+  m.def(
+      "_upsample_soft_argmin_backward(Tensor grad_disparity, Tensor cost, Tensor disparity, "
+      "Tensor logsumexp, int scale, bool negate) -> Tensor");
 }

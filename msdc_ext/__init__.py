@@ -9,7 +9,10 @@ except ImportError as error:  # pragma: no cover - only hit on a broken install
         f"against the torch you use ({error})"
     ) from error
 
-from .ops import CostVolume, SoftArgmin, cost_volume, soft_argmin  # noqa: E402
+from .ops import (  # noqa: E402
+    CostVolume, GwcVolume, SoftArgmin, UpsampleSoftArgmin, correlation_volume, cost_volume, gwc_volume,
+    soft_argmin, upsample_soft_argmin)
 
-__all__ = ["cost_volume", "soft_argmin", "CostVolume", "SoftArgmin"]
+__all__ = ["cost_volume", "gwc_volume", "correlation_volume", "soft_argmin", "upsample_soft_argmin",
+           "CostVolume", "GwcVolume", "SoftArgmin", "UpsampleSoftArgmin"]
 __version__ = "0.1.0"

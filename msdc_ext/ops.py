@@ -7,7 +7,8 @@ torch.compile, and backward formulas that call the separate backward ops.
 import torch
 from torch import Tensor, nn
 
-__all__ = ["cost_volume", "soft_argmin", "CostVolume", "SoftArgmin"]
+__all__ = ["cost_volume", "gwc_volume", "correlation_volume", "soft_argmin", "upsample_soft_argmin",
+           "CostVolume", "GwcVolume", "SoftArgmin", "UpsampleSoftArgmin"]
 
 _ops = torch.ops.msdc_ext
 
@@ -30,6 +31,27 @@ def cost_volume(left: Tensor, right: Tensor, max_disp: int, *, mask_left: bool =
     return _ops.cost_volume(left, right, max_disp, mask_left=mask_left)
 
 
+def gwc_volume(left: Tensor, right: Tensor, max_disp: int, groups: int) -> Tensor:
+    """Group-wise correlation volume (GwcNet).
+
+    Args:
+        left, right: features ``[B, C, H, W]``; ``groups`` must divide C.
+        max_disp: number of disparities D (> 0).
+        groups: number of channel groups G.
+
+    Returns:
+        ``[B, G, D, H, W]``: ``out[:, g, d, h, w]`` is the mean over group g's C/G channels of
+        ``left[:, c, h, w] * right[:, c, h, w - d]``, and 0 where w < d. Deterministic backward.
+    """
+    return _ops.gwc_volume(left, right, max_disp, groups)
+
+
+def correlation_volume(left: Tensor, right: Tensor, max_disp: int) -> Tensor:
+    """Correlation volume (DispNetC-style, mean over channels): ``gwc_volume`` with one group,
+    ``[B, C, H, W] x 2 -> [B, D, H, W]``."""
+    return _ops.gwc_volume(left, right, max_disp, 1).squeeze(1)
+
+
 def soft_argmin(cost: Tensor, *, negate: bool = True) -> Tensor:
     """Soft-argmin disparity regression, ``sum_d d * softmax(-cost)_d`` (MSDC-Net eq. 1).
 
@@ -46,6 +68,25 @@ def soft_argmin(cost: Tensor, *, negate: bool = True) -> Tensor:
         distribution, and NaN propagates.
     """
     return _ops.soft_argmin(cost, negate=negate)[0]
+
+
+def upsample_soft_argmin(cost: Tensor, scale: int = 4, *, negate: bool = True) -> Tensor:
+    """Trilinear upsampling of a low-resolution cost by ``scale`` in (D, H, W), then soft-argmin:
+    the head of PSMNet, GwcNet and MSDC-Net, fused.
+
+    It equals ``soft_argmin(F.interpolate(cost[:, None], size=(s*D', s*H', s*W'), mode="trilinear",
+    align_corners=False)[:, 0], negate=negate)`` but never builds the ``[B, sD', sH', sW']`` volume,
+    neither forward nor backward (a deterministic gather).
+
+    Args:
+        cost: ``[B, D', H', W']``.
+        scale: integer upsampling factor s (>= 1).
+
+    Returns:
+        ``[B, sH', sW']`` disparity in full-resolution units (0 <= d < sD'), float32 for
+        float16/bfloat16 costs.
+    """
+    return _ops.upsample_soft_argmin(cost, scale, negate=negate)[0]
 
 
 class CostVolume(nn.Module):
@@ -65,6 +106,23 @@ class CostVolume(nn.Module):
         return f"max_disp={self.max_disp}, mask_left={self.mask_left}"
 
 
+class GwcVolume(nn.Module):
+    """Module form of :func:`gwc_volume`: ``(left, right) -> [B, groups, max_disp, H, W]``."""
+
+    def __init__(self, max_disp: int, groups: int):
+        super().__init__()
+        for name, value in (("max_disp", max_disp), ("groups", groups)):
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        self.max_disp, self.groups = max_disp, groups
+
+    def forward(self, left: Tensor, right: Tensor) -> Tensor:
+        return gwc_volume(left, right, self.max_disp, self.groups)
+
+    def extra_repr(self) -> str:
+        return f"max_disp={self.max_disp}, groups={self.groups}"
+
+
 class SoftArgmin(nn.Module):
     """Module form of :func:`soft_argmin`: ``[B, D, H, W] -> [B, H, W]``."""
 
@@ -77,6 +135,22 @@ class SoftArgmin(nn.Module):
 
     def extra_repr(self) -> str:
         return f"negate={self.negate}"
+
+
+class UpsampleSoftArgmin(nn.Module):
+    """Module form of :func:`upsample_soft_argmin`: ``[B, D', H', W'] -> [B, sH', sW']``."""
+
+    def __init__(self, scale: int = 4, *, negate: bool = True):
+        super().__init__()
+        if isinstance(scale, bool) or not isinstance(scale, int) or scale < 1:
+            raise ValueError(f"scale must be a positive int, got {scale!r}")
+        self.scale, self.negate = scale, negate
+
+    def forward(self, cost: Tensor) -> Tensor:
+        return upsample_soft_argmin(cost, self.scale, negate=self.negate)
+
+    def extra_repr(self) -> str:
+        return f"scale={self.scale}, negate={self.negate}"
 
 
 # Fake kernels: shapes and dtypes for torch.compile, with the same argument checks as C++.
@@ -112,6 +186,22 @@ def _cost_volume_backward_fake(grad_volume, mask_left):
     return grad_volume.new_empty((B, C2 // 2, H, W)), grad_volume.new_empty((B, C2 // 2, H, W))
 
 
+@torch.library.register_fake("msdc_ext::gwc_volume")
+def _gwc_volume_fake(left, right, max_disp, groups):
+    _check_features(left, right, max_disp)
+    torch._check(groups > 0, lambda: f"groups must be a positive integer, got {groups}")
+    torch._check(left.shape[1] % groups == 0,
+                 lambda: f"groups must divide the channels: {left.shape[1]} channels, {groups} groups")
+    B, _, H, W = left.shape
+    return left.new_empty((B, groups, max_disp, H, W))
+
+
+@torch.library.register_fake("msdc_ext::_gwc_volume_backward")
+def _gwc_volume_backward_fake(grad_volume, left, right):
+    torch._check(grad_volume.dim() == 5, lambda: f"grad_volume must be [B, G, D, H, W], got {tuple(grad_volume.shape)}")
+    return left.new_empty(left.shape), right.new_empty(right.shape)
+
+
 @torch.library.register_fake("msdc_ext::soft_argmin")
 def _soft_argmin_fake(cost, *, negate=True):
     torch._check(cost.dim() == 4, lambda: f"cost must be a 4-D tensor [B, D, H, W], got {cost.dim()}-D")
@@ -120,6 +210,24 @@ def _soft_argmin_fake(cost, *, negate=True):
     B, _, H, W = cost.shape
     dtype = _disparity_dtype(cost.dtype)
     return cost.new_empty((B, H, W), dtype=dtype), cost.new_empty((B, H, W), dtype=dtype)
+
+
+@torch.library.register_fake("msdc_ext::upsample_soft_argmin")
+def _upsample_soft_argmin_fake(cost, scale=4, *, negate=True):
+    torch._check(cost.dim() == 4, lambda: f"cost must be a 4-D tensor [B, D, H, W], got {cost.dim()}-D")
+    torch._check(cost.dtype.is_floating_point, lambda: f"cost must be a floating-point tensor, got {cost.dtype}")
+    torch._check(cost.shape[1] > 0, lambda: f"cost must have at least one disparity (dim 1), got {tuple(cost.shape)}")
+    torch._check(scale >= 1, lambda: f"scale must be a positive integer, got {scale}")
+    B, _, H, W = cost.shape
+    dtype = _disparity_dtype(cost.dtype)
+    shape = (B, scale * H, scale * W)
+    return cost.new_empty(shape, dtype=dtype), cost.new_empty(shape, dtype=dtype)
+
+
+@torch.library.register_fake("msdc_ext::_upsample_soft_argmin_backward")
+def _upsample_soft_argmin_backward_fake(grad_disparity, cost, disparity, logsumexp, scale, negate):
+    torch._check(cost.dim() == 4, lambda: f"cost must be a 4-D tensor [B, D, H, W], got {cost.dim()}-D")
+    return cost.new_empty(cost.shape)
 
 
 @torch.library.register_fake("msdc_ext::_soft_argmin_backward")
@@ -164,6 +272,23 @@ torch.library.register_autograd(
     setup_context=_cost_volume_adjoint_setup_context)
 
 
+def _gwc_volume_setup_context(ctx, inputs, output):
+    ctx.save_for_backward(inputs[0], inputs[1])
+
+
+def _gwc_volume_backward(ctx, grad_volume):
+    need_left, need_right = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+    if not (need_left or need_right):
+        return None, None, None, None
+    left, right = ctx.saved_tensors
+    grad_left, grad_right = _ops._gwc_volume_backward(grad_volume, left, right)
+    return grad_left if need_left else None, grad_right if need_right else None, None, None
+
+
+torch.library.register_autograd(
+    "msdc_ext::gwc_volume", _gwc_volume_backward, setup_context=_gwc_volume_setup_context)
+
+
 def _soft_argmin_setup_context(ctx, inputs, keyword_only_inputs, output):
     disparity, logsumexp = output
     ctx.mark_non_differentiable(logsumexp)
@@ -180,3 +305,24 @@ def _soft_argmin_backward(ctx, grad_disparity, _grad_logsumexp):
 
 torch.library.register_autograd(
     "msdc_ext::soft_argmin", _soft_argmin_backward, setup_context=_soft_argmin_setup_context)
+
+
+def _upsample_soft_argmin_setup_context(ctx, inputs, keyword_only_inputs, output):
+    disparity, logsumexp = output
+    ctx.mark_non_differentiable(logsumexp)
+    ctx.scale = inputs[1] if len(inputs) > 1 else 4
+    ctx.negate = keyword_only_inputs.get("negate", True)
+    ctx.save_for_backward(inputs[0], disparity, logsumexp)
+
+
+def _upsample_soft_argmin_backward(ctx, grad_disparity, _grad_logsumexp):
+    if not ctx.needs_input_grad[0]:
+        return None, None
+    cost, disparity, logsumexp = ctx.saved_tensors
+    return _ops._upsample_soft_argmin_backward(
+        grad_disparity, cost, disparity, logsumexp, ctx.scale, ctx.negate), None
+
+
+torch.library.register_autograd(
+    "msdc_ext::upsample_soft_argmin", _upsample_soft_argmin_backward,
+    setup_context=_upsample_soft_argmin_setup_context)

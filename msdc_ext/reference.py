@@ -1,9 +1,11 @@
 """Pure-PyTorch versions of every msdc_ext op: the truth for the tests and the baseline for
 the benchmarks. They are written the way stereo repos write them, not for speed."""
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["cost_volume_loop", "cost_volume", "soft_argmin"]
+__all__ = ["cost_volume_loop", "cost_volume", "gwc_volume_loop", "correlation_volume_loop", "soft_argmin",
+           "upsample_soft_argmin"]
 
 
 def cost_volume_loop(left: Tensor, right: Tensor, max_disp: int, *, mask_left: bool = True) -> Tensor:
@@ -34,8 +36,31 @@ def cost_volume(left: Tensor, right: Tensor, max_disp: int, *, mask_left: bool =
     return torch.cat([left_volume, torch.where(valid, shifted, zero)], dim=1)
 
 
+def gwc_volume_loop(left: Tensor, right: Tensor, max_disp: int, groups: int) -> Tensor:
+    """The GwcNet loop: per disparity, the group-wise mean of left * shifted right."""
+    B, C, H, W = left.shape
+    volume = left.new_zeros(B, groups, max_disp, H, W)
+    for d in range(min(max_disp, W)):
+        product = left[:, :, :, d:] * right[:, :, :, : W - d]
+        volume[:, :, d, :, d:] = product.view(B, groups, C // groups, H, W - d).mean(dim=2)
+    return volume
+
+
+def correlation_volume_loop(left: Tensor, right: Tensor, max_disp: int) -> Tensor:
+    """Correlation (mean over channels) per disparity: the one-group case, [B, D, H, W]."""
+    return gwc_volume_loop(left, right, max_disp, 1)[:, 0]
+
+
 def soft_argmin(cost: Tensor, *, negate: bool = True) -> Tensor:
     """softmax over disparities, then the expectation of d (the GC-Net/PSMNet head)."""
     probability = torch.softmax(-cost if negate else cost, dim=1)
     disparities = torch.arange(cost.shape[1], dtype=probability.dtype, device=cost.device)
     return (probability * disparities.view(1, -1, 1, 1)).sum(dim=1)
+
+
+def upsample_soft_argmin(cost: Tensor, scale: int = 4, *, negate: bool = True) -> Tensor:
+    """The PSMNet/GwcNet head: trilinear upsampling of the whole volume, then soft-argmin."""
+    B, D, H, W = cost.shape
+    volume = F.interpolate(cost[:, None], size=(scale * D, scale * H, scale * W), mode="trilinear",
+                           align_corners=False)[:, 0]
+    return soft_argmin(volume, negate=negate)
