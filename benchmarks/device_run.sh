@@ -2,7 +2,7 @@
 # Everything the GPU machine is for, in one call: build once for sm_90, run the whole test
 # suite (CUDA included), compute-sanitizer memcheck and racecheck over the CUDA op tests, then
 # the GPU microbenchmarks. Logs and JSON go under $OUT; a summary prints last.
-#   usage (on the device machine): bash benchmarks/device_run.sh [build] [test] [bench] [sanitize]
+#   usage (on the device machine): bash benchmarks/device_run.sh [build] [test|test-cuda] [bench] [sanitize]
 set -uo pipefail
 OUT=${OUT:-/tmp/msdc_out}
 mkdir -p "$OUT"
@@ -26,12 +26,16 @@ for step in $steps; do
     test)
       timeout 240 python -m pytest -q -rs tests > "$OUT/pytest.log" 2>&1
       rc=$?; tail -15 "$OUT/pytest.log" ;;
+    test-cuda)  # only the tests that touch the GPU, for re-runs after a kernel change
+      timeout 200 python -m pytest -q -rs -m cuda tests > "$OUT/pytest.log" 2>&1
+      rc=$?; tail -15 "$OUT/pytest.log" ;;
     sanitize)
+      # gradcheck and opcheck launch thousands of tiny kernels: too slow under the sanitizer.
+      # SANITIZE_SELECT narrows the tests (pytest -k) for quick re-runs.
+      select=${SANITIZE_SELECT:-"not compile and not reduce_overhead and not gradcheck and not opcheck"}
       for tool in memcheck racecheck; do
-        # gradcheck and opcheck launch thousands of tiny kernels: too slow under the sanitizer.
         timeout 150 compute-sanitizer --tool $tool --error-exitcode 3 python -m pytest -q -x -m cuda \
-          -k "not compile and not reduce_overhead and not gradcheck and not opcheck" \
-          tests/test_cost_volume.py tests/test_soft_argmin.py \
+          -k "$select" tests/test_cost_volume.py tests/test_soft_argmin.py \
           > "$OUT/sanitizer_$tool.log" 2>&1
         rc=$?; tail -4 "$OUT/sanitizer_$tool.log"; note "compute-sanitizer $tool rc=$rc ($((SECONDS - start)) s)"
       done ;;
