@@ -1,0 +1,103 @@
+"""gwc_volume and correlation_volume. CPU kernels only so far: the CUDA kernels are not written yet,
+so these tests run on the CPU (widen `device` to the conftest fixture when they land)."""
+import pytest
+import torch
+
+import msdc_ext
+from msdc_ext import reference
+
+# (B, C, H, W, D, G), edge shapes included: D > W, D = 1, W = 1, G = 1, G = C.
+SHAPES = [(2, 8, 5, 7, 4, 4), (1, 6, 3, 4, 9, 3), (3, 4, 2, 6, 1, 2), (1, 4, 3, 1, 3, 1), (2, 5, 4, 9, 5, 5),
+          (1, 16, 6, 20, 12, 8)]
+
+
+@pytest.fixture
+def device():
+    return torch.device("cpu")
+
+
+def features(B, C, H, W, device, dtype=torch.float64):
+    return (torch.randn(B, C, H, W, device=device, dtype=dtype, requires_grad=True),
+            torch.randn(B, C, H, W, device=device, dtype=dtype, requires_grad=True))
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_matches_gwcnet_loop(device, shape, dtype):
+    B, C, H, W, D, G = shape
+    left, right = features(B, C, H, W, device, dtype)
+    ours = msdc_ext.gwc_volume(left, right, D, G)
+    want = reference.gwc_volume_loop(left, right, D, G)
+    assert ours.shape == (B, G, D, H, W)
+    torch.testing.assert_close(ours, want)
+    grad = torch.randn_like(ours)
+    for got, expected in zip(torch.autograd.grad(ours, (left, right), grad),
+                             torch.autograd.grad(want, (left, right), grad)):
+        torch.testing.assert_close(got, expected)
+
+
+def test_correlation_is_one_group(device):
+    left, right = features(2, 6, 4, 9, device)
+    corr = msdc_ext.correlation_volume(left, right, 5)
+    assert corr.shape == (2, 5, 4, 9)
+    torch.testing.assert_close(corr, reference.correlation_volume_loop(left, right, 5))
+    # d = 1, w = 3: the channel mean of left[..., 3] * right[..., 2]
+    torch.testing.assert_close(corr[:, 1, :, 3], (left[..., 3] * right[..., 2]).mean(1))
+
+
+def test_non_contiguous_and_channels_last(device):
+    left = torch.randn(2, 8, 10, 6, device=device, dtype=torch.float64).transpose(2, 3).requires_grad_()
+    right = torch.randn(2, 8, 6, 10, device=device, dtype=torch.float64).to(
+        memory_format=torch.channels_last).requires_grad_()
+    ours = msdc_ext.gwc_volume(left, right, 4, 2)
+    want = reference.gwc_volume_loop(left, right, 4, 2)
+    torch.testing.assert_close(ours, want)
+    grad = torch.randn_like(ours)
+    for got, expected in zip(torch.autograd.grad(ours, (left, right), grad),
+                             torch.autograd.grad(want, (left, right), grad)):
+        torch.testing.assert_close(got, expected)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_reduced_precision_within_twice_pytorch(device, dtype):
+    left, right = features(2, 16, 5, 12, device, torch.float64)
+    truth = reference.gwc_volume_loop(left, right, 6, 4)
+    ours = msdc_ext.gwc_volume(left.to(dtype), right.to(dtype), 6, 4)
+    pytorch = reference.gwc_volume_loop(left.to(dtype), right.to(dtype), 6, 4)
+    assert ours.dtype == dtype
+    assert (ours.double() - truth).abs().max() <= 2 * (pytorch.double() - truth).abs().max() + 1e-6
+
+
+def test_empty_and_gradcheck(device):
+    left, right = features(0, 4, 3, 5, device)
+    assert msdc_ext.gwc_volume(left, right, 3, 2).shape == (0, 2, 3, 3, 5)
+    left, right = features(1, 4, 2, 5, device)
+    assert torch.autograd.gradcheck(lambda l, r: msdc_ext.gwc_volume(l, r, 6, 2), (left, right))
+
+
+def test_opcheck_compile_and_determinism(device):
+    left, right = features(2, 8, 4, 6, device, torch.float32)
+    torch.library.opcheck(torch.ops.msdc_ext.gwc_volume.default, (left, right, 5, 4))
+    compiled = torch.compile(lambda l, r: msdc_ext.gwc_volume(l, r, 5, 4).mean(1), fullgraph=True)
+    torch.testing.assert_close(compiled(left, right), msdc_ext.gwc_volume(left, right, 5, 4).mean(1))
+    grad = torch.randn(2, 4, 5, 4, 6, device=device)
+    first = torch.autograd.grad(msdc_ext.gwc_volume(left, right, 5, 4), (left, right), grad)
+    second = torch.autograd.grad(msdc_ext.gwc_volume(left, right, 5, 4), (left, right), grad)
+    assert all(torch.equal(a, b) for a, b in zip(first, second))
+
+
+def test_module_and_bad_inputs(device):
+    left, right = features(1, 6, 3, 4, device)
+    assert torch.equal(msdc_ext.GwcVolume(3, 2)(left, right), msdc_ext.gwc_volume(left, right, 3, 2))
+    with pytest.raises(ValueError, match="groups"):
+        msdc_ext.GwcVolume(3, 0)
+    with pytest.raises(RuntimeError, match="groups must divide the channels"):
+        msdc_ext.gwc_volume(left, right, 3, 4)
+    with pytest.raises(RuntimeError, match="groups must be a positive integer"):
+        msdc_ext.gwc_volume(left, right, 3, 0)
+    with pytest.raises(RuntimeError, match="max_disp must be a positive integer"):
+        msdc_ext.gwc_volume(left, right, 0, 2)
+    with pytest.raises(RuntimeError, match="same shape"):
+        msdc_ext.gwc_volume(left, right[:, :, :2], 3, 2)
+    with pytest.raises(RuntimeError, match="floating-point"):
+        msdc_ext.gwc_volume(left.long(), right.long(), 3, 2)
