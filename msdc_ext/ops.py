@@ -4,6 +4,8 @@ The schemas and the CPU/CUDA kernels live in csrc/; this module makes them usabl
 Python: typed wrappers with shapes in their docstrings, nn.Module forms, fake kernels for
 torch.compile, and backward formulas that call the separate backward ops.
 """
+import functools
+
 import torch
 from torch import Tensor, nn
 
@@ -326,3 +328,33 @@ def _upsample_soft_argmin_backward(ctx, grad_disparity, _grad_logsumexp):
 torch.library.register_autograd(
     "msdc_ext::upsample_soft_argmin", _upsample_soft_argmin_backward,
     setup_context=_upsample_soft_argmin_setup_context)
+
+
+# Autocast. These ops are bandwidth-bound and accumulate in float32 whatever their input dtype, so
+# under torch.autocast they take their inputs as they come: bf16/fp16 features stay bf16/fp16.
+# Only inputs of mixed floating dtypes (say a bf16 conv output next to an fp32 tensor) are promoted
+# to a common dtype, where the plain kernels would reject them. torch.library.register_autocast
+# casts to one fixed dtype and does not accept keyword arguments, so this is registered directly.
+_autocast_library = torch.library.Library("msdc_ext", "IMPL")
+
+
+def _register_autocast_passthrough(name):
+    op = getattr(_ops, name).default
+
+    def make_kernel(autocast_key):
+        def kernel(_keyset, *args, **kwargs):
+            floating = [a.dtype for a in args if isinstance(a, Tensor) and a.is_floating_point()]
+            common = functools.reduce(torch.promote_types, floating) if floating else None
+            args = tuple(a.to(common) if isinstance(a, Tensor) and a.is_floating_point() else a for a in args)
+            with torch._C._ExcludeDispatchKeyGuard(torch._C.DispatchKeySet(autocast_key)):
+                return op(*args, **kwargs)
+
+        return kernel
+
+    for key_name in ("AutocastCPU", "AutocastCUDA"):
+        _autocast_library.impl(name, make_kernel(getattr(torch._C.DispatchKey, key_name)), key_name,
+                               with_keyset=True)
+
+
+for _name in ("cost_volume", "gwc_volume", "soft_argmin", "upsample_soft_argmin"):
+    _register_autocast_passthrough(_name)
