@@ -269,3 +269,37 @@ def test_output_writers(tmp_path):
     assert not error[0, 0].any() and not np.array_equal(error[2, 1], error[2, 6])
     io.write_png(tmp_path / "c.png", colour)
     np.testing.assert_array_equal(io._cv2().imread(str(tmp_path / "c.png")), colour)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_synthetic_crops_equal_full_frame_evaluation(seed):
+    """The renderer evaluates each layer only inside its (shifted) bounding box; the result must be
+    what evaluating every layer on the whole frame gives, in both views and for the occlusion mask,
+    including objects that stick out of the left frame but are seen in the right one."""
+    import msdc_ext.data.synthetic as synthetic
+
+    config = SyntheticConfig(height=96, width=160, max_disp=64, objects=(4, 8), photometric=False)
+    layers = synthetic._make_layers(torch.Generator().manual_seed(seed), config)
+    y, x = torch.meshgrid(torch.arange(96.0), torch.arange(160.0), indexing="ij")
+
+    def full_frame(source_of):
+        best_d, best_k = torch.full_like(y, -1.0), torch.zeros_like(y, dtype=torch.long)
+        for k, layer in enumerate(layers):
+            source = source_of(layer)
+            d = layer.disparity(source, y)
+            wins = layer.mask(source, y) & (d > best_d)
+            best_d, best_k = torch.where(wins, d, best_d), torch.where(wins, k, best_k)
+        return best_k, best_d
+
+    for view, source_of in (("left", lambda layer: x), ("right", lambda layer: layer.source_x(x, y))):
+        k, d, _ = synthetic._front(layers, x, y, view)
+        want_k, want_d = full_frame(source_of)
+        assert torch.equal(k, want_k) and torch.equal(d, want_d)
+    left_k, disparity, _ = synthetic._front(layers, x, y, "left")
+    match = x - disparity
+    occluded = torch.zeros_like(left_k, dtype=torch.bool)
+    for k, layer in enumerate(layers):
+        source = layer.source_x(match, y)
+        occluded |= layer.mask(source, y) & (layer.disparity(source, y) > disparity + 1e-3) & (left_k != k)
+    in_frame = match >= 0  # out-of-frame pixels are masked separately
+    assert torch.equal(synthetic._hidden(layers, left_k, disparity, match, y, "right") & in_frame, occluded & in_frame)

@@ -123,15 +123,37 @@ class _Layer:
         self.tex_scale = _uniform(g, 0.4, 1.6)
         self.tex_offset = (_uniform(g, 0, texture.shape[2]), _uniform(g, 0, texture.shape[1]))
 
-    def left_box(self, height, width):
-        """(rows, cols) slices of the left view outside which the mask is empty."""
+    def left_extent(self, height, width):
+        """(x0, x1, y0, y1): a box of left-view coordinates outside which the mask is empty. It is
+        not clipped to the frame: an object beyond the left image's right edge can still be seen in
+        the right view, shifted left by its disparity."""
         if self.kind in ("background", "ground"):
-            return slice(0, height), slice(0, width)
+            return 0.0, float(width), 0.0, float(height)
         c, s = abs(math.cos(self.angle)), abs(math.sin(self.angle))
         half_w, half_h = 1.2 * (self.rx * c + self.ry * s), 1.2 * (self.rx * s + self.ry * c)
-        rows = slice(max(0, int(self.cy - half_h)), max(0, min(height, int(self.cy + half_h) + 2)))
-        cols = slice(max(0, int(self.cx - half_w)), max(0, min(width, int(self.cx + half_w) + 2)))
+        return self.cx - half_w, self.cx + half_w + 1, self.cy - half_h, self.cy + half_h + 1
+
+    def left_box(self, height, width):
+        """(rows, cols) slices of the left view outside which the mask is empty."""
+        x0, x1, y0, y1 = self.left_extent(height, width)
+        rows = slice(max(0, int(math.floor(y0))), max(0, min(height, int(math.ceil(y1)) + 1)))
+        cols = slice(max(0, int(math.floor(x0))), max(0, min(width, int(math.ceil(x1)) + 1)))
         return rows, cols
+
+    def right_columns(self, height, width):
+        """Columns of the right view where the layer can appear: its left extent shifted by its
+        disparities, which are sampled on a 9x9 grid over the extent (|dd/dx| <= 0.6 bounds what
+        the samples miss between them)."""
+        if self.kind in ("background", "ground"):
+            return slice(0, width)
+        x0, x1, y0, y1 = self.left_extent(height, width)
+        xs = torch.linspace(x0, x1, 9)
+        ys = torch.linspace(max(y0, 0.0), min(y1, float(height)), 9)
+        d = self.disparity(xs[None, :].expand(9, 9), ys[:, None].expand(9, 9))
+        margin = 0.6 * ((x1 - x0) + (y1 - y0)) / 8 + 2
+        start = int(math.floor(x0 - float(d.max()) - margin))
+        stop = int(math.ceil(x1 - float(d.min()) + margin))
+        return slice(max(0, min(width, start)), max(0, min(width, stop)))
 
     def disparity(self, x, y):
         return self.disparity_and_slope(x, y)[0]
@@ -225,11 +247,8 @@ def _front(layers, x, y, view):
     H, W = y.shape
     for k, layer in enumerate(layers):
         rows, cols = layer.left_box(H, W)
-        if view == "right" and layer.kind not in ("background", "ground"):
-            if rows.stop <= rows.start or cols.stop <= cols.start:
-                continue
-            d_box = layer.disparity(x[rows, cols], y[rows, cols])
-            cols = slice(max(0, cols.start - int(d_box.max()) - 2), max(0, cols.stop - int(d_box.min()) + 1))
+        if view == "right":
+            cols = layer.right_columns(H, W)
         xs, ys = x[rows, cols], y[rows, cols]
         if xs.numel() == 0:
             continue
@@ -244,20 +263,23 @@ def _front(layers, x, y, view):
 
 def _hidden(layers, front_k, front_d, x_other, y, view_of_other):
     """Pixels whose surface point is covered by a nearer layer in the other view: x_other is
-    where they land there (right: x - d, left: x' + d)."""
+    where they land there (right: x - d, left: x' + d). Each layer is checked only in its row
+    band and for pixels landing inside its columns in the other view."""
     hidden = torch.zeros_like(front_k, dtype=torch.bool)
     H, W = y.shape
     for k, layer in enumerate(layers):
         rows, cols = layer.left_box(H, W)
-        near = (y >= rows.start) & (y < rows.stop) & (front_k != k)
-        if view_of_other == "left":
-            near &= (x_other >= cols.start - 1) & (x_other < cols.stop + 1)
+        if view_of_other == "right":
+            cols = layer.right_columns(H, W)
+        band_x, band_y = x_other[rows], y[rows]
+        near = (front_k[rows] != k) & (band_x >= cols.start - 1) & (band_x < cols.stop + 1)
         idx = near.nonzero(as_tuple=True)
         if idx[0].numel() == 0:
             continue
-        xs, ys = x_other[idx], y[idx]
+        xs, ys = band_x[idx], band_y[idx]
         source = xs if view_of_other == "left" else layer.source_x(xs, ys)
-        hidden[idx] |= layer.mask(source, ys) & (layer.disparity(source, ys) > front_d[idx] + 1e-3)
+        band_hidden = hidden[rows]
+        band_hidden[idx] |= layer.mask(source, ys) & (layer.disparity(source, ys) > front_d[rows][idx] + 1e-3)
     return hidden
 
 
