@@ -169,6 +169,12 @@ def _check_features(left: Tensor, right: Tensor, max_disp: int) -> None:
     torch._check(max_disp > 0, lambda: f"max_disp must be a positive integer, got {max_disp}")
 
 
+def _check_cost(cost: Tensor) -> None:
+    torch._check(cost.dim() == 4, lambda: f"cost must be a 4-D tensor [B, D, H, W], got {cost.dim()}-D")
+    torch._check(cost.dtype.is_floating_point, lambda: f"cost must be a floating-point tensor, got {cost.dtype}")
+    torch._check(cost.shape[1] > 0, lambda: f"cost must have at least one disparity (dim 1), got {tuple(cost.shape)}")
+
+
 def _disparity_dtype(cost_dtype: torch.dtype) -> torch.dtype:
     return torch.float32 if cost_dtype in (torch.float16, torch.bfloat16) else cost_dtype
 
@@ -206,9 +212,7 @@ def _gwc_volume_backward_fake(grad_volume, left, right):
 
 @torch.library.register_fake("msdc_ext::soft_argmin")
 def _soft_argmin_fake(cost, *, negate=True):
-    torch._check(cost.dim() == 4, lambda: f"cost must be a 4-D tensor [B, D, H, W], got {cost.dim()}-D")
-    torch._check(cost.dtype.is_floating_point, lambda: f"cost must be a floating-point tensor, got {cost.dtype}")
-    torch._check(cost.shape[1] > 0, lambda: f"cost must have at least one disparity (dim 1), got {tuple(cost.shape)}")
+    _check_cost(cost)
     B, _, H, W = cost.shape
     dtype = _disparity_dtype(cost.dtype)
     return cost.new_empty((B, H, W), dtype=dtype), cost.new_empty((B, H, W), dtype=dtype)
@@ -216,9 +220,7 @@ def _soft_argmin_fake(cost, *, negate=True):
 
 @torch.library.register_fake("msdc_ext::upsample_soft_argmin")
 def _upsample_soft_argmin_fake(cost, scale=4, *, negate=True):
-    torch._check(cost.dim() == 4, lambda: f"cost must be a 4-D tensor [B, D, H, W], got {cost.dim()}-D")
-    torch._check(cost.dtype.is_floating_point, lambda: f"cost must be a floating-point tensor, got {cost.dtype}")
-    torch._check(cost.shape[1] > 0, lambda: f"cost must have at least one disparity (dim 1), got {tuple(cost.shape)}")
+    _check_cost(cost)
     torch._check(scale >= 1, lambda: f"scale must be a positive integer, got {scale}")
     B, _, H, W = cost.shape
     dtype = _disparity_dtype(cost.dtype)

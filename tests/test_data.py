@@ -1,7 +1,11 @@
+import os
+
 import numpy as np
 import pytest
+import torch
 
-from msdc_ext.data import io
+from msdc_ext.data import datasets, io, transforms
+from msdc_ext.data.synthetic import SyntheticConfig, render_stereo_pair
 
 
 def test_pfm_round_trip_grey_and_colour(tmp_path):
@@ -75,13 +79,6 @@ def test_read_image_rgb_in_unit_range(tmp_path):
 
 
 # ---- datasets, on tiny trees written in the real formats -------------------------------------
-
-import os  # noqa: E402
-
-import torch  # noqa: E402
-
-from msdc_ext.data import datasets, transforms  # noqa: E402
-from msdc_ext.data.synthetic import SyntheticConfig, render_stereo_pair  # noqa: E402
 
 
 def _png(path, height=6, width=8, value=None):

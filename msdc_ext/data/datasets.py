@@ -87,12 +87,15 @@ class SceneFlow(_StereoFiles):
 
     def load(self, index):
         left, right, disparity = self.items[index]
-        disp = torch.from_numpy(io.read_pfm(disparity))
         left_image, right_image = _image(left), _image(right)
-        if self.flip_prob > 0 and torch.rand(()) < self.flip_prob:
-            right_disp = torch.from_numpy(io.read_pfm(disparity.replace(f"{os.sep}left{os.sep}", f"{os.sep}right{os.sep}")))
-            return _sample(*horizontal_flip_swap(left_image, right_image, right_disp, torch.isfinite(right_disp)))
-        return _sample(left_image, right_image, disp, torch.isfinite(disp) & (disp > 0))
+        flip = self.flip_prob > 0 and torch.rand(()) < self.flip_prob
+        if flip:  # the mirrored right view becomes the left one, with its own ground truth
+            disparity = disparity.replace(f"{os.sep}left{os.sep}", f"{os.sep}right{os.sep}")
+        disp = torch.from_numpy(io.read_pfm(disparity))
+        valid = torch.isfinite(disp) & (disp > 0)
+        if flip:
+            return _sample(*horizontal_flip_swap(left_image, right_image, disp, valid))
+        return _sample(left_image, right_image, disp, valid)
 
 
 class _KITTI(_StereoFiles):
