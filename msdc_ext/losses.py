@@ -1,0 +1,25 @@
+"""The MSDC-Net training loss (equation 2-3 of the paper)."""
+import torch
+
+__all__ = ["msdc_smooth_l1", "labelled_mask"]
+
+
+def labelled_mask(gt, max_disp, valid=None):
+    """Pixels the loss counts: 0 < gt < max_disp (and valid, where the dataset gives a mask)."""
+    mask = torch.isfinite(gt) & (gt > 0) & (gt < max_disp)
+    return mask if valid is None else mask & (valid > 0)
+
+
+def msdc_smooth_l1(pred, gt, max_disp, valid=None, critical=3.0):
+    """Mean over labelled pixels of x^2 / 3 if |x| < 3 else |x|, x = gt - pred.
+
+    Continuous at the critical point (both branches give 3). With no labelled pixel it returns a
+    zero that still depends on `pred`, so every rank of a DDP step runs the same backward.
+    """
+    if pred.shape != gt.shape:
+        raise ValueError(f"pred and gt must have the same shape, got {tuple(pred.shape)} and {tuple(gt.shape)}")
+    mask = labelled_mask(gt, max_disp, valid)
+    if not mask.any():
+        return pred.sum() * 0.0
+    error = (gt[mask] - pred[mask].float()).abs()
+    return torch.where(error < critical, error.square() / critical, error).mean()

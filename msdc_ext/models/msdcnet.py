@@ -1,0 +1,253 @@
+"""MSDC-Net (He et al., "Multi-Scale Dense and Contextual Networks for Automated Disparity Map for
+Stereo Matching"), built on the fused msdc_ext ops.
+
+Layout, with the paper's layer numbering (Table 1: 2D layers 1-68, 3D layers 69-97):
+
+* Multi-scale fusion 2D module, weights shared by both views; every conv is conv-BN-ReLU.
+  - DSFE (layers 1-51): three stages, each a 5x5 stride-2 conv and a 16-layer 3x3 dense block,
+    giving features at 1/2, 1/4 and 1/8. The 1/4 and 1/8 features are bilinearly resized to 1/2
+    and concatenated with the 1/2 ones (3 x 32 channels).
+  - MSFF (layers 52-68): a 5x5 stride-2 conv with 128 filters to 1/4, then a dense block whose
+    output (32 channels) is the unary feature.
+* The concatenation cost volume at 1/4 resolution over D/4 disparities (`msdc_ext.cost_volume`).
+* Multi-scale residual 3D module (layers 69-97), base 32 channels over four levels (1/4, 1/8,
+  1/16, 1/32), features doubling on each subsampling and halving on each upsampling:
+  stem (2 convs), residual blocks at level 1 (3 blocks), 2 and 3 (1 block each) between the
+  stride-2 subsamplings, a 3x3x3 transposed conv per upsampling with an additive skip from the
+  same encoder level, residual blocks on the way up (1 at level 2, 3 at level 1), then three
+  convs to a one-channel cost at 1/4 (the last without BN/ReLU).
+* Scale recovery to H x W x D and soft-argmin (equation 1).
+
+Choices where the paper is vague, and why:
+
+* Dense block: 16 layers as 4 units of 4 densely connected 3x3 convs ("direct connections between
+  four convolutional layers"). Each layer adds `growth = width / 4` channels and a unit outputs the
+  concatenation of its four layers, so every unit (and the block) emits `width` channels whatever
+  its input, which keeps the 2D module at the paper's base width of 32 without extra 1x1 convs.
+* Scale recovery: ``recovery="trilinear"`` (default) upsamples the 1/4 cost trilinearly by 4 in
+  (D, H, W) and regresses, fused in `msdc_ext.upsample_soft_argmin`, which never builds the
+  full-resolution volume: training memory drops and CPU inference on a full image fits in a few
+  GB. ``recovery="deconv"`` is the learned alternative: two stride-2 3x3x3 transposed convs
+  (32 -> 16 -> 1 channels) produce the H x W x D cost, followed by `msdc_ext.soft_argmin`; it adds
+  a few thousand parameters but materializes the full volume (B x 192 x H x W x 16 activations),
+  which is what rules it out for the default.
+* Parameters: 4.72M with the defaults (the paper reports 4.6M); `tests/test_model.py` checks the
+  10 % band. The 3D module holds most of them: a 256-channel 3x3x3 layer alone costs 0.9-1.8M, so
+  level 4 is reached and left by one strided conv each, with no 256-to-256 layer.
+
+``ops="ext"`` runs the fused msdc_ext kernels, ``ops="reference"`` the pure-PyTorch references
+(`msdc_ext.reference`); both give the same output.
+"""
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .. import ops as fused_ops
+from .. import reference
+
+__all__ = ["MSDCNet", "msdcnet_small", "count_parameters"]
+
+
+def conv2d_bn_relu(in_channels, out_channels, kernel_size, stride=1):
+    return nn.Sequential(
+        nn.Conv2d(in_channels, out_channels, kernel_size, stride, kernel_size // 2, bias=False),
+        nn.BatchNorm2d(out_channels), nn.ReLU(inplace=True))
+
+
+def conv3d_bn(in_channels, out_channels, stride=1):
+    return nn.Sequential(nn.Conv3d(in_channels, out_channels, 3, stride, 1, bias=False), nn.BatchNorm3d(out_channels))
+
+
+def conv3d_bn_relu(in_channels, out_channels, stride=1):
+    return nn.Sequential(*conv3d_bn(in_channels, out_channels, stride), nn.ReLU(inplace=True))
+
+
+class DenseUnit(nn.Module):
+    """`layers` densely connected 3x3 convs; returns the concatenation of their outputs."""
+
+    def __init__(self, in_channels, growth, layers):
+        super().__init__()
+        self.layers = nn.ModuleList(conv2d_bn_relu(in_channels + i * growth, growth, 3) for i in range(layers))
+
+    def forward(self, x):
+        outputs = []
+        for layer in self.layers:
+            outputs.append(layer(torch.cat([x, *outputs], 1)))
+        return torch.cat(outputs, 1)
+
+
+class DenseBlock(nn.Sequential):
+    """`layers` 3x3 convs in units of `unit_layers`; emits `width` channels."""
+
+    def __init__(self, in_channels, width, layers=16, unit_layers=4):
+        if layers % unit_layers or width % unit_layers:
+            raise ValueError(f"layers ({layers}) and width ({width}) must be multiples of unit_layers ({unit_layers})")
+        growth = width // unit_layers
+        super().__init__(*(DenseUnit(in_channels if i == 0 else width, growth, unit_layers)
+                           for i in range(layers // unit_layers)))
+
+
+class MultiScaleFusion2D(nn.Module):
+    """DSFE (three 5x5 stride-2 convs, each with a dense block) and MSFF (5x5 stride-2 conv with
+    `fusion_channels` filters, dense block). Input [B, 3, H, W] -> unary features [B, width, H/4, W/4]."""
+
+    def __init__(self, width=32, fusion_channels=128, dense_layers=16, unit_layers=4):
+        super().__init__()
+        self.stages = nn.ModuleList(
+            nn.Sequential(conv2d_bn_relu(3 if i == 0 else width, width, 5, 2),
+                          DenseBlock(width, width, dense_layers, unit_layers))
+            for i in range(3))
+        self.fusion = nn.Sequential(conv2d_bn_relu(3 * width, fusion_channels, 5, 2),
+                                    DenseBlock(fusion_channels, width, dense_layers, unit_layers))
+
+    def forward(self, image):
+        scales, x = [], image
+        for stage in self.stages:
+            x = stage(x)
+            scales.append(x)
+        half = scales[0].shape[-2:]
+        aggregated = torch.cat(
+            [scales[0]] + [F.interpolate(s, size=half, mode="bilinear", align_corners=False) for s in scales[1:]], 1)
+        return self.fusion(aggregated)
+
+
+class ResidualBlock3D(nn.Module):
+    def __init__(self, channels):
+        super().__init__()
+        self.body = nn.Sequential(conv3d_bn_relu(channels, channels), conv3d_bn(channels, channels))
+
+    def forward(self, x):
+        return F.relu(x + self.body(x), inplace=True)
+
+
+def upsample3d_bn_relu(in_channels, out_channels):
+    return nn.Sequential(
+        nn.ConvTranspose3d(in_channels, out_channels, 3, 2, 1, output_padding=1, bias=False),
+        nn.BatchNorm3d(out_channels), nn.ReLU(inplace=True))
+
+
+class MultiScaleResidual3D(nn.Module):
+    """Cost volume [B, 2C, D/4, H/4, W/4] -> matching cost [B, D/4, H/4, W/4] over four levels."""
+
+    def __init__(self, in_channels, base=32, blocks=(3, 1, 1), up_blocks=(3, 1)):
+        super().__init__()
+        widths = [base, 2 * base, 4 * base, 8 * base]
+        self.stem = nn.Sequential(conv3d_bn_relu(in_channels, base), conv3d_bn_relu(base, base))
+        self.encoder = nn.ModuleList(nn.Sequential(*(ResidualBlock3D(widths[level]) for _ in range(n)))
+                                     for level, n in enumerate(blocks))
+        self.down = nn.ModuleList(conv3d_bn_relu(widths[i], widths[i + 1], stride=2) for i in range(3))
+        self.up = nn.ModuleList(upsample3d_bn_relu(widths[i + 1], widths[i]) for i in range(3))
+        # residual blocks after the merges at levels 1 and 2 (level 3 passes straight on)
+        self.decoder = nn.ModuleList(nn.Sequential(*(ResidualBlock3D(widths[level]) for _ in range(n)))
+                                     for level, n in enumerate(up_blocks))
+        self.head = nn.Sequential(conv3d_bn_relu(base, base), conv3d_bn_relu(base, base),
+                                  nn.Conv3d(base, 1, 3, 1, 1, bias=False))
+
+    def features(self, volume):
+        """The level-1 matching features [B, base, D/4, H/4, W/4] before the output convs."""
+        skips, x = [], self.stem(volume)
+        for level in range(3):
+            x = self.encoder[level](x)
+            skips.append(x)
+            x = self.down[level](x)
+        for level in reversed(range(3)):
+            x = self.up[level](x) + skips[level]
+            if level < len(self.decoder):
+                x = self.decoder[level](x)
+        return x
+
+    def forward(self, volume):
+        return self.head(self.features(volume))[:, 0]
+
+
+class DeconvRecovery(nn.Module):
+    """Learned scale recovery: two stride-2 transposed 3x3x3 convs, [B, 1, D/4, H/4, W/4] -> [B, D, H, W]."""
+
+    def __init__(self, hidden=16):
+        super().__init__()
+        self.body = nn.Sequential(upsample3d_bn_relu(1, hidden),
+                                  nn.ConvTranspose3d(hidden, 1, 3, 2, 1, output_padding=1, bias=False))
+
+    def forward(self, cost):
+        return self.body(cost[:, None])[:, 0]
+
+
+class MSDCNet(nn.Module):
+    """MSDC-Net. forward(left, right) with images [B, 3, H, W] in [0, 1], H and W multiples of
+    `self.multiple` (use `pad_to_multiple`), returns the disparity [B, H, W] in pixels."""
+
+    multiple = 32  # 1/4 for the volume, then three 3D subsamplings
+
+    def __init__(self, max_disp=192, width=32, fusion_channels=128, dense_layers=16, unit_layers=4, base_3d=32,
+                 blocks_3d=(3, 1, 1), up_blocks_3d=(3, 1), recovery="trilinear", ops="ext"):
+        super().__init__()
+        if max_disp % 32:
+            raise ValueError(f"max_disp must be a multiple of 32 (D/4 is subsampled 3 times), got {max_disp}")
+        if recovery not in ("trilinear", "deconv"):
+            raise ValueError(f"recovery must be 'trilinear' or 'deconv', got {recovery!r}")
+        if ops not in ("ext", "reference"):
+            raise ValueError(f"ops must be 'ext' or 'reference', got {ops!r}")
+        self.max_disp, self.recovery, self.ops = max_disp, recovery, ops
+        self.features = MultiScaleFusion2D(width, fusion_channels, dense_layers, unit_layers)
+        self.matching = MultiScaleResidual3D(2 * width, base_3d, blocks_3d, up_blocks_3d)
+        self.scale_recovery = DeconvRecovery() if recovery == "deconv" else None
+        self._init_weights()
+
+    def _init_weights(self):
+        for m in self.modules():
+            if isinstance(m, (nn.Conv2d, nn.Conv3d, nn.ConvTranspose3d)):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, (nn.BatchNorm2d, nn.BatchNorm3d)):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+
+    def _cost_volume(self, left, right):
+        D = self.max_disp // 4
+        return fused_ops.cost_volume(left, right, D) if self.ops == "ext" else reference.cost_volume(left, right, D)
+
+    def _regress(self, cost):
+        """The soft-argmin of equation (1) over the recovered H x W x D cost."""
+        ext = self.ops == "ext"
+        if self.scale_recovery is None:
+            return (fused_ops.upsample_soft_argmin(cost, 4) if ext else reference.upsample_soft_argmin(cost, 4))
+        full = self.scale_recovery(cost)
+        return fused_ops.soft_argmin(full) if ext else reference.soft_argmin(full)
+
+    def forward(self, left, right):
+        if left.shape != right.shape or left.dim() != 4 or left.shape[1] != 3:
+            raise ValueError(f"left and right must both be [B, 3, H, W], got {tuple(left.shape)} and {tuple(right.shape)}")
+        H, W = left.shape[-2:]
+        if H % self.multiple or W % self.multiple:
+            raise ValueError(f"image height and width must be multiples of {self.multiple}, got {H}x{W}; "
+                             "pad with msdc_ext.models.pad_to_multiple")
+        # both views through the shared 2D module in one batch
+        features = self.features(torch.cat([left, right], 0))
+        left_features, right_features = features.chunk(2, 0)
+        cost = self.matching(self._cost_volume(left_features, right_features))
+        return self._regress(cost)
+
+
+def msdcnet_small(**overrides):
+    """A tiny configuration with the same structure, for tests on the CPU."""
+    config = dict(max_disp=32, width=8, fusion_channels=16, dense_layers=4, unit_layers=2, base_3d=4,
+                  blocks_3d=(1, 1, 1), up_blocks_3d=(1, 1))
+    config.update(overrides)
+    return MSDCNet(**config)
+
+
+def count_parameters(model):
+    return sum(p.numel() for p in model.parameters())
+
+
+def pad_to_multiple(image, multiple=MSDCNet.multiple):
+    """Pads [B, C, H, W] on the top and right to multiples of `multiple` (replicate), so that the
+    original image sits at [..., -H:, :W]. Returns (padded, (H, W))."""
+    H, W = image.shape[-2:]
+    pad_h, pad_w = -H % multiple, -W % multiple
+    return F.pad(image, (0, pad_w, pad_h, 0), mode="replicate"), (H, W)
+
+
+def crop_to(disparity, size):
+    """Undoes pad_to_multiple on a [B, H', W'] disparity."""
+    H, W = size
+    return disparity[..., disparity.shape[-2] - H:, :W]

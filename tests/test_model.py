@@ -1,0 +1,77 @@
+"""MSDC-Net: the paper's layer and parameter counts, ext vs reference ops, padding, the loss."""
+import pytest
+import torch
+
+from msdc_ext.losses import msdc_smooth_l1
+from msdc_ext.models import MSDCNet, count_parameters, crop_to, msdcnet_small, pad_to_multiple
+from msdc_ext.train import predict_disparity
+
+
+def test_paper_configuration_counts():
+    model = MSDCNet()
+    conv2d = [m for m in model.features.modules() if isinstance(m, torch.nn.Conv2d)]
+    conv3d = [m for m in model.matching.modules() if isinstance(m, (torch.nn.Conv3d, torch.nn.ConvTranspose3d))]
+    assert len(conv2d) == 68 and len(conv3d) == 29  # Table 1: 2D layers 1-68, 3D layers 69-97
+    assert abs(count_parameters(model) - 4.6e6) <= 0.1 * 4.6e6
+    # every 2D conv is followed by BN (paper 2.1)
+    batch_norms = [m for m in model.features.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert len(batch_norms) == 68
+
+
+@pytest.mark.parametrize("recovery", ["trilinear", "deconv"])
+def test_ext_and_reference_ops_agree(recovery):
+    model = msdcnet_small(recovery=recovery).double()
+    left, right = torch.rand(2, 3, 64, 96, dtype=torch.float64), torch.rand(2, 3, 64, 96, dtype=torch.float64)
+    results = []
+    for ops in ("ext", "reference"):
+        model.ops = ops
+        model.zero_grad()
+        disparity = model(left, right)
+        assert disparity.shape == (2, 64, 96)
+        disparity.square().mean().backward()
+        results.append((disparity.detach(), [p.grad.clone() for p in model.parameters()]))
+    (ours, our_grads), (theirs, their_grads) = results
+    torch.testing.assert_close(ours, theirs, rtol=1e-9, atol=1e-9)
+    for a, b in zip(our_grads, their_grads):
+        torch.testing.assert_close(a, b, rtol=1e-7, atol=1e-9)
+
+
+def test_output_range_and_any_size_by_padding():
+    model = msdcnet_small().eval()
+    left, right = torch.rand(1, 3, 50, 77), torch.rand(1, 3, 50, 77)
+    disparity = predict_disparity(model, left, right)
+    assert disparity.shape == (1, 50, 77)
+    assert (disparity >= 0).all() and (disparity <= model.max_disp - 1).all()
+    padded, size = pad_to_multiple(left)
+    assert padded.shape[-2:] == (64, 96) and torch.equal(padded[..., -50:, :77], left)
+    assert crop_to(torch.zeros(1, 64, 96), size).shape == (1, 50, 77)
+
+
+def test_bad_inputs():
+    model = msdcnet_small()
+    with pytest.raises(ValueError, match="multiples of 32"):
+        model(torch.rand(1, 3, 50, 64), torch.rand(1, 3, 50, 64))
+    with pytest.raises(ValueError, match="left and right"):
+        model(torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 96))
+    with pytest.raises(ValueError, match="max_disp"):
+        MSDCNet(max_disp=100)
+    with pytest.raises(ValueError, match="recovery"):
+        MSDCNet(recovery="nearest")
+    with pytest.raises(ValueError, match="ops"):
+        MSDCNet(ops="cuda")
+
+
+def test_loss_matches_the_paper():
+    gt = torch.tensor([[10.0, 10.0, 10.0, 0.0, 200.0]])
+    pred = torch.tensor([[11.5, 3.0, 13.0, 5.0, 5.0]], requires_grad=True)
+    loss = msdc_smooth_l1(pred, gt, max_disp=192)
+    # labelled: the first three (0 and >= 192 are not); 1.5^2/3, |7|, and 3 at the critical point
+    torch.testing.assert_close(loss, torch.tensor((0.75 + 7.0 + 3.0) / 3))
+    loss.backward()
+    assert pred.grad[0, 3:].abs().sum() == 0
+    valid = torch.tensor([[1.0, 0.0, 0.0, 1.0, 1.0]])
+    torch.testing.assert_close(msdc_smooth_l1(pred, gt, 192, valid), torch.tensor(0.75))
+    nothing = msdc_smooth_l1(pred, torch.zeros_like(gt), 192)
+    assert nothing.item() == 0 and nothing.requires_grad
+    with pytest.raises(ValueError, match="same shape"):
+        msdc_smooth_l1(pred, gt[:, :2], 192)
