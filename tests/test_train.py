@@ -1,0 +1,124 @@
+"""The training loop on small configs: trains, resumes exactly, evaluates, reads config files,
+runs under torchrun with two gloo processes; and the eval / predict command lines."""
+import json
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from msdc_ext import cli
+from msdc_ext.train import ShardedShuffle, TrainConfig, load_checkpoint, train
+
+SMALL = dict(model="small", max_disp=32, crop=(64, 96), batch_size=2, val_size=2, workers=0, amp="none",
+             log_every=1, eval_every=2, checkpoint_every=2, image_every=2, progress=False, train_size=64)
+
+
+def small_config(tmp_path, name="run", **overrides):
+    return TrainConfig(out_dir=str(tmp_path / name), **{**SMALL, **overrides})
+
+
+def weights(path):
+    return torch.load(path, weights_only=False)["model"]
+
+
+def test_trains_logs_checkpoints_and_evaluates(tmp_path):
+    config = small_config(tmp_path, steps=4)
+    result = train(config)
+    out = tmp_path / "run"
+    assert {"checkpoint.pt", "config.json", "metrics.jsonl"} <= set(os.listdir(out))
+    assert not [f for f in os.listdir(out) if ".tmp" in f]  # the atomic write left no temporary
+    lines = [json.loads(line) for line in open(out / "metrics.jsonl")]
+    assert [line["step"] for line in lines if line["kind"] == "train"] == [1, 2, 3, 4]
+    val = [line for line in lines if line["kind"] == "val"]
+    assert [line["step"] for line in val] == [2, 4] and val[0]["pixels"] > 0
+    assert np.isfinite(result["loss"]) and "val_bad_3" in result
+    state = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert state["step"] == 4 and {"model", "optimizer", "scaler", "rng", "config"} <= set(state)
+    model, saved = load_checkpoint(str(out / "checkpoint.pt"))
+    assert saved["model"] == "small" and not model.training
+
+
+def test_resume_repeats_the_uninterrupted_run(tmp_path):
+    train(small_config(tmp_path, "straight", steps=4))
+    train(small_config(tmp_path, "split", steps=2))
+    train(small_config(tmp_path, "split", steps=4, resume="auto"))
+    straight, split = weights(tmp_path / "straight/checkpoint.pt"), weights(tmp_path / "split/checkpoint.pt")
+    assert straight.keys() == split.keys()
+    for key in straight:
+        assert torch.equal(straight[key], split[key]), key
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        train(small_config(tmp_path, "other", steps=2, resume=str(tmp_path / "missing.pt")))
+
+
+def test_sampler_resumes_and_shards():
+    stream = ShardedShuffle(10, seed=3)
+    first = [i for _, i in zip(range(25), stream)]
+    assert sorted(first[:10]) == list(range(10)) and first[:10] != first[10:20]  # new order each epoch
+    assert [i for _, i in zip(range(12), ShardedShuffle(10, seed=3, start=13))] == first[13:25]
+    ranks = [[i for _, i in zip(range(5), ShardedShuffle(10, 3, rank, 2))] for rank in range(2)]
+    assert sorted(ranks[0] + ranks[1]) == list(range(10))
+    with pytest.raises(ValueError, match="too small"):
+        ShardedShuffle(1, 0, 0, 2)
+
+
+def test_config_files_and_bad_values(tmp_path):
+    yaml_path = tmp_path / "run.yaml"
+    yaml_path.write_text("model: small\nmax_disp: 32\ncrop: [64, 96]\nbatch_size: 3\n")
+    config = TrainConfig.from_file(str(yaml_path), batch_size=5)
+    assert config.crop == (64, 96) and config.batch_size == 5  # the command line wins
+    json_path = tmp_path / "run.json"
+    json_path.write_text(json.dumps({"model": "small", "lr": 2e-4}))
+    assert TrainConfig.from_file(str(json_path)).lr == 2e-4
+    json_path.write_text(json.dumps({"modle": "small"}))
+    with pytest.raises(ValueError, match="unknown TrainConfig fields"):
+        TrainConfig.from_file(str(json_path))
+    for bad, message in [(dict(amp="fp8"), "amp"), (dict(crop=(60, 96)), "crop"), (dict(model="big"), "model"),
+                         (dict(dataset="kitti2015"), "data_root"), (dict(batch_size=0), "batch_size")]:
+        with pytest.raises(ValueError, match=message):
+            TrainConfig(**bad)
+
+
+def test_command_line_train_then_eval_and_predict(tmp_path, capsys):
+    out = tmp_path / "cli"
+    cli.main(["train", "--model", "small", "--max-disp", "32", "--crop", "64", "96", "--batch-size", "2",
+              "--steps", "2", "--val-size", "1", "--workers", "1", "--amp", "none", "--no-progress",
+              "--no-tensorboard", "--out-dir", str(out)])
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["final"]["loss"] > 0
+    checkpoint = str(out / "checkpoint.pt")
+    cli.main(["eval", "--checkpoint", checkpoint, "--limit", "2", "--height", "64", "--width", "96"])
+    printed = capsys.readouterr().out
+    assert ">3px" in printed and json.loads(printed.strip().splitlines()[-1])["pixels"] > 0
+
+    left = (np.random.default_rng(0).random((45, 70, 3)) * 255).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "left.png"), left)
+    cv2.imwrite(str(tmp_path / "right.png"), np.roll(left, -3, axis=1))
+    cli.main(["predict", str(tmp_path / "left.png"), str(tmp_path / "right.png"), "--out", str(tmp_path / "pred"),
+              "--checkpoint", checkpoint])
+    kitti = cv2.imread(str(tmp_path / "pred/disparity_kitti.png"), cv2.IMREAD_UNCHANGED)
+    assert kitti.dtype == np.uint16 and kitti.shape == (45, 70)
+    assert cv2.imread(str(tmp_path / "pred/disparity.png")).shape == (45, 70, 3)
+    from msdc_ext.data.io import read_pfm
+
+    assert read_pfm(str(tmp_path / "pred/disparity.pfm")).shape == (45, 70)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        cli.main(["eval", "--checkpoint", str(tmp_path / "none.pt")])
+
+
+def test_torchrun_two_gloo_processes(tmp_path):
+    out = tmp_path / "ddp"
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517",
+               "-m", "msdc_ext", "train", "--model", "small", "--max-disp", "32", "--crop", "64", "96",
+               "--batch-size", "1", "--steps", "3", "--val-size", "1", "--eval-every", "3", "--log-every", "1", "--workers", "0",
+               "--amp", "none", "--no-progress", "--no-tensorboard", "--device", "cpu", "--out-dir", str(out)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env)
+    assert done.returncode == 0, done.stderr[-3000:]
+    state = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert state["step"] == 3
+    lines = [json.loads(line) for line in open(out / "metrics.jsonl")]
+    assert [line["step"] for line in lines if line["kind"] == "train"] == [1, 2, 3]  # rank 0 logs alone
+    assert [line["step"] for line in lines if line["kind"] == "val"] == [3]
