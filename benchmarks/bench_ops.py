@@ -19,17 +19,23 @@ import torch
 import msdc_ext
 from msdc_ext import reference
 
-# name -> (op, shape). Cost-volume shapes are (B, C, D, H, W); soft-argmin shapes (B, D, H, W).
+# (op, label, shape). cost_volume: (B, C, D, H, W); gwc_volume: (B, C, G, D, H, W); soft_argmin:
+# (B, D, H, W); upsample_soft_argmin: the low-res cost (B, D', H', W'), upsampled 4x.
 SHAPES = {
     "cuda": [
         ("cost_volume", "train B8 C32 D48 64x128", (8, 32, 48, 64, 128)),
         ("cost_volume", "kitti B1 C32 D48 96x312", (1, 32, 48, 96, 312)),
         ("soft_argmin", "full-res B8 D192 256x512", (8, 192, 256, 512)),
         ("soft_argmin", "kitti B1 D192 384x1248", (1, 192, 384, 1248)),
+        ("gwc_volume", "gwcnet B8 C320 G40 D48 64x128", (8, 320, 40, 48, 64, 128)),
+        ("upsample_soft_argmin", "B8 48x64x128 -> D192 256x512", (8, 48, 64, 128)),
+        ("upsample_soft_argmin", "kitti B1 48x96x312 -> 384x1248", (1, 48, 96, 312)),
     ],
     "cpu": [
         ("cost_volume", "train/4 B2 C32 D48 64x128", (2, 32, 48, 64, 128)),
         ("soft_argmin", "B2 D192 128x256", (2, 192, 128, 256)),
+        ("gwc_volume", "B1 C320 G40 D48 32x64", (1, 320, 40, 48, 32, 64)),
+        ("upsample_soft_argmin", "B1 48x16x32 -> D192 64x128", (1, 48, 16, 32)),
     ],
 }
 
@@ -99,17 +105,37 @@ class Case:
             if compile_reference:
                 compiled = torch.compile(reference.cost_volume, dynamic=False)
                 self.impls["compile(vectorized)"] = lambda l, r: compiled(l, r, D)
+        elif op == "gwc_volume":
+            B, C, G, D, H, W = shape
+            feature, volume = B * C * H * W * element, B * G * D * H * W * element
+            # backward: the volume gradient and both features in, both feature gradients out
+            self.bytes = {"fwd": 2 * feature + volume, "bwd": volume + 4 * feature}
+            self.input_sets = [self._features(B, C, H, W) for _ in range(n_sets)]
+            self.impls = {
+                "msdc_ext": lambda l, r: msdc_ext.gwc_volume(l, r, D, G),
+                "loop (GwcNet)": lambda l, r: reference.gwc_volume_loop(l, r, D, G),
+            }
+            if compile_reference:
+                compiled = torch.compile(reference.gwc_volume_loop, dynamic=False)
+                self.impls["compile(loop)"] = lambda l, r: compiled(l, r, D, G)
         else:
             B, D, H, W = shape
-            cost, pixel = B * D * H * W * element, B * H * W * 4
+            scale = 4 if op == "upsample_soft_argmin" else 1
+            cost, pixel = B * D * H * W * element, B * H * W * scale**2 * 4
             # forward: cost in, disparity + log-sum-exp out; backward: cost and 3 per-pixel
             # tensors in, the cost gradient out.
             self.bytes = {"fwd": cost + 2 * pixel, "bwd": 2 * cost + 3 * pixel}
             self.input_sets = [(torch.randn(shape, device=device, dtype=dtype).requires_grad_(),)
                                for _ in range(n_sets)]
-            self.impls = {"msdc_ext": msdc_ext.soft_argmin, "softmax+sum (PSMNet)": reference.soft_argmin}
+            if op == "soft_argmin":
+                self.impls = {"msdc_ext": msdc_ext.soft_argmin, "softmax+sum (PSMNet)": reference.soft_argmin}
+                head = reference.soft_argmin
+            else:
+                self.impls = {"msdc_ext": msdc_ext.upsample_soft_argmin,
+                              "interpolate+softmax": reference.upsample_soft_argmin}
+                head = reference.upsample_soft_argmin
             if compile_reference:
-                self.impls["compile(reference)"] = torch.compile(reference.soft_argmin, dynamic=False)
+                self.impls["compile(reference)"] = torch.compile(head, dynamic=False)
         self.bytes["fwd+bwd"] = self.bytes["fwd"] + self.bytes["bwd"]
 
     def _features(self, B, C, H, W):
@@ -151,7 +177,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--dtype", default="float32", choices=["float32", "float64", "float16", "bfloat16"])
-    parser.add_argument("--ops", nargs="*", default=["cost_volume", "soft_argmin"])
+    parser.add_argument("--ops", nargs="*", default=["cost_volume", "soft_argmin", "gwc_volume", "upsample_soft_argmin"])
     parser.add_argument("--repeats", type=int, default=None, help="timed runs per measurement")
     parser.add_argument("--no-compile", action="store_true", help="skip torch.compile(reference)")
     parser.add_argument("--json", help="write the results here")

@@ -1,0 +1,77 @@
+"""MSDC-Net training throughput: samples/s and peak memory of one training step (B=8, 256x512,
+D=192 by default) for
+  (a) reference ops, fp32, eager;   (b) ext ops, fp32, eager;   (c) ext ops, bf16 autocast;
+  (d) ext ops, bf16, torch.compile of the model (the fastest path, when it compiles);
+plus the forward+backward time of the cost volume and the disparity head alone, to give their
+share of a step. The JSON is rewritten after every row, so a run cut short keeps what it measured.
+
+    python benchmarks/bench_train.py --json $OUT/train_cuda.json
+"""
+import argparse
+import json
+import time
+
+import torch
+
+from msdc_ext.benchmark import op_share, train_step_throughput
+
+CONFIGS = [("a", "reference", "none", False), ("b", "ext", "none", False), ("c", "ext", "bf16", False),
+           ("d", "ext", "bf16", True)]
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--height", type=int, default=256)
+    parser.add_argument("--width", type=int, default=512)
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--configs", default="abcd", help="which of a, b, c, d to run")
+    parser.add_argument("--small", action="store_true", help="the small model (a CPU smoke run)")
+    parser.add_argument("--json")
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    env = {"device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+           "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "batch": args.batch,
+           "size": [args.height, args.width]}
+    report = {"env": env, "steps": [], "op_share": {}}
+
+    def save():
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(report, f, indent=1)
+
+    print("# " + ", ".join(f"{k}={v}" for k, v in env.items()), flush=True)
+    print(f"{'cfg':<4}{'ops':<11}{'amp':<6}{'compile':<9}{'ms/step':>9}{'samples/s':>11}{'peak GB':>9}")
+    for name, ops_impl, amp, compile in CONFIGS:
+        if name not in args.configs:
+            continue
+        try:
+            row = train_step_throughput(device, args.batch, args.height, args.width, 192 if not args.small else 32,
+                                        ops_impl, amp, compile, steps=args.steps, small=args.small)
+        except torch.OutOfMemoryError as error:
+            row = {"ops": ops_impl, "amp": amp, "compile": compile, "error": f"out of memory: {error}"[:200]}
+        except Exception as error:  # a compile failure is a result to report, not a crash
+            row = {"ops": ops_impl, "amp": amp, "compile": compile, "error": repr(error)[:300]}
+        row["config"] = name
+        report["steps"].append(row)
+        save()
+        if "error" in row:
+            print(f"{name:<4}{ops_impl:<11}{amp:<6}{str(compile):<9} {row['error']}", flush=True)
+        else:
+            peak = row.get("peak_memory_gb", float("nan"))
+            print(f"{name:<4}{ops_impl:<11}{amp:<6}{str(compile):<9}{row['step_ms']:9.1f}{row['samples_per_s']:11.2f}"
+                  f"{peak:9.2f}", flush=True)
+        if device.type == "cuda":
+            torch.cuda.empty_cache()
+    if not args.small:
+        for label, ops_impl, dtype in (("reference_fp32", "reference", torch.float32), ("ext_fp32", "ext", torch.float32),
+                                       ("ext_bf16", "ext", torch.bfloat16)):
+            report["op_share"][label] = op_share(device, args.batch, args.height, args.width, 192, ops_impl, dtype)
+            print(f"op times {label}: " + ", ".join(f"{k} {v:.2f}" for k, v in report["op_share"][label].items()),
+                  flush=True)
+        save()
+
+
+if __name__ == "__main__":
+    main()

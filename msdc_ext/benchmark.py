@@ -1,0 +1,99 @@
+"""Training-step throughput of MSDC-Net: `python -m msdc_ext bench` and benchmarks/bench_train.py.
+
+One step = forward, the smooth-L1 loss, backward and an Adam update on random images, timed after
+warm-up; peak memory is what the step allocates on the GPU. `op_share` times the cost volume and
+the disparity head alone (forward + backward at the model's shapes) to give their share of a step.
+"""
+import statistics
+import time
+
+import torch
+
+from . import ops, reference
+from .losses import msdc_smooth_l1
+from .models import MSDCNet, msdcnet_small
+
+__all__ = ["train_step_throughput", "op_share"]
+
+
+def _sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def train_step_throughput(device, batch=8, height=256, width=512, max_disp=192, ops_impl="ext", amp="none",
+                          compile=False, steps=10, warmup=3, small=False):
+    """Median samples/s and peak memory (GB, CUDA only) of one training step."""
+    device = torch.device(device)
+    torch.backends.cudnn.benchmark = True
+    model = (msdcnet_small if small else MSDCNet)(max_disp=max_disp, ops=ops_impl).to(device).train()
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    forward = torch.compile(model) if compile else model
+    generator = torch.Generator(device="cpu").manual_seed(0)
+    left = torch.rand(batch, 3, height, width, generator=generator).to(device)
+    right = torch.rand(batch, 3, height, width, generator=generator).to(device)
+    gt = (torch.rand(batch, height, width, generator=generator) * (max_disp - 1)).to(device)
+    dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(amp)
+    scaler = torch.amp.GradScaler(device.type) if amp == "fp16" else None
+
+    def step():
+        with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
+            pred = forward(left, right)
+        loss = msdc_smooth_l1(pred.float(), gt, max_disp)
+        optimizer.zero_grad(set_to_none=True)
+        if scaler is None:
+            loss.backward()
+            optimizer.step()
+        else:
+            scaler.scale(loss).backward()
+            scaler.step(optimizer)
+            scaler.update()
+
+    for _ in range(warmup):
+        step()
+    _sync(device)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    times = []
+    for _ in range(steps):
+        start = time.perf_counter()
+        step()
+        _sync(device)
+        times.append(time.perf_counter() - start)
+    result = {"ops": ops_impl, "amp": amp, "compile": compile, "batch": batch, "size": [height, width],
+              "step_ms": 1e3 * statistics.median(times), "samples_per_s": batch / statistics.median(times)}
+    if device.type == "cuda":
+        result["peak_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
+    return result
+
+
+def _time_ms(fn, device, repeats=10):
+    fn()
+    _sync(device)
+    start = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    _sync(device)
+    return 1e3 * (time.perf_counter() - start) / repeats
+
+
+def op_share(device, batch=8, height=256, width=512, max_disp=192, ops_impl="ext", dtype=torch.float32,
+             features=32):
+    """Forward + backward ms of the cost volume and of the disparity head at the model's shapes."""
+    device = torch.device(device)
+    D, H, W = max_disp // 4, height // 4, width // 4
+    left = torch.randn(batch, features, H, W, device=device, dtype=dtype, requires_grad=True)
+    right = torch.randn_like(left, requires_grad=True)
+    cost = torch.randn(batch, D, H, W, device=device, dtype=dtype, requires_grad=True)
+    volume_op = ops.cost_volume if ops_impl == "ext" else reference.cost_volume
+    head_op = ops.upsample_soft_argmin if ops_impl == "ext" else reference.upsample_soft_argmin
+
+    def volume():
+        out = volume_op(left, right, D)
+        torch.autograd.grad(out, (left, right), torch.ones_like(out))
+
+    def head():
+        out = head_op(cost, 4)
+        torch.autograd.grad(out, cost, torch.ones_like(out))
+
+    return {"cost_volume_ms": _time_ms(volume, device), "head_ms": _time_ms(head, device)}
