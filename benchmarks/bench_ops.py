@@ -22,13 +22,13 @@ from msdc_ext import reference
 # (op, label, shape). cost_volume: (B, C, D, H, W); gwc_volume: (B, C, G, D, H, W); soft_argmin:
 # (B, D, H, W); upsample_soft_argmin: the low-res cost (B, D', H', W'), upsampled 4x.
 SHAPES = {
-    "cuda": [
+    "cuda": [  # each op's main shape first, so a run cut short still has all four
         ("cost_volume", "train B8 C32 D48 64x128", (8, 32, 48, 64, 128)),
-        ("cost_volume", "kitti B1 C32 D48 96x312", (1, 32, 48, 96, 312)),
         ("soft_argmin", "full-res B8 D192 256x512", (8, 192, 256, 512)),
-        ("soft_argmin", "kitti B1 D192 384x1248", (1, 192, 384, 1248)),
         ("gwc_volume", "gwcnet B8 C320 G40 D48 64x128", (8, 320, 40, 48, 64, 128)),
         ("upsample_soft_argmin", "B8 48x64x128 -> D192 256x512", (8, 48, 64, 128)),
+        ("cost_volume", "kitti B1 C32 D48 96x312", (1, 32, 48, 96, 312)),
+        ("soft_argmin", "kitti B1 D192 384x1248", (1, 192, 384, 1248)),
         ("upsample_soft_argmin", "kitti B1 48x96x312 -> 384x1248", (1, 48, 96, 312)),
     ],
     "cpu": [
@@ -224,10 +224,10 @@ def main():
         del case
         if cuda:
             torch.cuda.empty_cache()
+        if args.json:  # after every case, so a run cut short keeps what it measured
+            with open(args.json, "w") as f:
+                json.dump({"env": env, "results": results}, f, indent=1)
     print("\nspeedup = that implementation's time / msdc_ext's time (above 1: msdc_ext is faster)")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"env": env, "results": results}, f, indent=1)
 
 
 if __name__ == "__main__":

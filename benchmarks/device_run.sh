@@ -3,6 +3,7 @@
 # suite (CUDA included), compute-sanitizer memcheck and racecheck over the CUDA op tests, then
 # the GPU microbenchmarks. Logs and JSON go under $OUT; a summary prints last.
 #   usage (on the device machine): bash benchmarks/device_run.sh [build] [test|test-cuda] [bench] [sanitize]
+#                                  [bench-train] [train]
 set -uo pipefail
 OUT=${OUT:-/tmp/msdc_out}
 mkdir -p "$OUT"
@@ -16,35 +17,49 @@ note() { summary+=("$1"); echo "== $1"; }
   > "$OUT/build.log" 2>&1
 grep -E "H100|H200|torch|release" "$OUT/build.log"
 
+# DEADLINE (seconds from the start, default 570) caps every step's timeout, so the summary and
+# the files under $OUT always make it back from a call limited to 600 s.
+DEADLINE=${DEADLINE:-570}
+budget() { local left=$((DEADLINE - SECONDS)); echo $(( left < $1 ? left : $1 )); }
 for step in $steps; do
   start=$SECONDS
+  if [ "$(budget 1000)" -lt 20 ]; then note "$step skipped: deadline"; continue; fi
   case $step in
     build)
       FORCE_CUDA=1 python setup.py build_ext --inplace >> "$OUT/build.log" 2>&1
       rc=$?; grep -E "msdc_ext:|error" "$OUT/build.log" | head -20
       [ $rc -ne 0 ] && { tail -40 "$OUT/build.log"; note "build FAILED"; break; } ;;
     test)
-      timeout 240 python -m pytest -q -rs tests > "$OUT/pytest.log" 2>&1
+      timeout $(budget 240) python -m pytest -q -rs tests > "$OUT/pytest.log" 2>&1
       rc=$?; tail -15 "$OUT/pytest.log" ;;
     test-cuda)  # only the tests that touch the GPU, for re-runs after a kernel change
-      timeout 200 python -m pytest -q -rs -m cuda tests > "$OUT/pytest.log" 2>&1
+      timeout $(budget 200) python -m pytest -q -rs -m cuda tests > "$OUT/pytest.log" 2>&1
       rc=$?; tail -15 "$OUT/pytest.log" ;;
     sanitize)
       # gradcheck and opcheck launch thousands of tiny kernels: too slow under the sanitizer.
       # SANITIZE_SELECT narrows the tests (pytest -k) for quick re-runs.
       select=${SANITIZE_SELECT:-"not compile and not reduce_overhead and not gradcheck and not opcheck"}
       for tool in memcheck racecheck; do
-        timeout 150 compute-sanitizer --tool $tool --error-exitcode 3 python -m pytest -q -x -m cuda \
-          -k "$select" tests/test_cost_volume.py tests/test_soft_argmin.py \
+        timeout $(budget ${SANITIZE_SECONDS:-150}) compute-sanitizer --tool $tool --error-exitcode 3 python -m pytest -q -x -m cuda \
+          -k "$select" tests/test_cost_volume.py tests/test_soft_argmin.py tests/test_gwc_volume.py \
+          tests/test_upsample_soft_argmin.py tests/test_autocast.py \
           > "$OUT/sanitizer_$tool.log" 2>&1
         rc=$?; tail -4 "$OUT/sanitizer_$tool.log"; note "compute-sanitizer $tool rc=$rc ($((SECONDS - start)) s)"
       done ;;
-    bench)
-      timeout 300 python benchmarks/bench_ops.py --device cuda --dtype float32 \
-        --json "$OUT/ops_cuda_float32.json" 2>&1 | tee "$OUT/bench.log"
-      rc=$?
-      timeout 120 python benchmarks/bench_ops.py --device cuda --dtype bfloat16 --no-compile --repeats 30 \
-        --json "$OUT/ops_cuda_bfloat16.json" 2>&1 | tee -a "$OUT/bench.log" ;;
+    bench)  # BENCH_DTYPES narrows the dtypes; torch.compile baselines only in float32
+      rc=0
+      for dtype in ${BENCH_DTYPES:-float32 bfloat16}; do
+        extra=$([ "$dtype" = float32 ] || echo "--no-compile --repeats 30")
+        timeout $(budget 300) python benchmarks/bench_ops.py --device cuda --dtype $dtype $extra \
+          --json "$OUT/ops_cuda_$dtype.json" 2>&1 | tee -a "$OUT/bench.log"
+        rc=$((rc | $?))
+      done ;;
+    bench-train)
+      timeout $(budget 300) python benchmarks/bench_train.py --json "$OUT/train_cuda.json" 2>&1
+      rc=$? ;;
+    train)  # resumes from runs/device_state (carried in) and trains until 70 s before the deadline
+      TRAIN_SECONDS=$(( $(budget 1000) - 70 )) timeout $(budget 1000) bash benchmarks/device_train.sh 2>&1 | tail -30 | tee "$OUT/train.log"
+      rc=$? ;;
     *) echo "unknown step $step"; rc=2 ;;
   esac
   note "$step rc=$rc ($((SECONDS - start)) s)"

@@ -33,11 +33,11 @@ from .data.synthetic import SyntheticConfig
 from .data.transforms import StereoTransform
 from .losses import labelled_mask, msdc_smooth_l1
 from .metrics import disparity_metrics
-from .models import MSDCNet, crop_to, msdcnet_small, pad_to_multiple
+from .models import MSDCNet, crop_to, msdcnet_compact, msdcnet_small, pad_to_multiple
 
 __all__ = ["TrainConfig", "train", "build_model", "load_checkpoint", "predict_disparity", "evaluate"]
 
-MODEL_PRESETS = {"paper": MSDCNet, "small": msdcnet_small}
+MODEL_PRESETS = {"paper": MSDCNet, "compact": msdcnet_compact, "small": msdcnet_small}
 
 
 @dataclass
@@ -52,7 +52,7 @@ class TrainConfig:
     photometric: bool = True
     flip_prob: float = 0.0
     # model
-    model: str = "paper"  # "paper" (4.7M parameters) or "small" (for tests)
+    model: str = "paper"  # "paper" (4.7M parameters), "compact" (0.2M, CPU-trainable) or "small" (tests)
     max_disp: int = 192
     recovery: str = "trilinear"
     ops: str = "ext"
@@ -286,9 +286,9 @@ class _Logger:
 
 def _distributed():
     """(rank, world_size, local_rank) from torchrun's environment; initialises the process group."""
-    world_size = int(os.environ.get("WORLD_SIZE", "1"))
-    if world_size == 1:
+    if "LOCAL_RANK" not in os.environ:  # not launched by torchrun: one process, no process group
         return 0, 1, 0
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
     rank, local_rank = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
     if not dist.is_initialized():
         backend = "nccl" if torch.cuda.is_available() else "gloo"
@@ -317,7 +317,7 @@ def train(config):
     np.random.seed(config.seed + rank)
     random.seed(config.seed + rank)
     model = build_model(dataclasses.asdict(config)).to(device)
-    if config.sync_bn and world_size > 1:
+    if config.sync_bn and dist.is_initialized():
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, betas=config.betas)
     scaler = torch.amp.GradScaler(device.type) if config.amp == "fp16" else None
@@ -338,8 +338,9 @@ def train(config):
     loader = DataLoader(train_set, batch_size=config.batch_size, sampler=sampler, num_workers=config.workers,
                         pin_memory=device.type == "cuda", persistent_workers=config.workers > 0,
                         prefetch_factor=4 if config.workers > 0 else None, drop_last=True)
+    # under torchrun even one process goes through DDP, so a 1-GPU launch tests the multi-GPU path
     net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None) \
-        if world_size > 1 else model
+        if dist.is_initialized() else model
     forward = torch.compile(net) if config.compile else net
     amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(config.amp)
     logger = _Logger(config, step, enabled=rank == 0)

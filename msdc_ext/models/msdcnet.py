@@ -45,7 +45,7 @@ import torch.nn.functional as F
 from .. import ops as fused_ops
 from .. import reference
 
-__all__ = ["MSDCNet", "msdcnet_small", "count_parameters"]
+__all__ = ["MSDCNet", "msdcnet_small", "msdcnet_compact", "count_parameters", "pad_to_multiple", "crop_to"]
 
 
 def conv2d_bn_relu(in_channels, out_channels, kernel_size, stride=1):
@@ -231,6 +231,15 @@ def msdcnet_small(**overrides):
     """A tiny configuration with the same structure, for tests on the CPU."""
     config = dict(max_disp=32, width=8, fusion_channels=16, dense_layers=4, unit_layers=2, base_3d=4,
                   blocks_3d=(1, 1, 1), up_blocks_3d=(1, 1))
+    config.update(overrides)
+    return MSDCNet(**config)
+
+
+def msdcnet_compact(**overrides):
+    """Half the 2D width and a quarter of the 3D width (about 0.2M parameters): a configuration that
+    trains in well under an hour on a laptop CPU."""
+    config = dict(width=16, fusion_channels=64, dense_layers=8, unit_layers=4, base_3d=8, blocks_3d=(1, 1, 1),
+                  up_blocks_3d=(1, 1))
     config.update(overrides)
     return MSDCNet(**config)
 
