@@ -209,4 +209,7 @@ def main(argv=None):
     sub.set_defaults(run=bench)
 
     args = parser.parse_args(argv)
-    args.run(args)
+    try:
+        args.run(args)
+    except (ValueError, FileNotFoundError) as error:  # bad input: the message, not a traceback
+        raise SystemExit(f"python -m msdc_ext {args.command}: {error}") from error

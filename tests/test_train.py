@@ -104,8 +104,10 @@ def test_command_line_train_then_eval_and_predict(tmp_path, capsys):
     from msdc_ext.data.io import read_pfm
 
     assert read_pfm(str(tmp_path / "pred/disparity.pfm")).shape == (45, 70)
-    with pytest.raises(FileNotFoundError, match="does not exist"):
+    with pytest.raises(SystemExit, match="eval: checkpoint .* does not exist"):
         cli.main(["eval", "--checkpoint", str(tmp_path / "none.pt")])
+    with pytest.raises(SystemExit, match="amp must be bf16, fp16 or none"):
+        cli.main(["train", "--amp", "fp8"])
 
 
 def test_torchrun_two_gloo_processes(tmp_path):
