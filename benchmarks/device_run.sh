@@ -32,8 +32,8 @@ for step in $steps; do
     test)
       timeout $(budget 240) python -m pytest -q -rs tests > "$OUT/pytest.log" 2>&1
       rc=$?; tail -15 "$OUT/pytest.log" ;;
-    test-cuda)  # only the tests that touch the GPU, for re-runs after a kernel change
-      timeout $(budget 200) python -m pytest -q -rs -m cuda tests > "$OUT/pytest.log" 2>&1
+    test-cuda)  # only the tests that touch the GPU (TEST_SELECT: a pytest -k filter)
+      timeout $(budget 200) python -m pytest -q -rs -m cuda -k "${TEST_SELECT:-}" tests > "$OUT/pytest.log" 2>&1
       rc=$?; tail -15 "$OUT/pytest.log" ;;
     sanitize)
       # gradcheck and opcheck launch thousands of tiny kernels: too slow under the sanitizer.

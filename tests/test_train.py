@@ -124,3 +124,12 @@ def test_torchrun_two_gloo_processes(tmp_path):
     lines = [json.loads(line) for line in open(out / "metrics.jsonl")]
     assert [line["step"] for line in lines if line["kind"] == "train"] == [1, 2, 3]  # rank 0 logs alone
     assert [line["step"] for line in lines if line["kind"] == "val"] == [3]
+
+
+def test_demo_runs_the_bundled_weights(tmp_path, capsys):
+    cli.main(["demo", "--out", str(tmp_path)])
+    printed = capsys.readouterr().out
+    epe = float(printed.split("EPE ")[1].split(" px")[0])
+    assert epe < 5  # the shipped weights measured 3.13 px; far above means they no longer load correctly
+    for name in ("disparity.png", "error.png", "disparity_kitti.png", "disparity.pfm"):
+        assert (tmp_path / name).stat().st_size > 0
