@@ -18,8 +18,7 @@ def test_volumes_keep_the_input_dtype(device):
         low = features.dtype
         assert low in (torch.bfloat16, torch.float16)
         assert msdc_ext.cost_volume(features, features, 5).dtype == low
-        if device.type == "cpu":  # gwc_volume has no CUDA kernel yet
-            assert msdc_ext.gwc_volume(features, features, 5, 4).dtype == low
+        assert msdc_ext.gwc_volume(features, features, 5, 4).dtype == low
         mixed = msdc_ext.cost_volume(features, left, 5)  # promoted, not rejected
     assert mixed.dtype == torch.float32
     torch.testing.assert_close(mixed, reference.cost_volume_loop(features.float(), left, 5))
@@ -30,25 +29,27 @@ def test_disparity_heads_give_float32(device):
     with _autocast(device):
         low = cost.to(torch.bfloat16 if device.type == "cpu" else torch.float16)
         disparity = msdc_ext.soft_argmin(low)
-        # upsample_soft_argmin has no CUDA kernel yet
-        upsampled = msdc_ext.upsample_soft_argmin(low, 2) if device.type == "cpu" else None
+        upsampled = msdc_ext.upsample_soft_argmin(low, 2)
     assert disparity.dtype == torch.float32
     torch.testing.assert_close(disparity, reference.soft_argmin(low.double()).float(), rtol=1e-4, atol=1e-4)
-    if upsampled is not None:
-        assert upsampled.dtype == torch.float32
+    assert upsampled.dtype == torch.float32
 
 
 @pytest.mark.parametrize("magnitude", [1e3, 3e4])
-def test_large_fp16_costs_have_no_nan(device, magnitude):
+@pytest.mark.parametrize("head", ["soft_argmin", "upsample_soft_argmin"])
+def test_large_fp16_costs_have_no_nan(device, magnitude, head):
     cost = (torch.randn(2, 24, 5, 7, device=device) * magnitude).clamp(-6e4, 6e4).half().requires_grad_()
+    op, ref = getattr(msdc_ext, head), getattr(reference, head)
     with _autocast(device):
-        disparity = msdc_ext.soft_argmin(cost)
+        disparity = op(cost)
     (grad,) = torch.autograd.grad(disparity.sum(), cost)
     assert torch.isfinite(disparity).all() and torch.isfinite(grad).all()
     # the float64 head on the same fp16 values is the truth (fp16 rounding creates ties, shared equally)
-    truth = reference.soft_argmin(cost.detach().double())
+    truth = ref(cost.detach().double())
     assert torch.isfinite(truth).all()
-    torch.testing.assert_close(disparity.double(), truth, atol=1e-4, rtol=0)
+    # upsampling interpolates scores of magnitude 3e4 in fp32 (rounding ~2e-3 in the score), which moved the
+    # disparity by 1.7e-4 px on an H200; the plain head sees the fp16 scores exactly
+    torch.testing.assert_close(disparity.double(), truth, atol=1e-3 if head == "upsample_soft_argmin" else 1e-4, rtol=0)
 
 
 def test_compile_under_autocast(device):

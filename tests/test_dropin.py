@@ -1,18 +1,12 @@
 """Drop-in proof: small PSMNet-style and GwcNet-style networks written the way those papers build
 them (loop-built volumes, trilinear upsampling of the cost, softmax, disparity regression), and the
-same networks with msdc_ext's one-line replacements give the same outputs and gradients. CPU only until the
-CUDA kernels of gwc_volume and upsample_soft_argmin land (benchmarks/pending/)."""
+same networks with msdc_ext's one-line replacements give the same outputs and gradients."""
 import pytest
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 import msdc_ext
-
-
-@pytest.fixture
-def device():
-    return torch.device("cpu")
 
 
 def psmnet_concat_volume(left, right, max_disp):

@@ -1,19 +1,14 @@
-"""gwc_volume and correlation_volume. CPU kernels only so far: the CUDA kernels are not written yet,
-so these tests run on the CPU (widen `device` to the conftest fixture when they land)."""
+"""gwc_volume and correlation_volume on the CPU, and on CUDA where a GPU is present."""
 import pytest
 import torch
 
 import msdc_ext
+from conftest import misaligned
 from msdc_ext import reference
 
 # (B, C, H, W, D, G), edge shapes included: D > W, D = 1, W = 1, G = 1, G = C.
 SHAPES = [(2, 8, 5, 7, 4, 4), (1, 6, 3, 4, 9, 3), (3, 4, 2, 6, 1, 2), (1, 4, 3, 1, 3, 1), (2, 5, 4, 9, 5, 5),
           (1, 16, 6, 20, 12, 8)]
-
-
-@pytest.fixture
-def device():
-    return torch.device("cpu")
 
 
 def features(B, C, H, W, device, dtype=torch.float64):
@@ -101,3 +96,41 @@ def test_module_and_bad_inputs(device):
         msdc_ext.gwc_volume(left, right[:, :, :2], 3, 2)
     with pytest.raises(RuntimeError, match="floating-point"):
         msdc_ext.gwc_volume(left.long(), right.long(), 3, 2)
+
+
+@pytest.mark.parametrize("aligned", [True, False])
+def test_misaligned_storage_offset(device, aligned):
+    left, right = (torch.randn(2, 8, 3, 16, device=device) for _ in range(2))
+    if not aligned:  # the kernels' scalar path
+        left, right = misaligned(left), misaligned(right)
+        assert left.data_ptr() % 16 != 0
+    left.requires_grad_(True)
+    right.requires_grad_(True)
+    ours = msdc_ext.gwc_volume(left, right, 7, 2)
+    want = reference.gwc_volume_loop(left, right, 7, 2)
+    torch.testing.assert_close(ours, want)
+    grad = torch.randn_like(ours)
+    grad = grad if aligned else misaligned(grad)
+    for got, expected in zip(torch.autograd.grad(ours, (left, right), grad),
+                             torch.autograd.grad(want, (left, right), grad)):
+        torch.testing.assert_close(got, expected)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("shape", [(2, 40, 8, 64, 24, 10), (1, 12, 5, 37, 40, 3), (2, 320, 4, 128, 48, 40),
+                                   (1, 9, 3, 32, 12, 1)])
+def test_cpu_cuda_parity(dtype, shape):
+    B, C, H, W, D, G = shape
+    left, right = (torch.randn(B, C, H, W, dtype=torch.float64).to(dtype) for _ in range(2))
+    grad = torch.randn(B, G, D, H, W, dtype=torch.float64).to(dtype)
+    results = []
+    for dev in ("cpu", "cuda"):
+        l, r = left.to(dev).requires_grad_(), right.to(dev).requires_grad_()
+        out = msdc_ext.gwc_volume(l, r, D, G)
+        results.append([out, *torch.autograd.grad(out, (l, r), grad.to(dev))])
+    tolerance = {torch.float16: 2e-3, torch.bfloat16: 2e-2}.get(dtype)
+    for cpu, cuda in zip(*results):
+        # low precision: both accumulate in fp32 but may round the last step differently
+        torch.testing.assert_close(cuda.cpu(), cpu, rtol=tolerance, atol=tolerance)

@@ -1,5 +1,4 @@
-"""upsample_soft_argmin. CPU kernels only so far: the CUDA kernel is not written yet, so these tests
-run on the CPU (widen `device` to the conftest fixture when it lands)."""
+"""upsample_soft_argmin on the CPU, and on CUDA where a GPU is present."""
 import pytest
 import torch
 
@@ -8,11 +7,6 @@ from msdc_ext import reference
 
 # (B, D', H', W', scale), odd sizes, scale 1 and 3 included.
 SHAPES = [(2, 5, 3, 4, 4), (1, 3, 2, 5, 2), (1, 4, 3, 3, 3), (1, 1, 1, 1, 4), (2, 6, 4, 7, 1), (1, 12, 5, 9, 4)]
-
-
-@pytest.fixture
-def device():
-    return torch.device("cpu")
 
 
 def costs(shape, device, dtype=torch.float64, scale=2.0):
@@ -83,3 +77,37 @@ def test_module_and_bad_inputs(device):
         msdc_ext.upsample_soft_argmin(cost[0])
     with pytest.raises(RuntimeError, match="floating-point"):
         msdc_ext.upsample_soft_argmin(cost.long())
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("shape", [(2, 48, 16, 32, 4), (1, 7, 5, 9, 3), (3, 24, 8, 8, 2)])
+def test_cpu_cuda_parity(dtype, shape):
+    *low, scale = shape
+    cost = (torch.randn(low, dtype=torch.float64) * 3).to(dtype)
+    grad = torch.randn(low[0], scale * low[2], scale * low[3], dtype=torch.float32 if dtype != torch.float64
+                       else torch.float64)
+    results = []
+    for dev in ("cpu", "cuda"):
+        c = cost.to(dev).requires_grad_()
+        out = msdc_ext.upsample_soft_argmin(c, scale)
+        results.append([out, torch.autograd.grad(out, c, grad.to(dev))[0]])
+    # reduced precision: both accumulate in fp32, but the bf16/fp16 gradient may round to a neighbouring value
+    # (one bf16 ulp is up to 2^-7 relative: 0.0078 was seen on an H200)
+    tolerance = {torch.float64: 1e-12, torch.float32: 1e-4, torch.float16: 2e-3, torch.bfloat16: 2e-2}[dtype]
+    for cpu, cuda in zip(*results):
+        torch.testing.assert_close(cuda.cpu().double(), cpu.double(), rtol=tolerance, atol=tolerance)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_backward_in_batch_chunks():
+    """The CUDA backward splits the batch to cap its scratch memory; chunks must not change the result."""
+    cost = torch.randn(5, 48, 48, 96, device="cuda", requires_grad=True)  # > one chunk per item pair
+    grad = torch.randn(5, 192, 384, device="cuda")
+    whole = torch.autograd.grad(msdc_ext.upsample_soft_argmin(cost), cost, grad)[0]
+    for b in range(5):
+        item = cost[b:b + 1].detach().requires_grad_()
+        alone = torch.autograd.grad(msdc_ext.upsample_soft_argmin(item), item, grad[b:b + 1])[0]
+        assert torch.equal(alone[0], whole[b])

@@ -15,85 +15,89 @@
 namespace msdc_ext {
 namespace {
 
-// grid.x covers the packs of one [H, W] output plane, grid.y strides over the B*2C*D planes.
-// Each thread writes one 16-byte pack per plane; the inputs (1/D of the bytes) come from L2.
+// One thread per 16-byte pack of an input row (grid.y: 0 for left, 1 for right); it writes
+// that pack's D output packs, so the index arithmetic and the input load happen once per D
+// stores. The right half keeps a register window right[w0 - d .. w0 - d + N): moving to d + 1
+// shifts it by one column and costs one new load.
 template <typename scalar_t, int N>
 __global__ void cost_volume_forward_cuda_kernel(
     const scalar_t* __restrict__ left, const scalar_t* __restrict__ right, scalar_t* __restrict__ out,
-    int C, int D, int H, int W, int64_t planes, bool mask_left) {
-  const int packs_per_row = W / N;
-  const int p = blockIdx.x * blockDim.x + threadIdx.x;
-  if (p >= H * packs_per_row) return;
-  const int h = p / packs_per_row;
-  const int w0 = (p - h * packs_per_row) * N;
-  const int64_t plane_size = int64_t(H) * W;
-  for (int64_t plane = blockIdx.y; plane < planes; plane += gridDim.y) {
-    const int d = plane % D;
-    const int cc = (plane / D) % (2 * C);
-    const int64_t b = plane / (int64_t(D) * 2 * C);
-    const bool is_right = cc >= C;
-    const int c = is_right ? cc - C : cc;
-    const scalar_t* src = (is_right ? right : left) + ((b * C + c) * H + h) * int64_t(W);
-    Pack<scalar_t, N> pack;
-    if (is_right) {
-#pragma unroll
-      for (int i = 0; i < N; ++i) pack.v[i] = w0 + i >= d ? src[w0 + i - d] : scalar_t(0);
-    } else {
-      pack = load_pack<scalar_t, N>(src + w0);
-      if (mask_left) {
-#pragma unroll
-        for (int i = 0; i < N; ++i) pack.v[i] = w0 + i >= d ? pack.v[i] : scalar_t(0);
-      }
-    }
-    store_pack<scalar_t, N>(out + plane * plane_size + int64_t(h) * W + w0, pack);
-  }
-}
-
-// Gather form of the adjoint, one thread per pack of a [B, C, H, W] gradient (grid.y: 0 for left,
-// 1 for right). The sum over d runs in a fixed order: deterministic, no atomics.
-template <typename scalar_t, int N>
-__global__ void cost_volume_backward_cuda_kernel(
-    const scalar_t* __restrict__ grad, scalar_t* __restrict__ grad_left, scalar_t* __restrict__ grad_right,
     int C, int D, int H, int W, int64_t packs, bool mask_left) {
-  using acc_t = at::opmath_type<scalar_t>;
   const int64_t index = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
   if (index >= packs) return;
   const bool is_right = blockIdx.y == 1;
-  const int packs_per_row = W / N;
-  const int w0 = int(index % packs_per_row) * N;
-  const int64_t row = index / packs_per_row;  // (b * C + c) * H + h
-  const int h = row % H;
-  const int64_t bc = row / H;
-  const int c = bc % C;
-  const int64_t b = bc / C;
+  const auto at = row_position<N>(index, C, H, W);  // (b * C + c) * H + h
+  const int w0 = at.w0, h = at.h, c = at.channel;
+  const int64_t row = at.row, b = at.batch;
   const int64_t plane_size = int64_t(H) * W;
-  const scalar_t* g = grad + ((b * 2 * C + (is_right ? C + c : c)) * D) * plane_size + int64_t(h) * W;
+  const scalar_t* src = (is_right ? right : left) + row * W;
+  scalar_t* dst = out + (b * 2 * C + (is_right ? C + c : c)) * D * plane_size + int64_t(h) * W + w0;
+  const bool masked = is_right || mask_left;
+  auto window = load_pack<scalar_t, N>(src + w0);
+#pragma unroll 4
+  for (int d = 0; d < D; ++d) {
+    Pack<scalar_t, N> pack;
+#pragma unroll
+    for (int i = 0; i < N; ++i) pack.v[i] = masked && w0 + i < d ? scalar_t(0) : window.v[i];
+    store_pack<scalar_t, N>(dst + d * plane_size, pack);
+    if (is_right) {
+#pragma unroll
+      for (int i = N - 1; i > 0; --i) window.v[i] = window.v[i - 1];
+      window.v[0] = w0 - d - 1 >= 0 ? src[w0 - d - 1] : scalar_t(0);
+    }
+  }
+}
+
+// Gather form of the adjoint; every sum over d runs in a fixed order: deterministic, no atomics.
+// Left: one thread per 16-byte pack of grad_left, reading aligned packs of the left half.
+template <typename scalar_t, int N>
+__global__ void cost_volume_backward_left_cuda_kernel(
+    const scalar_t* __restrict__ grad, scalar_t* __restrict__ grad_left, int C, int D, int H, int W,
+    int64_t packs, bool mask_left) {
+  using acc_t = at::opmath_type<scalar_t>;
+  const int64_t index = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
+  if (index >= packs) return;
+  const auto at = row_position<N>(index, C, H, W);  // (b * C + c) * H + h
+  const int w0 = at.w0, h = at.h, c = at.channel;
+  const int64_t b = at.batch;
+  const int64_t plane_size = int64_t(H) * W;
+  const scalar_t* g = grad + (b * 2 * C + c) * D * plane_size + int64_t(h) * W + w0;
   acc_t acc[N];
 #pragma unroll
   for (int i = 0; i < N; ++i) acc[i] = acc_t(0);
-  if (!is_right) {
-    // With mask_left no lane of this pack has w >= d once d > w0 + N - 1.
-    const int d_end = mask_left ? min(D, w0 + N) : D;
+  // With mask_left no lane of this pack has w >= d once d > w0 + N - 1.
+  const int d_end = mask_left ? min(D, w0 + N) : D;
 #pragma unroll 4
-    for (int d = 0; d < d_end; ++d) {
-      const auto pack = load_pack<scalar_t, N>(g + d * plane_size + w0);
+  for (int d = 0; d < d_end; ++d) {
+    const auto pack = load_pack<scalar_t, N>(g + d * plane_size);
 #pragma unroll
-      for (int i = 0; i < N; ++i) acc[i] += (!mask_left || w0 + i >= d) ? acc_t(pack.v[i]) : acc_t(0);
-    }
-  } else {
-    // out[.., C + c, d, h, x + d] = right[.., c, h, x]: lane i gathers while x + d < W.
-    const int d_end = min(D, W - w0);
-#pragma unroll 4
-    for (int d = 0; d < d_end; ++d) {
-      const scalar_t* g_d = g + d * plane_size + d;
-#pragma unroll
-      for (int i = 0; i < N; ++i) acc[i] += w0 + i + d < W ? acc_t(g_d[w0 + i]) : acc_t(0);
-    }
+    for (int i = 0; i < N; ++i) acc[i] += (!mask_left || w0 + i >= d) ? acc_t(pack.v[i]) : acc_t(0);
   }
   Pack<scalar_t, N> pack;
 #pragma unroll
   for (int i = 0; i < N; ++i) pack.v[i] = scalar_t(acc[i]);
-  store_pack<scalar_t, N>((is_right ? grad_right : grad_left) + index * N, pack);
+  store_pack<scalar_t, N>(grad_left + index * N, pack);
+}
+
+// Right: grad_right[.., x] = sum_d grad[.., C + c, d, h, x + d]. One thread per pixel, so for
+// every d a warp reads 32 consecutive elements (the shift by d breaks 16-byte alignment).
+template <typename scalar_t>
+__global__ void cost_volume_backward_right_cuda_kernel(
+    const scalar_t* __restrict__ grad, scalar_t* __restrict__ grad_right, int C, int D, int H, int W,
+    int64_t pixels) {
+  using acc_t = at::opmath_type<scalar_t>;
+  const int64_t index = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
+  if (index >= pixels) return;
+  const auto at = row_position<1>(index, C, H, W);  // (b * C + c) * H + h
+  const int x = at.w0, h = at.h, c = at.channel;
+  const int64_t b = at.batch;
+  const int64_t plane_size = int64_t(H) * W;
+  const scalar_t* g = grad + (b * 2 * C + C + c) * D * plane_size + int64_t(h) * W + x;
+  acc_t acc = acc_t(0);
+  const int d_end = min(D, W - x);
+#pragma unroll 4
+  for (int d = 0; d < d_end; ++d) acc += acc_t(g[d * plane_size + d]);
+  grad_right[index] = scalar_t(acc);
 }
 
 void check_cuda_sizes(int64_t H, int64_t W, int64_t C, int64_t D) {
@@ -113,17 +117,17 @@ at::Tensor cost_volume_forward_kernel(
   auto out = at::empty({B, 2 * C, max_disp, H, W}, left.options());
   if (out.numel() == 0) return out;
   check_cuda_sizes(H, W, C, max_disp);
-  const int64_t planes = B * 2 * C * max_disp;
   const auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, left.scalar_type(), "cost_volume_cuda", [&] {
     const auto* l = left.const_data_ptr<scalar_t>();
     const auto* r = right.const_data_ptr<scalar_t>();
     auto* o = out.data_ptr<scalar_t>();
-    with_pack_size<scalar_t>(W, {l, o}, [&](auto pack_size) {
+    with_pack_size<scalar_t>(W, {l, r, o}, [&](auto pack_size) {
       constexpr int N = decltype(pack_size)::value;
-      const dim3 grid((H * (W / N) + kThreads - 1) / kThreads, std::min<int64_t>(planes, 65535));
+      const int64_t packs = B * C * H * (W / N);
+      const dim3 grid((packs + kThreads - 1) / kThreads, 2);
       cost_volume_forward_cuda_kernel<scalar_t, N><<<grid, kThreads, 0, stream>>>(
-          l, r, o, C, max_disp, H, W, planes, mask_left);
+          l, r, o, C, max_disp, H, W, packs, mask_left);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
   });
@@ -146,14 +150,17 @@ std::tuple<at::Tensor, at::Tensor> cost_volume_backward_kernel(const at::Tensor&
     const auto* g = grad.const_data_ptr<scalar_t>();
     auto* gl = grad_left.data_ptr<scalar_t>();
     auto* gr = grad_right.data_ptr<scalar_t>();
-    with_pack_size<scalar_t>(W, {g, gl, gr}, [&](auto pack_size) {
+    with_pack_size<scalar_t>(W, {g, gl}, [&](auto pack_size) {
       constexpr int N = decltype(pack_size)::value;
       const int64_t packs = B * C * H * (W / N);
-      const dim3 grid((packs + kThreads - 1) / kThreads, 2);
-      cost_volume_backward_cuda_kernel<scalar_t, N><<<grid, kThreads, 0, stream>>>(
-          g, gl, gr, C, D, H, W, packs, mask_left);
+      cost_volume_backward_left_cuda_kernel<scalar_t, N><<<(packs + kThreads - 1) / kThreads, kThreads, 0, stream>>>(
+          g, gl, C, D, H, W, packs, mask_left);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
+    const int64_t pixels = B * C * H * W;
+    cost_volume_backward_right_cuda_kernel<scalar_t><<<(pixels + kThreads - 1) / kThreads, kThreads, 0, stream>>>(
+        g, gr, C, D, H, W, pixels);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
   return {grad_left, grad_right};
 }

@@ -48,6 +48,26 @@ inline void with_pack_size(int64_t P, std::initializer_list<const void*> pointer
   }
 }
 
+// Where thread `index` lies in a [batch, channels, H, W / N] grid of N-wide packs of rows
+// (N = 1: one thread per pixel). plane = batch * channels + channel, row = plane * H + h.
+struct RowPosition {
+  int w0, h, channel;
+  int64_t row, plane, batch;
+};
+
+template <int N>
+__device__ __forceinline__ RowPosition row_position(int64_t index, int channels, int H, int W) {
+  RowPosition p;
+  const int packs_per_row = W / N;
+  p.w0 = int(index % packs_per_row) * N;
+  p.row = index / packs_per_row;
+  p.h = p.row % H;
+  p.plane = p.row / H;
+  p.channel = p.plane % channels;
+  p.batch = p.plane / channels;
+  return p;
+}
+
 __device__ __forceinline__ float fast_exp(float x) { return __expf(x); }
 __device__ __forceinline__ double fast_exp(double x) { return exp(x); }
 

@@ -63,7 +63,11 @@ __global__ void soft_argmin_forward_cuda_kernel(
 }
 
 // grad_cost_d = sign * g * p_d * (d - disparity), p_d = exp(s_d - logsumexp): one read of the
-// cost, one write of the gradient.
+// cost, one write of the gradient. Elementwise once the per-pixel statistics are known, so
+// grid.y splits the disparities into chunks: many short threads instead of one long loop per
+// pixel, which left the last wave of the grid half empty.
+constexpr int kBackwardDisparityChunk = 16;
+
 template <typename scalar_t, int N>
 __global__ void soft_argmin_backward_cuda_kernel(
     const at::opmath_type<scalar_t>* __restrict__ grad_disparity, const scalar_t* __restrict__ cost,
@@ -87,8 +91,10 @@ __global__ void soft_argmin_backward_cuda_kernel(
     disp[i] = disparity[pixel];
   }
   const int64_t offset = b * D * P + p0;
+  const int d_begin = blockIdx.y * kBackwardDisparityChunk;
+  const int d_end = min(D, d_begin + kBackwardDisparityChunk);
 #pragma unroll 4
-  for (int d = 0; d < D; ++d) {
+  for (int d = d_begin; d < d_end; ++d) {
     const auto pack = load_pack<scalar_t, N>(cost + offset + d * P);
     Pack<scalar_t, N> out;
 #pragma unroll
@@ -134,6 +140,7 @@ at::Tensor soft_argmin_backward_kernel(
     const at::Tensor& logsumexp_in, bool negate) {
   check_soft_argmin_backward_inputs(grad_in, cost_in, disparity_in, logsumexp_in);
   TORCH_CHECK(cost_in.is_cuda(), "cost must be a CUDA tensor for the CUDA kernel");
+  TORCH_CHECK(cost_in.size(1) <= int64_t(65535) * kBackwardDisparityChunk, "cost: too many disparities for CUDA");
   const c10::cuda::CUDAGuard device_guard(cost_in.device());
   const auto cost = cost_in.contiguous();
   const auto grad = grad_in.contiguous();
@@ -150,7 +157,8 @@ at::Tensor soft_argmin_backward_kernel(
     with_pack_size<scalar_t>(P, {c, gc}, [&](auto pack_size) {
       constexpr int N = decltype(pack_size)::value;
       const int64_t packs = B * P / N;
-      soft_argmin_backward_cuda_kernel<scalar_t, N><<<(packs + kThreads - 1) / kThreads, kThreads, 0, stream>>>(
+      const dim3 grid((packs + kThreads - 1) / kThreads, (D + kBackwardDisparityChunk - 1) / kBackwardDisparityChunk);
+      soft_argmin_backward_cuda_kernel<scalar_t, N><<<grid, kThreads, 0, stream>>>(
           grad.const_data_ptr<acc_t>(), c, disparity.const_data_ptr<acc_t>(), logsumexp.const_data_ptr<acc_t>(),
           gc, D, P, packs, negate);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
