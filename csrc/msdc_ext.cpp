@@ -15,13 +15,13 @@ TORCH_LIBRARY(msdc_ext, m) {
   m.def("cost_volume(Tensor left, Tensor right, int max_disp, *, bool mask_left=True) -> Tensor");
   // Adjoint of cost_volume: (grad_left, grad_right), each [B, C, H, W].
   m.def("_cost_volume_backward(Tensor grad_volume, bool mask_left) -> (Tensor, Tensor)");
-  // Returns (disparity [B, H, W], logsumexp [B, H, W]). The second output is the per-pixel
-  // statistic autograd keeps instead of the probability volume (as torchvision's roi_pool
-  // returns its argmax); the Python wrapper returns only the disparity.
   // Group-wise correlation [B, G, D, H, W]: the mean over each group's C/G channels of
   // left * right shifted by d (GwcNet); G = 1 is the correlation volume.
   m.def("gwc_volume(Tensor left, Tensor right, int max_disp, int groups) -> Tensor");
   m.def("_gwc_volume_backward(Tensor grad_volume, Tensor left, Tensor right) -> (Tensor, Tensor)");
+  // Returns (disparity [B, H, W], logsumexp [B, H, W]). The second output is the per-pixel
+  // statistic autograd keeps instead of the probability volume (as torchvision's roi_pool
+  // returns its argmax); the Python wrapper returns only the disparity.
   m.def("soft_argmin(Tensor cost, *, bool negate=True) -> (Tensor, Tensor)");
   m.def(
       "_soft_argmin_backward(Tensor grad_disparity, Tensor cost, Tensor disparity, "

@@ -133,3 +133,11 @@ def test_demo_runs_the_bundled_weights(tmp_path, capsys):
     assert epe < 5  # the shipped weights measured 3.13 px; far above means they no longer load correctly
     for name in ("disparity.png", "error.png", "disparity_kitti.png", "disparity.pfm"):
         assert (tmp_path / name).stat().st_size > 0
+
+
+def test_bench_command_on_the_small_model(capsys):
+    cli.main(["bench", "--small", "--batch", "1", "--height", "64", "--width", "96", "--max-disp", "32",
+              "--steps", "1", "--warmup", "1", "--device", "cpu"])
+    rows = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
+    assert [(r["ops"], r["amp"]) for r in rows] == [("reference", "none"), ("ext", "none"), ("ext", "bf16")]
+    assert all(r["samples_per_s"] > 0 for r in rows)
