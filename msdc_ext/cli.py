@@ -87,7 +87,8 @@ def evaluate(args):
         for index in range(len(dataset) if args.limit is None else min(args.limit, len(dataset))):
             left, right, gt, valid = dataset[index]
             pred = training.predict_disparity(model, left[None].to(device), right[None].to(device), args.amp)[0].cpu()
-            d1.update(pred, gt, valid > 0)
+            foreground = dataset.foreground(index) if hasattr(dataset, "foreground") else None
+            d1.update(pred, gt, valid > 0, foreground)
             errors.append(disparity_metrics(pred, gt, valid > 0, thresholds=(2, 3, 5)))
         metrics = {**d1.compute(), "epe": float(np.mean([e["epe"] for e in errors])),
                    "bad_3": float(np.mean([e["bad_3"] for e in errors]))}

@@ -141,3 +141,28 @@ def test_bench_command_on_the_small_model(capsys):
     rows = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
     assert [(r["ops"], r["amp"]) for r in rows] == [("reference", "none"), ("ext", "none"), ("ext", "bf16")]
     assert all(r["samples_per_s"] > 0 for r in rows)
+
+
+def test_eval_on_kitti2015_reports_d1_with_the_object_maps(tmp_path, capsys):
+    from msdc_ext.data.io import write_kitti_disparity
+    from msdc_ext.models import msdcnet_small
+
+    rng = np.random.default_rng(1)
+    for folder in ("image_2", "image_3", "disp_occ_0", "obj_map"):
+        os.makedirs(tmp_path / "kitti" / "training" / folder)
+    for i in range(5):  # the fifth frame is the val split
+        name = f"{i:06d}_10.png"
+        image = (rng.random((40, 70, 3)) * 255).astype(np.uint8)
+        cv2.imwrite(str(tmp_path / "kitti/training/image_2" / name), image)
+        cv2.imwrite(str(tmp_path / "kitti/training/image_3" / name), np.roll(image, -4, axis=1))
+        disparity = np.full((40, 70), 4.0, np.float32)
+        write_kitti_disparity(str(tmp_path / "kitti/training/disp_occ_0" / name), disparity)
+        objects = np.zeros((40, 70), np.uint8)
+        objects[10:30, 20:50] = 1
+        cv2.imwrite(str(tmp_path / "kitti/training/obj_map" / name), objects)
+    checkpoint = tmp_path / "small.pt"
+    torch.save({"model": msdcnet_small().state_dict(), "config": {"model": "small", "max_disp": 32,
+                                                                   "recovery": "trilinear"}}, checkpoint)
+    cli.main(["eval", "--checkpoint", str(checkpoint), "--dataset", "kitti2015", "--root", str(tmp_path / "kitti")])
+    metrics = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert all(np.isfinite(metrics[k]) for k in ("d1_bg", "d1_fg", "d1_all", "epe"))

@@ -132,6 +132,14 @@ class KITTI2015(_KITTI):
     def __init__(self, root, split="train", occluded="occ", transform=None):
         super().__init__(root, split, "image_2", "image_3", f"disp_{occluded}_0", transform)
 
+    def foreground(self, index):
+        """The foreground (car) mask of item `index` from training/obj_map, for D1-fg; None without one."""
+        left = self.items[index][0]
+        path = os.path.join(os.path.dirname(os.path.dirname(left)), "obj_map", os.path.basename(left))
+        if not os.path.isfile(path):
+            return None
+        return torch.from_numpy(io.read_kitti_object_map(path))
+
 
 class KITTI2012(_KITTI):
     """KITTI 2012: colored_0 / colored_1 / disp_occ (``occluded="noc"`` reads disp_noc)."""

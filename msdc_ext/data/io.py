@@ -9,7 +9,7 @@ import numpy as np
 
 __all__ = [
     "read_pfm", "write_pfm", "read_kitti_disparity", "write_kitti_disparity",
-    "read_middlebury_disparity", "read_image", "write_npy", "colorize_disparity", "colorize_error", "write_png",
+    "read_middlebury_disparity", "read_kitti_object_map", "read_image", "write_npy", "colorize_disparity", "colorize_error", "write_png",
 ]
 
 _KITTI_SCALE = 256.0
@@ -123,6 +123,17 @@ def read_image(path):
     else:
         image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
     return image.astype(np.float32) / scale
+
+
+def read_kitti_object_map(path):
+    """KITTI 2015 ``obj_map`` PNG: non-zero where a foreground object (car) is. Returns bool [H, W]."""
+    _require_file(path)
+    image = _cv2().imread(path, _cv2().IMREAD_UNCHANGED)
+    if image is None:
+        raise ValueError(f"{path}: not a readable image")
+    if image.ndim != 2:
+        raise ValueError(f"{path}: an object map has one channel, got shape {image.shape}")
+    return image > 0
 
 
 def write_npy(path, disparity):
