@@ -382,15 +382,18 @@ def train(config):
             else:
                 optimizer.step()
             step += 1
-            window_loss += loss.item()
+            window_loss = window_loss + loss.detach()  # summed on the device: no sync per step
             window_steps += 1
-            if not math.isfinite(loss.item()):
-                raise FloatingPointError(f"loss is {loss.item()} at step {step}; stopping (checkpoint kept)")
-            if step % config.log_every == 0 or step == config.steps:
+            log_now = step % config.log_every == 0 or step == config.steps
+            if log_now or step % config.checkpoint_every == 0:
+                mean_loss = window_loss.item() / window_steps
+                if not math.isfinite(mean_loss):  # before any checkpoint could keep the bad weights
+                    raise FloatingPointError(f"loss is {mean_loss} by step {step}; stopping (last checkpoint kept)")
+            if log_now:
                 if device.type == "cuda":
                     torch.cuda.synchronize(device)
                 elapsed = time.perf_counter() - window_start
-                last = {"loss": window_loss / window_steps,
+                last = {"loss": mean_loss,
                         "samples_per_s": window_steps * config.batch_size * world_size / elapsed,
                         "lr": optimizer.param_groups[0]["lr"]}
                 if device.type == "cuda":
