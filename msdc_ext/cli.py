@@ -120,7 +120,6 @@ def demo(args):
     elapsed = time.perf_counter() - start
     valid = np.isfinite(gt) & (gt > 0)
     metrics = disparity_metrics(disparity, np.nan_to_num(gt), valid, thresholds=(1, 2, 3))
-    os.makedirs(args.out, exist_ok=True)
     paths = _write_outputs(args.out, disparity, config["max_disp"])
     error_path = os.path.join(args.out, "error.png")
     io.write_png(error_path, io.colorize_error(disparity, np.nan_to_num(gt), valid))
@@ -134,11 +133,9 @@ def bench(args):
     from .benchmark import op_share, train_step_throughput
 
     device = _device(args.device)
-    rows = []
     for ops_impl, amp in (("reference", "none"), ("ext", "none"), ("ext", "bf16")):
         row = train_step_throughput(device, args.batch, args.height, args.width, args.max_disp, ops_impl, amp,
                                     steps=args.steps, warmup=args.warmup, small=args.small)
-        rows.append(row)
         print(json.dumps(row), flush=True)
     if not args.small:
         print(json.dumps({"op_share_ext": op_share(device, args.batch, args.height, args.width, args.max_disp)}))

@@ -122,9 +122,8 @@ class TrainConfig:
 
 
 def build_model(config):
-    model = MODEL_PRESETS[config["model"]](max_disp=config["max_disp"], recovery=config["recovery"],
-                                           ops=config.get("ops", "ext"))
-    return model
+    return MODEL_PRESETS[config["model"]](max_disp=config["max_disp"], recovery=config["recovery"],
+                                          ops=config.get("ops", "ext"))
 
 
 class ShardedShuffle(Sampler):
