@@ -30,7 +30,8 @@ for step in $steps; do
       rc=$?; grep -E "msdc_ext:|error" "$OUT/build.log" | head -20
       [ $rc -ne 0 ] && { tail -40 "$OUT/build.log"; note "build FAILED"; break; } ;;
     test)
-      timeout $(budget 240) python -m pytest -q -rs tests > "$OUT/pytest.log" 2>&1
+      # PYTEST_ARGS: e.g. "-n 6" (pytest-xdist is in the device image) to fit a short call
+      timeout $(budget 240) python -m pytest -q -rs ${PYTEST_ARGS:-} tests > "$OUT/pytest.log" 2>&1
       rc=$?; tail -15 "$OUT/pytest.log" ;;
     test-cuda)  # only the tests that touch the GPU (TEST_SELECT: a pytest -k filter)
       timeout $(budget 200) python -m pytest -q -rs -m cuda -k "${TEST_SELECT:-}" tests > "$OUT/pytest.log" 2>&1
@@ -46,11 +47,11 @@ for step in $steps; do
           > "$OUT/sanitizer_$tool.log" 2>&1
         rc=$?; tail -4 "$OUT/sanitizer_$tool.log"; note "compute-sanitizer $tool rc=$rc ($((SECONDS - start)) s)"
       done ;;
-    bench)  # BENCH_DTYPES narrows the dtypes; torch.compile baselines only in float32
+    bench)  # BENCH_DTYPES narrows the dtypes, BENCH_SECONDS caps each; torch.compile baselines only in float32
       rc=0
       for dtype in ${BENCH_DTYPES:-float32 bfloat16}; do
         extra=$([ "$dtype" = float32 ] || echo "--no-compile --repeats 30")
-        timeout $(budget 300) python benchmarks/bench_ops.py --device cuda --dtype $dtype $extra \
+        timeout $(budget ${BENCH_SECONDS:-300}) python benchmarks/bench_ops.py --device cuda --dtype $dtype $extra \
           --json "$OUT/ops_cuda_$dtype.json" 2>&1 | tee -a "$OUT/bench.log"
         rc=$((rc | $?))
       done ;;
