@@ -351,6 +351,15 @@ def train(config):
         _set_rng_state(state["rng"])
     window_loss, window_steps, window_start, last = 0.0, 0, time.perf_counter(), {}
     started = time.perf_counter()
+
+    def window_mean_loss():
+        """The mean loss since the last log (one host sync); called before every checkpoint, so
+        none can keep weights that a non-finite loss has already spoiled."""
+        mean = window_loss.item() / window_steps if window_steps else float("nan")
+        if window_steps and not math.isfinite(mean):
+            raise FloatingPointError(f"loss is {mean} by step {step}; stopping (last checkpoint kept)")
+        return mean
+
     try:
         while step < config.steps:
             out_of_time = config.time_limit > 0 and time.perf_counter() - started > config.time_limit
@@ -359,6 +368,7 @@ def train(config):
                 dist.broadcast(flag, 0)
                 out_of_time = bool(flag.item())
             if out_of_time:
+                window_mean_loss()
                 if rank == 0:
                     save_checkpoint(checkpoint_path, model, optimizer, scaler, step, config)
                     print(f"msdc_ext train: time limit reached at step {step}; checkpoint saved", flush=True)
@@ -385,9 +395,7 @@ def train(config):
             window_steps += 1
             log_now = step % config.log_every == 0 or step == config.steps
             if log_now or step % config.checkpoint_every == 0:
-                mean_loss = window_loss.item() / window_steps
-                if not math.isfinite(mean_loss):  # before any checkpoint could keep the bad weights
-                    raise FloatingPointError(f"loss is {mean_loss} by step {step}; stopping (last checkpoint kept)")
+                mean_loss = window_mean_loss()
             if log_now:
                 if device.type == "cuda":
                     torch.cuda.synchronize(device)

@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import cv2
 import numpy as np
@@ -11,6 +12,7 @@ import pytest
 import torch
 
 from msdc_ext import cli
+from msdc_ext import train as training
 from msdc_ext.train import ShardedShuffle, TrainConfig, load_checkpoint, train
 
 SMALL = dict(model="small", max_disp=32, crop=(64, 96), batch_size=2, val_size=2, workers=0, amp="none",
@@ -52,6 +54,20 @@ def test_resume_repeats_the_uninterrupted_run(tmp_path):
         assert torch.equal(straight[key], split[key]), key
     with pytest.raises(FileNotFoundError, match="does not exist"):
         train(small_config(tmp_path, "other", steps=2, resume=str(tmp_path / "missing.pt")))
+
+
+def test_a_non_finite_loss_stops_before_any_checkpoint(tmp_path, monkeypatch):
+    def nan_loss(pred, *args):
+        time.sleep(0.2)  # outlasts the time limit below, so the next check stops the run
+        return pred.sum() * float("nan")
+
+    monkeypatch.setattr(training, "msdc_smooth_l1", nan_loss)
+    # at a checkpoint step, and at the checkpoint of a time-limit stop between log steps
+    for name, overrides in (("at_step", dict(checkpoint_every=1)),
+                            ("time_limit", dict(log_every=100, checkpoint_every=100, eval_every=100, time_limit=0.1))):
+        with pytest.raises(FloatingPointError, match="loss is nan by step 1"):
+            train(small_config(tmp_path, name, steps=100, **overrides))
+        assert not os.path.exists(tmp_path / name / "checkpoint.pt")
 
 
 def test_sampler_resumes_and_shards():
