@@ -31,6 +31,18 @@ struct UpsampleGeometry {
     for (int64_t ow = 0; ow < OW; ++ow) w_taps.push_back(linear_taps<acc_t>(ow, W, OW));
   }
 
+  // Calls visit(k, taps of k, ow, sign * S(k)) over one output row's scores, k outermost so
+  // the inner loop runs along contiguous ow.
+  template <typename Visit>
+  void for_each_score(const acc_t* V, acc_t sign, Visit&& visit) const {
+    for (int64_t k = 0; k < OD; ++k) {
+      const auto& t = d_taps[k];
+      const acc_t* v0 = V + t.i0 * OW;
+      const acc_t* v1 = V + t.i1 * OW;
+      for (int64_t ow = 0; ow < OW; ++ow) visit(k, t, ow, sign * (t.w0 * v0[ow] + t.w1 * v1[ow]));
+    }
+  }
+
   // V[j * OW + ow] for output row oh of batch item `cost` ([D, H, W]).
   void spatial_row(const scalar_t* cost, int64_t oh, acc_t* V) const {
     const auto h = linear_taps<acc_t>(oh, H, OH);
@@ -62,26 +74,14 @@ void upsample_soft_argmin_rows(
       std::fill(max_score.begin(), max_score.end(), -std::numeric_limits<acc_t>::infinity());
       std::fill(sum_exp.begin(), sum_exp.end(), acc_t(0));
       std::fill(sum_k_exp.begin(), sum_k_exp.end(), acc_t(0));
-      for (int64_t k = 0; k < geo.OD; ++k) {
-        const auto& t = geo.d_taps[k];
-        const acc_t* v0 = V.data() + t.i0 * OW;
-        const acc_t* v1 = V.data() + t.i1 * OW;
-        for (int64_t ow = 0; ow < OW; ++ow) {
-          const acc_t s = sign * (t.w0 * v0[ow] + t.w1 * v1[ow]);
-          max_score[ow] = (s > max_score[ow] || s != s) ? s : max_score[ow];
-        }
-      }
-      for (int64_t k = 0; k < geo.OD; ++k) {
-        const auto& t = geo.d_taps[k];
-        const acc_t* v0 = V.data() + t.i0 * OW;
-        const acc_t* v1 = V.data() + t.i1 * OW;
-        for (int64_t ow = 0; ow < OW; ++ow) {
-          const acc_t s = sign * (t.w0 * v0[ow] + t.w1 * v1[ow]);
-          const acc_t e = s == max_score[ow] ? acc_t(1) : exp_vectorizable(s - max_score[ow]);
-          sum_exp[ow] += e;
-          sum_k_exp[ow] += acc_t(k) * e;
-        }
-      }
+      geo.for_each_score(V.data(), sign, [&](int64_t, const LinearTaps<acc_t>&, int64_t ow, acc_t s) {
+        max_score[ow] = (s > max_score[ow] || s != s) ? s : max_score[ow];
+      });
+      geo.for_each_score(V.data(), sign, [&](int64_t k, const LinearTaps<acc_t>&, int64_t ow, acc_t s) {
+        const acc_t e = s == max_score[ow] ? acc_t(1) : exp_vectorizable(s - max_score[ow]);
+        sum_exp[ow] += e;
+        sum_k_exp[ow] += acc_t(k) * e;
+      });
       for (int64_t ow = 0; ow < OW; ++ow) {
         disparity[row * OW + ow] = sum_k_exp[ow] / sum_exp[ow];
         logsumexp[row * OW + ow] = max_score[ow] + std::log(sum_exp[ow]);
@@ -123,19 +123,11 @@ void upsample_soft_argmin_grad_rows(
         }
         geo.spatial_row(cost_b, oh, V.data());
         std::fill(grad_V.begin(), grad_V.end(), acc_t(0));
-        for (int64_t k = 0; k < geo.OD; ++k) {
-          const auto& t = geo.d_taps[k];
-          const acc_t* v0 = V.data() + t.i0 * OW;
-          const acc_t* v1 = V.data() + t.i1 * OW;
-          acc_t* g0 = grad_V.data() + t.i0 * OW;
-          acc_t* g1 = grad_V.data() + t.i1 * OW;
-          for (int64_t ow = 0; ow < OW; ++ow) {
-            const acc_t score = sign * (t.w0 * v0[ow] + t.w1 * v1[ow]);
-            const acc_t g = coef[ow] * exp_vectorizable(score - lse[ow]) * (acc_t(k) - disp[ow]);
-            g0[ow] += t.w0 * g;
-            g1[ow] += t.w1 * g;
-          }
-        }
+        geo.for_each_score(V.data(), sign, [&](int64_t k, const LinearTaps<acc_t>& t, int64_t ow, acc_t score) {
+          const acc_t g = coef[ow] * exp_vectorizable(score - lse[ow]) * (acc_t(k) - disp[ow]);
+          grad_V[t.i0 * OW + ow] += t.w0 * g;
+          grad_V[t.i1 * OW + ow] += t.w1 * g;
+        });
         for (int64_t j = 0; j < D; ++j) {
           const acc_t* gv = grad_V.data() + j * OW;
           acc_t* a = acc.data() + j * W;
