@@ -25,3 +25,16 @@ def misaligned(tensor):
     view = storage[1:].view(tensor.shape)
     view.copy_(tensor)
     return view
+
+
+def assert_cuda_graphs_match_eager(head, *inputs):
+    """torch.compile(mode="reduce-overhead") records head's forward and backward as CUDA graphs;
+    the replayed outputs and input gradients must equal eager's."""
+    compiled = torch.compile(head, mode="reduce-overhead", fullgraph=True)
+    for _ in range(3):  # warm-up, record, replay
+        out = compiled(*inputs)
+        grads = torch.autograd.grad(out.sum(), inputs)
+    eager = head(*inputs)
+    torch.testing.assert_close(out, eager)
+    for got, want in zip(grads, torch.autograd.grad(eager.sum(), inputs)):
+        torch.testing.assert_close(got, want)

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 import msdc_ext
-from conftest import misaligned
+from conftest import assert_cuda_graphs_match_eager, misaligned
 from msdc_ext import reference
 
 # (B, C, H, W, D), edge shapes included: D > W, D = 1, W = 1, H = 1, B = 1.
@@ -238,12 +238,4 @@ def test_cuda_graphs_reduce_overhead_match_eager():
     def head(left, right):
         return msdc_ext.cost_volume(left, right, 12).square().mean(dim=1)
 
-    left, right = features((2, 4, 8, 32, 12), "cuda", torch.float32, requires_grad=True)
-    compiled = torch.compile(head, mode="reduce-overhead", fullgraph=True)
-    for _ in range(3):  # warm-up, record, replay
-        out = compiled(left, right)
-        grads = torch.autograd.grad(out.sum(), (left, right))
-    eager = head(left, right)
-    torch.testing.assert_close(out, eager)
-    for got, want in zip(grads, torch.autograd.grad(eager.sum(), (left, right))):
-        torch.testing.assert_close(got, want)
+    assert_cuda_graphs_match_eager(head, *features((2, 4, 8, 32, 12), "cuda", torch.float32, requires_grad=True))

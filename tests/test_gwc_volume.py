@@ -3,7 +3,7 @@ import pytest
 import torch
 
 import msdc_ext
-from conftest import misaligned
+from conftest import assert_cuda_graphs_match_eager, misaligned
 from msdc_ext import reference
 
 # (B, C, H, W, D, G), edge shapes included: D > W, D = 1, W = 1, G = 1, G = C.
@@ -134,3 +134,13 @@ def test_cpu_cuda_parity(dtype, shape):
     for cpu, cuda in zip(*results):
         # low precision: both accumulate in fp32 but may round the last step differently
         torch.testing.assert_close(cuda.cpu(), cpu, rtol=tolerance, atol=tolerance)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_graphs_reduce_overhead_match_eager():
+    def head(left, right):  # the GwcNet volume and the correlation (G = 1) volume in one graph
+        return (msdc_ext.gwc_volume(left, right, 12, 4).square().mean(dim=(1, 2)) +
+                msdc_ext.correlation_volume(left, right, 12).tanh().mean(dim=1))
+
+    assert_cuda_graphs_match_eager(head, *features(2, 16, 8, 32, "cuda", torch.float32))

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 import msdc_ext
-from conftest import misaligned
+from conftest import assert_cuda_graphs_match_eager, misaligned
 from msdc_ext import reference
 
 # (B, D, H, W), edge shapes included: D = 1, W = 1, H = 1, B = 1, pixel counts off the tile size.
@@ -226,11 +226,4 @@ def test_cuda_graphs_reduce_overhead_match_eager():
     def head(cost):
         return msdc_ext.soft_argmin(cost.tanh() * 5) + 1
 
-    cost = costs((2, 24, 16, 32), "cuda", torch.float32, requires_grad=True)
-    compiled = torch.compile(head, mode="reduce-overhead", fullgraph=True)
-    for _ in range(3):  # warm-up, record, replay
-        out = compiled(cost)
-        (grad,) = torch.autograd.grad(out.sum(), cost)
-    eager = head(cost)
-    torch.testing.assert_close(out, eager)
-    torch.testing.assert_close(grad, torch.autograd.grad(eager.sum(), cost)[0])
+    assert_cuda_graphs_match_eager(head, costs((2, 24, 16, 32), "cuda", torch.float32, requires_grad=True))

@@ -3,6 +3,7 @@ import pytest
 import torch
 
 import msdc_ext
+from conftest import assert_cuda_graphs_match_eager
 from msdc_ext import reference
 
 # (B, D', H', W', scale), odd sizes, scale 1 and 3 included.
@@ -111,3 +112,12 @@ def test_backward_in_batch_chunks():
         item = cost[b:b + 1].detach().requires_grad_()
         alone = torch.autograd.grad(msdc_ext.upsample_soft_argmin(item), item, grad[b:b + 1])[0]
         assert torch.equal(alone[0], whole[b])
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_graphs_reduce_overhead_match_eager():
+    def head(cost):
+        return msdc_ext.upsample_soft_argmin(cost.tanh() * 5, 4) + 1
+
+    assert_cuda_graphs_match_eager(head, costs((2, 12, 8, 16), "cuda", torch.float32))
