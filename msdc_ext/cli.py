@@ -4,6 +4,7 @@ import dataclasses
 import json
 import os
 import time
+import typing
 
 import numpy as np
 import torch
@@ -152,6 +153,8 @@ def _train_parser(commands):
         default = f.default
         if isinstance(default, bool):
             parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None)
+        elif typing.get_args(f.type)[1:] == (Ellipsis,):  # tuple[int, ...]: any number of values
+            parser.add_argument(flag, dest=f.name, nargs="*", type=typing.get_args(f.type)[0], default=None)
         elif isinstance(default, tuple):
             parser.add_argument(flag, dest=f.name, nargs=len(default), type=type(default[0]), default=None)
         else:

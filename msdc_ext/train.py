@@ -1,7 +1,8 @@
 """Training loop for MSDC-Net: `python -m msdc_ext train`, on one device or under torchrun (DDP).
 
 The paper's recipe by default: Adam (lr 1e-3, betas 0.9/0.999), random 256x512 crops, max_disp 192,
-the smooth-L1 loss with its critical point at 3, batch 8. Options are fields of `TrainConfig`,
+the smooth-L1 loss with its critical point at 3, batch 8, a constant lr (`--lr-milestones 8000 9000`
+gives a step decay instead). Options are fields of `TrainConfig`,
 given on the command line (`--batch-size 4`) or in a YAML/JSON file (`--config run.yaml`); the
 command line wins. A run writes into `out_dir`:
 
@@ -35,7 +36,7 @@ from .losses import labelled_mask, msdc_smooth_l1
 from .metrics import disparity_metrics
 from .models import MSDCNet, crop_to, msdcnet_compact, msdcnet_small, pad_to_multiple
 
-__all__ = ["TrainConfig", "train", "build_model", "load_checkpoint", "predict_disparity", "evaluate"]
+__all__ = ["TrainConfig", "train", "learning_rate", "build_model", "load_checkpoint", "predict_disparity", "evaluate"]
 
 MODEL_PRESETS = {"paper": MSDCNet, "compact": msdcnet_compact, "small": msdcnet_small}
 
@@ -60,6 +61,10 @@ class TrainConfig:
     # optimisation
     batch_size: int = 8  # per process
     lr: float = 1e-3
+    # step decay, as PSMNet / GwcNet fine-tune: lr * lr_decay**k after the k-th milestone step.
+    # The paper keeps lr constant (no milestones, the default).
+    lr_milestones: tuple[int, ...] = ()
+    lr_decay: float = 0.1
     betas: tuple = (0.9, 0.999)
     steps: int = 100_000
     amp: str = "bf16"  # "bf16", "fp16" (with a GradScaler) or "none"
@@ -81,7 +86,7 @@ class TrainConfig:
     extra: dict = field(default_factory=dict)  # free-form notes kept in config.json
 
     def __post_init__(self):
-        self.crop, self.betas = tuple(self.crop), tuple(self.betas)
+        self.crop, self.betas, self.lr_milestones = tuple(self.crop), tuple(self.betas), tuple(self.lr_milestones)
         checks = [
             (self.dataset in ("synthetic", "sceneflow", "kitti2015", "kitti2012"),
              f"dataset must be synthetic, sceneflow, kitti2015 or kitti2012, got {self.dataset!r}"),
@@ -93,6 +98,10 @@ class TrainConfig:
             (self.batch_size > 0, f"batch_size must be positive, got {self.batch_size}"),
             (self.steps > 0, f"steps must be positive, got {self.steps}"),
             (self.lr > 0, f"lr must be positive, got {self.lr}"),
+            (all(isinstance(m, int) and m > 0 for m in self.lr_milestones)
+             and list(self.lr_milestones) == sorted(set(self.lr_milestones)),
+             f"lr_milestones must be increasing positive step numbers, got {self.lr_milestones}"),
+            (0 < self.lr_decay <= 1, f"lr_decay must be in (0, 1], got {self.lr_decay}"),
             (self.train_size > 0 and self.val_size >= 0, "train_size must be positive and val_size >= 0"),
             (self.workers >= 0, f"workers must be >= 0, got {self.workers}"),
             (min(self.log_every, self.eval_every, self.checkpoint_every, self.image_every) > 0,
@@ -119,6 +128,13 @@ class TrainConfig:
             raise ValueError(f"{path}: unknown TrainConfig fields {sorted(unknown)}")
         values.update(overrides)
         return cls(**values)
+
+
+def learning_rate(config, step):
+    """The lr for the update that takes the run from `step` to step + 1. A function of the step
+    alone, so a resumed run follows the schedule, and a changed --lr wins over the one saved
+    in the optimizer state."""
+    return config.lr * config.lr_decay ** sum(step >= m for m in config.lr_milestones)
 
 
 def build_model(config):
@@ -378,6 +394,8 @@ def train(config):
                 pred = forward(left, right)
             loss = msdc_smooth_l1(pred.float(), gt, config.max_disp, valid)
             optimizer.zero_grad(set_to_none=True)
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate(config, step)
             if scaler is not None:
                 scaler.scale(loss).backward()
                 scaler.unscale_(optimizer)

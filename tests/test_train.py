@@ -1,5 +1,6 @@
 """The training loop on small configs: trains, resumes exactly, evaluates, reads config files,
 runs under torchrun with two gloo processes; and the eval / predict command lines."""
+import argparse
 import json
 import os
 import subprocess
@@ -54,6 +55,26 @@ def test_resume_repeats_the_uninterrupted_run(tmp_path):
         assert torch.equal(straight[key], split[key]), key
     with pytest.raises(FileNotFoundError, match="does not exist"):
         train(small_config(tmp_path, "other", steps=2, resume=str(tmp_path / "missing.pt")))
+
+
+def test_the_lr_schedule_follows_the_step_across_a_resume(tmp_path):
+    def logged_lrs(name):
+        lines = [json.loads(line) for line in open(tmp_path / name / "metrics.jsonl")]
+        return [line["lr"] for line in lines if line["kind"] == "train"]
+
+    schedule = dict(lr=1e-3, lr_milestones=(2, 3), lr_decay=0.5)
+    train(small_config(tmp_path, "decay", steps=4, **schedule))
+    assert logged_lrs("decay") == pytest.approx([1e-3, 1e-3, 5e-4, 2.5e-4])
+    # the optimizer state saved at step 2 holds lr 1e-3; the resumed run must use the new --lr
+    train(small_config(tmp_path, "changed", steps=2))
+    train(small_config(tmp_path, "changed", steps=4, resume="auto", lr=1e-4))
+    assert logged_lrs("changed") == pytest.approx([1e-3, 1e-3, 1e-4, 1e-4])
+    for bad in (dict(lr_milestones=(3, 2)), dict(lr_milestones=(0,)), dict(lr_decay=0.0)):
+        with pytest.raises(ValueError, match="lr_milestones|lr_decay"):
+            TrainConfig(**bad)
+    parser = argparse.ArgumentParser()  # the command line takes any number of milestones
+    cli._train_parser(parser.add_subparsers())
+    assert parser.parse_args(["train", "--lr-milestones", "10", "20"]).lr_milestones == [10, 20]
 
 
 def test_a_non_finite_loss_stops_before_any_checkpoint(tmp_path, monkeypatch):
