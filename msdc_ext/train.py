@@ -12,7 +12,8 @@ command line wins. A run writes into `out_dir`:
     tensorboard/          scalars and colour disparity images (when tensorboard is installed)
 
 `--resume auto` continues from out_dir/checkpoint.pt (or `--resume PATH`) at the exact step, with
-the same data order and RNG state (bitwise the same run with `--workers 0`).
+the same data order and RNG state (bitwise the same run on the CPU with `--workers 0`; cuDNN's
+convolution backward is not bitwise reproducible).
 """
 import dataclasses
 import json
@@ -299,25 +300,23 @@ class _Logger:
             self.jsonl.close()
 
 
-def _distributed():
-    """(rank, world_size, local_rank) from torchrun's environment; initialises the process group."""
+def _distributed(device):
+    """(rank, world_size) from torchrun's environment; initialises the process group with the
+    backend that suits the training device (gloo for --device cpu, even where CUDA is present)."""
     if "LOCAL_RANK" not in os.environ:  # not launched by torchrun: one process, no process group
-        return 0, 1, 0
-    world_size = int(os.environ.get("WORLD_SIZE", "1"))
-    rank, local_rank = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
+        return 0, 1
     if not dist.is_initialized():
-        backend = "nccl" if torch.cuda.is_available() else "gloo"
-        dist.init_process_group(backend)
-    return rank, world_size, local_rank
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return int(os.environ["RANK"]), int(os.environ.get("WORLD_SIZE", "1"))
 
 
 def train(config):
     """Runs (or resumes) training; returns the final step's metrics dict."""
-    rank, world_size, local_rank = _distributed()
-    if config.device:
-        device = torch.device(config.device)
-    else:
-        device = torch.device("cuda", local_rank) if torch.cuda.is_available() else torch.device("cpu")
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    device = torch.device(config.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    if device.type == "cuda" and device.index is None:  # one GPU per torchrun process
+        device = torch.device("cuda", local_rank)
+    rank, world_size = _distributed(device)
     if device.type == "cuda":
         torch.cuda.set_device(device)
         torch.backends.cudnn.benchmark = config.cudnn_benchmark

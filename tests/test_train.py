@@ -16,7 +16,8 @@ from msdc_ext import cli
 from msdc_ext import train as training
 from msdc_ext.train import ShardedShuffle, TrainConfig, load_checkpoint, train
 
-SMALL = dict(model="small", max_disp=32, crop=(64, 96), batch_size=2, val_size=2, workers=0, amp="none",
+# on the CPU even where CUDA is present: the resume test compares weights bitwise
+SMALL = dict(device="cpu", model="small", max_disp=32, crop=(64, 96), batch_size=2, val_size=2, workers=0, amp="none",
              log_every=1, eval_every=2, checkpoint_every=2, image_every=2, progress=False, train_size=64)
 
 
