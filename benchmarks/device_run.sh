@@ -47,11 +47,12 @@ for step in $steps; do
           > "$OUT/sanitizer_$tool.log" 2>&1
         rc=$?; tail -4 "$OUT/sanitizer_$tool.log"; note "compute-sanitizer $tool rc=$rc ($((SECONDS - start)) s)"
       done ;;
-    bench)  # BENCH_DTYPES narrows the dtypes, BENCH_SECONDS caps each; torch.compile baselines only in float32
+    bench)  # BENCH_DTYPES narrows the dtypes, BENCH_SECONDS caps each, BENCH_ARGS adds options (--ops ...);
+            # torch.compile baselines only in float32
       rc=0
       for dtype in ${BENCH_DTYPES:-float32 bfloat16}; do
         extra=$([ "$dtype" = float32 ] || echo "--no-compile --repeats 30")
-        timeout $(budget ${BENCH_SECONDS:-300}) python benchmarks/bench_ops.py --device cuda --dtype $dtype $extra \
+        timeout $(budget ${BENCH_SECONDS:-300}) python benchmarks/bench_ops.py --device cuda --dtype $dtype $extra ${BENCH_ARGS:-} \
           --json "$OUT/ops_cuda_$dtype.json" 2>&1 | tee -a "$OUT/bench.log"
         rc=$((rc | $?))
       done ;;
