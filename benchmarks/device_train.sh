@@ -4,12 +4,12 @@
 # call exported (runs/device_state, carried in); trains for TRAIN_SECONDS, exports the state under
 # $OUT/state (files <= 16 MiB) and evaluates the weights on the held-out synthetic validation
 # pairs (seed 1; training renders from seed 0).
-#   MODEL_ARGS: the model and data options (default: the bundled compact preset's, at the paper's
-#   256x512 crops); they must match the run being resumed.
+#   MODEL_ARGS: the model, data and lr-schedule options (default: the bundled compact run's, at the
+#   paper's 256x512 crops, with its decay to lr 1e-4 from step 11,038); they must match the run being resumed.
 set -uo pipefail
 OUT=${OUT:-/tmp/msdc_out}
 run=runs/device
-MODEL_ARGS=${MODEL_ARGS:-"--model compact --max-disp 96 --crop 256 512"}
+MODEL_ARGS=${MODEL_ARGS:-"--model compact --max-disp 96 --crop 256 512 --lr-milestones 11038 --lr-decay 0.1"}
 if [ -f runs/device_state/rest.pt ] && [ ! -f $run/checkpoint.pt ]; then
   python benchmarks/training_state.py import runs/device_state $run/checkpoint.pt || exit 1
 fi
