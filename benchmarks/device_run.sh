@@ -34,7 +34,7 @@ for step in $steps; do
       timeout $(budget 240) python -m pytest -q -rs ${PYTEST_ARGS:-} tests > "$OUT/pytest.log" 2>&1
       rc=$?; tail -15 "$OUT/pytest.log" ;;
     test-cuda)  # only the tests that touch the GPU (TEST_SELECT: a pytest -k filter)
-      timeout $(budget 200) python -m pytest -q -rs -m cuda -k "${TEST_SELECT:-}" tests > "$OUT/pytest.log" 2>&1
+      timeout $(budget 200) python -m pytest -q -rs ${PYTEST_ARGS:-} -m cuda -k "${TEST_SELECT:-}" tests > "$OUT/pytest.log" 2>&1
       rc=$?; tail -15 "$OUT/pytest.log" ;;
     sanitize)
       # gradcheck and opcheck launch thousands of tiny kernels: too slow under the sanitizer.
