@@ -14,8 +14,9 @@ if [ -f runs/device_state/rest.pt ] && [ ! -f $run/checkpoint.pt ]; then
   python benchmarks/training_state.py import runs/device_state $run/checkpoint.pt || exit 1
 fi
 # through torchrun with one process: the DDP launch path (issue 7) on the one GPU this kind has
-torchrun --standalone --nproc_per_node=1 -m msdc_ext train $MODEL_ARGS --out-dir $run --resume auto \
-  --time-limit "${TRAIN_SECONDS:-300}" --steps 100000 --batch-size 8 --amp bf16 --workers 14 --log-every 100 \
+# (the defaults come first, so MODEL_ARGS can override the batch size)
+torchrun --standalone --nproc_per_node=1 -m msdc_ext train --batch-size 8 $MODEL_ARGS --out-dir $run --resume auto \
+  --time-limit "${TRAIN_SECONDS:-300}" --steps 100000 --amp bf16 --workers 14 --log-every 100 \
   --eval-every 100000 --checkpoint-every 500 --val-size 0 --no-progress --no-tensorboard
 python benchmarks/training_state.py export $run/checkpoint.pt "$OUT/state"
 python -m msdc_ext eval --checkpoint "$OUT/state/weights.pt" --device cuda --amp bf16 --height 128 --width 256 --limit 64
