@@ -6,6 +6,7 @@
 #include <c10/cuda/CUDAStream.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <limits>
 
 #include "../checks.h"
@@ -14,75 +15,140 @@
 namespace msdc_ext {
 namespace {
 
-// Disparities per register tile: the forward keeps kDisparityTile x N accumulators.
-constexpr int kDisparityTile = 8;
+// Shared rows are stored quad-major: column u at (u % 4) * quads + u / 4. All lanes of a warp
+// read the same offset k into consecutive quads, so those reads hit 32 distinct banks.
+template <typename T>
+struct QuadRow {
+  T* values;
+  int quads;
+  __device__ __forceinline__ T& at(int quad, int k) const { return values[(k & 3) * quads + quad + (k >> 2)]; }
+  __device__ __forceinline__ T& operator[](int u) const { return at(u >> 2, u & 3); }
+};
+
+// Copies columns [first, first + length) of a global row into a shared row, 0 outside [0, W).
+// first, length and W are multiples of N, so a pack lies wholly inside or outside the row.
+template <typename scalar_t, int N, typename acc_t>
+__device__ __forceinline__ void stage_row(
+    const scalar_t* __restrict__ row, bool valid, int first, int length, int W, QuadRow<acc_t> dst,
+    int thread, int threads) {
+  for (int u = thread * N; u < length; u += threads * N) {
+    const int column = first + u;
+    Pack<scalar_t, N> pack;
+    if (valid && column >= 0 && column < W) {
+      pack = load_pack<scalar_t, N>(row + column);
+    } else {
+#pragma unroll
+      for (int i = 0; i < N; ++i) pack.v[i] = scalar_t(0);
+    }
+#pragma unroll
+    for (int i = 0; i < N; ++i) dst[u + i] = acc_t(pack.v[i]);
+  }
+}
+
+// Staged forward. A block owns 128 columns of one output row (b, g, h) and up to 64
+// disparities; it stages 8 channels of left[w] and right[w - d] at a time in shared memory, and
+// each thread sums 4 pixels x 8 disparities over the group's channels, so the volume (the
+// dominant traffic) is written once in whole packs.
+constexpr int kForwardTile = 32 * 4;
+constexpr int kForwardDisparities = 8;      // per thread
+constexpr int kForwardBlockDisparities = 64;  // per block: 8 warps of threads
+constexpr int kForwardChannels = 8;         // staged at a time
+
+template <typename scalar_t, int N>
+__global__ void gwc_volume_forward_cuda_kernel(
+    const scalar_t* __restrict__ left, const scalar_t* __restrict__ right, scalar_t* __restrict__ out,
+    int C, int G, int D, int H, int W, int tiles_per_row, int disparity_blocks) {
+  using acc_t = at::opmath_type<scalar_t>;
+  constexpr int P = 4, J = kForwardDisparities, T = kForwardTile;
+  constexpr int right_span = T + kForwardBlockDisparities;  // right[w0 - d_first - 64 ..) to w0 - d_first + T
+  // blockIdx.x = (row * tiles_per_row + tile) * disparity_blocks + disparity block, row = (b * G + g) * H + h
+  const int d_first = blockIdx.x % disparity_blocks * kForwardBlockDisparities;
+  const int w0 = blockIdx.x / disparity_blocks % tiles_per_row * T;
+  const int64_t row = blockIdx.x / (int64_t(disparity_blocks) * tiles_per_row);
+  const int h = row % H;
+  const int64_t bg = row / H;
+  const int g = bg % G;
+  const int64_t b = bg / G;
+  const int group_channels = C / G;
+  const int64_t plane_size = int64_t(H) * W;
+  const int64_t feature_row = ((b * C + int64_t(g) * group_channels) * H + h) * W;
+
+  __shared__ acc_t staged_left_values[kForwardChannels * T];
+  __shared__ acc_t staged_right_values[kForwardChannels * right_span];
+  auto staged_left = [&](int k) { return QuadRow<acc_t>{staged_left_values + k * T, T / 4}; };  // left[w0 + u]
+  auto staged_right = [&](int k) {  // right[w0 - d_first - 64 + v]
+    return QuadRow<acc_t>{staged_right_values + k * right_span, right_span / 4};
+  };
+  const int quad = threadIdx.x % 32;  // pixels w0 + 4 * quad + i
+  const int d_tile = d_first + threadIdx.x / 32 * J;  // disparities d_tile + j
+  // right[w - d] with w = w0 + 4q + i, d = d_tile + j sits at v = 4 * right_quad + i - j
+  const int right_quad = quad + (kForwardBlockDisparities - (d_tile - d_first)) / 4;
+  acc_t acc[J][P];
+#pragma unroll
+  for (int j = 0; j < J; ++j)
+#pragma unroll
+    for (int i = 0; i < P; ++i) acc[j][i] = acc_t(0);
+
+  for (int c0 = 0; c0 < group_channels; c0 += kForwardChannels) {
+    __syncthreads();  // everyone is done with the previous channels
+    for (int k = 0; k < kForwardChannels; ++k) {
+      const bool valid = c0 + k < group_channels;
+      const int64_t offset = feature_row + (valid ? c0 + k : 0) * plane_size;
+      stage_row<scalar_t, N>(left + offset, valid, w0, T, W, staged_left(k), threadIdx.x, blockDim.x);
+      stage_row<scalar_t, N>(right + offset, valid, w0 - d_first - kForwardBlockDisparities, right_span, W,
+                             staged_right(k), threadIdx.x, blockDim.x);
+    }
+    __syncthreads();
+#pragma unroll 2
+    for (int k = 0; k < kForwardChannels; ++k) {
+      acc_t left_values[P], right_values[P + J - 1];  // right_values[m] = right[w0 + 4q + m - (J - 1) - d_tile]
+#pragma unroll
+      for (int i = 0; i < P; ++i) left_values[i] = staged_left(k).at(quad, i);
+#pragma unroll
+      for (int m = 0; m < P + J - 1; ++m) right_values[m] = staged_right(k).at(right_quad, m - (J - 1));
+#pragma unroll
+      for (int j = 0; j < J; ++j)
+#pragma unroll
+        for (int i = 0; i < P; ++i) acc[j][i] += left_values[i] * right_values[i - j + J - 1];
+    }
+  }
+
+  const acc_t inv = acc_t(1) / acc_t(group_channels);
+  const int w = w0 + P * quad;
+  constexpr int S = N < P ? N : P;  // store width: a pack of S lies wholly inside or outside the row
+  scalar_t* dst = out + bg * D * plane_size + int64_t(h) * W;
+#pragma unroll
+  for (int j = 0; j < J; ++j) {
+    const int d = d_tile + j;
+    if (d >= D) break;
+#pragma unroll
+    for (int i0 = 0; i0 < P; i0 += S) {
+      if (w + i0 >= W) break;
+      Pack<scalar_t, S> pack;
+      // w < d is 0 by definition, also where left is inf or NaN.
+#pragma unroll
+      for (int i = 0; i < S; ++i) pack.v[i] = w + i0 + i >= d ? scalar_t(acc[j][i0 + i] * inv) : scalar_t(0);
+      store_pack<scalar_t, S>(dst + d * plane_size + w + i0, pack);
+    }
+  }
+}
+
 // Channels per thread in the backward: 2 x kChannelTile<N> x N accumulators and as many windows,
 // kept near 64 registers of them so the kernel still runs 2 blocks per SM.
 template <int N>
 constexpr int kChannelTile = N >= 8 ? 2 : 4;
 
-// One thread per pack of N pixels of an output row (b, g, h). For a tile of disparities it
-// walks the group's channels with a register window right[w0 - d .. w0 - d + N): moving to
-// d + 1 shifts it by one column and costs one load, so the output (the dominant traffic) is
-// written once in 16-byte packs and the features are re-read only once per tile, from cache.
-template <typename scalar_t, int N>
-__global__ void gwc_volume_forward_cuda_kernel(
-    const scalar_t* __restrict__ left, const scalar_t* __restrict__ right, scalar_t* __restrict__ out,
-    int C, int G, int D, int H, int W, int64_t packs) {
-  using acc_t = at::opmath_type<scalar_t>;
-  const int64_t index = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
-  if (index >= packs) return;
-  const auto at = row_position<N>(index, G, H, W);  // (b * G + g) * H + h
-  const int w0 = at.w0, h = at.h, g = at.channel;
-  const int64_t bg = at.plane, b = at.batch;
-  const int group_channels = C / G;
-  const acc_t inv = acc_t(1) / acc_t(group_channels);
-  const int64_t plane_size = int64_t(H) * W;
-  const int64_t feature_row = ((b * C + int64_t(g) * group_channels) * H + h) * W;
-  scalar_t* dst = out + bg * D * plane_size + int64_t(h) * W + w0;
-  for (int d0 = 0; d0 < D; d0 += kDisparityTile) {
-    acc_t acc[kDisparityTile][N];
-#pragma unroll
-    for (int t = 0; t < kDisparityTile; ++t)
-#pragma unroll
-      for (int i = 0; i < N; ++i) acc[t][i] = acc_t(0);
-    for (int c = 0; c < group_channels; ++c) {
-      const scalar_t* l = left + feature_row + c * plane_size;
-      const scalar_t* r = right + feature_row + c * plane_size;
-      const auto left_pack = load_pack<scalar_t, N>(l + w0);
-      acc_t window[N];  // window[i] = right[w0 + i - d], 0 left of the image
-#pragma unroll
-      for (int i = 0; i < N; ++i) window[i] = w0 + i - d0 >= 0 ? acc_t(r[w0 + i - d0]) : acc_t(0);
-#pragma unroll
-      for (int t = 0; t < kDisparityTile; ++t) {
-#pragma unroll
-        for (int i = 0; i < N; ++i) acc[t][i] += acc_t(left_pack.v[i]) * window[i];
-#pragma unroll
-        for (int i = N - 1; i > 0; --i) window[i] = window[i - 1];
-        const int x = w0 - d0 - t - 1;
-        window[0] = x >= 0 ? acc_t(r[x]) : acc_t(0);
-      }
-    }
-#pragma unroll
-    for (int t = 0; t < kDisparityTile; ++t) {
-      const int d = d0 + t;
-      if (d >= D) break;
-      Pack<scalar_t, N> pack;
-      // w < d is 0 by definition, also where left is inf or NaN.
-#pragma unroll
-      for (int i = 0; i < N; ++i) pack.v[i] = w0 + i >= d ? scalar_t(acc[t][i] * inv) : scalar_t(0);
-      store_pack<scalar_t, N>(dst + d * plane_size, pack);
-    }
-  }
-}
-
-// Gather form of the adjoint, one thread per pack of N pixels and kChannelTile<N> channels of a
-// group; every sum over d runs in order: deterministic, no atomics.
+// The backward is the gather form of the adjoint; every sum over d runs in order: deterministic,
+// no atomics.
 //   grad_left[c, h, w]  = sum_d grad[g, d, h, w]     * right[c, h, w - d] / (C / G)
 //   grad_right[c, h, x] = sum_d grad[g, d, h, x + d] * left[c, h, x + d]  / (C / G)
-// right[w - d] slides left and left[x + d] slides right as d grows: one load per channel per d.
+// Both kernels keep, per thread, a register window per channel that slides with d: right[w - d]
+// to the left, left[x + d] to the right, so each d costs one new feature value per channel.
+
+// Unstaged backward, for rows whose staged tile would not fit in shared memory (max_disp in the
+// thousands): one thread per pack of N pixels and kChannelTile<N> channels, reading global memory.
 template <typename scalar_t, int N>
-__global__ void gwc_volume_backward_cuda_kernel(
+__global__ void gwc_volume_backward_unstaged_kernel(
     const scalar_t* __restrict__ grad, const scalar_t* __restrict__ left, const scalar_t* __restrict__ right,
     scalar_t* __restrict__ grad_left, scalar_t* __restrict__ grad_right, int C, int G, int D, int H, int W,
     int64_t packs) {
@@ -155,6 +221,135 @@ __global__ void gwc_volume_backward_cuda_kernel(
   }
 }
 
+// Staged backward. A block owns a tile of T columns of one row (b, g, h) and kStagedChannels
+// channels of group g. It stages in shared memory those channels' right[w - d] and left[x + d]
+// once, and the gradient rows kStagedRows disparities at a time, so each gradient value comes
+// from DRAM once and feeds both sums. The first T / 4 threads sum grad_left, the others
+// grad_right, 4 pixels x kStagedChannels channels each.
+constexpr int kStagedRows = 16;
+constexpr int kStagedChannels = 8;
+constexpr int kStagedPixels = 4;
+constexpr int kStagedTileStep = 32 * kStagedPixels;  // tile widths are whole warps of pixels
+
+template <typename scalar_t, int N>
+__global__ void gwc_volume_backward_staged_kernel(
+    const scalar_t* __restrict__ grad, const scalar_t* __restrict__ left, const scalar_t* __restrict__ right,
+    scalar_t* __restrict__ grad_left, scalar_t* __restrict__ grad_right, int C, int G, int D, int H, int W,
+    int tile_width, int tiles_per_row, int chunks_per_group) {
+  using acc_t = at::opmath_type<scalar_t>;
+  constexpr int P = kStagedPixels;
+  // blockIdx.x = (row * tiles_per_row + tile) * chunks_per_group + chunk, row = (b * G + g) * H + h:
+  // the blocks that share a gradient row run side by side, so its re-reads hit L2.
+  const int chunk = blockIdx.x % chunks_per_group;
+  const int tile = (blockIdx.x / chunks_per_group) % tiles_per_row;
+  const int64_t row = blockIdx.x / (int64_t(chunks_per_group) * tiles_per_row);
+  const int h = row % H;
+  const int64_t bg = row / H;
+  const int g = bg % G;
+  const int64_t b = bg / G;
+  const int group_channels = C / G;
+  const int c0 = g * group_channels + chunk * kStagedChannels;
+  const int channels = min(kStagedChannels, group_channels - chunk * kStagedChannels);
+  const int w0 = tile * tile_width;
+  // halo = D rounded up to whole chunks: right[w - d] reaches back, left[x + d] and
+  // grad[d, x + d] forward, by up to that many columns.
+  const int halo = (D + kStagedRows - 1) / kStagedRows * kStagedRows;
+  const int span = tile_width + halo;
+  const int quads = span / 4;
+
+  extern __shared__ unsigned char staged_bytes[];
+  acc_t* shared = reinterpret_cast<acc_t*>(staged_bytes);
+  auto staged_right = [&](int k) { return QuadRow<acc_t>{shared + k * span, quads}; };   // right[w0 - halo + v]
+  auto staged_left = [&](int k) { return QuadRow<acc_t>{shared + (kStagedChannels + k) * span, quads}; };  // left[w0 + u]
+  auto staged_grad = [&](int t) { return QuadRow<acc_t>{shared + (2 * kStagedChannels + t) * span, quads}; };
+
+  const int64_t plane_size = int64_t(H) * W;
+  const int64_t feature_row = ((b * C + c0) * H + h) * W;
+  const scalar_t* grad_row = grad + bg * D * plane_size + int64_t(h) * W;
+  const int thread = threadIdx.x, threads = blockDim.x;
+  for (int k = 0; k < kStagedChannels; ++k) {
+    const int64_t offset = feature_row + (k < channels ? k : 0) * plane_size;
+    stage_row<scalar_t, N>(right + offset, k < channels, w0 - halo, span, W, staged_right(k), thread, threads);
+    stage_row<scalar_t, N>(left + offset, k < channels, w0, span, W, staged_left(k), thread, threads);
+  }
+
+  const int side_threads = tile_width / P;
+  const bool sums_left = thread < side_threads;
+  const int quad = sums_left ? thread : thread - side_threads;  // this thread's pixels: w0 + 4 * quad + i
+  acc_t acc[kStagedChannels][P], window[kStagedChannels][P];
+  __syncthreads();
+#pragma unroll
+  for (int k = 0; k < kStagedChannels; ++k) {
+#pragma unroll
+    for (int i = 0; i < P; ++i) {
+      acc[k][i] = acc_t(0);
+      // d = 0: right[w0 + 4q + i] sits at v = halo + 4q + i, left[w0 + 4q + i] at u = 4q + i
+      window[k][i] = sums_left ? staged_right(k).at(quad + halo / 4, i) : staged_left(k).at(quad, i);
+    }
+  }
+
+  for (int d0 = 0; d0 < D; d0 += kStagedRows) {
+    __syncthreads();  // everyone is done with the previous chunk
+    for (int t = 0; t < kStagedRows; ++t) {
+      stage_row<scalar_t, N>(grad_row + int64_t(d0 + t) * plane_size, d0 + t < D, w0, span, W, staged_grad(t),
+                             thread, threads);
+    }
+    __syncthreads();
+    if (sums_left) {
+      // d = d0 + t: grad[d, w] at u = 4q + i; the next right[w - d - 1] at v = halo + 4q - d - 1
+      const int right_quad = quad + (halo - d0) / 4;
+#pragma unroll
+      for (int t = 0; t < kStagedRows; ++t) {
+        acc_t gradient[P];
+#pragma unroll
+        for (int i = 0; i < P; ++i) gradient[i] = staged_grad(t).at(quad, i);
+#pragma unroll
+        for (int k = 0; k < kStagedChannels; ++k) {
+#pragma unroll
+          for (int i = 0; i < P; ++i) acc[k][i] += gradient[i] * window[k][i];
+#pragma unroll
+          for (int i = P - 1; i > 0; --i) window[k][i] = window[k][i - 1];
+          window[k][0] = staged_right(k).at(right_quad, -t - 1);
+        }
+      }
+    } else {
+      // d = d0 + t: grad[d, x + d] at u = 4q + i + d; the next left[x + 4 + d] at u = 4q + 4 + d
+      const int grad_quad = quad + d0 / 4;
+#pragma unroll
+      for (int t = 0; t < kStagedRows; ++t) {
+        acc_t gradient[P];
+#pragma unroll
+        for (int i = 0; i < P; ++i) gradient[i] = staged_grad(t).at(grad_quad, i + t);
+#pragma unroll
+        for (int k = 0; k < kStagedChannels; ++k) {
+#pragma unroll
+          for (int i = 0; i < P; ++i) acc[k][i] += gradient[i] * window[k][i];
+#pragma unroll
+          for (int i = 0; i < P - 1; ++i) window[k][i] = window[k][i + 1];
+          window[k][P - 1] = staged_left(k).at(grad_quad, P + t);
+        }
+      }
+    }
+  }
+
+  const acc_t inv = acc_t(1) / acc_t(group_channels);
+  scalar_t* out = sums_left ? grad_left : grad_right;
+  const int w = w0 + P * quad;
+  constexpr int S = N < P ? N : P;  // store width: a pack of S lies wholly inside or outside the row
+#pragma unroll
+  for (int k = 0; k < kStagedChannels; ++k) {
+    if (k >= channels) break;
+#pragma unroll
+    for (int i0 = 0; i0 < P; i0 += S) {
+      if (w + i0 >= W) break;
+      Pack<scalar_t, S> pack;
+#pragma unroll
+      for (int i = 0; i < S; ++i) pack.v[i] = scalar_t(acc[k][i0 + i] * inv);
+      store_pack<scalar_t, S>(out + feature_row + k * plane_size + w + i0, pack);
+    }
+  }
+}
+
 void check_cuda_sizes(int64_t H, int64_t W, int64_t C, int64_t D) {
   constexpr int64_t int_max = std::numeric_limits<int>::max();
   TORCH_CHECK(H * W <= int_max && C <= int_max && D <= int_max,
@@ -179,13 +374,43 @@ at::Tensor gwc_volume_forward_kernel(
     auto* o = out.data_ptr<scalar_t>();
     with_pack_size<scalar_t>(W, {l, r, o}, [&](auto pack_size) {
       constexpr int N = decltype(pack_size)::value;
-      const int64_t packs = B * groups * H * (W / N);
-      gwc_volume_forward_cuda_kernel<scalar_t, N><<<(packs + kThreads - 1) / kThreads, kThreads, 0, stream>>>(
-          l, r, o, C, groups, max_disp, H, W, packs);
+      const int64_t tiles_per_row = (W + kForwardTile - 1) / kForwardTile;
+      const int64_t disparity_blocks = (max_disp + kForwardBlockDisparities - 1) / kForwardBlockDisparities;
+      const int64_t blocks = B * groups * H * tiles_per_row * disparity_blocks;
+      TORCH_CHECK(blocks <= std::numeric_limits<int>::max(), "gwc_volume on CUDA supports up to 2^31 - 1 rows x ",
+                  "tiles x disparity blocks, got ", blocks);
+      // a single disparity block needs only the warps that have disparities
+      const int64_t warps = std::min<int64_t>((max_disp + kForwardDisparities - 1) / kForwardDisparities,
+                                              kForwardBlockDisparities / kForwardDisparities);
+      gwc_volume_forward_cuda_kernel<scalar_t, N><<<blocks, warps * 32, 0, stream>>>(
+          l, r, o, C, groups, max_disp, H, W, tiles_per_row, disparity_blocks);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
   });
   return out;
+}
+
+constexpr int64_t kDefaultSharedBytes = 48 * 1024;  // above this a kernel must opt in
+
+struct StagedTile {
+  int width;  // 0: the staged kernel does not fit, use the unstaged one
+  int64_t shared_bytes;
+};
+
+// The widest tile, up to the whole row and 1024 columns, whose staging fits in 48 KB; failing
+// that the narrowest tile, if the device lets a block opt in to enough shared memory.
+StagedTile staged_backward_tile(int64_t W, int64_t D, int64_t element_size, int device) {
+  const int64_t halo = (D + kStagedRows - 1) / kStagedRows * kStagedRows;
+  const auto bytes = [&](int64_t width) { return (width + halo) * (kStagedRows + 2 * kStagedChannels) * element_size; };
+  int64_t width = std::min<int64_t>((W + kStagedTileStep - 1) / kStagedTileStep, 1024 / kStagedTileStep) *
+                  kStagedTileStep;
+  while (width > kStagedTileStep && bytes(width) > kDefaultSharedBytes) width -= kStagedTileStep;
+  if (bytes(width) > kDefaultSharedBytes) {
+    int opt_in_bytes = 0;
+    C10_CUDA_CHECK(cudaDeviceGetAttribute(&opt_in_bytes, cudaDevAttrMaxSharedMemoryPerBlockOptin, device));
+    if (bytes(width) > opt_in_bytes) return {0, 0};
+  }
+  return {int(width), bytes(width)};
 }
 
 std::tuple<at::Tensor, at::Tensor> gwc_volume_backward_kernel(
@@ -212,10 +437,26 @@ std::tuple<at::Tensor, at::Tensor> gwc_volume_backward_kernel(
     auto* gr = grad_right.data_ptr<scalar_t>();
     with_pack_size<scalar_t>(W, {g, l, r, gl, gr}, [&](auto pack_size) {
       constexpr int N = decltype(pack_size)::value;
-      const int64_t tiles_per_group = (C / G + kChannelTile<N> - 1) / kChannelTile<N>;
-      const int64_t packs = B * G * tiles_per_group * H * (W / N);
-      gwc_volume_backward_cuda_kernel<scalar_t, N><<<(packs + kThreads - 1) / kThreads, kThreads, 0, stream>>>(
-          g, l, r, gl, gr, C, G, D, H, W, packs);
+      const auto staged = staged_backward_tile(W, D, sizeof(at::opmath_type<scalar_t>), grad.get_device());
+      if (staged.width > 0) {
+        const auto kernel = gwc_volume_backward_staged_kernel<scalar_t, N>;
+        if (staged.shared_bytes > kDefaultSharedBytes) {
+          C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                              int(staged.shared_bytes)));
+        }
+        const int64_t tiles_per_row = (W + staged.width - 1) / staged.width;
+        const int64_t chunks_per_group = (C / G + kStagedChannels - 1) / kStagedChannels;
+        const int64_t blocks = B * G * H * tiles_per_row * chunks_per_group;
+        TORCH_CHECK(blocks <= std::numeric_limits<int>::max(), "gwc_volume backward on CUDA supports up to 2^31 - 1 ",
+                    "rows x tiles x channel chunks, got ", blocks);
+        kernel<<<blocks, staged.width / kStagedPixels * 2, staged.shared_bytes, stream>>>(
+            g, l, r, gl, gr, C, G, D, H, W, staged.width, tiles_per_row, chunks_per_group);
+      } else {
+        const int64_t tiles_per_group = (C / G + kChannelTile<N> - 1) / kChannelTile<N>;
+        const int64_t packs = B * G * tiles_per_group * H * (W / N);
+        gwc_volume_backward_unstaged_kernel<scalar_t, N><<<(packs + kThreads - 1) / kThreads, kThreads, 0, stream>>>(
+            g, l, r, gl, gr, C, G, D, H, W, packs);
+      }
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
   });
