@@ -46,27 +46,47 @@ struct PixelTaps {
   }
 };
 
-// Walks the upsampled disparities k of one pixel, S(k) = wd0 V(i0) + wd1 V(i1). The taps i0
-// never move by more than one per k (scale >= 1), so V is evaluated once per j.
+// Walks the upsampled disparities k = 0, 1, ... of one pixel in order: S(k) = w0 V(i0) + w1 V(i1).
+// It is linear_taps' arithmetic with the floor i0 tracked by comparing floats instead of
+// converting: int <-> float conversions run on Hopper's quarter-rate pipe, and four of them per
+// k bounded these loops. The source coordinate moves by at most one tap per k (scale >= 1), so
+// i0 moves by at most one, and each V(j) is evaluated once per pixel.
 template <typename scalar_t>
 struct DisparityWalk {
   using acc_t = at::opmath_type<scalar_t>;
   const PixelTaps<scalar_t>& V;
   int D;
-  int j = -1;
-  acc_t v_lo = acc_t(0), v_hi = acc_t(0);  // V(j), V(min(j + 1, D - 1))
+  acc_t ratio;
+  int j = 0;                  // the lower tap i0 of the current k
+  acc_t j_value = acc_t(0);   // acc_t(j), kept alongside j
+  acc_t v_lo, v_hi;           // V(j), V(min(j + 1, D - 1))
+  acc_t w0 = acc_t(1), w1 = acc_t(0);
 
-  __device__ DisparityWalk(const PixelTaps<scalar_t>& taps, int D_) : V(taps), D(D_) {}
+  __device__ DisparityWalk(const PixelTaps<scalar_t>& taps, int D_, int OD)
+      : V(taps), D(D_), ratio(acc_t(D_) / acc_t(OD)) {
+    v_lo = V(0);
+    v_hi = D > 1 ? V(1) : v_lo;
+  }
 
-  // Moves to the taps of k and returns S(k).
-  __device__ acc_t score(const LinearTaps<acc_t>& t) {
-    if (t.i0 != j) {
-      v_lo = t.i0 == j + 1 && j >= 0 ? v_hi : V(t.i0);
-      j = t.i0;
+  // Moves to disparity k (given as a float, k_value = acc_t(k)); returns whether i0 moved.
+  __device__ bool move_to(acc_t k_value) {
+    acc_t src = ratio * (k_value + acc_t(0.5)) - acc_t(0.5);
+    src = src < acc_t(0) ? acc_t(0) : src;
+    const bool moved = src >= j_value + acc_t(1);
+    if (moved) {
+      ++j;
+      j_value += acc_t(1);
+      v_lo = v_hi;
       v_hi = j + 1 < D ? V(j + 1) : v_lo;
     }
-    return t.w0 * v_lo + t.w1 * (t.i1 == t.i0 ? v_lo : v_hi);
+    const acc_t w = src - j_value;
+    w1 = w < acc_t(0) ? acc_t(0) : (w > acc_t(1) ? acc_t(1) : w);
+    w0 = acc_t(1) - w1;
+    return moved;
   }
+
+  // S(k) at the current k. At j = D - 1 both taps are V(D - 1), and v_hi holds it.
+  __device__ acc_t score() const { return w0 * v_lo + w1 * v_hi; }
 };
 
 // One thread per output pixel: an online softmax over the sD' upsampled disparities, the
@@ -84,20 +104,22 @@ __global__ void upsample_soft_argmin_forward_cuda_kernel(
   const int oh = (index / OW) % OH;
   const int64_t b = index / (int64_t(OW) * OH);
   const PixelTaps<scalar_t> taps(cost + b * D * int64_t(H) * W, H, W, oh, ow, OH, OW);
-  DisparityWalk<scalar_t> walk(taps, D);
+  DisparityWalk<scalar_t> walk(taps, D, OD);
   const acc_t sign = negate ? acc_t(-1) : acc_t(1);
   acc_t max_score = -std::numeric_limits<acc_t>::infinity(), sum_exp = acc_t(0), sum_k_exp = acc_t(0);
-  for (int k = 0; k < OD; ++k) {
-    const acc_t s = sign * walk.score(linear_taps<acc_t>(k, D, OD));
+  acc_t k_value = acc_t(0);
+  for (int k = 0; k < OD; ++k, k_value += acc_t(1)) {
+    walk.move_to(k_value);
+    const acc_t s = sign * walk.score();
     if (s > max_score || s != s) {  // rescale the running sums to the new maximum; NaN propagates
       const acc_t rescale = fast_exp(max_score - s);
       sum_exp = sum_exp * rescale + acc_t(1);
-      sum_k_exp = sum_k_exp * rescale + acc_t(k);
+      sum_k_exp = sum_k_exp * rescale + k_value;
       max_score = s;
     } else {
       const acc_t e = s == max_score ? acc_t(1) : fast_exp(s - max_score);
       sum_exp += e;
-      sum_k_exp += acc_t(k) * e;
+      sum_k_exp += k_value * e;
     }
   }
   disparity[index] = sum_k_exp / sum_exp;
@@ -122,7 +144,7 @@ __global__ void upsample_soft_argmin_grad_values_cuda_kernel(
   const int64_t pixel = index % plane;
   const int64_t b = index / plane;
   const PixelTaps<scalar_t> taps(cost + b * D * int64_t(H) * W, H, W, pixel / OW, pixel % OW, OH, OW);
-  DisparityWalk<scalar_t> walk(taps, D);
+  DisparityWalk<scalar_t> walk(taps, D, OD);
   const acc_t sign = negate ? acc_t(-1) : acc_t(1);
   // Where a score is infinite the output is locally constant: zero gradient.
   const bool infinite = isinf(logsumexp[index]);
@@ -131,23 +153,47 @@ __global__ void upsample_soft_argmin_grad_values_cuda_kernel(
   const acc_t disp = disparity[index];
   acc_t* out = grad_values + b * D * plane + pixel;
   acc_t grad_lo = acc_t(0), grad_hi = acc_t(0);  // grad_V[j], grad_V[j + 1]
-  for (int k = 0; k < OD; ++k) {
-    const auto t = linear_taps<acc_t>(k, D, OD);
-    if (walk.j >= 0 && t.i0 != walk.j) {
-      out[walk.j * plane] = grad_lo;
+  acc_t k_value = acc_t(0);
+  for (int k = 0; k < OD; ++k, k_value += acc_t(1)) {
+    if (walk.move_to(k_value)) {
+      out[(walk.j - 1) * plane] = grad_lo;
       grad_lo = grad_hi;
       grad_hi = acc_t(0);
     }
-    const acc_t log_p = sign * walk.score(t) - lse;
-    const acc_t q = coef * fast_exp(log_p > acc_t(0) ? acc_t(0) : log_p) * (acc_t(k) - disp);
-    if (t.i1 == t.i0) {
-      grad_lo += (t.w0 + t.w1) * q;
+    const acc_t log_p = sign * walk.score() - lse;
+    const acc_t q = coef * fast_exp(log_p > acc_t(0) ? acc_t(0) : log_p) * (k_value - disp);
+    if (walk.j == D - 1) {  // i1 == i0: both weights land on V(D - 1)
+      grad_lo += (walk.w0 + walk.w1) * q;
     } else {
-      grad_lo += t.w0 * q;
-      grad_hi += t.w1 * q;
+      grad_lo += walk.w0 * q;
+      grad_hi += walk.w1 * q;
     }
   }
   out[walk.j * plane] = grad_lo;
+}
+
+// Whether the linear taps of output index o (o_value = acc_t(o), source ratio `ratio`) include
+// the low-res index i (i_value = acc_t(i); last: i is the axis' last index), and with what
+// weight: linear_taps' arithmetic, with its floor compared in floats instead of converted.
+template <typename acc_t>
+struct TapWeight {
+  bool hit;
+  acc_t weight;
+};
+
+template <typename acc_t>
+__device__ __forceinline__ TapWeight<acc_t> tap_weight(acc_t ratio, acc_t o_value, acc_t i_value, bool last) {
+  acc_t src = ratio * (o_value + acc_t(0.5)) - acc_t(0.5);
+  src = src < acc_t(0) ? acc_t(0) : src;
+  const auto clamp01 = [](acc_t x) { return x < acc_t(0) ? acc_t(0) : (x > acc_t(1) ? acc_t(1) : x); };
+  if (src >= i_value && src < i_value + acc_t(1)) {  // i0 == i; i1 == i too at the last index
+    const acc_t w1 = clamp01(src - i_value);
+    return {true, (acc_t(1) - w1) + (last ? w1 : acc_t(0))};
+  }
+  if (src >= i_value - acc_t(1) && src < i_value) {  // i0 == i - 1, i1 == i
+    return {true, clamp01(src - (i_value - acc_t(1)))};
+  }
+  return {false, acc_t(0)};
 }
 
 // Stage 2, one thread per low-res cost element (b, j, h, w): the adjoint of the bilinear
@@ -163,20 +209,25 @@ __global__ void upsample_soft_argmin_grad_cost_cuda_kernel(
   const int h = (index / W) % H;
   const int64_t bj = index / (int64_t(W) * H);  // b * D + j
   const acc_t* values = grad_values + bj * OH * int64_t(OW);
-  acc_t acc = acc_t(0);
+  const acc_t ratio_h = acc_t(H) / acc_t(OH), ratio_w = acc_t(W) / acc_t(OW);
+  const acc_t h_value = acc_t(h), w_value = acc_t(w);
   // Output rows (columns) with a tap on h (w) lie within [(h - 1) s, (h + 2) s).
-  for (int oh = max(0, (h - 1) * scale); oh < min(OH, (h + 2) * scale); ++oh) {
-    const auto th = linear_taps<acc_t>(oh, H, OH);
-    if (th.i0 != h && th.i1 != h) continue;
-    const acc_t row_weight = (th.i0 == h ? th.w0 : acc_t(0)) + (th.i1 == h ? th.w1 : acc_t(0));
+  const int oh_begin = max(0, (h - 1) * scale), oh_end = min(OH, (h + 2) * scale);
+  const int ow_begin = max(0, (w - 1) * scale), ow_end = min(OW, (w + 2) * scale);
+  const acc_t ow_begin_value = acc_t(ow_begin);
+  acc_t acc = acc_t(0);
+  acc_t oh_value = acc_t(oh_begin);
+  for (int oh = oh_begin; oh < oh_end; ++oh, oh_value += acc_t(1)) {
+    const auto row = tap_weight(ratio_h, oh_value, h_value, h == H - 1);
+    if (!row.hit) continue;
+    const acc_t* row_values = values + int64_t(oh) * OW;
     acc_t row_sum = acc_t(0);
-    for (int ow = max(0, (w - 1) * scale); ow < min(OW, (w + 2) * scale); ++ow) {
-      const auto tw = linear_taps<acc_t>(ow, W, OW);
-      if (tw.i0 != w && tw.i1 != w) continue;
-      const acc_t col_weight = (tw.i0 == w ? tw.w0 : acc_t(0)) + (tw.i1 == w ? tw.w1 : acc_t(0));
-      row_sum += col_weight * values[int64_t(oh) * OW + ow];
+    acc_t ow_value = ow_begin_value;
+    for (int ow = ow_begin; ow < ow_end; ++ow, ow_value += acc_t(1)) {
+      const auto column = tap_weight(ratio_w, ow_value, w_value, w == W - 1);
+      if (column.hit) row_sum += column.weight * row_values[ow];
     }
-    acc += row_weight * row_sum;
+    acc += row.weight * row_sum;
   }
   grad_cost[index] = scalar_t(acc);
 }
