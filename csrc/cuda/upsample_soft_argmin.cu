@@ -46,6 +46,19 @@ struct PixelTaps {
   }
 };
 
+// linear_taps' source coordinate of output index o (o_value = acc_t(o)) and its weight clamp,
+// for the loops below that track the floor in floats instead of converting.
+template <typename acc_t>
+__device__ __forceinline__ acc_t source_coordinate(acc_t ratio, acc_t o_value) {
+  const acc_t src = ratio * (o_value + acc_t(0.5)) - acc_t(0.5);
+  return src < acc_t(0) ? acc_t(0) : src;
+}
+
+template <typename acc_t>
+__device__ __forceinline__ acc_t clamp01(acc_t x) {
+  return x < acc_t(0) ? acc_t(0) : (x > acc_t(1) ? acc_t(1) : x);
+}
+
 // Walks the upsampled disparities k = 0, 1, ... of one pixel in order: S(k) = w0 V(i0) + w1 V(i1).
 // It is linear_taps' arithmetic with the floor i0 tracked by comparing floats instead of
 // converting: int <-> float conversions run on Hopper's quarter-rate pipe, and four of them per
@@ -70,8 +83,7 @@ struct DisparityWalk {
 
   // Moves to disparity k (given as a float, k_value = acc_t(k)); returns whether i0 moved.
   __device__ bool move_to(acc_t k_value) {
-    acc_t src = ratio * (k_value + acc_t(0.5)) - acc_t(0.5);
-    src = src < acc_t(0) ? acc_t(0) : src;
+    const acc_t src = source_coordinate(ratio, k_value);
     const bool moved = src >= j_value + acc_t(1);
     if (moved) {
       ++j;
@@ -79,8 +91,7 @@ struct DisparityWalk {
       v_lo = v_hi;
       v_hi = j + 1 < D ? V(j + 1) : v_lo;
     }
-    const acc_t w = src - j_value;
-    w1 = w < acc_t(0) ? acc_t(0) : (w > acc_t(1) ? acc_t(1) : w);
+    w1 = clamp01(src - j_value);
     w0 = acc_t(1) - w1;
     return moved;
   }
@@ -174,7 +185,7 @@ __global__ void upsample_soft_argmin_grad_values_cuda_kernel(
 
 // Whether the linear taps of output index o (o_value = acc_t(o), source ratio `ratio`) include
 // the low-res index i (i_value = acc_t(i); last: i is the axis' last index), and with what
-// weight: linear_taps' arithmetic, with its floor compared in floats instead of converted.
+// weight.
 template <typename acc_t>
 struct TapWeight {
   bool hit;
@@ -183,9 +194,7 @@ struct TapWeight {
 
 template <typename acc_t>
 __device__ __forceinline__ TapWeight<acc_t> tap_weight(acc_t ratio, acc_t o_value, acc_t i_value, bool last) {
-  acc_t src = ratio * (o_value + acc_t(0.5)) - acc_t(0.5);
-  src = src < acc_t(0) ? acc_t(0) : src;
-  const auto clamp01 = [](acc_t x) { return x < acc_t(0) ? acc_t(0) : (x > acc_t(1) ? acc_t(1) : x); };
+  const acc_t src = source_coordinate(ratio, o_value);
   if (src >= i_value && src < i_value + acc_t(1)) {  // i0 == i; i1 == i too at the last index
     const acc_t w1 = clamp01(src - i_value);
     return {true, (acc_t(1) - w1) + (last ? w1 : acc_t(0))};
