@@ -2,10 +2,12 @@
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
 #include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAFunctions.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/cuda/CUDAStream.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <limits>
 
 #include "../checks.h"
@@ -14,52 +16,111 @@
 namespace msdc_ext {
 namespace {
 
-// One thread per pack of N neighbouring pixels; it walks the D costs of its pixels (stride
-// H*W, so a warp reads contiguous 16-byte packs) with an online softmax: one read of the
-// cost, one exp per element, no probability volume. Semantics match the CPU kernel: +inf
-// scores share the probability, all -inf gives the uniform distribution, NaN propagates.
+// Running softmax statistics of one pixel over some disparities: max score, sum of exp(s - max),
+// sum of d * exp(s - max). Semantics match the CPU kernel: +inf scores share the probability,
+// all -inf gives the uniform distribution, NaN propagates.
+template <typename acc_t>
+struct SoftmaxState {  // no default member initializers: it lives in __shared__ memory too
+  acc_t max_score, sum_exp, sum_d_exp;
+
+  static __device__ __forceinline__ SoftmaxState empty() {
+    return {-std::numeric_limits<acc_t>::infinity(), acc_t(0), acc_t(0)};
+  }
+
+  __device__ __forceinline__ void add(acc_t s, acc_t d) {
+    if (s > max_score) {  // rescale the running sums to the new maximum
+      const acc_t scale = fast_exp(max_score - s);
+      sum_exp = sum_exp * scale + acc_t(1);
+      sum_d_exp = sum_d_exp * scale + d;
+      max_score = s;
+    } else {
+      const acc_t e = s == max_score ? acc_t(1) : fast_exp(s - max_score);
+      sum_exp += e;
+      sum_d_exp += d * e;
+    }
+  }
+
+  // Folds in the state of other disparities; equal maxima (+inf or -inf too) weigh 1, not exp(NaN).
+  __device__ __forceinline__ void merge(const SoftmaxState& other) {
+    const acc_t top = max(max_score, other.max_score);
+    const acc_t mine = max_score == top ? acc_t(1) : fast_exp(max_score - top);
+    const acc_t theirs = other.max_score == top ? acc_t(1) : fast_exp(other.max_score - top);
+    sum_exp = sum_exp * mine + other.sum_exp * theirs;
+    sum_d_exp = sum_d_exp * mine + other.sum_d_exp * theirs;
+    max_score = top;
+  }
+};
+
+// At most this many disparity chunks per pixel in the forward.
+constexpr int kMaxForwardChunks = 8;
+
+// threadIdx.x: a pack of N neighbouring pixels; threadIdx.y: one of blockDim.y chunks of the D
+// costs, walked with an online softmax (stride H*W, so a warp reads contiguous 16-byte packs).
+// The chunks' states merge in shared memory in chunk order, so the result is deterministic.
+// Splitting D only pays where the grid is short of threads (one batch of KITTI-sized images:
+// 120k packs of 192 serial loads each left the H100 with 28 warps per SM); otherwise
+// blockDim.y is 1 and this is one thread per pack over all of D.
 template <typename scalar_t, int N>
 __global__ void soft_argmin_forward_cuda_kernel(
     const scalar_t* __restrict__ cost, at::opmath_type<scalar_t>* __restrict__ disparity,
     at::opmath_type<scalar_t>* __restrict__ logsumexp, int D, int64_t P, int64_t packs, bool negate) {
   using acc_t = at::opmath_type<scalar_t>;
+  using state_t = SoftmaxState<acc_t>;
+  // chunks 1.. of the block's packs: (blockDim.y - 1) * blockDim.x < kThreads of them
+  __shared__ state_t partial[kThreads][N];
   const int64_t index = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
-  if (index >= packs) return;
-  const int64_t b = index / (P / N);
-  const int64_t p0 = (index - b * (P / N)) * N;  // first of this thread's N pixels in batch b
+  const bool active = index < packs;  // no early return: every thread reaches the barrier
+  const int64_t b = active ? index / (P / N) : 0;
+  const int64_t p0 = active ? (index - b * (P / N)) * N : 0;  // first of this thread's N pixels in batch b
   const scalar_t* base = cost + b * D * P + p0;
   const acc_t sign = negate ? acc_t(-1) : acc_t(1);
-  acc_t max_score[N], sum_exp[N], sum_d_exp[N];
+  const int chunk_length = (D + blockDim.y - 1) / blockDim.y;
+  const int d_begin = threadIdx.y * chunk_length;
+  const int d_end = active ? min(D, d_begin + chunk_length) : d_begin;
+  state_t state[N];
 #pragma unroll
-  for (int i = 0; i < N; ++i) {
-    max_score[i] = -std::numeric_limits<acc_t>::infinity();
-    sum_exp[i] = acc_t(0);
-    sum_d_exp[i] = acc_t(0);
-  }
+  for (int i = 0; i < N; ++i) state[i] = state_t::empty();
 #pragma unroll 4
-  for (int d = 0; d < D; ++d) {
+  for (int d = d_begin; d < d_end; ++d) {
     const auto pack = load_pack<scalar_t, N>(base + d * P);
 #pragma unroll
-    for (int i = 0; i < N; ++i) {
-      const acc_t s = sign * acc_t(pack.v[i]);
-      if (s > max_score[i]) {  // rescale the running sums to the new maximum
-        const acc_t scale = fast_exp(max_score[i] - s);
-        sum_exp[i] = sum_exp[i] * scale + acc_t(1);
-        sum_d_exp[i] = sum_d_exp[i] * scale + acc_t(d);
-        max_score[i] = s;
-      } else {
-        const acc_t e = s == max_score[i] ? acc_t(1) : fast_exp(s - max_score[i]);
-        sum_exp[i] += e;
-        sum_d_exp[i] += acc_t(d) * e;
-      }
+    for (int i = 0; i < N; ++i) state[i].add(sign * acc_t(pack.v[i]), acc_t(d));
+  }
+  if (blockDim.y > 1) {
+    if (threadIdx.y > 0) {
+#pragma unroll
+      for (int i = 0; i < N; ++i) partial[(threadIdx.y - 1) * blockDim.x + threadIdx.x][i] = state[i];
+    }
+    __syncthreads();
+    if (threadIdx.y > 0) return;
+    for (int chunk = 1; chunk < blockDim.y; ++chunk) {
+#pragma unroll
+      for (int i = 0; i < N; ++i) state[i].merge(partial[(chunk - 1) * blockDim.x + threadIdx.x][i]);
     }
   }
+  if (!active) return;
   const int64_t out = b * P + p0;
 #pragma unroll
   for (int i = 0; i < N; ++i) {
-    disparity[out + i] = sum_d_exp[i] / sum_exp[i];
-    logsumexp[out + i] = max_score[i] + log(sum_exp[i]);
+    disparity[out + i] = state[i].sum_d_exp / state[i].sum_exp;
+    logsumexp[out + i] = state[i].max_score + log(state[i].sum_exp);
   }
+}
+
+// Disparity chunks per pixel for the forward: 1 while the packs alone give the GPU at least half
+// of its resident threads, else enough to reach about two waves, each chunk 16+ disparities long.
+int forward_chunks(int64_t packs, int64_t D) {
+  const int device = c10::cuda::current_device();
+  int multiprocessors = 0, threads_per_multiprocessor = 0;
+  C10_CUDA_CHECK(cudaDeviceGetAttribute(&multiprocessors, cudaDevAttrMultiProcessorCount, device));
+  C10_CUDA_CHECK(cudaDeviceGetAttribute(&threads_per_multiprocessor, cudaDevAttrMaxThreadsPerMultiProcessor, device));
+  const int64_t resident = int64_t(multiprocessors) * threads_per_multiprocessor;
+  if (2 * packs >= resident) return 1;
+  const int64_t wanted = std::min<int64_t>({kMaxForwardChunks, (2 * resident + packs - 1) / packs,
+                                            std::max<int64_t>(1, D / 16)});
+  int chunks = 1;
+  while (2 * chunks <= wanted) chunks *= 2;  // a power of two divides the block evenly
+  return chunks;
 }
 
 // grad_cost_d = sign * g * p_d * (d - disparity), p_d = exp(s_d - logsumexp): one read of the
@@ -127,7 +188,9 @@ std::tuple<at::Tensor, at::Tensor> soft_argmin_forward_kernel(const at::Tensor& 
     with_pack_size<scalar_t>(P, {c}, [&](auto pack_size) {
       constexpr int N = decltype(pack_size)::value;
       const int64_t packs = B * P / N;
-      soft_argmin_forward_cuda_kernel<scalar_t, N><<<(packs + kThreads - 1) / kThreads, kThreads, 0, stream>>>(
+      const int chunks = forward_chunks(packs, D);
+      const dim3 block(kThreads / chunks, chunks);
+      soft_argmin_forward_cuda_kernel<scalar_t, N><<<(packs + block.x - 1) / block.x, block, 0, stream>>>(
           c, disp, lse, D, P, packs, negate);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
