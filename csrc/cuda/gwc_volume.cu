@@ -15,33 +15,53 @@
 namespace msdc_ext {
 namespace {
 
-// Shared rows are stored quad-major: column u at (u % 4) * quads + u / 4. All lanes of a warp
-// read the same offset k into consecutive quads, so those reads hit 32 distinct banks.
-template <typename T>
+// Shared tiles are stored quad by quad: column u of row r at (u / 4) * stride + 4 * r + u % 4,
+// stride = 4 * rows + 1. All lanes of a warp read the same row and offset of consecutive quads:
+// the stride is odd, so those reads hit 32 distinct banks, and each address is a per-thread
+// base plus a compile-time offset (a runtime row stride would cost a register per address).
+template <int rows>
+constexpr int kQuadStride = 4 * rows + 1;
+
+template <typename T, int kStride>
 struct QuadRow {
-  T* values;
-  int quads;
-  __device__ __forceinline__ T& at(int quad, int k) const { return values[(k & 3) * quads + quad + (k >> 2)]; }
+  T* values;  // the tile + 4 * row
+  __device__ __forceinline__ T& at(int quad, int k) const {
+    return values[quad * kStride + ((k >> 2) * kStride + (k & 3))];
+  }
   __device__ __forceinline__ T& operator[](int u) const { return at(u >> 2, u & 3); }
 };
 
-// Copies columns [first, first + length) of a global row into a shared row, 0 outside [0, W).
-// first, length and W are multiples of N, so a pack lies wholly inside or outside the row.
-template <typename scalar_t, int N, typename acc_t>
-__device__ __forceinline__ void stage_row(
-    const scalar_t* __restrict__ row, bool valid, int first, int length, int W, QuadRow<acc_t> dst,
-    int thread, int threads) {
-  for (int u = thread * N; u < length; u += threads * N) {
-    const int column = first + u;
-    Pack<scalar_t, N> pack;
-    if (valid && column >= 0 && column < W) {
-      pack = load_pack<scalar_t, N>(row + column);
-    } else {
+// Copies columns [first, first + length) of `rows` global rows into shared rows, 0 outside
+// [0, W) and in rows whose source is null. first, length and W are multiples of N, so a pack
+// lies wholly inside or outside a row. Each thread loads a batch of packs before it stores
+// any: one round trip to DRAM per batch, not per pack.
+template <typename scalar_t, int N, int kBatch, typename acc_t, typename Source, typename Destination>
+__device__ __forceinline__ void stage_rows(
+    int rows, int first, int length, int W, const Source& source, const Destination& destination) {
+  const int packs_per_row = length / N, packs = rows * packs_per_row;
+  for (int base = threadIdx.x; base < packs; base += kBatch * blockDim.x) {
+    Pack<scalar_t, N> batch[kBatch];
 #pragma unroll
-      for (int i = 0; i < N; ++i) pack.v[i] = scalar_t(0);
+    for (int j = 0; j < kBatch; ++j) {
+      const int e = base + j * blockDim.x;
+      const int column = first + e % packs_per_row * N;
+      const scalar_t* row = e < packs ? source(e / packs_per_row) : nullptr;
+      if (row != nullptr && column >= 0 && column < W) {
+        batch[j] = load_pack<scalar_t, N>(row + column);
+      } else {
+#pragma unroll
+        for (int i = 0; i < N; ++i) batch[j].v[i] = scalar_t(0);
+      }
     }
 #pragma unroll
-    for (int i = 0; i < N; ++i) dst[u + i] = acc_t(pack.v[i]);
+    for (int j = 0; j < kBatch; ++j) {
+      const int e = base + j * blockDim.x;
+      if (e >= packs) break;
+      const auto dst = destination(e / packs_per_row);
+      const int u = e % packs_per_row * N;
+#pragma unroll
+      for (int i = 0; i < N; ++i) dst[u + i] = acc_t(batch[j].v[i]);
+    }
   }
 }
 
@@ -73,11 +93,12 @@ __global__ void gwc_volume_forward_cuda_kernel(
   const int64_t plane_size = int64_t(H) * W;
   const int64_t feature_row = ((b * C + int64_t(g) * group_channels) * H + h) * W;
 
-  __shared__ acc_t staged_left_values[kForwardChannels * T];
-  __shared__ acc_t staged_right_values[kForwardChannels * right_span];
-  auto staged_left = [&](int k) { return QuadRow<acc_t>{staged_left_values + k * T, T / 4}; };  // left[w0 + u]
+  constexpr int stride = kQuadStride<kForwardChannels>;
+  __shared__ acc_t staged_left_values[T / 4 * stride];
+  __shared__ acc_t staged_right_values[right_span / 4 * stride];
+  auto staged_left = [&](int k) { return QuadRow<acc_t, stride>{staged_left_values + 4 * k}; };  // left[w0 + u]
   auto staged_right = [&](int k) {  // right[w0 - d_first - 64 + v]
-    return QuadRow<acc_t>{staged_right_values + k * right_span, right_span / 4};
+    return QuadRow<acc_t, stride>{staged_right_values + 4 * k};
   };
   const int quad = threadIdx.x % 32;  // pixels w0 + 4 * quad + i
   const int d_tile = d_first + threadIdx.x / 32 * J;  // disparities d_tile + j
@@ -91,13 +112,12 @@ __global__ void gwc_volume_forward_cuda_kernel(
 
   for (int c0 = 0; c0 < group_channels; c0 += kForwardChannels) {
     __syncthreads();  // everyone is done with the previous channels
-    for (int k = 0; k < kForwardChannels; ++k) {
-      const bool valid = c0 + k < group_channels;
-      const int64_t offset = feature_row + (valid ? c0 + k : 0) * plane_size;
-      stage_row<scalar_t, N>(left + offset, valid, w0, T, W, staged_left(k), threadIdx.x, blockDim.x);
-      stage_row<scalar_t, N>(right + offset, valid, w0 - d_first - kForwardBlockDisparities, right_span, W,
-                             staged_right(k), threadIdx.x, blockDim.x);
-    }
+    const auto channel_row = [&](const scalar_t* features) {
+      return [=](int k) { return c0 + k < group_channels ? features + feature_row + (c0 + k) * plane_size : nullptr; };
+    };
+    stage_rows<scalar_t, N, 4, acc_t>(kForwardChannels, w0, T, W, channel_row(left), staged_left);
+    stage_rows<scalar_t, N, 4, acc_t>(kForwardChannels, w0 - d_first - kForwardBlockDisparities, right_span, W,
+                                      channel_row(right), staged_right);
     __syncthreads();
 #pragma unroll 2
     for (int k = 0; k < kForwardChannels; ++k) {
@@ -224,20 +244,26 @@ __global__ void gwc_volume_backward_unstaged_kernel(
 // Staged backward. A block owns a tile of T columns of one row (b, g, h) and kStagedChannels
 // channels of group g. It stages in shared memory those channels' right[w - d] and left[x + d]
 // once, and the gradient rows kStagedRows disparities at a time, so each gradient value comes
-// from DRAM once and feeds both sums. The first T / 4 threads sum grad_left, the others
-// grad_right, 4 pixels x kStagedChannels channels each.
+// from DRAM once and feeds both sums. The first half of the threads sums grad_left, the second
+// grad_right; each thread takes 4 pixels x kThreadChannels channels.
 constexpr int kStagedRows = 16;
 constexpr int kStagedChannels = 8;
+constexpr int kThreadChannels = 4;  // two warps share a quad of pixels: fewer registers, more warps
 constexpr int kStagedPixels = 4;
 constexpr int kStagedTileStep = 32 * kStagedPixels;  // tile widths are whole warps of pixels
+constexpr int kStagedThreadsPerQuad = 2 * kStagedChannels / kThreadChannels;
+constexpr int kStagedMaxWidth = 256;
+constexpr int kStagedMaxThreads = kStagedMaxWidth / kStagedPixels * kStagedThreadsPerQuad;
 
+// At most 85 registers (3 blocks of the widest tile per SM): left alone, ptxas hoists the shared
+// loads of a whole chunk and takes 168, which halves the warps that keep DRAM busy.
 template <typename scalar_t, int N>
-__global__ void gwc_volume_backward_staged_kernel(
+__global__ void __launch_bounds__(kStagedMaxThreads, 2) gwc_volume_backward_staged_kernel(
     const scalar_t* __restrict__ grad, const scalar_t* __restrict__ left, const scalar_t* __restrict__ right,
     scalar_t* __restrict__ grad_left, scalar_t* __restrict__ grad_right, int C, int G, int D, int H, int W,
     int tile_width, int tiles_per_row, int chunks_per_group) {
   using acc_t = at::opmath_type<scalar_t>;
-  constexpr int P = kStagedPixels;
+  constexpr int P = kStagedPixels, K = kThreadChannels;
   // blockIdx.x = (row * tiles_per_row + tile) * chunks_per_group + chunk, row = (b * G + g) * H + h:
   // the blocks that share a gradient row run side by side, so its re-reads hit L2.
   const int chunk = blockIdx.x % chunks_per_group;
@@ -255,45 +281,46 @@ __global__ void gwc_volume_backward_staged_kernel(
   // grad[d, x + d] forward, by up to that many columns.
   const int halo = (D + kStagedRows - 1) / kStagedRows * kStagedRows;
   const int span = tile_width + halo;
-  const int quads = span / 4;
+  constexpr int feature_stride = kQuadStride<kStagedChannels>, grad_stride = kQuadStride<kStagedRows>;
 
   extern __shared__ unsigned char staged_bytes[];
-  acc_t* shared = reinterpret_cast<acc_t*>(staged_bytes);
-  auto staged_right = [&](int k) { return QuadRow<acc_t>{shared + k * span, quads}; };   // right[w0 - halo + v]
-  auto staged_left = [&](int k) { return QuadRow<acc_t>{shared + (kStagedChannels + k) * span, quads}; };  // left[w0 + u]
-  auto staged_grad = [&](int t) { return QuadRow<acc_t>{shared + (2 * kStagedChannels + t) * span, quads}; };
+  acc_t* const right_tile = reinterpret_cast<acc_t*>(staged_bytes);
+  acc_t* const left_tile = right_tile + span / 4 * feature_stride;
+  acc_t* const grad_tile = left_tile + span / 4 * feature_stride;
+  auto staged_right = [&](int k) { return QuadRow<acc_t, feature_stride>{right_tile + 4 * k}; };  // right[w0 - halo + v]
+  auto staged_left = [&](int k) { return QuadRow<acc_t, feature_stride>{left_tile + 4 * k}; };    // left[w0 + u]
+  auto staged_grad = [&](int t) { return QuadRow<acc_t, grad_stride>{grad_tile + 4 * t}; };       // grad[d0 + t, w0 + u]
 
   const int64_t plane_size = int64_t(H) * W;
   const int64_t feature_row = ((b * C + c0) * H + h) * W;
   const scalar_t* grad_row = grad + bg * D * plane_size + int64_t(h) * W;
-  const int thread = threadIdx.x, threads = blockDim.x;
-  for (int k = 0; k < kStagedChannels; ++k) {
-    const int64_t offset = feature_row + (k < channels ? k : 0) * plane_size;
-    stage_row<scalar_t, N>(right + offset, k < channels, w0 - halo, span, W, staged_right(k), thread, threads);
-    stage_row<scalar_t, N>(left + offset, k < channels, w0, span, W, staged_left(k), thread, threads);
-  }
+  const auto channel_row = [&](const scalar_t* features) {
+    return [=](int k) { return k < channels ? features + feature_row + k * plane_size : nullptr; };
+  };
+  stage_rows<scalar_t, N, 4, acc_t>(kStagedChannels, w0 - halo, span, W, channel_row(right), staged_right);
+  stage_rows<scalar_t, N, 4, acc_t>(kStagedChannels, w0, span, W, channel_row(left), staged_left);
 
-  const int side_threads = tile_width / P;
-  const bool sums_left = thread < side_threads;
-  const int quad = sums_left ? thread : thread - side_threads;  // this thread's pixels: w0 + 4 * quad + i
-  acc_t acc[kStagedChannels][P], window[kStagedChannels][P];
+  const int side_threads = tile_width / P;  // threads per side and channel group
+  const bool sums_left = int(threadIdx.x) < side_threads * (kStagedThreadsPerQuad / 2);
+  const int k0 = threadIdx.x / side_threads % (kStagedThreadsPerQuad / 2) * K;  // channels k0 .. k0 + K
+  const int quad = threadIdx.x % side_threads;  // this thread's pixels: w0 + 4 * quad + i
+  acc_t acc[K][P], window[K][P];
   __syncthreads();
 #pragma unroll
-  for (int k = 0; k < kStagedChannels; ++k) {
+  for (int k = 0; k < K; ++k) {
 #pragma unroll
     for (int i = 0; i < P; ++i) {
       acc[k][i] = acc_t(0);
       // d = 0: right[w0 + 4q + i] sits at v = halo + 4q + i, left[w0 + 4q + i] at u = 4q + i
-      window[k][i] = sums_left ? staged_right(k).at(quad + halo / 4, i) : staged_left(k).at(quad, i);
+      window[k][i] = sums_left ? staged_right(k0 + k).at(quad + halo / 4, i) : staged_left(k0 + k).at(quad, i);
     }
   }
 
   for (int d0 = 0; d0 < D; d0 += kStagedRows) {
     __syncthreads();  // everyone is done with the previous chunk
-    for (int t = 0; t < kStagedRows; ++t) {
-      stage_row<scalar_t, N>(grad_row + int64_t(d0 + t) * plane_size, d0 + t < D, w0, span, W, staged_grad(t),
-                             thread, threads);
-    }
+    stage_rows<scalar_t, N, 4, acc_t>(
+        kStagedRows, w0, span, W,
+        [&](int t) { return d0 + t < D ? grad_row + int64_t(d0 + t) * plane_size : nullptr; }, staged_grad);
     __syncthreads();
     if (sums_left) {
       // d = d0 + t: grad[d, w] at u = 4q + i; the next right[w - d - 1] at v = halo + 4q - d - 1
@@ -304,12 +331,12 @@ __global__ void gwc_volume_backward_staged_kernel(
 #pragma unroll
         for (int i = 0; i < P; ++i) gradient[i] = staged_grad(t).at(quad, i);
 #pragma unroll
-        for (int k = 0; k < kStagedChannels; ++k) {
+        for (int k = 0; k < K; ++k) {
 #pragma unroll
           for (int i = 0; i < P; ++i) acc[k][i] += gradient[i] * window[k][i];
 #pragma unroll
           for (int i = P - 1; i > 0; --i) window[k][i] = window[k][i - 1];
-          window[k][0] = staged_right(k).at(right_quad, -t - 1);
+          window[k][0] = staged_right(k0 + k).at(right_quad, -t - 1);
         }
       }
     } else {
@@ -321,12 +348,12 @@ __global__ void gwc_volume_backward_staged_kernel(
 #pragma unroll
         for (int i = 0; i < P; ++i) gradient[i] = staged_grad(t).at(grad_quad, i + t);
 #pragma unroll
-        for (int k = 0; k < kStagedChannels; ++k) {
+        for (int k = 0; k < K; ++k) {
 #pragma unroll
           for (int i = 0; i < P; ++i) acc[k][i] += gradient[i] * window[k][i];
 #pragma unroll
           for (int i = 0; i < P - 1; ++i) window[k][i] = window[k][i + 1];
-          window[k][P - 1] = staged_left(k).at(grad_quad, P + t);
+          window[k][P - 1] = staged_left(k0 + k).at(grad_quad, P + t);
         }
       }
     }
@@ -337,15 +364,15 @@ __global__ void gwc_volume_backward_staged_kernel(
   const int w = w0 + P * quad;
   constexpr int S = N < P ? N : P;  // store width: a pack of S lies wholly inside or outside the row
 #pragma unroll
-  for (int k = 0; k < kStagedChannels; ++k) {
-    if (k >= channels) break;
+  for (int k = 0; k < K; ++k) {
+    if (k0 + k >= channels) break;
 #pragma unroll
     for (int i0 = 0; i0 < P; i0 += S) {
       if (w + i0 >= W) break;
       Pack<scalar_t, S> pack;
 #pragma unroll
       for (int i = 0; i < S; ++i) pack.v[i] = scalar_t(acc[k][i0 + i] * inv);
-      store_pack<scalar_t, S>(out + feature_row + k * plane_size + w + i0, pack);
+      store_pack<scalar_t, S>(out + feature_row + (k0 + k) * plane_size + w + i0, pack);
     }
   }
 }
@@ -397,12 +424,14 @@ struct StagedTile {
   int64_t shared_bytes;
 };
 
-// The widest tile, up to the whole row and 1024 columns, whose staging fits in 48 KB; failing
-// that the narrowest tile, if the device lets a block opt in to enough shared memory.
+// The widest tile, up to the whole row and kStagedMaxWidth columns, whose staging fits in 48 KB;
+// failing that the narrowest tile, if the device lets a block opt in to enough shared memory.
 StagedTile staged_backward_tile(int64_t W, int64_t D, int64_t element_size, int device) {
   const int64_t halo = (D + kStagedRows - 1) / kStagedRows * kStagedRows;
-  const auto bytes = [&](int64_t width) { return (width + halo) * (kStagedRows + 2 * kStagedChannels) * element_size; };
-  int64_t width = std::min<int64_t>((W + kStagedTileStep - 1) / kStagedTileStep, 1024 / kStagedTileStep) *
+  const auto bytes = [&](int64_t width) {
+    return (width + halo) / 4 * (kQuadStride<kStagedRows> + 2 * kQuadStride<kStagedChannels>) * element_size;
+  };
+  int64_t width = std::min<int64_t>((W + kStagedTileStep - 1) / kStagedTileStep, kStagedMaxWidth / kStagedTileStep) *
                   kStagedTileStep;
   while (width > kStagedTileStep && bytes(width) > kDefaultSharedBytes) width -= kStagedTileStep;
   if (bytes(width) > kDefaultSharedBytes) {
@@ -449,7 +478,7 @@ std::tuple<at::Tensor, at::Tensor> gwc_volume_backward_kernel(
         const int64_t blocks = B * G * H * tiles_per_row * chunks_per_group;
         TORCH_CHECK(blocks <= std::numeric_limits<int>::max(), "gwc_volume backward on CUDA supports up to 2^31 - 1 ",
                     "rows x tiles x channel chunks, got ", blocks);
-        kernel<<<blocks, staged.width / kStagedPixels * 2, staged.shared_bytes, stream>>>(
+        kernel<<<blocks, staged.width / kStagedPixels * kStagedThreadsPerQuad, staged.shared_bytes, stream>>>(
             g, l, r, gl, gr, C, G, D, H, W, staged.width, tiles_per_row, chunks_per_group);
       } else {
         const int64_t tiles_per_group = (C / G + kChannelTile<N> - 1) / kChannelTile<N>;
