@@ -13,6 +13,7 @@ import json
 import platform
 import statistics
 import time
+from pathlib import Path
 
 import torch
 
@@ -180,6 +181,7 @@ def main():
     parser.add_argument("--ops", nargs="*", default=["cost_volume", "soft_argmin", "gwc_volume", "upsample_soft_argmin"])
     parser.add_argument("--repeats", type=int, default=None, help="timed runs per measurement")
     parser.add_argument("--no-compile", action="store_true", help="skip torch.compile(reference)")
+    parser.add_argument("--ext-only", action="store_true", help="time msdc_ext alone (bench_ab.py's A/B runs)")
     parser.add_argument("--json", help="write the results here")
     args = parser.parse_args()
 
@@ -192,7 +194,7 @@ def main():
     env = {
         "device": torch.cuda.get_device_name(device) if cuda else platform.processor() or platform.machine(),
         "torch": torch.__version__, "cuda": torch.version.cuda, "threads": torch.get_num_threads(),
-        "dtype": args.dtype, "date": time.strftime("%Y-%m-%d"),
+        "dtype": args.dtype, "date": time.strftime("%Y-%m-%d"), "msdc_ext": str(Path(msdc_ext.__file__).parent),
     }
     print("# " + ", ".join(f"{k}={v}" for k, v in env.items()), flush=True)
 
@@ -205,7 +207,7 @@ def main():
         print(f"\n## {op} {label} {args.dtype}: copy {copy_gbs:.0f} GB/s", flush=True)
         print(f"{'impl':<22}{'mode':<9}{'ms':>10}{'GB/s':>9}{'% copy':>8}{'peak MB':>10}{'speedup':>9}")
         ext_ms = {}
-        for impl in case.impls:
+        for impl in ["msdc_ext"] if args.ext_only else case.impls:
             runs, graphs = case.runners(impl)
             for mode, run in runs.items():
                 ms = median_ms(run, case.input_sets, device, warmup, repeats)
