@@ -255,8 +255,8 @@ constexpr int kStagedThreadsPerQuad = 2 * kStagedChannels / kThreadChannels;
 constexpr int kStagedMaxWidth = 256;
 constexpr int kStagedMaxThreads = kStagedMaxWidth / kStagedPixels * kStagedThreadsPerQuad;
 
-// At most 85 registers (3 blocks of the widest tile per SM): left alone, ptxas hoists the shared
-// loads of a whole chunk and takes 168, which halves the warps that keep DRAM busy.
+// At most 128 registers (2 blocks of the widest tile per SM). ptxas takes 96 in fp32 (session 9,
+// nvcc 13.0); a cap of 80 (3 blocks) made it spill in every dtype.
 template <typename scalar_t, int N>
 __global__ void __launch_bounds__(kStagedMaxThreads, 2) gwc_volume_backward_staged_kernel(
     const scalar_t* __restrict__ grad, const scalar_t* __restrict__ left, const scalar_t* __restrict__ right,
