@@ -4,10 +4,12 @@
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/cuda/CUDAStream.h>
+#include <cuda_pipeline_primitives.h>
 #include <torch/library.h>
 
 #include <algorithm>
 #include <limits>
+#include <type_traits>
 
 #include "../checks.h"
 #include "pack.cuh"
@@ -65,6 +67,83 @@ __device__ __forceinline__ void stage_rows(
   }
 }
 
+// The same copy without a round trip through registers, for tiles kept in the input type:
+// cp.async (sm_80+) moves each element straight to shared memory and the thread goes on, so a
+// block can have a whole chunk in flight while it sums the previous one. A pack's elements land
+// 4 (quad) or 1 apart, never 16-byte aligned in the odd-stride layout, hence element-wise copies.
+// The caller commits the group and waits for it (__pipeline_commit, __pipeline_wait_prior).
+template <typename scalar_t, int N, typename Source, typename Destination>
+__device__ __forceinline__ void stage_rows_async(
+    int rows, int first, int length, int W, const Source& source, const Destination& destination) {
+  const int packs_per_row = length / N, packs = rows * packs_per_row;
+  for (int e = threadIdx.x; e < packs; e += blockDim.x) {
+    const int column = first + e % packs_per_row * N;
+    const scalar_t* row = source(e / packs_per_row);
+    const auto dst = destination(e / packs_per_row);
+    const int u = e % packs_per_row * N;
+    if (row != nullptr && column >= 0 && column < W) {
+#pragma unroll
+      for (int i = 0; i < N; ++i) __pipeline_memcpy_async(&dst[u + i], row + column + i, sizeof(scalar_t));
+    } else {
+#pragma unroll
+      for (int i = 0; i < N; ++i) dst[u + i] = scalar_t(0);
+    }
+  }
+}
+
+// Tiles of fp32 and fp64 inputs stage asynchronously; 16-bit inputs are widened to fp32 on the
+// way, which cp.async cannot do, so they stage through registers and complete at once.
+template <typename scalar_t>
+constexpr bool kStagesAsync = std::is_same_v<scalar_t, at::opmath_type<scalar_t>>;
+
+template <typename scalar_t, int N, typename Source, typename Destination>
+__device__ __forceinline__ void stage_rows_any(
+    int rows, int first, int length, int W, const Source& source, const Destination& destination) {
+  if constexpr (kStagesAsync<scalar_t>) {
+    stage_rows_async<scalar_t, N>(rows, first, length, W, source, destination);
+  } else {
+    stage_rows<scalar_t, N, 4, at::opmath_type<scalar_t>>(rows, first, length, W, source, destination);
+  }
+}
+
+// Ends a group of asynchronous stagings; wait_staged waits until this thread's groups have landed,
+// all but the last one if keep_last_pending (the prefetch of the next chunk).
+template <typename scalar_t>
+__device__ __forceinline__ void commit_staged() {
+  if constexpr (kStagesAsync<scalar_t>) __pipeline_commit();
+}
+
+template <typename scalar_t>
+__device__ __forceinline__ void wait_staged(bool keep_last_pending) {
+  if constexpr (kStagesAsync<scalar_t>) {
+    if (keep_last_pending) {
+      __pipeline_wait_prior(1);
+    } else {
+      __pipeline_wait_prior(0);
+    }
+  }
+}
+
+// Where a block lies in a [B, G, H, tiles_per_row, inner] grid (inner: disparity blocks in the
+// forward, channel chunks in the backward). The blocks of one row (b, g, h) are adjacent, so the
+// rows they share are re-read from L2.
+struct BlockPosition {
+  int inner, tile, h, g;
+  int64_t bg, b;  // bg = b * G + g
+};
+
+__device__ __forceinline__ BlockPosition block_position(int inner_blocks, int tiles_per_row, int G, int H) {
+  BlockPosition p;
+  p.inner = blockIdx.x % inner_blocks;
+  p.tile = blockIdx.x / inner_blocks % tiles_per_row;
+  const int64_t row = blockIdx.x / (int64_t(inner_blocks) * tiles_per_row);  // (b * G + g) * H + h
+  p.h = row % H;
+  p.bg = row / H;
+  p.g = p.bg % G;
+  p.b = p.bg / G;
+  return p;
+}
+
 // Staged forward. A block owns 128 columns of one output row (b, g, h) and up to 64
 // disparities; it stages 8 channels of left[w] and right[w - d] at a time in shared memory, and
 // each thread sums 4 pixels x 8 disparities over the group's channels, so the volume (the
@@ -81,14 +160,9 @@ __global__ void gwc_volume_forward_cuda_kernel(
   using acc_t = at::opmath_type<scalar_t>;
   constexpr int P = 4, J = kForwardDisparities, T = kForwardTile;
   constexpr int right_span = T + kForwardBlockDisparities;  // right[w0 - d_first - 64 ..) to w0 - d_first + T
-  // blockIdx.x = (row * tiles_per_row + tile) * disparity_blocks + disparity block, row = (b * G + g) * H + h
-  const int d_first = blockIdx.x % disparity_blocks * kForwardBlockDisparities;
-  const int w0 = blockIdx.x / disparity_blocks % tiles_per_row * T;
-  const int64_t row = blockIdx.x / (int64_t(disparity_blocks) * tiles_per_row);
-  const int h = row % H;
-  const int64_t bg = row / H;
-  const int g = bg % G;
-  const int64_t b = bg / G;
+  const auto block = block_position(disparity_blocks, tiles_per_row, G, H);
+  const int d_first = block.inner * kForwardBlockDisparities, w0 = block.tile * T, h = block.h, g = block.g;
+  const int64_t bg = block.bg, b = block.b;
   const int group_channels = C / G;
   const int64_t plane_size = int64_t(H) * W;
   const int64_t feature_row = ((b * C + int64_t(g) * group_channels) * H + h) * W;
@@ -115,9 +189,11 @@ __global__ void gwc_volume_forward_cuda_kernel(
     const auto channel_row = [&](const scalar_t* features) {
       return [=](int k) { return c0 + k < group_channels ? features + feature_row + (c0 + k) * plane_size : nullptr; };
     };
-    stage_rows<scalar_t, N, 4, acc_t>(kForwardChannels, w0, T, W, channel_row(left), staged_left);
-    stage_rows<scalar_t, N, 4, acc_t>(kForwardChannels, w0 - d_first - kForwardBlockDisparities, right_span, W,
-                                      channel_row(right), staged_right);
+    stage_rows_any<scalar_t, N>(kForwardChannels, w0, T, W, channel_row(left), staged_left);
+    stage_rows_any<scalar_t, N>(kForwardChannels, w0 - d_first - kForwardBlockDisparities, right_span, W,
+                                channel_row(right), staged_right);
+    commit_staged<scalar_t>();
+    wait_staged<scalar_t>(false);
     __syncthreads();
 #pragma unroll 2
     for (int k = 0; k < kForwardChannels; ++k) {
@@ -165,8 +241,9 @@ constexpr int kChannelTile = N >= 8 ? 2 : 4;
 // Both kernels keep, per thread, a register window per channel that slides with d: right[w - d]
 // to the left, left[x + d] to the right, so each d costs one new feature value per channel.
 
-// Unstaged backward, for rows whose staged tile would not fit in shared memory (max_disp in the
-// thousands): one thread per pack of N pixels and kChannelTile<N> channels, reading global memory.
+// Unstaged backward, for rows whose staged tile would not fit in shared memory (max_disp above
+// about 1,050 in fp32): one thread per pack of N pixels and kChannelTile<N> channels, reading
+// global memory.
 template <typename scalar_t, int N>
 __global__ void gwc_volume_backward_unstaged_kernel(
     const scalar_t* __restrict__ grad, const scalar_t* __restrict__ left, const scalar_t* __restrict__ right,
@@ -243,9 +320,10 @@ __global__ void gwc_volume_backward_unstaged_kernel(
 
 // Staged backward. A block owns a tile of T columns of one row (b, g, h) and kStagedChannels
 // channels of group g. It stages in shared memory those channels' right[w - d] and left[x + d]
-// once, and the gradient rows kStagedRows disparities at a time, so each gradient value comes
-// from DRAM once and feeds both sums. The first half of the threads sums grad_left, the second
-// grad_right; each thread takes 4 pixels x kThreadChannels channels.
+// once, and the gradient rows kStagedRows disparities at a time into two buffers: the next chunk
+// is on its way while the current one is summed. Each gradient value comes from DRAM once and
+// feeds both sums. The first half of the threads sums grad_left, the second grad_right; each
+// thread takes 4 pixels x kThreadChannels channels.
 constexpr int kStagedRows = 16;
 constexpr int kStagedChannels = 8;
 constexpr int kThreadChannels = 4;  // two warps share a quad of pixels: fewer registers, more warps
@@ -264,15 +342,9 @@ __global__ void __launch_bounds__(kStagedMaxThreads, 2) gwc_volume_backward_stag
     int tile_width, int tiles_per_row, int chunks_per_group) {
   using acc_t = at::opmath_type<scalar_t>;
   constexpr int P = kStagedPixels, K = kThreadChannels;
-  // blockIdx.x = (row * tiles_per_row + tile) * chunks_per_group + chunk, row = (b * G + g) * H + h:
-  // the blocks that share a gradient row run side by side, so its re-reads hit L2.
-  const int chunk = blockIdx.x % chunks_per_group;
-  const int tile = (blockIdx.x / chunks_per_group) % tiles_per_row;
-  const int64_t row = blockIdx.x / (int64_t(chunks_per_group) * tiles_per_row);
-  const int h = row % H;
-  const int64_t bg = row / H;
-  const int g = bg % G;
-  const int64_t b = bg / G;
+  const auto block = block_position(chunks_per_group, tiles_per_row, G, H);
+  const int chunk = block.inner, tile = block.tile, h = block.h, g = block.g;
+  const int64_t bg = block.bg, b = block.b;
   const int group_channels = C / G;
   const int c0 = g * group_channels + chunk * kStagedChannels;
   const int channels = min(kStagedChannels, group_channels - chunk * kStagedChannels);
@@ -286,10 +358,10 @@ __global__ void __launch_bounds__(kStagedMaxThreads, 2) gwc_volume_backward_stag
   extern __shared__ unsigned char staged_bytes[];
   acc_t* const right_tile = reinterpret_cast<acc_t*>(staged_bytes);
   acc_t* const left_tile = right_tile + span / 4 * feature_stride;
-  acc_t* const grad_tile = left_tile + span / 4 * feature_stride;
+  acc_t* const grad_tiles = left_tile + span / 4 * feature_stride;  // two buffers, chunk parity
+  const int grad_tile_size = span / 4 * grad_stride;
   auto staged_right = [&](int k) { return QuadRow<acc_t, feature_stride>{right_tile + 4 * k}; };  // right[w0 - halo + v]
   auto staged_left = [&](int k) { return QuadRow<acc_t, feature_stride>{left_tile + 4 * k}; };    // left[w0 + u]
-  auto staged_grad = [&](int t) { return QuadRow<acc_t, grad_stride>{grad_tile + 4 * t}; };       // grad[d0 + t, w0 + u]
 
   const int64_t plane_size = int64_t(H) * W;
   const int64_t feature_row = ((b * C + c0) * H + h) * W;
@@ -297,31 +369,48 @@ __global__ void __launch_bounds__(kStagedMaxThreads, 2) gwc_volume_backward_stag
   const auto channel_row = [&](const scalar_t* features) {
     return [=](int k) { return k < channels ? features + feature_row + k * plane_size : nullptr; };
   };
-  stage_rows<scalar_t, N, 4, acc_t>(kStagedChannels, w0 - halo, span, W, channel_row(right), staged_right);
-  stage_rows<scalar_t, N, 4, acc_t>(kStagedChannels, w0, span, W, channel_row(left), staged_left);
+  // grad[d0 + t, w0 + u] into the buffer of chunk d0 / kStagedRows
+  const auto stage_grad_chunk = [&](int d0) {
+    acc_t* const tile = grad_tiles + (d0 / kStagedRows % 2) * grad_tile_size;
+    stage_rows_any<scalar_t, N>(
+        kStagedRows, w0, span, W,
+        [&](int t) { return d0 + t < D ? grad_row + int64_t(d0 + t) * plane_size : nullptr; },
+        [&](int t) { return QuadRow<acc_t, grad_stride>{tile + 4 * t}; });
+  };
+  stage_rows_any<scalar_t, N>(kStagedChannels, w0 - halo, span, W, channel_row(right), staged_right);
+  stage_rows_any<scalar_t, N>(kStagedChannels, w0, span, W, channel_row(left), staged_left);
+  stage_grad_chunk(0);
+  commit_staged<scalar_t>();
 
   const int side_threads = tile_width / P;  // threads per side and channel group
   const bool sums_left = int(threadIdx.x) < side_threads * (kStagedThreadsPerQuad / 2);
   const int k0 = threadIdx.x / side_threads % (kStagedThreadsPerQuad / 2) * K;  // channels k0 .. k0 + K
   const int quad = threadIdx.x % side_threads;  // this thread's pixels: w0 + 4 * quad + i
   acc_t acc[K][P], window[K][P];
-  __syncthreads();
-#pragma unroll
-  for (int k = 0; k < K; ++k) {
-#pragma unroll
-    for (int i = 0; i < P; ++i) {
-      acc[k][i] = acc_t(0);
-      // d = 0: right[w0 + 4q + i] sits at v = halo + 4q + i, left[w0 + 4q + i] at u = 4q + i
-      window[k][i] = sums_left ? staged_right(k0 + k).at(quad + halo / 4, i) : staged_left(k0 + k).at(quad, i);
-    }
-  }
 
   for (int d0 = 0; d0 < D; d0 += kStagedRows) {
-    __syncthreads();  // everyone is done with the previous chunk
-    stage_rows<scalar_t, N, 4, acc_t>(
-        kStagedRows, w0, span, W,
-        [&](int t) { return d0 + t < D ? grad_row + int64_t(d0 + t) * plane_size : nullptr; }, staged_grad);
+    // The buffer of chunk d0 + kStagedRows last held chunk d0 - kStagedRows, which everyone is
+    // done with (the barrier at the end of the previous iteration).
+    const bool prefetch = d0 + kStagedRows < D;
+    if (prefetch) {
+      stage_grad_chunk(d0 + kStagedRows);
+      commit_staged<scalar_t>();
+    }
+    wait_staged<scalar_t>(prefetch);
     __syncthreads();
+    if (d0 == 0) {
+#pragma unroll
+      for (int k = 0; k < K; ++k) {
+#pragma unroll
+        for (int i = 0; i < P; ++i) {
+          acc[k][i] = acc_t(0);
+          // d = 0: right[w0 + 4q + i] sits at v = halo + 4q + i, left[w0 + 4q + i] at u = 4q + i
+          window[k][i] = sums_left ? staged_right(k0 + k).at(quad + halo / 4, i) : staged_left(k0 + k).at(quad, i);
+        }
+      }
+    }
+    acc_t* const grad_tile = grad_tiles + (d0 / kStagedRows % 2) * grad_tile_size;
+    auto staged_grad = [&](int t) { return QuadRow<acc_t, grad_stride>{grad_tile + 4 * t}; };  // grad[d0 + t, w0 + u]
     if (sums_left) {
       // d = d0 + t: grad[d, w] at u = 4q + i; the next right[w - d - 1] at v = halo + 4q - d - 1
       const int right_quad = quad + (halo - d0) / 4;
@@ -357,6 +446,7 @@ __global__ void __launch_bounds__(kStagedMaxThreads, 2) gwc_volume_backward_stag
         }
       }
     }
+    __syncthreads();  // everyone is done with this chunk's buffer before it is staged again
   }
 
   const acc_t inv = acc_t(1) / acc_t(group_channels);
@@ -429,7 +519,7 @@ struct StagedTile {
 StagedTile staged_backward_tile(int64_t W, int64_t D, int64_t element_size, int device) {
   const int64_t halo = (D + kStagedRows - 1) / kStagedRows * kStagedRows;
   const auto bytes = [&](int64_t width) {
-    return (width + halo) / 4 * (kQuadStride<kStagedRows> + 2 * kQuadStride<kStagedChannels>) * element_size;
+    return (width + halo) / 4 * (2 * kQuadStride<kStagedRows> + 2 * kQuadStride<kStagedChannels>) * element_size;
   };
   int64_t width = std::min<int64_t>((W + kStagedTileStep - 1) / kStagedTileStep, kStagedMaxWidth / kStagedTileStep) *
                   kStagedTileStep;
