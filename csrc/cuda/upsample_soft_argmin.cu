@@ -11,6 +11,7 @@
 
 #include "../checks.h"
 #include "../linear_taps.h"
+#include "online_softmax.cuh"
 #include "pack.cuh"
 
 namespace msdc_ext {
@@ -117,24 +118,14 @@ __global__ void upsample_soft_argmin_forward_cuda_kernel(
   const PixelTaps<scalar_t> taps(cost + b * D * int64_t(H) * W, H, W, oh, ow, OH, OW);
   DisparityWalk<scalar_t> walk(taps, D, OD);
   const acc_t sign = negate ? acc_t(-1) : acc_t(1);
-  acc_t max_score = -std::numeric_limits<acc_t>::infinity(), sum_exp = acc_t(0), sum_k_exp = acc_t(0);
+  auto state = SoftmaxState<acc_t>::empty();
   acc_t k_value = acc_t(0);
   for (int k = 0; k < OD; ++k, k_value += acc_t(1)) {
     walk.move_to(k_value);
-    const acc_t s = sign * walk.score();
-    if (s > max_score || s != s) {  // rescale the running sums to the new maximum; NaN propagates
-      const acc_t rescale = fast_exp(max_score - s);
-      sum_exp = sum_exp * rescale + acc_t(1);
-      sum_k_exp = sum_k_exp * rescale + k_value;
-      max_score = s;
-    } else {
-      const acc_t e = s == max_score ? acc_t(1) : fast_exp(s - max_score);
-      sum_exp += e;
-      sum_k_exp += k_value * e;
-    }
+    state.add(sign * walk.score(), k_value);
   }
-  disparity[index] = sum_k_exp / sum_exp;
-  logsumexp[index] = max_score + log(sum_exp);
+  disparity[index] = state.sum_d_exp / state.sum_exp;
+  logsumexp[index] = state.max_score + log(state.sum_exp);
 }
 
 // Backward, stage 1, one thread per output pixel: grad_V[j] = sum_k wd(k, j) q_k with
