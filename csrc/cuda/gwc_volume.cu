@@ -333,8 +333,8 @@ constexpr int kStagedThreadsPerQuad = 2 * kStagedChannels / kThreadChannels;
 constexpr int kStagedMaxWidth = 256;
 constexpr int kStagedMaxThreads = kStagedMaxWidth / kStagedPixels * kStagedThreadsPerQuad;
 
-// At most 128 registers (2 blocks of the widest tile per SM). ptxas takes 96 in fp32 (session 9,
-// nvcc 13.0); a cap of 80 (3 blocks) made it spill in every dtype.
+// At most 128 registers (2 blocks of the widest tile per SM). ptxas takes 80 in fp32 and 119 in
+// bf16 (nvcc 13.0); with register staging a cap of 80 (3 blocks) made it spill in every dtype.
 template <typename scalar_t, int N>
 __global__ void __launch_bounds__(kStagedMaxThreads, 2) gwc_volume_backward_staged_kernel(
     const scalar_t* __restrict__ grad, const scalar_t* __restrict__ left, const scalar_t* __restrict__ right,
@@ -371,11 +371,11 @@ __global__ void __launch_bounds__(kStagedMaxThreads, 2) gwc_volume_backward_stag
   };
   // grad[d0 + t, w0 + u] into the buffer of chunk d0 / kStagedRows
   const auto stage_grad_chunk = [&](int d0) {
-    acc_t* const tile = grad_tiles + (d0 / kStagedRows % 2) * grad_tile_size;
+    acc_t* const buffer = grad_tiles + (d0 / kStagedRows % 2) * grad_tile_size;
     stage_rows_any<scalar_t, N>(
         kStagedRows, w0, span, W,
         [&](int t) { return d0 + t < D ? grad_row + int64_t(d0 + t) * plane_size : nullptr; },
-        [&](int t) { return QuadRow<acc_t, grad_stride>{tile + 4 * t}; });
+        [&](int t) { return QuadRow<acc_t, grad_stride>{buffer + 4 * t}; });
   };
   stage_rows_any<scalar_t, N>(kStagedChannels, w0 - halo, span, W, channel_row(right), staged_right);
   stage_rows_any<scalar_t, N>(kStagedChannels, w0, span, W, channel_row(left), staged_left);
