@@ -69,8 +69,8 @@ __device__ __forceinline__ void stage_rows(
 
 // The same copy without a round trip through registers, for tiles kept in the input type:
 // cp.async (sm_80+) moves each element straight to shared memory and the thread goes on, so a
-// block can have a whole chunk in flight while it sums the previous one. A pack's elements land
-// 4 (quad) or 1 apart, never 16-byte aligned in the odd-stride layout, hence element-wise copies.
+// block can have a whole chunk in flight while it sums the previous one. In the odd-stride quad
+// layout a pack's destination is 16-byte aligned in one quad of four only, hence element-wise copies.
 // The caller commits the group and waits for it (__pipeline_commit, __pipeline_wait_prior).
 template <typename scalar_t, int N, typename Source, typename Destination>
 __device__ __forceinline__ void stage_rows_async(
