@@ -4,9 +4,9 @@
 # the GPU microbenchmarks. Logs and JSON go under $OUT; a summary prints last.
 #   usage (on the device machine): bash benchmarks/device_run.sh [build] [test|test-cuda] [bench] [bench-ab]
 #                                  [sanitize] [bench-train] [train]
-# bench-ab times this tree's ops against a copy of another commit in $AB_BASE (default ab_base, which
-# is git-ignored: make it with `mkdir ab_base && git archive main | tar -x -C ab_base`, pass it in the
-# device call's carry); the build step builds it too, beside this tree.
+# bench-ab times this tree's ops against copies of other commits: AB_BASE names their folders (default
+# ab_base; ab_* folders are git-ignored: make one with `mkdir ab_base && git archive main | tar -x -C ab_base`
+# and pass it in the device call's carry); the build step builds them too, beside this tree.
 set -uo pipefail
 OUT=${OUT:-/tmp/msdc_out}
 mkdir -p "$OUT"
@@ -30,17 +30,19 @@ for step in $steps; do
   if [ "$(budget 1000)" -lt 20 ]; then note "$step skipped: deadline"; continue; fi
   case $step in
     build)
-      base_pid=
-      if [ -d "$AB_BASE" ]; then  # half the jobs each, side by side
-        export MAX_JOBS=$(( (MAX_JOBS + 1) / 2 ))
-        (cd "$AB_BASE" && FORCE_CUDA=1 python setup.py build_ext --inplace > "$OUT/build_ab_base.log" 2>&1) &
-        base_pid=$!
-      fi
+      bases=()
+      for base in $AB_BASE; do [ -d "$base" ] && bases+=("$base"); done
+      export MAX_JOBS=$(( (MAX_JOBS + ${#bases[@]}) / (1 + ${#bases[@]}) ))  # the jobs shared, side by side
+      pids=()
+      for base in "${bases[@]}"; do
+        (cd "$base" && FORCE_CUDA=1 python setup.py build_ext --inplace > "$OUT/build_$base.log" 2>&1) &
+        pids+=($!)
+      done
       FORCE_CUDA=1 python setup.py build_ext --inplace >> "$OUT/build.log" 2>&1
       rc=$?; grep -E "msdc_ext:|error" "$OUT/build.log" | head -20
-      if [ -n "$base_pid" ]; then
-        wait $base_pid || { tail -20 "$OUT/build_ab_base.log"; note "build of $AB_BASE FAILED"; }
-      fi
+      for i in "${!pids[@]}"; do
+        wait ${pids[$i]} || { tail -20 "$OUT/build_${bases[$i]}.log"; note "build of ${bases[$i]} FAILED"; }
+      done
       [ $rc -ne 0 ] && { tail -40 "$OUT/build.log"; note "build FAILED"; break; } ;;
     test)
       # PYTEST_ARGS: e.g. "-n 6" (pytest-xdist is in the device image) to fit a short call
@@ -69,10 +71,13 @@ for step in $steps; do
           --json "$OUT/ops_cuda_$dtype.json" 2>&1 | tee -a "$OUT/bench.log"
         rc=$((rc | $?))
       done ;;
-    bench-ab)  # BENCH_ARGS as for bench (--ops ..., --dtype ...); AB_ROUNDS alternations of base and this tree
-      timeout $(budget ${BENCH_SECONDS:-300}) python benchmarks/bench_ab.py --base "$AB_BASE" --rounds ${AB_ROUNDS:-2} \
-        --device cuda ${BENCH_ARGS:-} --json "$OUT/ab.json" 2>&1 | tee -a "$OUT/bench_ab.log"
-      rc=${PIPESTATUS[0]} ;;
+    bench-ab)  # BENCH_ARGS as for bench (--ops ..., --dtype ...); AB_ROUNDS alternations of each base and this tree
+      rc=0
+      for base in $AB_BASE; do
+        timeout $(budget ${BENCH_SECONDS:-300}) python benchmarks/bench_ab.py --base "$base" --rounds ${AB_ROUNDS:-2} \
+          --device cuda ${BENCH_ARGS:-} --json "$OUT/ab_$base.json" 2>&1 | tee -a "$OUT/bench_ab.log"
+        rc=$((rc | PIPESTATUS[0]))
+      done ;;
     bench-train)
       timeout $(budget 300) python benchmarks/bench_train.py --json "$OUT/train_cuda.json" 2>&1
       rc=$? ;;
