@@ -1,13 +1,14 @@
-"""A/B of the msdc_ext ops: bench_ops.py from a base tree and from this tree, alternated on one
-device, so that both sides see the same card, clocks and neighbours. GPU figures compare only
-within one run; this puts the baseline in the same run.
+"""A/B of the msdc_ext ops: this tree's bench_ops.py on a base tree's msdc_ext and on this tree's,
+alternated on one device, so that both sides see the same card, clocks, neighbours and timing
+code. GPU figures compare only within one run; this puts the baseline in the same run.
 
 The base tree is a built copy of another commit, for example main:
     mkdir ab_base && git archive main | tar -x -C ab_base
     (cd ab_base && python setup.py build_ext --inplace)   # device_run.sh's build step does this
     python benchmarks/bench_ab.py --base ab_base --rounds 2 --device cuda --ops gwc_volume --json ab.json
 Arguments after the known ones go to bench_ops.py (--device, --dtype, --ops, --repeats). Only
-msdc_ext is timed. The table gives each round's median ms and the ratio of the two medians.
+msdc_ext is timed, back to back (bench_ops' "ms"). The table gives each round's median ms and the
+ratio of the two medians.
 """
 import argparse
 import json
@@ -22,19 +23,18 @@ THIS_TREE = Path(__file__).resolve().parents[1]
 
 
 def bench(tree, bench_args, json_path):
-    """Runs tree's own bench_ops.py with tree's msdc_ext first on the path; returns its msdc_ext rows."""
-    script = tree / "benchmarks" / "bench_ops.py"
-    if not script.is_file():
-        raise SystemExit(f"--base: {tree} has no benchmarks/bench_ops.py; expected a copy of the repository")
-    ext_only = ["--ext-only"] if "--ext-only" in script.read_text() else []  # older trees time everything
-    command = [sys.executable, str(script), *ext_only, "--no-compile", "--json", str(json_path), *bench_args]
+    """Runs this tree's bench_ops.py with tree's msdc_ext first on the path; returns its msdc_ext rows."""
+    if not (tree / "msdc_ext" / "__init__.py").is_file():
+        raise SystemExit(f"--base: {tree} has no msdc_ext package; expected a copy of the repository")
+    script = THIS_TREE / "benchmarks" / "bench_ops.py"
+    command = [sys.executable, str(script), "--ext-only", "--no-compile", "--json", str(json_path), *bench_args]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tree), os.environ.get("PYTHONPATH", "")]))
     subprocess.run(command, cwd=tree, env=env, check=True, stdout=subprocess.DEVNULL)
     with open(json_path) as f:
         report = json.load(f)
-    imported = report["env"].get("msdc_ext")  # older trees do not say
-    if imported is not None and Path(imported).resolve().parent != tree:
-        raise SystemExit(f"bench_ops.py in {tree} imported msdc_ext from {imported}, not from that tree")
+    imported = Path(report["env"]["msdc_ext"]).resolve().parent
+    if imported != tree:
+        raise SystemExit(f"bench_ops.py imported msdc_ext from {imported}, not from {tree}")
     return report["env"], [row for row in report["results"] if row["impl"] == "msdc_ext"]
 
 

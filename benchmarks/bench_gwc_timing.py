@@ -2,9 +2,9 @@
 
 bench_ops.py times the op as a user calls it: autograd, one synchronized call per sample. This
 splits that figure: the same fwd+bwd through autograd, through the raw ops (no autograd), and
-replayed from a CUDA graph (GPU time alone), each timed synchronized per call (bench_ops' timer)
-and back to back (30 calls between two events, so the CPU runs ahead as in training). % copy is
-against a device-to-device copy in the same run; the bytes are bench_ops' for this op.
+replayed from a CUDA graph (GPU time alone), each timed with bench_ops' two timers: synchronized
+per call and back to back (the CPU runs ahead, as in training). % copy is against a
+device-to-device copy timed the same way in the same run; the bytes are bench_ops' for this op.
 
     python benchmarks/bench_gwc_timing.py             # the table
     ncu -k regex:gwc --launch-skip 2 --launch-count 2 python benchmarks/bench_gwc_timing.py --profile
@@ -14,23 +14,10 @@ import argparse
 import torch
 
 import msdc_ext
-from bench_ops import Case, copy_bandwidth, median_ms
+from bench_ops import Case, copy_bandwidth, timings_ms
 
 SHAPE = (8, 320, 40, 48, 64, 128)  # B, C, G, D, H, W
-WARMUP, REPEATS, BACK_TO_BACK = 5, 50, 30
-
-
-def back_to_back_ms(run, input_sets):
-    for i in range(WARMUP):
-        run(input_sets[i % len(input_sets)])
-    torch.cuda.synchronize()
-    start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-    start.record()
-    for i in range(BACK_TO_BACK):
-        run(input_sets[i % len(input_sets)])
-    end.record()
-    end.synchronize()
-    return start.elapsed_time(end) / BACK_TO_BACK
+WARMUP, REPEATS = 5, 30
 
 
 def main():
@@ -75,17 +62,15 @@ def main():
 
     copy_gbs = copy_bandwidth(case.bytes["fwd"], device, WARMUP, REPEATS)
     print(f"# {torch.cuda.get_device_name(device)}, torch {torch.__version__}, msdc_ext {msdc_ext.__file__}, "
-          f"copy {copy_gbs:.0f} GB/s")
-    print(f"{'path':<18}{'mode':<9}{'synced ms':>10}{'% copy':>8}{'back-to-back ms':>17}{'% copy':>8}")
+          f"copy {copy_gbs['ms']:.0f} GB/s back to back, {copy_gbs['synced ms']:.0f} GB/s synchronized")
+    print(f"{'path':<18}{'mode':<9}{'back-to-back ms':>16}{'% copy':>8}{'synced ms':>11}{'% copy':>8}")
     for name, run, mode in [("autograd", autograd_fwd_bwd, "fwd+bwd"), ("raw ops", raw_fwd_bwd, "fwd+bwd"),
                             ("CUDA graph", lambda inputs: graphs[id(inputs)].replay(), "fwd+bwd"),
                             ("raw ops", raw_fwd, "fwd"), ("raw ops", raw_bwd, "bwd")]:
-        synced = median_ms(run, case.input_sets, device, WARMUP, REPEATS)
-        overlapped = back_to_back_ms(run, case.input_sets)
-        cells = [(ms, case.bytes[mode] / ms / 1e6 / copy_gbs * 100) for ms in (synced, overlapped)]
-        print(f"{name:<18}{mode:<9}{cells[0][0]:10.3f}{cells[0][1]:7.1f}%{cells[1][0]:17.3f}{cells[1][1]:7.1f}%",
-              flush=True)
-
+        times = timings_ms(run, case.input_sets, device, WARMUP, REPEATS)
+        cells = "".join(f"{times[timing]:{width}.3f}{case.bytes[mode] / times[timing] / 1e6 / copy_gbs[timing]:8.1%}"
+                        for timing, width in (("ms", 16), ("synced ms", 11)))
+        print(f"{name:<18}{mode:<9}{cells}", flush=True)
 
 if __name__ == "__main__":
     main()

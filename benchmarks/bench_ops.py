@@ -1,9 +1,14 @@
 """Microbenchmarks of the msdc_ext ops against their PyTorch formulations.
 
-For each op and shape: forward, backward and forward+backward, each as the median of many
-timed runs (CUDA events on the GPU) over rotated input sets, in ms, GB/s of the bytes the op
-must move (inputs read once, outputs written once), % of a device-to-device copy measured in
-the same run, and the peak memory allocated beyond the inputs (CUDA only).
+For each op and shape: forward, backward and forward+backward over rotated input sets, in ms,
+GB/s of the bytes the op must move (inputs read once, outputs written once), % of a
+device-to-device copy timed the same way in the same run, and the peak memory allocated beyond
+the inputs (CUDA only). Each is timed two ways (CUDA events on the GPU), as medians over many samples:
+  - back to back (ms): a sample is BACK_TO_BACK calls in a row, so the CPU runs ahead as it does
+    in training and the time is the GPU's. This is how flash-attention's benchmarks time
+    (torch.utils.benchmark's timeit).
+  - synchronized (synced ms): a sample is one call from an idle GPU, so it also holds the CPU
+    time before the first kernel starts: Python, dispatch, autograd.
 
     python benchmarks/bench_ops.py --device cpu --json cpu.json
     python benchmarks/bench_ops.py --device cuda --dtype float32 --json $OUT/ops_cuda.json
@@ -46,34 +51,49 @@ def synchronize(device):
         torch.cuda.synchronize(device)
 
 
-def median_ms(run, input_sets, device, warmup, repeats):
-    """Median time of run(inputs) over `repeats` calls, cycling through the input sets."""
+BACK_TO_BACK = 10  # calls per back-to-back sample
+
+
+def median_ms(run, input_sets, device, warmup, repeats, calls=1):
+    """Median ms per call of run(inputs) over `repeats` samples of `calls` calls in a row, cycling
+    through the input sets; the device is idle when each sample starts."""
     for i in range(warmup):
         run(input_sets[i % len(input_sets)])
     synchronize(device)
     times = []
     for i in range(repeats):
-        inputs = input_sets[i % len(input_sets)]
+        batch = [input_sets[(i * calls + j) % len(input_sets)] for j in range(calls)]
         if device.type == "cuda":
             start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
             start.record()
-            run(inputs)
+            for inputs in batch:
+                run(inputs)
             end.record()
             end.synchronize()
-            times.append(start.elapsed_time(end))
+            times.append(start.elapsed_time(end) / calls)
         else:
             t0 = time.perf_counter()
-            run(inputs)
-            times.append((time.perf_counter() - t0) * 1e3)
+            for inputs in batch:
+                run(inputs)
+            times.append((time.perf_counter() - t0) * 1e3 / calls)
     return statistics.median(times)
 
 
+def timings_ms(run, input_sets, device, warmup, repeats):
+    """{"ms": back to back, "synced ms": synchronized} for run. On the CPU, where nothing runs
+    ahead, the two are one figure."""
+    back_to_back = median_ms(run, input_sets, device, warmup, repeats, BACK_TO_BACK if device.type == "cuda" else 1)
+    synced = median_ms(run, input_sets, device, 0, repeats) if device.type == "cuda" else back_to_back
+    return {"ms": back_to_back, "synced ms": synced}
+
+
 def copy_bandwidth(nbytes, device, warmup, repeats):
-    """GB/s of a device-to-device copy of nbytes (bytes read + bytes written)."""
+    """GB/s of a device-to-device copy of nbytes (bytes read + bytes written), timed both ways
+    ({"ms": ..., "synced ms": ...} keys, as timings_ms)."""
     sets = [(torch.empty(nbytes // 4, device=device).uniform_(), torch.empty(nbytes // 4, device=device))
             for _ in range(2)]
-    ms = median_ms(lambda s: s[1].copy_(s[0]), sets, device, warmup, repeats)
-    return 2 * nbytes / ms / 1e6
+    times = timings_ms(lambda s: s[1].copy_(s[0]), sets, device, warmup, repeats)
+    return {timing: 2 * nbytes / ms / 1e6 for timing, ms in times.items()}
 
 
 def peak_extra_mb(run, inputs, device):
@@ -188,7 +208,7 @@ def main():
     device = torch.device(args.device)
     dtype = getattr(torch, args.dtype)
     cuda = device.type == "cuda"
-    repeats = args.repeats or (50 if cuda else 5)
+    repeats = args.repeats or (30 if cuda else 5)
     warmup = 5 if cuda else 1
     n_sets = 3 if cuda else 1
     env = {
@@ -204,24 +224,30 @@ def main():
             continue
         case = Case(op, shape, dtype, device, n_sets, compile_reference=not args.no_compile)
         copy_gbs = copy_bandwidth(case.bytes["fwd"], device, warmup, repeats)
-        print(f"\n## {op} {label} {args.dtype}: copy {copy_gbs:.0f} GB/s", flush=True)
-        print(f"{'impl':<22}{'mode':<9}{'ms':>10}{'GB/s':>9}{'% copy':>8}{'peak MB':>10}{'speedup':>9}")
+        print(f"\n## {op} {label} {args.dtype}: copy {copy_gbs['ms']:.0f} GB/s back to back, "
+              f"{copy_gbs['synced ms']:.0f} GB/s synchronized", flush=True)
+        print(f"{'impl':<22}{'mode':<9}{'ms':>10}{'GB/s':>9}{'% copy':>8}{'synced ms':>11}{'% copy':>8}"
+              f"{'peak MB':>10}{'speedup':>9}")
         ext_ms = {}
         for impl in ["msdc_ext"] if args.ext_only else case.impls:
             runs, graphs = case.runners(impl)
             for mode, run in runs.items():
-                ms = median_ms(run, case.input_sets, device, warmup, repeats)
+                times = timings_ms(run, case.input_sets, device, warmup, repeats)
                 peak = peak_extra_mb(run, case.input_sets[0], device) if mode != "bwd" else None
+                ms, synced_ms = times["ms"], times["synced ms"]
                 gbs = case.bytes[mode] / ms / 1e6
                 if impl == "msdc_ext":
                     ext_ms[mode] = ms
                 row = {"op": op, "shape": label, "dims": shape, "dtype": args.dtype, "impl": impl, "mode": mode,
-                       "ms": ms, "GB/s": gbs, "pct_copy": 100 * gbs / copy_gbs, "copy_GB/s": copy_gbs,
-                       "peak_extra_MB": peak, "ext_speedup": ms / ext_ms[mode]}
+                       "ms": ms, "GB/s": gbs, "pct_copy": 100 * gbs / copy_gbs["ms"], "copy_GB/s": copy_gbs["ms"],
+                       "synced_ms": synced_ms,
+                       "synced_pct_copy": 100 * case.bytes[mode] / synced_ms / 1e6 / copy_gbs["synced ms"],
+                       "synced_copy_GB/s": copy_gbs["synced ms"], "peak_extra_MB": peak,
+                       "ext_speedup": ms / ext_ms[mode]}
                 results.append(row)
                 peak_text = f"{peak:10.0f}" if peak is not None else f"{'-':>10}"
-                print(f"{impl:<22}{mode:<9}{ms:10.3f}{gbs:9.0f}{row['pct_copy']:7.0f}%{peak_text}"
-                      f"{row['ext_speedup']:8.1f}x", flush=True)
+                print(f"{impl:<22}{mode:<9}{ms:10.3f}{gbs:9.0f}{row['pct_copy']:7.0f}%{synced_ms:11.3f}"
+                      f"{row['synced_pct_copy']:7.0f}%{peak_text}{row['ext_speedup']:8.1f}x", flush=True)
             graphs.clear()  # frees the retained autograd graphs before the next implementation
         del case
         if cuda:
