@@ -1,9 +1,9 @@
 """Where gwc_volume's forward+backward time goes, at GwcNet's shape (B8 C320 G40 D48 64x128, fp32).
 
-bench_ops.py times the op as a user calls it: autograd, one synchronized call per sample. This
-splits that figure: the same fwd+bwd through autograd, through the raw ops (no autograd), and
-replayed from a CUDA graph (GPU time alone), each timed with bench_ops' two timers: synchronized
-per call and back to back (the CPU runs ahead, as in training). % copy is against a
+bench_ops.py times the op as a user calls it, through autograd. This splits that figure: the same
+fwd+bwd through autograd, through the raw ops (no autograd), and replayed from a CUDA graph (GPU
+time alone), each timed with bench_ops' two timers: back to back (the CPU runs ahead, as in
+training) and synchronized per call. % copy is against a
 device-to-device copy timed the same way in the same run; the bytes are bench_ops' for this op.
 
     python benchmarks/bench_gwc_timing.py             # the table
@@ -71,6 +71,7 @@ def main():
         cells = "".join(f"{times[timing]:{width}.3f}{case.bytes[mode] / times[timing] / 1e6 / copy_gbs[timing]:8.1%}"
                         for timing, width in (("ms", 16), ("synced ms", 11)))
         print(f"{name:<18}{mode:<9}{cells}", flush=True)
+
 
 if __name__ == "__main__":
     main()

@@ -235,13 +235,13 @@ def main():
                 times = timings_ms(run, case.input_sets, device, warmup, repeats)
                 peak = peak_extra_mb(run, case.input_sets[0], device) if mode != "bwd" else None
                 ms, synced_ms = times["ms"], times["synced ms"]
-                gbs = case.bytes[mode] / ms / 1e6
+                gbs, synced_gbs = case.bytes[mode] / ms / 1e6, case.bytes[mode] / synced_ms / 1e6
                 if impl == "msdc_ext":
                     ext_ms[mode] = ms
                 row = {"op": op, "shape": label, "dims": shape, "dtype": args.dtype, "impl": impl, "mode": mode,
                        "ms": ms, "GB/s": gbs, "pct_copy": 100 * gbs / copy_gbs["ms"], "copy_GB/s": copy_gbs["ms"],
                        "synced_ms": synced_ms,
-                       "synced_pct_copy": 100 * case.bytes[mode] / synced_ms / 1e6 / copy_gbs["synced ms"],
+                       "synced_pct_copy": 100 * synced_gbs / copy_gbs["synced ms"],
                        "synced_copy_GB/s": copy_gbs["synced ms"], "peak_extra_MB": peak,
                        "ext_speedup": ms / ext_ms[mode]}
                 results.append(row)
