@@ -71,22 +71,34 @@ __device__ __forceinline__ void stage_rows(
 // cp.async (sm_80+) moves each element straight to shared memory and the thread goes on, so a
 // block can have a whole chunk in flight while it sums the previous one. In the odd-stride quad
 // layout a pack's destination is 16-byte aligned in one quad of four only, hence element-wise copies.
-// The caller commits the group and waits for it (__pipeline_commit, __pipeline_wait_prior).
+// Only the columns inside [0, W) are copied; zero_tile_margins zeroes the others once per tile.
+// Null rows get zeros. The caller commits the group and waits for it (commit_staged, wait_staged).
 template <typename scalar_t, int N, typename Source, typename Destination>
 __device__ __forceinline__ void stage_rows_async(
     int rows, int first, int length, int W, const Source& source, const Destination& destination) {
-  const int packs_per_row = length / N, packs = rows * packs_per_row;
-  for (int e = threadIdx.x; e < packs; e += blockDim.x) {
-    const int column = first + e % packs_per_row * N;
-    const scalar_t* row = source(e / packs_per_row);
-    const auto dst = destination(e / packs_per_row);
-    const int u = e % packs_per_row * N;
-    if (row != nullptr && column >= 0 && column < W) {
+  static_assert(N <= 4, "a pack must lie within one quad of the tile");
+  const int begin = max(first, 0), end = min(first + length, W);
+  if (begin >= end) return;
+  // (row, pack) of this thread's packs, stepped without a division per pack
+  const int packs_per_row = (end - begin) / N;
+  const int row_step = blockDim.x / packs_per_row, pack_step = blockDim.x % packs_per_row;
+  int row = threadIdx.x / packs_per_row, pack = threadIdx.x % packs_per_row;
+  while (row < rows) {
+    const scalar_t* src = source(row);
+    const int column = begin + pack * N;
+    scalar_t* const dst = &destination(row)[column - first];
+    if (src != nullptr) {
 #pragma unroll
-      for (int i = 0; i < N; ++i) __pipeline_memcpy_async(&dst[u + i], row + column + i, sizeof(scalar_t));
+      for (int i = 0; i < N; ++i) __pipeline_memcpy_async(dst + i, src + column + i, sizeof(scalar_t));
     } else {
 #pragma unroll
-      for (int i = 0; i < N; ++i) dst[u + i] = scalar_t(0);
+      for (int i = 0; i < N; ++i) dst[i] = scalar_t(0);
+    }
+    pack += pack_step;
+    row += row_step;
+    if (pack >= packs_per_row) {
+      pack -= packs_per_row;
+      ++row;
     }
   }
 }
@@ -103,6 +115,27 @@ __device__ __forceinline__ void stage_rows_any(
     stage_rows_async<scalar_t, N>(rows, first, length, W, source, destination);
   } else {
     stage_rows<scalar_t, N, 4, at::opmath_type<scalar_t>>(rows, first, length, W, source, destination);
+  }
+}
+
+// Before a tile's first stage_rows_any: zeroes its columns outside [0, W), which the asynchronous
+// copy leaves alone (stage_rows writes them itself). Those are the packs before column 0 and
+// those from column W on.
+template <typename scalar_t, int N, typename Destination>
+__device__ __forceinline__ void zero_tile_margins(
+    int rows, int first, int length, int W, const Destination& destination) {
+  if constexpr (kStagesAsync<scalar_t>) {
+    const int packs = length / N;
+    const int before = min(packs, max(0, -first) / N);
+    const int after = min(packs - before, max(0, first + length - W) / N);
+    const int per_row = before + after;
+    for (int e = threadIdx.x; e < rows * per_row; e += blockDim.x) {
+      const int j = e % per_row;
+      const int pack = j < before ? j : packs - after + (j - before);
+      const auto dst = destination(e / per_row);
+#pragma unroll
+      for (int i = 0; i < N; ++i) dst[pack * N + i] = scalar_t(0);
+    }
   }
 }
 
@@ -184,6 +217,9 @@ __global__ void gwc_volume_forward_cuda_kernel(
 #pragma unroll
     for (int i = 0; i < P; ++i) acc[j][i] = acc_t(0);
 
+  zero_tile_margins<scalar_t, N>(kForwardChannels, w0, T, W, staged_left);
+  zero_tile_margins<scalar_t, N>(kForwardChannels, w0 - d_first - kForwardBlockDisparities, right_span, W,
+                                 staged_right);
   for (int c0 = 0; c0 < group_channels; c0 += kForwardChannels) {
     __syncthreads();  // everyone is done with the previous channels
     const auto channel_row = [&](const scalar_t* features) {
@@ -377,6 +413,13 @@ __global__ void __launch_bounds__(kStagedMaxThreads, 2) gwc_volume_backward_stag
         [&](int t) { return d0 + t < D ? grad_row + int64_t(d0 + t) * plane_size : nullptr; },
         [&](int t) { return QuadRow<acc_t, grad_stride>{buffer + 4 * t}; });
   };
+  zero_tile_margins<scalar_t, N>(kStagedChannels, w0 - halo, span, W, staged_right);
+  zero_tile_margins<scalar_t, N>(kStagedChannels, w0, span, W, staged_left);
+  for (int buffer = 0; buffer < 2; ++buffer) {
+    zero_tile_margins<scalar_t, N>(kStagedRows, w0, span, W, [&](int t) {
+      return QuadRow<acc_t, grad_stride>{grad_tiles + buffer * grad_tile_size + 4 * t};
+    });
+  }
   stage_rows_any<scalar_t, N>(kStagedChannels, w0 - halo, span, W, channel_row(right), staged_right);
   stage_rows_any<scalar_t, N>(kStagedChannels, w0, span, W, channel_row(left), staged_left);
   stage_grad_chunk(0);
