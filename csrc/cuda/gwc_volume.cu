@@ -17,20 +17,49 @@
 namespace msdc_ext {
 namespace {
 
-// Shared tiles are stored quad by quad: column u of row r at (u / 4) * stride + 4 * r + u % 4,
-// stride = 4 * rows + 1. All lanes of a warp read the same row and offset of consecutive quads:
-// the stride is odd, so those reads hit 32 distinct banks, and each address is a per-thread
-// base plus a compile-time offset (a runtime row stride would cost a register per address).
+// Shared tiles are stored quad by quad: column u of row r at (u / 4) * stride + 4 * r + u % 4.
+// All lanes of a warp read the same row and offset of consecutive quads, and each address is a
+// per-thread base plus a compile-time offset (a runtime row stride would cost a register per
+// address). Two strides:
+//  - kOddQuadStride = 4 * rows + 1, for tiles read one column at a time: the stride is odd, so
+//    32 lanes hit 32 distinct banks;
+//  - kAlignedQuadStride = 4 * rows + 4, for tiles read a quad at a time (QuadRow::quad): quads
+//    are 16-byte aligned in fp32, so one 128-bit access moves four columns, and the stride is an
+//    odd number of 16-byte bank groups, so the eight lanes of each phase of that access hit
+//    distinct banks. Those tiles are also staged a pack, not an element, per copy.
 template <int rows>
-constexpr int kQuadStride = 4 * rows + 1;
+constexpr int kOddQuadStride = 4 * rows + 1;
+template <int rows>
+constexpr int kAlignedQuadStride = 4 * rows + 4;
 
 template <typename T, int kStride>
 struct QuadRow {
+  static constexpr bool kAligned = kStride % 4 == 0;
   T* values;  // the tile + 4 * row
   __device__ __forceinline__ T& at(int quad, int k) const {
     return values[quad * kStride + ((k >> 2) * kStride + (k & 3))];
   }
   __device__ __forceinline__ T& operator[](int u) const { return at(u >> 2, u & 3); }
+  // columns 4 * q .. 4 * q + 3 in one access
+  __device__ __forceinline__ Pack<T, 4> quad(int q) const {
+    static_assert(kAligned, "quad access needs the aligned layout");
+    return *reinterpret_cast<const Pack<T, 4>*>(values + q * kStride);
+  }
+  __device__ __forceinline__ void store_quad(int q, const Pack<T, 4>& pack) const {
+    static_assert(kAligned, "quad access needs the aligned layout");
+    *reinterpret_cast<Pack<T, 4>*>(values + q * kStride) = pack;
+  }
+  // columns 4 * q + offset .. 4 * q + offset + 3 (offset >= 0, a constant once unrolled): one
+  // access where they are a quad, two otherwise
+  __device__ __forceinline__ Pack<T, 4> columns(int q, int offset) const {
+    const Pack<T, 4> first = quad(q + offset / 4);
+    if (offset % 4 == 0) return first;
+    const Pack<T, 4> second = quad(q + offset / 4 + 1);
+    Pack<T, 4> out;
+#pragma unroll
+    for (int i = 0; i < 4; ++i) out.v[i] = i + offset % 4 < 4 ? first.v[i + offset % 4] : second.v[i + offset % 4 - 4];
+    return out;
+  }
 };
 
 // Copies columns [first, first + length) of `rows` global rows into shared rows, 0 outside
@@ -61,17 +90,27 @@ __device__ __forceinline__ void stage_rows(
       if (e >= packs) break;
       const auto dst = destination(e / packs_per_row);
       const int u = e % packs_per_row * N;
+      if constexpr (decltype(dst)::kAligned && N % 4 == 0) {
 #pragma unroll
-      for (int i = 0; i < N; ++i) dst[u + i] = acc_t(batch[j].v[i]);
+        for (int i0 = 0; i0 < N; i0 += 4) {
+          Pack<acc_t, 4> quad;
+#pragma unroll
+          for (int i = 0; i < 4; ++i) quad.v[i] = acc_t(batch[j].v[i0 + i]);
+          dst.store_quad((u + i0) / 4, quad);
+        }
+      } else {
+#pragma unroll
+        for (int i = 0; i < N; ++i) dst[u + i] = acc_t(batch[j].v[i]);
+      }
     }
   }
 }
 
 // The same copy without a round trip through registers, for tiles kept in the input type:
 // cp.async (sm_80+) moves each element straight to shared memory and the thread goes on, so a
-// block can have a whole chunk in flight while it sums the previous one. In the odd-stride quad
-// layout a pack's destination is 16-byte aligned in one quad of four only, hence element-wise copies.
-// Only the columns inside [0, W) are copied; zero_tile_margins zeroes the others once per tile.
+// block can have a whole chunk in flight while it sums the previous one. A pack (16 bytes at most)
+// is one copy into an aligned tile; in the odd-stride layout its destination is 16-byte aligned in
+// one quad of four only, hence element-wise copies there. Only the columns inside [0, W) are copied; zero_tile_margins zeroes the others once per tile.
 // Null rows get zeros. The caller commits the group and waits for it (commit_staged, wait_staged).
 template <typename scalar_t, int N, typename Source, typename Destination>
 __device__ __forceinline__ void stage_rows_async(
@@ -88,8 +127,12 @@ __device__ __forceinline__ void stage_rows_async(
     const int column = begin + pack * N;
     scalar_t* const dst = &destination(row)[column - first];
     if (src != nullptr) {
+      if constexpr (decltype(destination(row))::kAligned) {
+        __pipeline_memcpy_async(dst, src + column, N * sizeof(scalar_t));
+      } else {
 #pragma unroll
-      for (int i = 0; i < N; ++i) __pipeline_memcpy_async(dst + i, src + column + i, sizeof(scalar_t));
+        for (int i = 0; i < N; ++i) __pipeline_memcpy_async(dst + i, src + column + i, sizeof(scalar_t));
+      }
     } else {
 #pragma unroll
       for (int i = 0; i < N; ++i) dst[i] = scalar_t(0);
@@ -200,9 +243,9 @@ __global__ void gwc_volume_forward_cuda_kernel(
   const int64_t plane_size = int64_t(H) * W;
   const int64_t feature_row = ((b * C + int64_t(g) * group_channels) * H + h) * W;
 
-  constexpr int stride = kQuadStride<kForwardChannels>;
-  __shared__ acc_t staged_left_values[T / 4 * stride];
-  __shared__ acc_t staged_right_values[right_span / 4 * stride];
+  constexpr int stride = kAlignedQuadStride<kForwardChannels>;
+  __shared__ alignas(Pack<acc_t, 4>) acc_t staged_left_values[T / 4 * stride];
+  __shared__ alignas(Pack<acc_t, 4>) acc_t staged_right_values[right_span / 4 * stride];
   auto staged_left = [&](int k) { return QuadRow<acc_t, stride>{staged_left_values + 4 * k}; };  // left[w0 + u]
   auto staged_right = [&](int k) {  // right[w0 - d_first - 64 + v]
     return QuadRow<acc_t, stride>{staged_right_values + 4 * k};
@@ -211,6 +254,7 @@ __global__ void gwc_volume_forward_cuda_kernel(
   const int d_tile = d_first + threadIdx.x / 32 * J;  // disparities d_tile + j
   // right[w - d] with w = w0 + 4q + i, d = d_tile + j sits at v = 4 * right_quad + i - j
   const int right_quad = quad + (kForwardBlockDisparities - (d_tile - d_first)) / 4;
+  static_assert(J % 4 == 0, "the right window is whole quads");
   acc_t acc[J][P];
 #pragma unroll
   for (int j = 0; j < J; ++j)
@@ -231,17 +275,17 @@ __global__ void gwc_volume_forward_cuda_kernel(
     commit_staged<scalar_t>();
     wait_staged<scalar_t>(false);
     __syncthreads();
-#pragma unroll 2
+#pragma unroll 1
     for (int k = 0; k < kForwardChannels; ++k) {
-      acc_t left_values[P], right_values[P + J - 1];  // right_values[m] = right[w0 + 4q + m - (J - 1) - d_tile]
+      // right_quads[n / 4].v[n % 4] = right[w0 + 4q + n - J - d_tile]: v = 4 * right_quad + n - J
+      const Pack<acc_t, 4> left_quad = staged_left(k).quad(quad);
+      Pack<acc_t, 4> right_quads[(P + J) / 4];
 #pragma unroll
-      for (int i = 0; i < P; ++i) left_values[i] = staged_left(k).at(quad, i);
-#pragma unroll
-      for (int m = 0; m < P + J - 1; ++m) right_values[m] = staged_right(k).at(right_quad, m - (J - 1));
+      for (int n = 0; n < (P + J) / 4; ++n) right_quads[n] = staged_right(k).quad(right_quad - J / 4 + n);
 #pragma unroll
       for (int j = 0; j < J; ++j)
 #pragma unroll
-        for (int i = 0; i < P; ++i) acc[j][i] += left_values[i] * right_values[i - j + J - 1];
+        for (int i = 0; i < P; ++i) acc[j][i] += left_quad.v[i] * right_quads[(i - j + J) / 4].v[(i - j + J) % 4];
     }
   }
 
@@ -389,13 +433,14 @@ __global__ void __launch_bounds__(kStagedMaxThreads, 2) gwc_volume_backward_stag
   // grad[d, x + d] forward, by up to that many columns.
   const int halo = (D + kStagedRows - 1) / kStagedRows * kStagedRows;
   const int span = tile_width + halo;
-  constexpr int feature_stride = kQuadStride<kStagedChannels>, grad_stride = kQuadStride<kStagedRows>;
+  // the gradient rows are read a quad at a time, the feature rows one column at a time
+  constexpr int feature_stride = kOddQuadStride<kStagedChannels>, grad_stride = kAlignedQuadStride<kStagedRows>;
 
-  extern __shared__ unsigned char staged_bytes[];
-  acc_t* const right_tile = reinterpret_cast<acc_t*>(staged_bytes);
-  acc_t* const left_tile = right_tile + span / 4 * feature_stride;
-  acc_t* const grad_tiles = left_tile + span / 4 * feature_stride;  // two buffers, chunk parity
+  extern __shared__ __align__(32) unsigned char staged_bytes[];  // 32: a quad of fp64
+  acc_t* const grad_tiles = reinterpret_cast<acc_t*>(staged_bytes);  // two buffers, chunk parity
   const int grad_tile_size = span / 4 * grad_stride;
+  acc_t* const right_tile = grad_tiles + 2 * grad_tile_size;
+  acc_t* const left_tile = right_tile + span / 4 * feature_stride;
   auto staged_right = [&](int k) { return QuadRow<acc_t, feature_stride>{right_tile + 4 * k}; };  // right[w0 - halo + v]
   auto staged_left = [&](int k) { return QuadRow<acc_t, feature_stride>{left_tile + 4 * k}; };    // left[w0 + u]
 
@@ -459,13 +504,11 @@ __global__ void __launch_bounds__(kStagedMaxThreads, 2) gwc_volume_backward_stag
       const int right_quad = quad + (halo - d0) / 4;
 #pragma unroll
       for (int t = 0; t < kStagedRows; ++t) {
-        acc_t gradient[P];
-#pragma unroll
-        for (int i = 0; i < P; ++i) gradient[i] = staged_grad(t).at(quad, i);
+        const Pack<acc_t, P> gradient = staged_grad(t).quad(quad);
 #pragma unroll
         for (int k = 0; k < K; ++k) {
 #pragma unroll
-          for (int i = 0; i < P; ++i) acc[k][i] += gradient[i] * window[k][i];
+          for (int i = 0; i < P; ++i) acc[k][i] += gradient.v[i] * window[k][i];
 #pragma unroll
           for (int i = P - 1; i > 0; --i) window[k][i] = window[k][i - 1];
           window[k][0] = staged_right(k0 + k).at(right_quad, -t - 1);
@@ -476,13 +519,11 @@ __global__ void __launch_bounds__(kStagedMaxThreads, 2) gwc_volume_backward_stag
       const int grad_quad = quad + d0 / 4;
 #pragma unroll
       for (int t = 0; t < kStagedRows; ++t) {
-        acc_t gradient[P];
-#pragma unroll
-        for (int i = 0; i < P; ++i) gradient[i] = staged_grad(t).at(grad_quad, i + t);
+        const Pack<acc_t, P> gradient = staged_grad(t).columns(grad_quad, t);
 #pragma unroll
         for (int k = 0; k < K; ++k) {
 #pragma unroll
-          for (int i = 0; i < P; ++i) acc[k][i] += gradient[i] * window[k][i];
+          for (int i = 0; i < P; ++i) acc[k][i] += gradient.v[i] * window[k][i];
 #pragma unroll
           for (int i = 0; i < P - 1; ++i) window[k][i] = window[k][i + 1];
           window[k][P - 1] = staged_left(k0 + k).at(grad_quad, P + t);
@@ -562,7 +603,8 @@ struct StagedTile {
 StagedTile staged_backward_tile(int64_t W, int64_t D, int64_t element_size, int device) {
   const int64_t halo = (D + kStagedRows - 1) / kStagedRows * kStagedRows;
   const auto bytes = [&](int64_t width) {
-    return (width + halo) / 4 * (2 * kQuadStride<kStagedRows> + 2 * kQuadStride<kStagedChannels>) * element_size;
+    return (width + halo) / 4 * (2 * kAlignedQuadStride<kStagedRows> + 2 * kOddQuadStride<kStagedChannels>) *
+           element_size;
   };
   int64_t width = std::min<int64_t>((W + kStagedTileStep - 1) / kStagedTileStep, kStagedMaxWidth / kStagedTileStep) *
                   kStagedTileStep;
