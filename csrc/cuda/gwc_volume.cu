@@ -275,6 +275,7 @@ __global__ void gwc_volume_forward_cuda_kernel(
     commit_staged<scalar_t>();
     wait_staged<scalar_t>(false);
     __syncthreads();
+    // one channel at a time: two in flight take 72 registers in fp32, and 3 blocks per SM instead of 4
 #pragma unroll 1
     for (int k = 0; k < kForwardChannels; ++k) {
       // right_quads[n / 4].v[n % 4] = right[w0 + 4q + n - J - d_tile]: v = 4 * right_quad + n - J
@@ -413,7 +414,7 @@ constexpr int kStagedThreadsPerQuad = 2 * kStagedChannels / kThreadChannels;
 constexpr int kStagedMaxWidth = 256;
 constexpr int kStagedMaxThreads = kStagedMaxWidth / kStagedPixels * kStagedThreadsPerQuad;
 
-// At most 128 registers (2 blocks of the widest tile per SM). ptxas takes 80 in fp32 and 119 in
+// At most 128 registers (2 blocks of the widest tile per SM). ptxas takes 80 in fp32 and 111 in
 // bf16 (nvcc 13.0); with register staging a cap of 80 (3 blocks) made it spill in every dtype.
 template <typename scalar_t, int N>
 __global__ void __launch_bounds__(kStagedMaxThreads, 2) gwc_volume_backward_staged_kernel(
