@@ -110,8 +110,9 @@ __device__ __forceinline__ void stage_rows(
 // cp.async (sm_80+) moves each element straight to shared memory and the thread goes on, so a
 // block can have a whole chunk in flight while it sums the previous one. A pack (16 bytes at most)
 // is one copy into an aligned tile; in the odd-stride layout its destination is 16-byte aligned in
-// one quad of four only, hence element-wise copies there. Only the columns inside [0, W) are copied; zero_tile_margins zeroes the others once per tile.
-// Null rows get zeros. The caller commits the group and waits for it (commit_staged, wait_staged).
+// one quad of four only, hence element-wise copies there. Only the columns inside [0, W) are
+// copied; zero_tile_margins zeroes the others once per tile. Null rows get zeros. The caller
+// commits the group and waits for it (commit_staged, wait_staged).
 template <typename scalar_t, int N, typename Source, typename Destination>
 __device__ __forceinline__ void stage_rows_async(
     int rows, int first, int length, int W, const Source& source, const Destination& destination) {
