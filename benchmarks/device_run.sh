@@ -3,10 +3,11 @@
 # suite (CUDA included), compute-sanitizer memcheck and racecheck over the CUDA op tests, then
 # the GPU microbenchmarks. Logs and JSON go under $OUT; a summary prints last.
 #   usage (on the device machine): bash benchmarks/device_run.sh [build] [test|test-cuda] [bench] [bench-ab]
-#                                  [sanitize] [bench-train] [train]
+#                                  [sanitize] [timing] [ncu] [bench-train] [train]
 # bench-ab times this tree's ops against copies of other commits: AB_BASE names their folders (default
 # ab_base; ab_* folders are git-ignored: make one with `mkdir ab_base && git archive main | tar -x -C ab_base`
-# and pass it in the device call's carry); the build step builds them too, beside this tree.
+# and pass it in the device call's carry); the build step builds them too, beside this tree. timing and
+# ncu split gwc_volume's time (bench_gwc_timing.py) on this tree and on each AB_BASE tree.
 set -uo pipefail
 OUT=${OUT:-/tmp/msdc_out}
 mkdir -p "$OUT"
@@ -77,6 +78,22 @@ for step in $steps; do
         timeout $(budget ${BENCH_SECONDS:-300}) python benchmarks/bench_ab.py --base "$base" --rounds ${AB_ROUNDS:-2} \
           --device cuda ${BENCH_ARGS:-} --json "$OUT/ab_$base.json" 2>&1 | tee -a "$OUT/bench_ab.log"
         rc=$((rc | PIPESTATUS[0]))
+      done ;;
+    timing|ncu)  # this tree's bench_gwc_timing.py on each tree's msdc_ext: the same timing code on all
+      rc=0
+      for tree in . $AB_BASE; do
+        [ -d "$tree" ] || continue
+        name=$([ "$tree" = . ] && echo this || basename "$tree")
+        if [ "$step" = timing ]; then
+          command=(python "$PWD/benchmarks/bench_gwc_timing.py")
+        else  # the second fwd and bwd launches, at the card's own clocks
+          command=(ncu --clock-control none -k regex:gwc --launch-skip 2 --launch-count 2 --section SpeedOfLight
+                   --section Occupancy --section WarpStateStats --section MemoryWorkloadAnalysis
+                   python "$PWD/benchmarks/bench_gwc_timing.py" --profile)
+        fi
+        (cd "$tree" && PYTHONPATH=$PWD timeout $(budget 90) "${command[@]}") > "$OUT/${step}_$name.log" 2>&1
+        tree_rc=$?; rc=$((rc | tree_rc))
+        echo "-- $step $name rc=$tree_rc"; tail -${STEP_TAIL:-12} "$OUT/${step}_$name.log"
       done ;;
     bench-train)
       timeout $(budget 300) python benchmarks/bench_train.py --json "$OUT/train_cuda.json" 2>&1
