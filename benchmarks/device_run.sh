@@ -93,7 +93,7 @@ for step in $steps; do
         fi
         (cd "$tree" && PYTHONPATH=$PWD timeout $(budget 90) "${command[@]}") > "$OUT/${step}_$name.log" 2>&1
         tree_rc=$?; rc=$((rc | tree_rc))
-        echo "-- $step $name rc=$tree_rc"; tail -${STEP_TAIL:-12} "$OUT/${step}_$name.log"
+        echo "-- $step $name rc=$tree_rc"; tail -12 "$OUT/${step}_$name.log"
       done ;;
     bench-train)
       timeout $(budget 300) python benchmarks/bench_train.py --json "$OUT/train_cuda.json" 2>&1
