@@ -324,7 +324,7 @@ constexpr int kChannelTile = N >= 8 ? 2 : 4;
 // to the left, left[x + d] to the right, so each d costs one new feature value per channel.
 
 // Unstaged backward, for rows whose staged tile would not fit in shared memory (max_disp above
-// 1,008 in fp32): one thread per pack of N pixels and kChannelTile<N> channels, reading
+// 1,008 in fp32 on sm_90): one thread per pack of N pixels and kChannelTile<N> channels, reading
 // global memory.
 template <typename scalar_t, int N>
 __global__ void gwc_volume_backward_unstaged_kernel(
