@@ -40,6 +40,10 @@ struct SoftmaxState {  // no default member initializers: it lives in __shared__
     sum_d_exp = sum_d_exp * mine + other.sum_d_exp * theirs;
     max_score = top;
   }
+
+  // the soft-argmin's output and the statistic its backward needs
+  __device__ __forceinline__ acc_t expected_disparity() const { return sum_d_exp / sum_exp; }
+  __device__ __forceinline__ acc_t logsumexp() const { return max_score + log(sum_exp); }
 };
 
 }  // namespace msdc_ext

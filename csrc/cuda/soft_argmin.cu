@@ -68,8 +68,8 @@ __global__ void soft_argmin_forward_cuda_kernel(
   const int64_t out = b * P + p0;
 #pragma unroll
   for (int i = 0; i < N; ++i) {
-    disparity[out + i] = state[i].sum_d_exp / state[i].sum_exp;
-    logsumexp[out + i] = state[i].max_score + log(state[i].sum_exp);
+    disparity[out + i] = state[i].expected_disparity();
+    logsumexp[out + i] = state[i].logsumexp();
   }
 }
 

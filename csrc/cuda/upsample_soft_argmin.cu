@@ -124,8 +124,8 @@ __global__ void upsample_soft_argmin_forward_cuda_kernel(
     walk.move_to(k_value);
     state.add(sign * walk.score(), k_value);
   }
-  disparity[index] = state.sum_d_exp / state.sum_exp;
-  logsumexp[index] = state.max_score + log(state.sum_exp);
+  disparity[index] = state.expected_disparity();
+  logsumexp[index] = state.logsumexp();
 }
 
 // Backward, stage 1, one thread per output pixel: grad_V[j] = sum_k wd(k, j) q_k with
