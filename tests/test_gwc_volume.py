@@ -119,10 +119,13 @@ def test_misaligned_storage_offset(device, aligned):
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16, torch.bfloat16])
-# The last two: several column tiles, channel chunks and disparity blocks; and a max_disp whose
-# staged backward tile does not fit in shared memory, so the unstaged kernel runs.
+# Rows of up to 128 columns take the one-warp-per-row backward: odd widths, D > W, a partial
+# channel chunk (9 channels) and max_disp 1,700 included. Then rows of several column tiles,
+# channel chunks and disparity blocks (the staged backward), and a max_disp whose staged tile
+# does not fit in shared memory (the unstaged one).
 @pytest.mark.parametrize("shape", [(2, 40, 8, 64, 24, 10), (1, 12, 5, 37, 40, 3), (2, 320, 4, 128, 48, 40),
-                                   (1, 9, 3, 32, 12, 1), (1, 16, 2, 300, 70, 1), (1, 4, 2, 16, 1700, 2)])
+                                   (1, 9, 3, 32, 12, 1), (1, 4, 2, 16, 1700, 2), (1, 16, 2, 300, 70, 1),
+                                   (1, 4, 2, 132, 1100, 2)])
 def test_cpu_cuda_parity(dtype, shape):
     B, C, H, W, D, G = shape
     left, right = (torch.randn(B, C, H, W, dtype=torch.float64).to(dtype) for _ in range(2))

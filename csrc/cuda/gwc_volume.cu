@@ -201,19 +201,20 @@ __device__ __forceinline__ void wait_staged(bool keep_last_pending) {
   }
 }
 
-// Where a block lies in a [B, G, H, tiles_per_row, inner] grid (inner: disparity blocks in the
-// forward, channel chunks in the backward). The blocks of one row (b, g, h) are adjacent, so the
-// rows they share are re-read from L2.
-struct BlockPosition {
+// Where block (or warp) `index` lies in a [B, G, H, tiles_per_row, inner] grid (inner: disparity
+// blocks in the forward, channel chunks in the backward). The blocks of one row (b, g, h) are
+// adjacent, so the rows they share are re-read from L2.
+struct GridPosition {
   int inner, tile, h, g;
   int64_t bg, b;  // bg = b * G + g
 };
 
-__device__ __forceinline__ BlockPosition block_position(int inner_blocks, int tiles_per_row, int G, int H) {
-  BlockPosition p;
-  p.inner = blockIdx.x % inner_blocks;
-  p.tile = blockIdx.x / inner_blocks % tiles_per_row;
-  const int64_t row = blockIdx.x / (int64_t(inner_blocks) * tiles_per_row);  // (b * G + g) * H + h
+__device__ __forceinline__ GridPosition grid_position(int64_t index, int inner_blocks, int tiles_per_row, int G,
+                                                      int H) {
+  GridPosition p;
+  p.inner = index % inner_blocks;
+  p.tile = index / inner_blocks % tiles_per_row;
+  const int64_t row = index / (int64_t(inner_blocks) * tiles_per_row);  // (b * G + g) * H + h
   p.h = row % H;
   p.bg = row / H;
   p.g = p.bg % G;
@@ -237,7 +238,7 @@ __global__ void gwc_volume_forward_cuda_kernel(
   using acc_t = at::opmath_type<scalar_t>;
   constexpr int P = 4, J = kForwardDisparities, T = kForwardTile;
   constexpr int right_span = T + kForwardBlockDisparities;  // right[w0 - d_first - 64 ..) to w0 - d_first + T
-  const auto block = block_position(disparity_blocks, tiles_per_row, G, H);
+  const auto block = grid_position(blockIdx.x, disparity_blocks, tiles_per_row, G, H);
   const int d_first = block.inner * kForwardBlockDisparities, w0 = block.tile * T, h = block.h, g = block.g;
   const int64_t bg = block.bg, b = block.b;
   const int group_channels = C / G;
@@ -320,12 +321,13 @@ constexpr int kChannelTile = N >= 8 ? 2 : 4;
 // no atomics.
 //   grad_left[c, h, w]  = sum_d grad[g, d, h, w]     * right[c, h, w - d] / (C / G)
 //   grad_right[c, h, x] = sum_d grad[g, d, h, x + d] * left[c, h, x + d]  / (C / G)
-// Both kernels keep, per thread, a register window per channel that slides with d: right[w - d]
-// to the left, left[x + d] to the right, so each d costs one new feature value per channel.
+// The kernels keep, per thread, a register window per channel that slides with d: right[w - d]
+// to the left, and left[x + d] to the right (the unstaged and staged kernels) or the partial sums
+// of grad_right (the warp-row kernel), so each d costs one new value per channel and side.
 
-// Unstaged backward, for rows whose staged tile would not fit in shared memory (max_disp above
-// 1,008 in fp32 on sm_90): one thread per pack of N pixels and kChannelTile<N> channels, reading
-// global memory.
+// Unstaged backward, for rows wider than kWarpRowWidth whose staged tile would not fit in shared
+// memory (max_disp above 1,008 in fp32 on sm_90): one thread per pack of N pixels and
+// kChannelTile<N> channels, reading global memory.
 template <typename scalar_t, int N>
 __global__ void gwc_volume_backward_unstaged_kernel(
     const scalar_t* __restrict__ grad, const scalar_t* __restrict__ left, const scalar_t* __restrict__ right,
@@ -400,6 +402,172 @@ __global__ void gwc_volume_backward_unstaged_kernel(
   }
 }
 
+// Backward for rows of at most kWarpRowWidth columns: one warp covers the row, a quad of pixels
+// per lane, so each lane reads its quad of grad[d] once and feeds both sums with it, and no
+// gradient tile is staged. d runs from D - 1 down to 0.
+//  - grad_left: right[w - d] slides through a per-lane window, one shared-memory load per
+//    channel and step, as in the other kernels;
+//  - grad_right: the partial sums slide instead. The sum of x collects grad[d, x + d] * left[x + d]
+//    in the lane that holds pixel x + d, then moves one pixel to the left (one shuffle per channel
+//    and step), so that after d = 0 every lane holds the sums of its own pixels. The sums leaving
+//    lane 0 are of x < 0, which do not exist; those lane 31 takes in are of pixels from 128 on,
+//    which have no gradient.
+// A warp takes kWarpRowChannels channels of one row (b, g, h). The warps of a block take the
+// channel chunks of adjacent rows, so a gradient row that two of them read comes from L1 the
+// second time.
+constexpr int kWarpRowPixels = 4;
+constexpr int kWarpRowWidth = 32 * kWarpRowPixels;
+constexpr int kWarpRowWarps = 4;     // per block
+constexpr int kWarpRowPrefetch = 4;  // gradient rows in flight per lane
+template <typename acc_t>
+constexpr int kWarpRowChannels = sizeof(acc_t) == 8 ? 2 : 4;  // fp64 takes twice the registers
+
+// Pixels w .. w + 3 of a row in the accumulation type, 0 from column W on. W and w are multiples
+// of N, so a pack lies wholly inside or outside the row.
+template <typename scalar_t, int N>
+__device__ __forceinline__ Pack<at::opmath_type<scalar_t>, kWarpRowPixels> load_pixel_quad(
+    const scalar_t* row, int w, int W) {
+  constexpr int P = kWarpRowPixels, S = N < P ? N : P;
+  Pack<at::opmath_type<scalar_t>, P> quad;
+#pragma unroll
+  for (int i0 = 0; i0 < P; i0 += S) {
+    Pack<scalar_t, S> pack;
+#pragma unroll
+    for (int i = 0; i < S; ++i) pack.v[i] = scalar_t(0);
+    if (w + i0 < W) pack = load_pack<scalar_t, S>(row + w + i0);
+#pragma unroll
+    for (int i = 0; i < S; ++i) quad.v[i0 + i] = pack.v[i];
+  }
+  return quad;
+}
+
+template <typename scalar_t, int N>
+__global__ void __launch_bounds__(32 * kWarpRowWarps, 5) gwc_volume_backward_warp_row_kernel(
+    const scalar_t* __restrict__ grad, const scalar_t* __restrict__ left, const scalar_t* __restrict__ right,
+    scalar_t* __restrict__ grad_left, scalar_t* __restrict__ grad_right, int C, int G, int D, int H, int W,
+    int chunks_per_group, int64_t warps) {
+  using acc_t = at::opmath_type<scalar_t>;
+  constexpr int P = kWarpRowPixels, K = kWarpRowChannels<acc_t>, stride = kOddQuadStride<K>;
+  __shared__ acc_t staged_right_values[kWarpRowWarps][kWarpRowWidth / 4 * stride];
+  const int warp_in_block = threadIdx.x / 32, lane = threadIdx.x % 32;
+  const int64_t warp = int64_t(blockIdx.x) * kWarpRowWarps + warp_in_block;
+  if (warp >= warps) return;  // the whole warp: nothing below syncs more than a warp
+  const auto at = grid_position(warp, chunks_per_group, 1, G, H);
+  const int group_channels = C / G;
+  const int c0 = at.g * group_channels + at.inner * K;
+  const int channels = min(K, group_channels - at.inner * K);
+  const int64_t plane_size = int64_t(H) * W;
+  const int64_t feature_row = ((at.b * C + c0) * H + at.h) * W;
+  const scalar_t* grad_row = grad + at.bg * D * plane_size + int64_t(at.h) * W;
+  const int w = P * lane;  // this lane's pixels: w + i
+  auto staged_right = [&](int k) {  // right[c0 + k, h, u]
+    return QuadRow<acc_t, stride>{staged_right_values[warp_in_block] + 4 * k};
+  };
+
+  acc_t left_own[K][P], window[K][P], acc_left[K][P], acc_right[K][P];
+#pragma unroll
+  for (int k = 0; k < K; ++k) {
+    Pack<acc_t, P> left_quad{}, right_quad{};
+    if (k < channels) {
+      left_quad = load_pixel_quad<scalar_t, N>(left + feature_row + k * plane_size, w, W);
+      right_quad = load_pixel_quad<scalar_t, N>(right + feature_row + k * plane_size, w, W);
+    }
+#pragma unroll
+    for (int i = 0; i < P; ++i) {
+      left_own[k][i] = left_quad.v[i];
+      staged_right(k).at(lane, i) = right_quad.v[i];
+      acc_left[k][i] = acc_t(0);
+      acc_right[k][i] = acc_t(0);
+    }
+  }
+  __syncwarp();
+  // d = D - 1: window[k][i] = right[w + i - d], 0 left of the row (w < d)
+#pragma unroll
+  for (int k = 0; k < K; ++k)
+#pragma unroll
+    for (int i = 0; i < P; ++i) {
+      const int column = w + i - (D - 1);
+      window[k][i] = column >= 0 ? staged_right(k)[column] : acc_t(0);
+    }
+
+  const auto accumulate = [&](const Pack<acc_t, P>& gradient) {
+#pragma unroll
+    for (int k = 0; k < K; ++k)
+#pragma unroll
+      for (int i = 0; i < P; ++i) {
+        acc_left[k][i] += gradient.v[i] * window[k][i];
+        acc_right[k][i] += gradient.v[i] * left_own[k][i];
+      }
+  };
+  // from step d + 1 to step d: acc_right[k][i] becomes the sum of x = w + i - d, window[k][i] right[w + i - d]
+  const auto slide = [&](int d) {
+    const int column = w + P - 1 - d;
+#pragma unroll
+    for (int k = 0; k < K; ++k) {
+      const acc_t incoming = __shfl_down_sync(0xffffffffu, acc_right[k][0], 1);
+#pragma unroll
+      for (int i = 0; i < P - 1; ++i) {
+        acc_right[k][i] = acc_right[k][i + 1];
+        window[k][i] = window[k][i + 1];
+      }
+      acc_right[k][P - 1] = lane < 31 ? incoming : acc_t(0);
+      window[k][P - 1] = column >= 0 ? staged_right(k)[column] : acc_t(0);
+    }
+  };
+  const auto grad_quad = [&](int d) {
+    return load_pixel_quad<scalar_t, N>(grad_row + int64_t(d) * plane_size, w, W);
+  };
+
+  // ring[s % kWarpRowPrefetch] holds grad[d] of step s = D - 1 - d
+  Pack<acc_t, P> ring[kWarpRowPrefetch];
+#pragma unroll
+  for (int s = 0; s < kWarpRowPrefetch; ++s) {
+    ring[s] = Pack<acc_t, P>{};
+    if (s < D) ring[s] = grad_quad(D - 1 - s);
+  }
+  // step 0 (d = D - 1) starts the window and the sums; every later step slides first
+  accumulate(ring[0]);
+  if (D > kWarpRowPrefetch) ring[0] = grad_quad(D - 1 - kWarpRowPrefetch);
+  const auto step = [&](int d, Pack<acc_t, P>& slot) {
+    slide(d);
+    const Pack<acc_t, P> gradient = slot;
+    if (d >= kWarpRowPrefetch) slot = grad_quad(d - kWarpRowPrefetch);
+    accumulate(gradient);
+  };
+  // whole groups of kWarpRowPrefetch steps, then the rest: a group's ring slots and window
+  // shifts are fixed registers (a break inside the group would cost ~40 more)
+  const int whole_groups_end = 1 + (D - 1) / kWarpRowPrefetch * kWarpRowPrefetch;
+  int s0 = 1;
+  for (; s0 < whole_groups_end; s0 += kWarpRowPrefetch) {
+#pragma unroll
+    for (int j = 0; j < kWarpRowPrefetch; ++j) step(D - 1 - (s0 + j), ring[(1 + j) % kWarpRowPrefetch]);
+  }
+#pragma unroll
+  for (int j = 0; j < kWarpRowPrefetch - 1; ++j) {
+    if (s0 + j < D) step(D - 1 - (s0 + j), ring[(1 + j) % kWarpRowPrefetch]);
+  }
+
+  const acc_t inv = acc_t(1) / acc_t(group_channels);
+  constexpr int S = N < P ? N : P;  // store width: a pack of S lies wholly inside or outside the row
+#pragma unroll
+  for (int k = 0; k < K; ++k) {
+    if (k >= channels) break;
+#pragma unroll
+    for (int i0 = 0; i0 < P; i0 += S) {
+      if (w + i0 >= W) break;
+      Pack<scalar_t, S> out_left, out_right;
+#pragma unroll
+      for (int i = 0; i < S; ++i) {
+        out_left.v[i] = scalar_t(acc_left[k][i0 + i] * inv);
+        out_right.v[i] = scalar_t(acc_right[k][i0 + i] * inv);
+      }
+      const int64_t offset = feature_row + k * plane_size + w + i0;
+      store_pack<scalar_t, S>(grad_left + offset, out_left);
+      store_pack<scalar_t, S>(grad_right + offset, out_right);
+    }
+  }
+}
+
 // Staged backward. A block owns a tile of T columns of one row (b, g, h) and kStagedChannels
 // channels of group g. It stages in shared memory those channels' right[w - d] and left[x + d]
 // once, and the gradient rows kStagedRows disparities at a time into two buffers: the next chunk
@@ -424,7 +592,7 @@ __global__ void __launch_bounds__(kStagedMaxThreads, 2) gwc_volume_backward_stag
     int tile_width, int tiles_per_row, int chunks_per_group) {
   using acc_t = at::opmath_type<scalar_t>;
   constexpr int P = kStagedPixels, K = kThreadChannels;
-  const auto block = block_position(chunks_per_group, tiles_per_row, G, H);
+  const auto block = grid_position(blockIdx.x, chunks_per_group, tiles_per_row, G, H);
   const int chunk = block.inner, tile = block.tile, h = block.h, g = block.g;
   const int64_t bg = block.bg, b = block.b;
   const int group_channels = C / G;
@@ -643,8 +811,17 @@ std::tuple<at::Tensor, at::Tensor> gwc_volume_backward_kernel(
     auto* gr = grad_right.data_ptr<scalar_t>();
     with_pack_size<scalar_t>(W, {g, l, r, gl, gr}, [&](auto pack_size) {
       constexpr int N = decltype(pack_size)::value;
-      const auto staged = staged_backward_tile(W, D, sizeof(at::opmath_type<scalar_t>), grad.get_device());
-      if (staged.width > 0) {
+      if (W <= kWarpRowWidth) {
+        constexpr int K = kWarpRowChannels<at::opmath_type<scalar_t>>;
+        const int64_t chunks_per_group = (C / G + K - 1) / K;
+        const int64_t warps = B * G * H * chunks_per_group;
+        const int64_t blocks = (warps + kWarpRowWarps - 1) / kWarpRowWarps;
+        TORCH_CHECK(blocks <= std::numeric_limits<int>::max(), "gwc_volume backward on CUDA supports up to 2^31 - 1 ",
+                    "blocks of ", kWarpRowWarps, " rows x channel chunks, got ", blocks);
+        gwc_volume_backward_warp_row_kernel<scalar_t, N><<<blocks, 32 * kWarpRowWarps, 0, stream>>>(
+            g, l, r, gl, gr, C, G, D, H, W, chunks_per_group, warps);
+      } else if (const auto staged = staged_backward_tile(W, D, sizeof(at::opmath_type<scalar_t>), grad.get_device());
+                 staged.width > 0) {
         const auto kernel = gwc_volume_backward_staged_kernel<scalar_t, N>;
         if (staged.shared_bytes > kDefaultSharedBytes) {
           C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
