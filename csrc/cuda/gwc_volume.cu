@@ -203,14 +203,15 @@ __device__ __forceinline__ void wait_staged(bool keep_last_pending) {
 
 // Where block (or warp) `index` lies in a [B, G, H, tiles_per_row, inner] grid (inner: disparity
 // blocks in the forward, channel chunks in the backward). The blocks of one row (b, g, h) are
-// adjacent, so the rows they share are re-read from L2.
+// adjacent, so the rows they share are re-read from L2. Index stays blockIdx.x's unsigned int
+// where it can: 64-bit division made the forward 6-8 % slower at GwcNet's shape (H200).
 struct GridPosition {
   int inner, tile, h, g;
   int64_t bg, b;  // bg = b * G + g
 };
 
-__device__ __forceinline__ GridPosition grid_position(int64_t index, int inner_blocks, int tiles_per_row, int G,
-                                                      int H) {
+template <typename Index>
+__device__ __forceinline__ GridPosition grid_position(Index index, int inner_blocks, int tiles_per_row, int G, int H) {
   GridPosition p;
   p.inner = index % inner_blocks;
   p.tile = index / inner_blocks % tiles_per_row;
