@@ -405,7 +405,7 @@ __global__ void gwc_volume_backward_unstaged_kernel(
 
 // Backward for rows of at most kWarpRowWidth columns: one warp covers the row, a quad of pixels
 // per lane, so each lane reads its quad of grad[d] once and feeds both sums with it, and no
-// gradient tile is staged. d runs from D - 1 down to 0.
+// gradient tile is shared between lanes. d runs from D - 1 down to 0.
 //  - grad_left: right[w - d] slides through a per-lane window, one shared-memory load per
 //    channel and step, as in the other kernels;
 //  - grad_right: the partial sums slide instead. The sum of x collects grad[d, x + d] * left[x + d]
@@ -414,12 +414,18 @@ __global__ void gwc_volume_backward_unstaged_kernel(
 //    lane 0 are of x < 0, which do not exist; those lane 31 takes in are of pixels from 128 on,
 //    which have no gradient.
 // A warp takes kWarpRowChannels channels of one row (b, g, h). The warps of a block take the
-// channel chunks of adjacent rows, so a gradient row that two of them read comes from L1 the
+// channel chunks of adjacent rows, so a gradient row that two of them read comes from cache the
 // second time.
+// The kernel is bound by memory latency, so the gradient rows come ahead of use through cp.async
+// into a per-lane ring in shared memory: many rows in flight without a register each. At
+// GwcNet's shape on an H200 that took the backward from 70 % of copy bandwidth (four rows in
+// registers) to 82 %.
 constexpr int kWarpRowPixels = 4;
 constexpr int kWarpRowWidth = 32 * kWarpRowPixels;
 constexpr int kWarpRowWarps = 4;     // per block
-constexpr int kWarpRowPrefetch = 4;  // gradient rows in flight per lane
+constexpr int kWarpRowPrefetch = 8;  // gradient rows in flight per lane
+// __pipeline_wait_prior(n) waits for at most _CUDA_PIPELINE_MAX_STAGES pending groups, whatever n
+static_assert(kWarpRowPrefetch - 1 <= _CUDA_PIPELINE_MAX_STAGES, "the ring is deeper than the wait allows");
 template <typename acc_t>
 constexpr int kWarpRowChannels = sizeof(acc_t) == 8 ? 2 : 4;  // fp64 takes twice the registers
 
@@ -442,6 +448,17 @@ __device__ __forceinline__ Pack<at::opmath_type<scalar_t>, kWarpRowPixels> load_
   return quad;
 }
 
+// Starts the copy of S elements from global to shared memory. cp.async moves 4, 8 or 16 bytes;
+// a 2-byte piece (16-bit rows with odd alignment) goes through a register and lands at once.
+template <typename scalar_t, int S>
+__device__ __forceinline__ void copy_async(scalar_t* dst, const scalar_t* src) {
+  if constexpr (S * sizeof(scalar_t) >= 4) {
+    __pipeline_memcpy_async(dst, src, S * sizeof(scalar_t));
+  } else {
+    store_pack<scalar_t, S>(dst, load_pack<scalar_t, S>(src));
+  }
+}
+
 template <typename scalar_t, int N>
 __global__ void __launch_bounds__(32 * kWarpRowWarps, 5) gwc_volume_backward_warp_row_kernel(
     const scalar_t* __restrict__ grad, const scalar_t* __restrict__ left, const scalar_t* __restrict__ right,
@@ -449,7 +466,9 @@ __global__ void __launch_bounds__(32 * kWarpRowWarps, 5) gwc_volume_backward_war
     int chunks_per_group, int64_t warps) {
   using acc_t = at::opmath_type<scalar_t>;
   constexpr int P = kWarpRowPixels, K = kWarpRowChannels<acc_t>, stride = kOddQuadStride<K>;
+  constexpr int R = kWarpRowPrefetch;
   __shared__ acc_t staged_right_values[kWarpRowWarps][kWarpRowWidth / 4 * stride];
+  __shared__ alignas(sizeof(scalar_t) * P) scalar_t grad_ring_values[kWarpRowWarps][R][kWarpRowWidth];
   const int warp_in_block = threadIdx.x / 32, lane = threadIdx.x % 32;
   const int64_t warp = int64_t(blockIdx.x) * kWarpRowWarps + warp_in_block;
   if (warp >= warps) return;  // the whole warp: nothing below syncs more than a warp
@@ -515,41 +534,57 @@ __global__ void __launch_bounds__(32 * kWarpRowWarps, 5) gwc_volume_backward_war
       window[k][P - 1] = column >= 0 ? staged_right(k)[column] : acc_t(0);
     }
   };
-  const auto grad_quad = [&](int d) {
-    return load_pixel_quad<scalar_t, N>(grad_row + int64_t(d) * plane_size, w, W);
-  };
-
-  // ring[s % kWarpRowPrefetch] holds grad[d] of step s = D - 1 - d
-  Pack<acc_t, P> ring[kWarpRowPrefetch];
+  // Slot s % R of the ring holds this lane's quad of grad[D - 1 - s] for step s. Only this lane
+  // writes and reads its quads, so waiting for its own copies is enough. Columns from W on are
+  // never copied and stay 0.
+  constexpr int S = N < P ? N : P;  // copy width: a pack of S lies wholly inside or outside the row
+  scalar_t* const ring = &grad_ring_values[warp_in_block][0][w];
 #pragma unroll
-  for (int s = 0; s < kWarpRowPrefetch; ++s) {
-    ring[s] = Pack<acc_t, P>{};
-    if (s < D) ring[s] = grad_quad(D - 1 - s);
-  }
-  // step 0 (d = D - 1) starts the window and the sums; every later step slides first
-  accumulate(ring[0]);
-  if (D > kWarpRowPrefetch) ring[0] = grad_quad(D - 1 - kWarpRowPrefetch);
-  const auto step = [&](int d, Pack<acc_t, P>& slot) {
-    slide(d);
-    const Pack<acc_t, P> gradient = slot;
-    if (d >= kWarpRowPrefetch) slot = grad_quad(d - kWarpRowPrefetch);
+  for (int j = 0; j < R; ++j)
+#pragma unroll
+    for (int i = 0; i < P; ++i)
+      if (w + i >= W) ring[j * kWarpRowWidth + i] = scalar_t(0);
+  const scalar_t* next_source = grad_row + int64_t(D - 1) * plane_size + w;  // grad[d] of the next fetch
+  const auto fetch = [&](int s) {  // one commit group per step, empty past the last one
+    if (s < D) {
+      scalar_t* const slot = ring + (s % R) * kWarpRowWidth;
+#pragma unroll
+      for (int i0 = 0; i0 < P; i0 += S)
+        if (w + i0 < W) copy_async<scalar_t, S>(slot + i0, next_source + i0);
+      next_source -= plane_size;
+    }
+    __pipeline_commit();
+  };
+#pragma unroll
+  for (int s = 0; s < R; ++s) fetch(s);
+  const auto consume = [&](int s) {
+    __pipeline_wait_prior(R - 1);  // the group of step s has landed
+    const auto quad = load_pack<scalar_t, P>(ring + (s % R) * kWarpRowWidth);
+    Pack<acc_t, P> gradient;
+#pragma unroll
+    for (int i = 0; i < P; ++i) gradient.v[i] = quad.v[i];
     accumulate(gradient);
+    fetch(s + R);  // into the slot just read
   };
-  // whole groups of kWarpRowPrefetch steps, then the rest: a group's ring slots and window
-  // shifts are fixed registers (a break inside the group would cost ~40 more)
-  const int whole_groups_end = 1 + (D - 1) / kWarpRowPrefetch * kWarpRowPrefetch;
+  // step 0 (d = D - 1) starts the window and the sums; every later step slides first
+  consume(0);
+  const auto step = [&](int s) {
+    slide(D - 1 - s);
+    consume(s);
+  };
+  // groups of P steps, then the rest: after P slides the window and the sums are back in the
+  // same registers, so a group needs no moves (a break inside the group would cost ~40 more)
   int s0 = 1;
-  for (; s0 < whole_groups_end; s0 += kWarpRowPrefetch) {
+  for (; s0 + P <= D; s0 += P) {
 #pragma unroll
-    for (int j = 0; j < kWarpRowPrefetch; ++j) step(D - 1 - (s0 + j), ring[(1 + j) % kWarpRowPrefetch]);
+    for (int j = 0; j < P; ++j) step(s0 + j);
   }
 #pragma unroll
-  for (int j = 0; j < kWarpRowPrefetch - 1; ++j) {
-    if (s0 + j < D) step(D - 1 - (s0 + j), ring[(1 + j) % kWarpRowPrefetch]);
+  for (int j = 0; j < P - 1; ++j) {
+    if (s0 + j < D) step(s0 + j);
   }
 
   const acc_t inv = acc_t(1) / acc_t(group_channels);
-  constexpr int S = N < P ? N : P;  // store width: a pack of S lies wholly inside or outside the row
 #pragma unroll
   for (int k = 0; k < K; ++k) {
     if (k >= channels) break;
