@@ -537,7 +537,7 @@ __global__ void __launch_bounds__(32 * kWarpRowWarps, 5) gwc_volume_backward_war
   // Slot s % R of the ring holds this lane's quad of grad[D - 1 - s] for step s. Only this lane
   // writes and reads its quads, so waiting for its own copies is enough. Columns from W on are
   // never copied and stay 0.
-  constexpr int S = N < P ? N : P;  // copy width: a pack of S lies wholly inside or outside the row
+  constexpr int S = N < P ? N : P;  // copy and store width: a pack of S lies wholly inside or outside the row
   scalar_t* const ring = &grad_ring_values[warp_in_block][0][w];
 #pragma unroll
   for (int j = 0; j < R; ++j)
