@@ -4,16 +4,22 @@ A scene is a stack of layers, each defined in the left camera's image coordinate
 - a disparity field d(x, y): a slanted plane, optionally curved (quadratic bowl or ripple);
   |dd/dx| < 1 keeps every surface a monotonic map between the views, so it cannot fold;
 - a support mask: the whole frame (background), a ground plane below a horizon, or an object
-  (ellipse, rotated rectangle, convex polygon, noise blob);
-- a texture fixed to the surface: multi-octave procedural noise, stripes, or a crop of one of
-  scikit-image's sample photographs (never the Middlebury Motorcycle pair, which is for evaluation).
+  (ellipse, rotated rectangle, convex polygon, noise blob, a thin bar, or a lattice of bars);
+- a texture fixed to the surface: multi-octave procedural noise, a crop of one of scikit-image's
+  sample photographs (never the Middlebury Motorcycle pair, which is for evaluation), a nearly
+  flat colour (untextured), or a repetitive pattern (stripes, checks, dots).
+
+Object disparities are drawn with a density that rises towards max_disp, so that the near end of
+the range, where a network's range gap shows, holds as many labelled pixels as the far end.
 
 The left view shows, at every pixel, the layer with the largest disparity there (a z-buffer). A
 right pixel x' sees the surface point x with x - d(x, y) = x', found per layer by fixed-point
 iteration, and again the nearest layer wins. Both views sample the same continuous texture at the
 same surface point, so the disparity is exact and sub-pixel. A left pixel is occluded when, at its
 match x - d in the right view, another layer is nearer; it is out of frame when x - d < 0.
-Photometric differences between the views (gain, gamma, noise, blur) are applied last.
+With ``photometric`` on, the views also differ the way real cameras do: some surfaces carry a
+specular highlight that moves between the views and a per-view shading gain, and each view gets
+its own gain, gamma, blur and signal-dependent sensor noise.
 """
 import math
 from dataclasses import dataclass
@@ -38,10 +44,16 @@ class SyntheticConfig:
     width: int = 512
     max_disp: int = 192
     objects: tuple = (3, 9)  # inclusive range of foreground objects
-    natural_texture_prob: float = 0.5
+    thin_prob: float = 0.25  # share of the objects that are thin bars or lattices of bars
+    near_bias: float = 1.6  # object disparities have a density rising as d ** (near_bias - 1)
+    # texture kinds; procedural noise takes the rest
+    natural_texture_prob: float = 0.45
+    flat_texture_prob: float = 0.1
+    repetitive_texture_prob: float = 0.15
     curved_prob: float = 0.4
     ground_plane_prob: float = 0.5
-    photometric: bool = True  # view-dependent gain, gamma, noise and blur
+    specular_prob: float = 0.3  # surfaces with a highlight that moves between the views
+    photometric: bool = True  # the view-dependent effects: highlights, shading, gain, gamma, noise, blur
 
     def __post_init__(self):
         if self.height < 8 or self.width < 8:
@@ -50,6 +62,13 @@ class SyntheticConfig:
             raise ValueError(f"max_disp must be at least 2, got {self.max_disp}")
         if not (0 <= self.objects[0] <= self.objects[1]):
             raise ValueError(f"objects must be a (min, max) range with 0 <= min <= max, got {self.objects}")
+        textures = self.natural_texture_prob + self.flat_texture_prob + self.repetitive_texture_prob
+        probabilities = (self.thin_prob, self.natural_texture_prob, self.flat_texture_prob,
+                         self.repetitive_texture_prob, self.curved_prob, self.ground_plane_prob, self.specular_prob)
+        if not all(0 <= p <= 1 for p in probabilities) or textures > 1:
+            raise ValueError("the *_prob fields must lie in [0, 1], and the texture ones must sum to at most 1")
+        if self.near_bias <= 0:
+            raise ValueError(f"near_bias must be positive, got {self.near_bias}")
 
 
 def _uniform(g, lo, hi):
@@ -85,6 +104,38 @@ def _noise_texture(g, height, width):
     return (texture - low) / (high - low + 1e-6)
 
 
+def _flat_texture(g, height, width):
+    """A nearly uniform colour with a faint large-scale gradient: the untextured walls and sky
+    where only the context can tell the disparity."""
+    colour = torch.rand(3, 1, 1, generator=g) * 0.8 + 0.1
+    y, x = torch.meshgrid(torch.linspace(-1, 1, height), torch.linspace(-1, 1, width), indexing="ij")
+    slope = (torch.rand(2, generator=g) * 2 - 1) * 0.05
+    faint = 0.01 * F.interpolate(torch.rand(1, 1, 4, 8, generator=g), size=(height, width), mode="bilinear",
+                                 align_corners=False)[0]
+    return (colour + slope[0] * x + slope[1] * y + faint).clamp(0, 1)
+
+
+def _repetitive_texture(g, height, width):
+    """A periodic pattern (stripes, checks or dots, 6-24 texels a period, with soft edges so that
+    it stays band-limited) in two random colours: repeated structures whose matching cost has
+    many minima."""
+    y, x = torch.meshgrid(torch.arange(height, dtype=torch.float32), torch.arange(width, dtype=torch.float32),
+                          indexing="ij")
+    angle, period, sharpness = _uniform(g, 0, math.pi), _uniform(g, 6, 24), _uniform(g, 2, 6)
+    u = 2 * math.pi * (x * math.cos(angle) + y * math.sin(angle)) / period
+    v = 2 * math.pi * (-x * math.sin(angle) + y * math.cos(angle)) / period
+    kind = int(torch.randint(3, (), generator=g))
+    if kind == 0:
+        wave = torch.sin(u)
+    elif kind == 1:
+        wave = torch.sin(u) * torch.sin(v)
+    else:
+        wave = torch.cos(u) + torch.cos(v) - 1
+    pattern = torch.sigmoid(sharpness * wave)
+    a, b = torch.rand(3, 1, 1, generator=g), torch.rand(3, 1, 1, generator=g)
+    return a + (b - a) * pattern
+
+
 class _Layer:
     """One surface: disparity field, support mask and texture, all functions of left-view (x, y)."""
 
@@ -93,6 +144,8 @@ class _Layer:
         self.kind, self.texture = kind, texture
         self.cx, self.cy = _uniform(g, 0, W), _uniform(g, 0, H)
         self.rx, self.ry = _uniform(g, 0.04, 0.25) * W, _uniform(g, 0.06, 0.4) * H
+        if kind == "bar":  # a pole, wire or branch: long, and 1.5-8 px across
+            self.rx, self.ry = _uniform(g, 0.1, 0.45) * max(W, H), _uniform(g, 0.75, 4.0)
         self.angle = _uniform(g, 0, math.pi)
         lo, hi = disparity_range
         self.d0 = _uniform(g, lo, hi)
@@ -105,6 +158,8 @@ class _Layer:
             self.horizon = _uniform(g, 0.35, 0.7) * H
             self.gy = _uniform(g, 0.1, 0.6) * (config.max_disp * 0.9 - self.d0) / max(1.0, H - self.horizon)
             self.cy = self.horizon
+        if kind == "background":  # lifted so that its slant does not take the frame's corners below lo
+            self.d0 = max(self.d0, lo + abs(self.gx) * max(self.cx, W - self.cx) + abs(self.gy) * max(self.cy, H - self.cy))
         self.curve = None
         if torch.rand((), generator=g).item() < config.curved_prob:
             if torch.rand((), generator=g).item() < 0.5:  # bowl/dome: max slope 2 * k * extent / 2 <= 0.3
@@ -120,8 +175,20 @@ class _Layer:
             self.offsets = torch.rand(sides, generator=g) * 0.5 + 0.5
         if kind == "blob":
             self.blob = torch.rand(1, 1, 6, 6, generator=g)
+        if kind == "lattice":  # a fence or grille: bars whose gaps show what lies behind
+            self.period = _uniform(g, 8, 40)
+            self.bar_width = _uniform(g, 1.5, 0.5 * self.period)
+            self.crossed = torch.rand((), generator=g).item() < 0.5
         self.tex_scale = _uniform(g, 0.4, 1.6)
         self.tex_offset = (_uniform(g, 0, texture.shape[2]), _uniform(g, 0, texture.shape[1]))
+        # View-dependent appearance, drawn always (so `photometric` changes no geometry) and
+        # applied only with it: a shading gain per view, and a highlight that sits at another
+        # surface point in each view, as a specular reflection does.
+        self.view_effects = config.photometric
+        self.gains = (_uniform(g, 0.92, 1.08), _uniform(g, 0.92, 1.08))
+        self.highlight = (_uniform(g, 0, W), _uniform(g, 0, H), _uniform(g, 4, 0.15 * W), _uniform(g, 0.2, 0.7),
+                          _uniform(g, -0.05, 0.05) * W)
+        self.specular = torch.rand((), generator=g).item() < config.specular_prob
 
     def left_extent(self, height, width):
         """(x0, x1, y0, y1): a box of left-view coordinates outside which the mask is empty. It is
@@ -184,8 +251,13 @@ class _Layer:
         v = -dx * math.sin(self.angle) + dy * math.cos(self.angle)
         if self.kind == "ellipse":
             return (u / self.rx).square() + (v / self.ry).square() <= 1
-        if self.kind == "rectangle":
+        if self.kind in ("rectangle", "bar"):
             return (u.abs() <= self.rx) & (v.abs() <= self.ry)
+        if self.kind == "lattice":
+            bars = torch.remainder(u, self.period) < self.bar_width
+            if self.crossed:
+                bars |= torch.remainder(v, self.period) < self.bar_width
+            return (u.abs() <= self.rx) & (v.abs() <= self.ry) & bars
         if self.kind == "polygon":
             un, vn = u / self.rx, v / self.ry
             inside = (un.abs() <= 1.2) & (vn.abs() <= 1.2)  # bounded even if the normals leave a gap
@@ -197,14 +269,22 @@ class _Layer:
         field = F.grid_sample(self.blob, grid, mode="bicubic", align_corners=True).view(x.shape)
         return (field > 0.5) & ((u / self.rx).square() + (v / self.ry).square() <= 1)
 
-    def colour(self, x, y):
-        """Texture colours [3, N] at the N surface points (x, y) (1-D tensors)."""
+    def colour(self, x, y, view="left"):
+        """Colours [3, N] of the N surface points (x, y) (1-D tensors) as `view` sees them."""
         th, tw = self.texture.shape[1:]
         u = (x * self.tex_scale + self.tex_offset[0]) / (tw - 1) * 2 - 1
         v = (y * self.tex_scale + self.tex_offset[1]) / (th - 1) * 2 - 1
         grid = torch.stack([u, v], dim=-1).view(1, 1, -1, 2)
-        return F.grid_sample(self.texture[None], grid, mode="bilinear", padding_mode="reflection",
-                             align_corners=True)[0, :, 0]
+        colour = F.grid_sample(self.texture[None], grid, mode="bilinear", padding_mode="reflection",
+                               align_corners=True)[0, :, 0]
+        if not self.view_effects:
+            return colour
+        colour = colour * self.gains[view == "right"]
+        if self.specular:
+            hx, hy, radius, strength, shift = self.highlight
+            hx = hx + shift if view == "right" else hx
+            colour = colour + strength * torch.exp(-((x - hx).square() + (y - hy).square()) / (2 * radius**2))
+        return colour.clamp(0, 1)
 
     def source_x(self, x_right, y, iterations=4):
         """Left-view x of the surface point that the right view sees at x_right, the root of
@@ -221,18 +301,29 @@ def _make_layers(g, config):
     layers = []
 
     def texture():
-        if torch.rand((), generator=g).item() < config.natural_texture_prob:
+        pick = torch.rand((), generator=g).item()
+        if pick < config.natural_texture_prob:
             return _natural_texture(NATURAL_TEXTURES[int(torch.randint(len(NATURAL_TEXTURES), (), generator=g))])
+        pick -= config.natural_texture_prob
+        if pick < config.flat_texture_prob:
+            return _flat_texture(g, 144, 288)
+        if pick - config.flat_texture_prob < config.repetitive_texture_prob:
+            return _repetitive_texture(g, 144, 288)
         return _noise_texture(g, 144, 288)
 
-    far = _uniform(g, 0, 0.25) * max_disp
-    layers.append(_Layer(g, config, "background", (0.0, far), texture()))
+    # the background stays above 0.5 px: disparity 0 (infinitely far) counts as unlabelled
+    far = max(1.0, _uniform(g, 0, 0.5) * max_disp)
+    layers.append(_Layer(g, config, "background", (0.5, far), texture()))
     if torch.rand((), generator=g).item() < config.ground_plane_prob:
         layers.append(_Layer(g, config, "ground", (far, far + 0.1 * max_disp), texture()))
     count = int(torch.randint(config.objects[0], config.objects[1] + 1, (), generator=g))
     for _ in range(count):
-        kind = ("ellipse", "rectangle", "polygon", "blob")[int(torch.randint(4, (), generator=g))]
-        near = _uniform(g, far, 0.97 * max_disp)
+        if torch.rand((), generator=g).item() < config.thin_prob:
+            kind = ("bar", "lattice")[int(torch.randint(2, (), generator=g))]
+        else:
+            kind = ("ellipse", "rectangle", "polygon", "blob")[int(torch.randint(4, (), generator=g))]
+        # inverse-CDF draw of a density rising as t ** (near_bias - 1) over [far, 0.97 max_disp]
+        near = far + (0.97 * max_disp - far) * torch.rand((), generator=g).item() ** (1 / config.near_bias)
         layers.append(_Layer(g, config, kind, (max(far, near - 0.1 * max_disp), near), texture()))
     return layers
 
@@ -283,14 +374,14 @@ def _hidden(layers, front_k, front_d, x_other, y, view_of_other):
     return hidden
 
 
-def _shade(layers, winner, x, y):
+def _shade(layers, winner, x, y, view):
     """Each pixel takes the colour of its winning layer; every layer shades only its own pixels."""
     image = torch.zeros(3, y.numel())
     winner, x, y = winner.flatten(), x.flatten(), y.flatten()
     for k, layer in enumerate(layers):
         where = (winner == k).nonzero()[:, 0]
         if where.numel():
-            image[:, where] = layer.colour(x[where], y[where])
+            image[:, where] = layer.colour(x[where], y[where], view)
     return image
 
 
@@ -305,8 +396,10 @@ def _photometric(g, image):
         kernel = kernel / kernel.sum()
         image = F.conv2d(F.pad(image[:, None], (2, 2, 0, 0), mode="replicate"), kernel.view(1, 1, 1, 5))
         image = F.conv2d(F.pad(image, (0, 0, 2, 2), mode="replicate"), kernel.view(1, 1, 5, 1))[:, 0]
-    noise = _uniform(g, 0, 0.02)
-    return (image + noise * torch.randn(image.shape, generator=g)).clamp(0, 1)
+    # sensor noise: a read-noise floor and a shot-noise part that grows with the signal
+    read, shot = _uniform(g, 0, 0.02), _uniform(g, 0, 0.03)
+    sigma = read + shot * image.clamp(min=0).sqrt()
+    return (image + sigma * torch.randn(image.shape, generator=g)).clamp(0, 1)
 
 
 def render_stereo_pair(seed, config=None):
@@ -324,9 +417,9 @@ def render_stereo_pair(seed, config=None):
     y, x = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
 
     left_k, disparity, left_x = _front(layers, x, y, "left")
-    left = _shade(layers, left_k, left_x, y).view(3, H, W)
+    left = _shade(layers, left_k, left_x, y, "left").view(3, H, W)
     right_k, right_disparity, right_x = _front(layers, x, y, "right")
-    right = _shade(layers, right_k, right_x, y).view(3, H, W)
+    right = _shade(layers, right_k, right_x, y, "right").view(3, H, W)
 
     # A left pixel is visible in the right view iff, at its match x - d, no other layer is nearer;
     # symmetrically for right pixels at x' + d in the left view.
