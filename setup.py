@@ -11,6 +11,7 @@ Environment:
 """
 import glob
 import os
+import re
 import sys
 
 from setuptools import find_packages, setup
@@ -55,19 +56,29 @@ def extension():
         flush=True,
     )
     make = CUDAExtension if use_cuda else CppExtension
-    return make("msdc_ext._C", sources, extra_compile_args=extra, extra_link_args=link_flags,
-                define_macros=[("MSDC_EXT_WITH_CUDA", "1")] if use_cuda else [])
+    return make("msdc_ext._C", sources, extra_compile_args=extra, extra_link_args=link_flags)
+
+
+def version():
+    """msdc_ext.__version__, read from the source: the package can't be imported before it is built."""
+    with open(os.path.join(ROOT, "msdc_ext", "__init__.py")) as f:
+        return re.search(r'^__version__ = "([^"]+)"', f.read(), re.MULTILINE).group(1)
 
 
 setup(
     name="msdc_ext",
-    version="0.1.0",
+    version=version(),
     description="Fused C++/CUDA stereo-matching ops (cost volumes, soft-argmin) and the MSDC-Net model",
     packages=find_packages(include=["msdc_ext", "msdc_ext.*"]),
     package_data={"msdc_ext": ["weights/*.pt", "weights/*.md"]},
     python_requires=">=3.9",
-    install_requires=["torch>=2.4", "numpy", "opencv-python-headless", "scikit-image", "pyyaml", "tqdm", "tensorboard"],
-    extras_require={"test": ["pytest", "expecttest"]},
+    license="BSD-3-Clause",
+    install_requires=["torch>=2.4", "numpy"],
+    extras_require={
+        "data": ["opencv-python-headless", "scikit-image"],  # image files, the synthetic textures, the demo pair
+        "train": ["pyyaml", "tqdm", "tensorboard"],  # config files, progress bars, logging (with [data])
+        "test": ["pytest", "expecttest", "ruff"],
+    },
     ext_modules=[extension()],
     cmdclass={"build_ext": BuildExtension},
     zip_safe=False,

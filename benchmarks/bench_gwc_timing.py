@@ -12,9 +12,9 @@ device-to-device copy timed the same way in the same run; the bytes are bench_op
 import argparse
 
 import torch
+from bench_ops import Case, copy_bandwidth, timings_ms
 
 import msdc_ext
-from bench_ops import Case, copy_bandwidth, timings_ms
 
 SHAPE = (8, 320, 40, 48, 64, 128)  # B, C, G, D, H, W
 WARMUP, REPEATS = 5, 30

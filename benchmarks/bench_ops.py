@@ -198,7 +198,8 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--dtype", default="float32", choices=["float32", "float64", "float16", "bfloat16"])
-    parser.add_argument("--ops", nargs="*", default=["cost_volume", "soft_argmin", "gwc_volume", "upsample_soft_argmin"])
+    parser.add_argument("--ops", nargs="*",
+                        default=["cost_volume", "soft_argmin", "gwc_volume", "upsample_soft_argmin"])
     parser.add_argument("--repeats", type=int, default=None, help="timed runs per measurement")
     parser.add_argument("--no-compile", action="store_true", help="skip torch.compile(reference)")
     parser.add_argument("--ext-only", action="store_true", help="time msdc_ext alone (bench_ab.py's A/B runs)")

@@ -40,7 +40,8 @@ def main():
         rate = pairs_per_second(workers, args.pairs, config)
         rows.append({"workers": workers, "pairs_per_s": rate, "size": f"{args.height}x{args.width}",
                      "cpus": os.cpu_count()})
-        print(f"{args.height}x{args.width}, max_disp {args.max_disp}, workers={workers}: {rate:.1f} pairs/s", flush=True)
+        print(f"{args.width}x{args.height}, max_disp {args.max_disp}, workers={workers}: {rate:.1f} pairs/s",
+              flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)

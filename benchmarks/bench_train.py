@@ -65,8 +65,8 @@ def main():
         if device.type == "cuda":
             torch.cuda.empty_cache()
     if not args.small:
-        for label, ops_impl, dtype in (("reference_fp32", "reference", torch.float32), ("ext_fp32", "ext", torch.float32),
-                                       ("ext_bf16", "ext", torch.bfloat16)):
+        for label, ops_impl, dtype in (("reference_fp32", "reference", torch.float32),
+                                       ("ext_fp32", "ext", torch.float32), ("ext_bf16", "ext", torch.bfloat16)):
             report["op_share"][label] = op_share(device, args.batch, args.height, args.width, 192, ops_impl, dtype)
             print(f"op times {label}: " + ", ".join(f"{k} {v:.2f}" for k, v in report["op_share"][label].items()),
                   flush=True)

@@ -11,8 +11,10 @@ import numpy as np
 from msdc_ext.data.io import colorize_disparity, write_png
 from msdc_ext.data.synthetic import SyntheticConfig, render_stereo_pair
 
+PATH = os.path.join(os.path.dirname(__file__), "synthetic_examples.png")
 
-def main(seeds=(0, 1, 2, 3), path=os.path.join(os.path.dirname(__file__), "synthetic_examples.png")):
+
+def main(seeds=(0, 1, 2, 3), path=PATH):
     config = SyntheticConfig(height=256, width=512, max_disp=192)
     rows = []
     for seed in seeds:

@@ -10,8 +10,16 @@ except ImportError as error:  # pragma: no cover - only hit on a broken install
     ) from error
 
 from .ops import (  # noqa: E402
-    CostVolume, GwcVolume, SoftArgmin, UpsampleSoftArgmin, correlation_volume, cost_volume, gwc_volume,
-    soft_argmin, upsample_soft_argmin)
+    CostVolume,
+    GwcVolume,
+    SoftArgmin,
+    UpsampleSoftArgmin,
+    correlation_volume,
+    cost_volume,
+    gwc_volume,
+    soft_argmin,
+    upsample_soft_argmin,
+)
 
 __all__ = ["cost_volume", "gwc_volume", "correlation_volume", "soft_argmin", "upsample_soft_argmin",
            "CostVolume", "GwcVolume", "SoftArgmin", "UpsampleSoftArgmin"]

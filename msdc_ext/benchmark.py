@@ -10,8 +10,8 @@ import time
 import torch
 
 from . import ops, reference
-from .losses import msdc_smooth_l1
 from .models import MSDCNet, msdcnet_small
+from .train import train_step
 
 __all__ = ["train_step_throughput", "op_share"]
 
@@ -22,8 +22,9 @@ def _sync(device):
 
 
 def train_step_throughput(device, batch=8, height=256, width=512, max_disp=192, ops_impl="ext", amp="none",
-                          compile=False, steps=10, warmup=3, small=False):
-    """Median samples/s and peak memory (GB, CUDA only) of one training step."""
+                          compile=False, steps=10, warmup=3, small=False, progress=None):
+    """Median samples/s and peak memory (GB, CUDA only) of one training step, the one `train` runs
+    (`msdc_ext.train.train_step`). `amp` is a resolved mode; `progress` is called after each step."""
     device = torch.device(device)
     torch.backends.cudnn.benchmark = True
     model = (msdcnet_small if small else MSDCNet)(max_disp=max_disp, ops=ops_impl).to(device).train()
@@ -33,21 +34,12 @@ def train_step_throughput(device, batch=8, height=256, width=512, max_disp=192, 
     left = torch.rand(batch, 3, height, width, generator=generator).to(device)
     right = torch.rand(batch, 3, height, width, generator=generator).to(device)
     gt = (torch.rand(batch, height, width, generator=generator) * (max_disp - 1)).to(device)
-    dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(amp)
     scaler = torch.amp.GradScaler(device.type) if amp == "fp16" else None
 
     def step():
-        with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
-            pred = forward(left, right)
-        loss = msdc_smooth_l1(pred.float(), gt, max_disp)
-        optimizer.zero_grad(set_to_none=True)
-        if scaler is None:
-            loss.backward()
-            optimizer.step()
-        else:
-            scaler.scale(loss).backward()
-            scaler.step(optimizer)
-            scaler.update()
+        train_step(forward, model.parameters(), optimizer, scaler, left, right, gt, None, max_disp, amp)
+        if progress is not None:
+            progress()
 
     for _ in range(warmup):
         step()

@@ -1,105 +1,110 @@
-"""Command line: `python -m msdc_ext train|eval|predict|demo|bench`."""
+"""Command line: `python -m msdc_ext train|eval|predict|demo|bench`.
+
+Each command parses its flags and calls the library. A bad request (a flag, a file, a device, a
+checkpoint) ends with one line on stderr, `python -m msdc_ext <command>: <what is wrong>`, and
+exit code 2; `--debug` shows the traceback instead.
+"""
 import argparse
 import dataclasses
+import inspect
 import json
 import os
+import sys
 import time
 import typing
 
 import numpy as np
 import torch
 
-from . import train as training
+from .config import TrainConfig, field_help
 from .data import io
+from .data.datasets import DATASETS, make_dataset
+from .data.synthetic import SyntheticConfig
+from .inference import DISPARITY_BANDS, evaluate, load_checkpoint, predict_disparity
+from .metrics import disparity_metrics
+from .runtime import AMP_MODES, progress_bar, resolve_amp, resolve_device
 
 DEFAULT_WEIGHTS = os.path.join(os.path.dirname(__file__), "weights", "msdcnet_synthetic.pt")
+TRAIN_EXAMPLE = """example, a run that trains on 2 CPU cores (the compact network at the paper's range):
+  python -m msdc_ext train --model compact --crop 128 256 --batch-size 4 --workers 1 \\
+      --out-dir runs/compact --time-limit 3600 --resume auto
+then the same command again to go on from runs/compact/checkpoint.pt."""
 
 
-def _device(name):
-    if name:
-        return torch.device(name)
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+class _Formatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the descriptions' line breaks; appends its default to every option's help."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if action.option_strings and "(default" not in text and action.default is not argparse.SUPPRESS:
+            text += " (default: %(default)s)"
+        return text
 
 
 def _load(path, device):
     if path == DEFAULT_WEIGHTS and not os.path.isfile(path):
-        raise SystemExit(f"the bundled weights {path} are missing from this install; pass --checkpoint")
-    return training.load_checkpoint(path, device)
+        raise FileNotFoundError(f"the bundled weights {path} are missing from this install; pass --checkpoint")
+    return load_checkpoint(path, device)
 
 
-def _write_outputs(out_dir, disparity, max_disp):
+def _write_outputs(out_dir, disparity, max_disp, legend):
     """Colour PNG, KITTI 16-bit PNG and PFM of one [H, W] disparity map; returns the paths."""
     os.makedirs(out_dir, exist_ok=True)
     paths = {name: os.path.join(out_dir, name) for name in ("disparity.png", "disparity_kitti.png", "disparity.pfm")}
-    io.write_png(paths["disparity.png"], io.colorize_disparity(disparity, max_disp))
+    colour = io.colorize_disparity(disparity, max_disp)
+    if legend:
+        colour = io.add_colour_bar(colour, io._cv2().COLORMAP_TURBO, max_disp, "disparity (px)", note=None)
+    io.write_png(paths["disparity.png"], colour)
     io.write_kitti_disparity(paths["disparity_kitti.png"], np.clip(disparity, 0, None))
     io.write_pfm(paths["disparity.pfm"], disparity)
     return paths
 
 
-def _images(left_path, right_path, device):
-    left = torch.from_numpy(io.read_image(left_path)).permute(2, 0, 1)[None].to(device)
-    right = torch.from_numpy(io.read_image(right_path)).permute(2, 0, 1)[None].to(device)
+def _pair(left, right, left_name, right_name):
+    """[1, 3, H, W] tensors of two views, which must be the same size."""
     if left.shape != right.shape:
-        raise SystemExit(f"left {tuple(left.shape[2:])} and right {tuple(right.shape[2:])} images differ in size")
-    return left, right
+        raise ValueError(f"the left image {left_name} is {left.shape[2]}x{left.shape[1]} (WxH) but the right image "
+                         f"{right_name} is {right.shape[2]}x{right.shape[1]}; a stereo pair has one size")
+    return left[None], right[None]
 
 
 def predict(args):
-    device = _device(args.device)
+    device = resolve_device(args.device)
+    amp = resolve_amp(args.amp, device)
+    left, right = _pair(io.image_tensor(io.read_image(args.left)), io.image_tensor(io.read_image(args.right)),
+                        args.left, args.right)
     model, config = _load(args.checkpoint, device)
-    left, right = _images(args.left, args.right, device)
     start = time.perf_counter()
-    disparity = training.predict_disparity(model, left, right, args.amp)[0].cpu().numpy()
+    disparity = predict_disparity(model, left.to(device), right.to(device), amp)[0].cpu().numpy()
     elapsed = time.perf_counter() - start
-    paths = _write_outputs(args.out, disparity, config["max_disp"])
+    paths = _write_outputs(args.out, disparity, config["max_disp"], args.legend)
     print(f"{left.shape[3]}x{left.shape[2]} in {elapsed:.2f} s on {device}: " + ", ".join(paths.values()))
 
 
-def _eval_dataset(args, max_disp):
-    from .data import datasets
-
-    if args.dataset == "synthetic":
-        from .data.synthetic import SyntheticConfig
-
-        # seed + 1 is the training loop's validation seed: held out from training (seed)
-        synthetic = SyntheticConfig(height=args.height, width=args.width, max_disp=max_disp)
-        return datasets.Synthetic(args.limit or 64, synthetic, seed=args.seed + 1)
-    if not args.root:
-        raise SystemExit(f"--root is required for --dataset {args.dataset}")
-    if args.dataset == "sceneflow":
-        return datasets.SceneFlow(args.root, "test")
-    if args.dataset == "middlebury":
-        return datasets.Middlebury2014(args.root)
-    kitti = datasets.KITTI2015 if args.dataset == "kitti2015" else datasets.KITTI2012
-    return kitti(args.root, args.split)
+def _print_metrics(name, metrics):
+    line = (f"{name}: EPE {metrics['epe']:.3f} px  >1px {metrics['bad_1']:.2f} %  >2px {metrics['bad_2']:.2f} %  "
+            f">3px {metrics['bad_3']:.2f} %  >5px {metrics['bad_5']:.2f} %  D1 {metrics['d1_all']:.2f} %  "
+            f"RMS {metrics['rms']:.3f}  ({metrics['pixels']} px)")
+    print(line)
+    for key, band in metrics.items():
+        if key.startswith("band_") and band["pixels"]:
+            lo, hi = key.split("_")[1:]
+            print(f"  gt {lo}-{hi} px: EPE {band['epe']:.3f} px  >3px {band['bad_3']:.2f} %  ({band['pixels']} px)")
 
 
-def evaluate(args):
-    device = _device(args.device)
-    model, config = _load(args.checkpoint, device)
-    dataset = _eval_dataset(args, config["max_disp"])
+def evaluate_command(args):
+    device = resolve_device(args.device)
+    amp = resolve_amp(args.amp, device)
+    synthetic = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp)
+    dataset = make_dataset(args.dataset, args.data_root, args.split, synthetic=synthetic, size=args.limit or 64,
+                           seed=args.seed)
+    model, _ = _load(args.checkpoint, device)
     start = time.perf_counter()
-    if args.dataset in ("kitti2015", "kitti2012"):
-        from .metrics import KITTI2015Metrics, disparity_metrics
-
-        d1 = KITTI2015Metrics()
-        errors = []
-        for index in range(len(dataset) if args.limit is None else min(args.limit, len(dataset))):
-            left, right, gt, valid = dataset[index]
-            pred = training.predict_disparity(model, left[None].to(device), right[None].to(device), args.amp)[0].cpu()
-            foreground = dataset.foreground(index) if hasattr(dataset, "foreground") else None
-            d1.update(pred, gt, valid > 0, foreground)
-            errors.append(disparity_metrics(pred, gt, valid > 0, thresholds=(2, 3, 5)))
-        metrics = {**d1.compute(), "epe": float(np.mean([e["epe"] for e in errors])),
-                   "bad_3": float(np.mean([e["bad_3"] for e in errors]))}
-    else:
-        metrics = training.evaluate(model, dataset, device, config["max_disp"], args.amp, args.limit)
+    metrics = evaluate(model, dataset, device, args.max_disp, amp, args.limit, DISPARITY_BANDS, progress=args.progress)
+    if not metrics:
+        raise ValueError(f"dataset {args.dataset!r} has no item to evaluate")
     metrics["seconds"] = time.perf_counter() - start
-    if args.dataset not in ("kitti2015", "kitti2012"):
-        print(f"{args.dataset}: >1px {metrics['bad_1']:.2f} %  >3px {metrics['bad_3']:.2f} %  "
-              f">5px {metrics['bad_5']:.2f} %  MAE {metrics['mae']:.3f}  RMS {metrics['rms']:.3f}  "
-              f"({metrics['pixels']} px)")
+    _print_metrics(args.dataset, metrics)
     print(json.dumps(metrics))
 
 
@@ -108,22 +113,23 @@ def demo(args):
     only: it is never used for training or tuning)."""
     import skimage.data
 
-    from .metrics import disparity_metrics
-
-    device = _device(args.device)
+    device = resolve_device(args.device)
+    amp = resolve_amp(args.amp, device)
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     model, config = _load(args.checkpoint, device)
     left_np, right_np, gt = skimage.data.stereo_motorcycle()
-    left = torch.from_numpy(left_np).permute(2, 0, 1)[None].float().div(255).to(device)
-    right = torch.from_numpy(right_np).permute(2, 0, 1)[None].float().div(255).to(device)
+    left, right = _pair(io.image_tensor(left_np), io.image_tensor(right_np), "motorcycle left", "motorcycle right")
     start = time.perf_counter()
-    disparity = training.predict_disparity(model, left, right, args.amp)[0].cpu().numpy()
+    disparity = predict_disparity(model, left.to(device), right.to(device), amp)[0].cpu().numpy()
     elapsed = time.perf_counter() - start
     valid = np.isfinite(gt) & (gt > 0)
-    metrics = disparity_metrics(disparity, np.nan_to_num(gt), valid, thresholds=(1, 2, 3))
-    paths = _write_outputs(args.out, disparity, config["max_disp"])
+    metrics = disparity_metrics(disparity, np.nan_to_num(gt, posinf=0.0), valid, thresholds=(1, 2, 3))
+    paths = _write_outputs(args.out, disparity, config["max_disp"], args.legend)
+    error = io.colorize_error(disparity, np.nan_to_num(gt, posinf=0.0), valid)
+    if args.legend:
+        error = io.add_colour_bar(error, io._cv2().COLORMAP_JET, 5, "|error| (px), 5 and more saturate")
     error_path = os.path.join(args.out, "error.png")
-    io.write_png(error_path, io.colorize_error(disparity, np.nan_to_num(gt), valid))
+    io.write_png(error_path, error)
     print(f"MSDC-Net on Middlebury Motorcycle ({left.shape[3]}x{left.shape[2]}), {elapsed:.1f} s on {device}")
     print(f"EPE {metrics['epe']:.3f} px  bad-1 {metrics['bad_1']:.2f} %  bad-2 {metrics['bad_2']:.2f} %  "
           f"bad-3 {metrics['bad_3']:.2f} %  ({metrics['pixels']} labelled px)")
@@ -133,84 +139,157 @@ def demo(args):
 def bench(args):
     from .benchmark import op_share, train_step_throughput
 
-    device = _device(args.device)
-    for ops_impl, amp in (("reference", "none"), ("ext", "none"), ("ext", "bf16")):
-        row = train_step_throughput(device, args.batch, args.height, args.width, args.max_disp, ops_impl, amp,
-                                    steps=args.steps, warmup=args.warmup, small=args.small)
-        print(json.dumps(row), flush=True)
+    device = resolve_device(args.device)
+    sizes = dict(batch=2, height=64, width=128, max_disp=32, steps=3, warmup=1) if args.small else \
+        dict(batch=8, height=256, width=512, max_disp=192, steps=10, warmup=3)
+    sizes.update({k: getattr(args, k) for k in sizes if getattr(args, k) is not None})
+    if args.amp is None:  # the standard comparison: the PyTorch ops, ours, ours in bf16
+        configs = (("reference", "none"), ("ext", "none"), ("ext", "bf16"))
+    else:
+        amp = resolve_amp(args.amp, device)
+        configs = (("reference", amp), ("ext", amp))
+    bar = progress_bar(len(configs) * (sizes["steps"] + sizes["warmup"]), "bench") if args.progress else None
+    try:
+        for ops_impl, amp in configs:
+            row = train_step_throughput(device, sizes["batch"], sizes["height"], sizes["width"], sizes["max_disp"],
+                                        ops_impl, amp, steps=sizes["steps"], warmup=sizes["warmup"], small=args.small,
+                                        progress=bar.update if bar is not None else None)
+            print(json.dumps(row), flush=True)
+    finally:
+        if bar is not None:
+            bar.close()
     if not args.small:
-        print(json.dumps({"op_share_ext": op_share(device, args.batch, args.height, args.width, args.max_disp)}))
+        print(json.dumps({"op_share_ext": op_share(device, sizes["batch"], sizes["height"], sizes["width"],
+                                                   sizes["max_disp"])}))
 
 
-def _train_parser(commands):
-    parser = commands.add_parser("train", help="train MSDC-Net (single process or under torchrun)",
-                                 description=training.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", help="YAML or JSON file of TrainConfig fields")
-    for f in dataclasses.fields(training.TrainConfig):
+def _train_config(args):
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    overrides = {k: v for k, v in vars(args).items() if k in fields and v is not None}
+    return TrainConfig.from_file(args.config, **overrides) if args.config else TrainConfig(**overrides)
+
+
+def train_command(args):
+    config = _train_config(args)
+    from .train import main as train_main  # the training loop is loaded only for this command
+
+    train_main(config)
+
+
+def _add_train_flags(parser):
+    parser.add_argument("--config", default=None, metavar="FILE",
+                        help="YAML or JSON file of these options; the flags given override it (default: none)")
+    for f in dataclasses.fields(TrainConfig):
         if f.name == "extra":
             continue
         flag = "--" + f.name.replace("_", "-")
         default = f.default
+        shown = (" ".join(map(str, default)) or "none") if isinstance(default, tuple) else \
+            (repr(default) if default == "" else default)
+        help_text = f"{field_help(f)} (default: {shown})".replace("%", "%%")
         if isinstance(default, bool):
-            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None)
+            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None,
+                                help=help_text)
         elif typing.get_args(f.type)[1:] == (Ellipsis,):  # tuple[int, ...]: any number of values
-            parser.add_argument(flag, dest=f.name, nargs="*", type=typing.get_args(f.type)[0], default=None)
+            parser.add_argument(flag, dest=f.name, nargs="*", type=typing.get_args(f.type)[0], default=None,
+                                metavar="STEP", help=help_text)
         elif isinstance(default, tuple):
-            parser.add_argument(flag, dest=f.name, nargs=len(default), type=type(default[0]), default=None)
+            parser.add_argument(flag, dest=f.name, nargs=len(default), type=type(default[0]), default=None,
+                                metavar=f.name.upper(), help=help_text)
         else:
-            parser.add_argument(flag, dest=f.name, type=type(default), default=None)
-    parser.set_defaults(run=training.main)
+            parser.add_argument(flag, dest=f.name, type=type(default), default=None, metavar=f.name.upper(),
+                                help=help_text)
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m msdc_ext", description=__doc__)
-    commands = parser.add_subparsers(dest="command", required=True)
-    _train_parser(commands)
+def _train_parser(commands, common=()):
+    parser = commands.add_parser("train", help="train MSDC-Net (single process or under torchrun)",
+                                 description=inspect.cleandoc(TrainConfig.__doc__), epilog=TRAIN_EXAMPLE,
+                                 parents=list(common), formatter_class=argparse.RawDescriptionHelpFormatter)
+    _add_train_flags(parser)
+    parser.set_defaults(run=train_command)
+    return parser
 
-    def common(sub, checkpoint=True):
-        sub.add_argument("--device", default="", help="cpu, cuda or cuda:N (default: cuda if available)")
-        sub.add_argument("--amp", default="none", choices=["none", "bf16", "fp16"])
+
+def build_parser():
+    parser = argparse.ArgumentParser(prog="python -m msdc_ext", description=__doc__, formatter_class=_Formatter)
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    debug = argparse.ArgumentParser(add_help=False)
+    debug.add_argument("--debug", action="store_true", help="show the traceback of an error (default: off)")
+    _train_parser(commands, (debug,))
+
+    def runtime_options(checkpoint=True, amp_default="auto"):
+        options = argparse.ArgumentParser(add_help=False)
+        options.add_argument("--device", default="", help="cpu, cuda or cuda:N; empty: cuda if available")
+        options.add_argument("--amp", default=amp_default, choices=AMP_MODES,
+                             help="mixed precision; auto is bf16 on CUDA and none on the CPU" if amp_default else
+                             "mixed precision of both paths (default: three rows, the PyTorch ops and ours in fp32, "
+                             "ours in bf16)")
         if checkpoint:
-            sub.add_argument("--checkpoint", default=DEFAULT_WEIGHTS, help="training checkpoint or weights file "
-                             "(default: the bundled synthetic-data weights)")
+            options.add_argument("--checkpoint", default=DEFAULT_WEIGHTS,
+                                 help="training checkpoint or weights file (default: the bundled weights)")
+        return options
 
-    sub = commands.add_parser("eval", help="metrics of a checkpoint on a dataset")
-    common(sub)
-    sub.add_argument("--dataset", default="synthetic",
-                     choices=["synthetic", "sceneflow", "kitti2015", "kitti2012", "middlebury"])
-    sub.add_argument("--root", help="dataset root (not needed for synthetic)")
-    sub.add_argument("--split", default="val", help="KITTI split: train, val or all")
-    sub.add_argument("--limit", type=int, help="evaluate the first N items (synthetic: the set size, default 64)")
-    sub.add_argument("--seed", type=int, default=0, help="synthetic: the training seed; pairs come from seed + 1")
-    sub.add_argument("--height", type=int, default=256)
-    sub.add_argument("--width", type=int, default=512)
-    sub.set_defaults(run=evaluate)
+    def add(name, help, parents):
+        return commands.add_parser(name, help=help, description=help, parents=[debug, *parents],
+                                   formatter_class=_Formatter)
 
-    sub = commands.add_parser("predict", help="disparity of one stereo pair")
-    common(sub)
-    sub.add_argument("left")
-    sub.add_argument("right")
+    def legend(default):
+        options = argparse.ArgumentParser(add_help=False)
+        options.add_argument("--legend", action=argparse.BooleanOptionalAction, default=default,
+                             help="draw the colour scale, in px, under the colour pictures")
+        return options
+
+    sub = add("eval", "metrics of a checkpoint on a dataset: EPE, >1/2/3/5 px, D1, and per disparity band",
+              [runtime_options()])
+    sub.add_argument("--dataset", default="synthetic", choices=DATASETS,
+                     help="synthetic: held-out procedural pairs (never trained on); the others read --data-root")
+    sub.add_argument("--data-root", "--root", dest="data_root", default="",
+                     help="dataset folder, not needed for synthetic (--root is a deprecated alias)")
+    sub.add_argument("--split", default="val", help="KITTI split: train, val or all; Scene Flow: test")
+    sub.add_argument("--limit", type=int, default=None, help="evaluate the first N items (synthetic: 64 pairs)")
+    sub.add_argument("--seed", type=int, default=0, help="synthetic: the training seed; the pairs come from seed + 1")
+    sub.add_argument("--height", type=int, default=384, help="synthetic pair height")
+    sub.add_argument("--width", type=int, default=768, help="synthetic pair width")
+    sub.add_argument("--max-disp", type=int, default=192, help="the evaluated range: pixels with 0 < gt < this")
+    sub.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="show a progress bar")
+    sub.set_defaults(run=evaluate_command)
+
+    sub = add("predict", "disparity of one stereo pair: colour PNG, KITTI 16-bit PNG (disparity x 256, 0 = none) "
+              "and PFM", [runtime_options(), legend(False)])
+    sub.add_argument("left", help="left image (PNG, JPEG, ...)")
+    sub.add_argument("right", help="right image, the same size")
     sub.add_argument("--out", required=True, help="output folder")
     sub.set_defaults(run=predict)
 
-    sub = commands.add_parser("demo", help="the bundled network on the Middlebury Motorcycle pair")
-    common(sub)
-    sub.add_argument("--out", default="demo_output")
+    sub = add("demo", "the bundled network on the Middlebury Motorcycle pair (evaluation only)",
+              [runtime_options(), legend(True)])
+    sub.add_argument("--out", default="demo_output", help="output folder")
     sub.set_defaults(run=demo)
 
-    sub = commands.add_parser("bench", help="training-step throughput: reference vs fused ops, fp32 vs bf16")
-    common(sub, checkpoint=False)
-    sub.add_argument("--batch", type=int, default=8)
-    sub.add_argument("--height", type=int, default=256)
-    sub.add_argument("--width", type=int, default=512)
-    sub.add_argument("--max-disp", type=int, default=192)
-    sub.add_argument("--steps", type=int, default=10)
-    sub.add_argument("--warmup", type=int, default=3)
-    sub.add_argument("--small", action="store_true", help="the small test configuration (CPU smoke run)")
+    sub = add("bench", "training-step throughput: the PyTorch ops against the fused ones, fp32 and bf16",
+              [runtime_options(checkpoint=False, amp_default=None)])
+    sub.add_argument("--small", action="store_true", help="the small test network at 64x128, batch 2, D32: a quick "
+                     "CPU run")
+    for name, help in (("batch", "pairs per step (default: 8, or 2 with --small)"),
+                       ("height", "image height (default: 256, or 64 with --small)"),
+                       ("width", "image width (default: 512, or 128 with --small)"),
+                       ("max-disp", "disparity range (default: 192, or 32 with --small)"),
+                       ("steps", "timed steps (default: 10, or 3 with --small)"),
+                       ("warmup", "untimed steps first (default: 3, or 1 with --small)")):
+        sub.add_argument(f"--{name}", type=int, default=None, help=help)
+    sub.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="show a progress bar")
     sub.set_defaults(run=bench)
+    return parser
 
+
+def main(argv=None):
+    parser = build_parser()
     args = parser.parse_args(argv)
     try:
         args.run(args)
-    except (ValueError, FileNotFoundError) as error:  # bad input: the message, not a traceback
-        raise SystemExit(f"python -m msdc_ext {args.command}: {error}") from error
+    except (ValueError, OSError, RuntimeError) as error:
+        if args.debug:
+            raise
+        message = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        print(f"python -m msdc_ext {args.command}: {message}", file=sys.stderr)
+        sys.exit(2)

@@ -1,13 +1,9 @@
 """The MSDC-Net training loss (equation 2-3 of the paper)."""
 import torch
 
-__all__ = ["msdc_smooth_l1", "labelled_mask"]
+from .metrics import labelled_mask
 
-
-def labelled_mask(gt, max_disp, valid=None):
-    """Pixels the loss counts: 0 < gt < max_disp (and valid, where the dataset gives a mask)."""
-    mask = torch.isfinite(gt) & (gt > 0) & (gt < max_disp)
-    return mask if valid is None else mask & (valid > 0)
+__all__ = ["msdc_smooth_l1"]
 
 
 def msdc_smooth_l1(pred, gt, max_disp, valid=None, critical=3.0):

@@ -10,19 +10,22 @@ Inputs are tensors or arrays ``[..., H, W]``; ``valid`` masks select the labelle
 import numpy as np
 import torch
 
-__all__ = ["valid_mask", "disparity_metrics", "KITTI2015Metrics", "KITTI2012Metrics", "fill_holes"]
+__all__ = ["labelled_mask", "disparity_metrics", "KITTI2015Metrics", "KITTI2012Metrics", "fill_holes"]
 
 
 def _as_tensor(x):
     return x if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x))
 
 
-def valid_mask(gt, max_disp=None):
-    """Labelled pixels: finite and > 0, and < max_disp when given (the training convention)."""
+def labelled_mask(gt, max_disp=None, valid=None):
+    """The pixels that count, in training and in every metric: finite ground truth > 0, below
+    max_disp when given, and inside the dataset's `valid` mask when given. No host sync."""
     gt = _as_tensor(gt)
     mask = torch.isfinite(gt) & (gt > 0)
     if max_disp is not None:
         mask &= gt < max_disp
+    if valid is not None:
+        mask &= _as_tensor(valid) > 0
     return mask
 
 
@@ -30,7 +33,7 @@ def _errors(pred, gt, valid):
     pred, gt = _as_tensor(pred).double(), _as_tensor(gt).double()
     if pred.shape != gt.shape:
         raise ValueError(f"pred and gt must have the same shape, got {tuple(pred.shape)} and {tuple(gt.shape)}")
-    valid = valid_mask(gt) if valid is None else _as_tensor(valid).bool()
+    valid = labelled_mask(gt) if valid is None else _as_tensor(valid).bool()
     if valid.shape != gt.shape:
         raise ValueError(f"valid must have the shape of gt {tuple(gt.shape)}, got {tuple(valid.shape)}")
     return (pred - gt).abs()[valid], gt[valid]
@@ -63,7 +66,7 @@ class KITTI2015Metrics:
 
     def update(self, pred, gt, valid=None, foreground=None):
         gt_t = _as_tensor(gt)
-        valid_t = valid_mask(gt_t) if valid is None else _as_tensor(valid).bool()
+        valid_t = labelled_mask(gt_t) if valid is None else _as_tensor(valid).bool()
         fg = torch.zeros_like(valid_t) if foreground is None else _as_tensor(foreground).bool()
         for region, mask in (("bg", valid_t & ~fg), ("fg", valid_t & fg)):
             error, truth = _errors(pred, gt_t, mask)
@@ -118,7 +121,8 @@ def fill_holes(disparity, valid):
     disparity = np.asarray(disparity, dtype=np.float32)
     valid = np.asarray(valid, dtype=bool)
     if disparity.ndim != 2 or valid.shape != disparity.shape:
-        raise ValueError(f"fill_holes: disparity and valid must both be [H, W], got {disparity.shape} and {valid.shape}")
+        raise ValueError(f"fill_holes: disparity and valid must both be [H, W], got {disparity.shape} and "
+                         f"{valid.shape}")
     filled = np.where(valid, disparity, 0).astype(np.float32)
     width = disparity.shape[1]
     columns = np.arange(width)

@@ -1,8 +1,8 @@
 import pytest
 import torch
+from conftest import assert_cuda_graphs_match_eager, misaligned
 
 import msdc_ext
-from conftest import assert_cuda_graphs_match_eager, misaligned
 from msdc_ext import reference
 
 # (B, C, H, W, D), edge shapes included: D > W, D = 1, W = 1, H = 1, B = 1.
@@ -100,9 +100,11 @@ def test_reduced_precision_is_exact(device, dtype):
     assert torch.equal(ours, reference.cost_volume_loop(left, right, 6))
     grad = torch.randn_like(ours)
     got = torch.autograd.grad(ours, (left, right), grad)
-    want = torch.autograd.grad(reference.cost_volume_loop(left.double(), right.double(), 6), (left, right), grad.double())
+    want = torch.autograd.grad(reference.cost_volume_loop(left.double(), right.double(), 6), (left, right),
+                               grad.double())
     for g, w in zip(got, want):  # fp32 accumulation, one rounding at the end
-        torch.testing.assert_close(g.double(), w.double(), atol=0, rtol=2 ** -7 if dtype == torch.bfloat16 else 2 ** -10)
+        torch.testing.assert_close(g.double(), w.double(), atol=0,
+                                   rtol=2 ** -7 if dtype == torch.bfloat16 else 2 ** -10)
 
 
 @pytest.mark.parametrize("mask_left", [True, False])

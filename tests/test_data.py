@@ -150,7 +150,7 @@ def test_kitti_deterministic_split_matched_by_name(tmp_path, cls, dirs):
     assert len(train) == 8 and len(val) == 2
     assert [os.path.basename(p[0]) for p in val.items] == ["000004_10.png", "000009_10.png"]
     for dataset in (train, val):
-        for (left_path, _, _), (left, _, disparity, valid) in zip(dataset.items, dataset):
+        for (left_path, _, _), (_, _, disparity, valid) in zip(dataset.items, dataset):
             frame = int(os.path.basename(left_path)[:6])
             assert disparity[0, 5] == frame + 1  # the disparity of the same frame, by name
             assert torch.all(valid[:, :2] == 0) and torch.all(valid[:, 2:] == 1)
@@ -173,7 +173,8 @@ def test_middlebury_scenes_and_ndisp(tmp_path):
         disparity = np.full((6, 8), 40.0, np.float32)
         disparity[0, 0] = np.inf
         _pfm(tmp_path / scene / "disp0.pfm", disparity)
-        (tmp_path / scene / "calib.txt").write_text(f"cam0=[1 0 0]\ndoffs=0\nbaseline=193\nwidth=8\nheight=6\nndisp={ndisp}\n")
+        (tmp_path / scene / "calib.txt").write_text(
+            f"cam0=[1 0 0]\ndoffs=0\nbaseline=193\nwidth=8\nheight=6\nndisp={ndisp}\n")
     dataset = datasets.Middlebury2014(str(tmp_path))
     assert len(dataset) == 2 and dataset.ndisp == [290, 280]
     _, _, disparity, valid = dataset[0]

@@ -55,7 +55,8 @@ class TinyStereoNet(nn.Module):
     def __init__(self, volume, max_disp=32, channels=8, groups=4, fused=False):
         super().__init__()
         self.volume, self.max_disp, self.groups, self.fused = volume, max_disp, groups, fused
-        self.features = nn.Sequential(nn.Conv2d(3, channels, 3, 2, 1), nn.ReLU(), nn.Conv2d(channels, channels, 3, 2, 1))
+        self.features = nn.Sequential(nn.Conv2d(3, channels, 3, 2, 1), nn.ReLU(),
+                                      nn.Conv2d(channels, channels, 3, 2, 1))
         in_channels = 2 * channels if volume == "concat" else groups
         self.aggregate = nn.Sequential(nn.Conv3d(in_channels, 4, 3, 1, 1), nn.ReLU(), nn.Conv3d(4, 1, 3, 1, 1))
 
@@ -101,7 +102,12 @@ def test_the_fused_head_saves_less_for_backward(device):
     for name, head in (("pytorch", lambda c: regression_head(c, 48)),
                        ("fused", lambda c: msdc_ext.upsample_soft_argmin(c[:, 0], 4, negate=False))):
         saved = []
-        with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t.numel()) or t, lambda t: t):
+
+        def pack(tensor, saved=saved):
+            saved.append(tensor.numel())
+            return tensor
+
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
             head(cost)
         sizes[name] = sum(saved)
     assert sizes["fused"] * 10 < sizes["pytorch"]  # the cost and two per-pixel statistics vs the volume

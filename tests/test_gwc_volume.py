@@ -1,9 +1,9 @@
 """gwc_volume and correlation_volume on the CPU, and on CUDA where a GPU is present."""
 import pytest
 import torch
+from conftest import assert_cuda_graphs_match_eager, misaligned
 
 import msdc_ext
-from conftest import assert_cuda_graphs_match_eager, misaligned
 from msdc_ext import reference
 
 # (B, C, H, W, D, G), edge shapes included: D > W, D = 1, W = 1, G = 1, G = C.

@@ -21,8 +21,8 @@ def test_disparity_metrics_hand_computed():
 
 def test_valid_mask_with_max_disp_and_inf():
     gt = np.array([[0.0, 5.0, 192.0], [np.inf, 191.5, -1.0]])
-    np.testing.assert_array_equal(metrics.valid_mask(gt, max_disp=192).numpy(), [[0, 1, 0], [0, 1, 0]])
-    m = metrics.disparity_metrics(np.zeros((2, 3)), gt, valid=metrics.valid_mask(gt, 192))
+    np.testing.assert_array_equal(metrics.labelled_mask(gt, max_disp=192).numpy(), [[0, 1, 0], [0, 1, 0]])
+    m = metrics.disparity_metrics(np.zeros((2, 3)), gt, valid=metrics.labelled_mask(gt, 192))
     assert m["pixels"] == 2 and m["epe"] == pytest.approx((5 + 191.5) / 2)
 
 

@@ -2,9 +2,9 @@
 import pytest
 import torch
 
+from msdc_ext.inference import predict_disparity
 from msdc_ext.losses import msdc_smooth_l1
 from msdc_ext.models import MSDCNet, count_parameters, crop_to, msdcnet_small, pad_to_multiple
-from msdc_ext.train import predict_disparity
 
 
 def test_paper_configuration_counts():

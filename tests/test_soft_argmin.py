@@ -1,8 +1,8 @@
 import pytest
 import torch
+from conftest import assert_cuda_graphs_match_eager, misaligned
 
 import msdc_ext
-from conftest import assert_cuda_graphs_match_eager, misaligned
 from msdc_ext import reference
 
 # (B, D, H, W), edge shapes included: D = 1, W = 1, H = 1, B = 1, pixel counts off the tile size.

@@ -3,6 +3,7 @@ runs under torchrun with two gloo processes; and the eval / predict command line
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -14,7 +15,9 @@ import torch
 
 from msdc_ext import cli
 from msdc_ext import train as training
-from msdc_ext.train import ShardedShuffle, TrainConfig, load_checkpoint, train
+from msdc_ext.config import TrainConfig
+from msdc_ext.inference import load_checkpoint
+from msdc_ext.train import ShardedShuffle, train
 
 # on the CPU even where CUDA is present: the resume test compares weights bitwise
 SMALL = dict(device="cpu", model="small", max_disp=32, crop=(64, 96), batch_size=2, val_size=2, workers=0, amp="none",
@@ -142,18 +145,20 @@ def test_command_line_train_then_eval_and_predict(tmp_path, capsys):
     from msdc_ext.data.io import read_pfm
 
     assert read_pfm(str(tmp_path / "pred/disparity.pfm")).shape == (45, 70)
-    with pytest.raises(SystemExit, match="eval: checkpoint .* does not exist"):
-        cli.main(["eval", "--checkpoint", str(tmp_path / "none.pt")])
-    with pytest.raises(SystemExit, match="amp must be bf16, fp16 or none"):
-        cli.main(["train", "--amp", "fp8"])
+    for argv, message in ((["eval", "--checkpoint", str(tmp_path / "none.pt")], "eval: checkpoint .* does not exist"),
+                          (["train", "--amp", "fp8"], "train: amp must be one of auto, bf16, fp16, none")):
+        with pytest.raises(SystemExit) as exit_info:
+            cli.main(argv)
+        assert exit_info.value.code == 2 and re.search(message, capsys.readouterr().err)
 
 
 def test_torchrun_two_gloo_processes(tmp_path):
     out = tmp_path / "ddp"
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517",
                "-m", "msdc_ext", "train", "--model", "small", "--max-disp", "32", "--crop", "64", "96",
-               "--batch-size", "1", "--steps", "3", "--val-size", "1", "--eval-every", "3", "--log-every", "1", "--workers", "0",
-               "--amp", "none", "--no-progress", "--no-tensorboard", "--device", "cpu", "--out-dir", str(out)]
+               "--batch-size", "1", "--steps", "3", "--val-size", "1", "--eval-every", "3", "--log-every", "1",
+               "--workers", "0", "--amp", "none", "--no-progress", "--no-tensorboard", "--device", "cpu",
+               "--out-dir", str(out)]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     done = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env)
     assert done.returncode == 0, done.stderr[-3000:]

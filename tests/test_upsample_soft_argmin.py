@@ -1,9 +1,9 @@
 """upsample_soft_argmin on the CPU, and on CUDA where a GPU is present."""
 import pytest
 import torch
+from conftest import assert_cuda_graphs_match_eager
 
 import msdc_ext
-from conftest import assert_cuda_graphs_match_eager
 from msdc_ext import reference
 
 # (B, D', H', W', scale), odd sizes, scale 1 and 3 included.

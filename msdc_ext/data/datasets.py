@@ -7,6 +7,9 @@
   (sorted frame ids, every fifth one to val); ``testing/`` as split "test" (no ground truth).
 - ``Middlebury2014``: scene folders with im0.png, im1.png, disp0.pfm and calib.txt.
 - ``Synthetic``: the procedural generator of msdc_ext.data.synthetic, optionally cached on disk.
+
+``make_dataset(name, root, split, ...)`` builds any of them by name, for training, evaluation
+and the command line alike.
 """
 import glob
 import os
@@ -20,11 +23,11 @@ from . import io
 from .synthetic import SyntheticConfig, render_stereo_pair
 from .transforms import horizontal_flip_swap
 
-__all__ = ["SceneFlow", "KITTI2012", "KITTI2015", "Middlebury2014", "Synthetic"]
+__all__ = ["SceneFlow", "KITTI2012", "KITTI2015", "Middlebury2014", "Synthetic", "DATASETS", "make_dataset"]
 
 
 def _image(path):
-    return torch.from_numpy(io.read_image(path)).permute(2, 0, 1).contiguous()
+    return io.image_tensor(io.read_image(path))
 
 
 def _require_root(root, expected):
@@ -227,3 +230,28 @@ class Synthetic(Dataset):
             sample = (pair["left"], pair["right"], pair["disparity"], pair["valid"])
         sample = _sample(*sample)
         return self.transform(sample) if self.transform is not None else sample
+
+
+DATASETS = ("synthetic", "sceneflow", "kitti2015", "kitti2012", "middlebury")
+
+
+def make_dataset(name, root="", split="train", *, transform=None, flip_prob=0.0, synthetic=None, size=64, seed=0):
+    """One dataset by name.
+
+    - "synthetic": `size` procedural pairs of `synthetic` (a SyntheticConfig). Split "train" renders
+      from `seed`, any other split from `seed + 1`, so the held-out pairs never appear in training.
+    - "sceneflow": split "train" or "test"; "kitti2015" / "kitti2012": "train", "val", "all" or
+      "test"; "middlebury": every scene under `root` (the split is ignored). These need `root`.
+    """
+    if name not in DATASETS:
+        raise ValueError(f"dataset must be one of {', '.join(DATASETS)}, got {name!r}")
+    if name == "synthetic":
+        return Synthetic(size, synthetic or SyntheticConfig(), seed=seed if split == "train" else seed + 1,
+                         transform=transform, flip_prob=flip_prob)
+    if not root:
+        raise ValueError(f"data_root is required for dataset {name!r}")
+    if name == "sceneflow":
+        return SceneFlow(root, split, transform=transform, flip_prob=flip_prob)
+    if name == "middlebury":
+        return Middlebury2014(root, transform=transform)
+    return (KITTI2015 if name == "kitti2015" else KITTI2012)(root, split, transform=transform)

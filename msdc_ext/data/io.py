@@ -6,10 +6,12 @@ import os
 import re
 
 import numpy as np
+import torch
 
 __all__ = [
-    "read_pfm", "write_pfm", "read_kitti_disparity", "write_kitti_disparity",
-    "read_middlebury_disparity", "read_kitti_object_map", "read_image", "write_npy", "colorize_disparity", "colorize_error", "write_png",
+    "read_pfm", "write_pfm", "read_kitti_disparity", "write_kitti_disparity", "read_middlebury_disparity",
+    "read_kitti_object_map", "read_image", "image_tensor", "write_npy", "colorize_disparity", "colorize_error",
+    "add_colour_bar", "write_png",
 ]
 
 _KITTI_SCALE = 256.0
@@ -125,6 +127,18 @@ def read_image(path):
     return image.astype(np.float32) / scale
 
 
+def image_tensor(image):
+    """An RGB image [H, W, 3] (uint8, uint16, or float in [0, 1]) as a float32 tensor [3, H, W] in [0, 1]."""
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"image must be [H, W, 3] RGB, got shape {image.shape}")
+    if image.dtype == np.uint8:
+        image = image.astype(np.float32) / 255.0
+    elif image.dtype == np.uint16:
+        image = image.astype(np.float32) / 65535.0
+    return torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32)).permute(2, 0, 1).contiguous()
+
+
 def read_kitti_object_map(path):
     """KITTI 2015 ``obj_map`` PNG: non-zero where a foreground object (car) is. Returns bool [H, W]."""
     _require_file(path)
@@ -163,6 +177,26 @@ def colorize_error(pred, gt, valid, max_error=5.0):
     image = cv2.applyColorMap(scaled, cv2.COLORMAP_JET)
     image[~valid] = 0
     return image
+
+
+def add_colour_bar(image_bgr, colormap, top, label, note="black = no ground truth"):
+    """The image with a strip below it: the colormap from 0 to `top` with ticks in px, `label`
+    and `note`. `colormap` is an OpenCV COLORMAP_* constant, as used to colour the image."""
+    cv2 = _cv2()
+    width = image_bgr.shape[1]
+    margin, bar_height, strip_height = 10, 14, 52
+    strip = np.zeros((strip_height, width, 3), np.uint8)
+    ramp = np.linspace(0, 255, max(1, width - 2 * margin)).astype(np.uint8)[None, :]
+    strip[6: 6 + bar_height, margin: width - margin] = cv2.applyColorMap(np.repeat(ramp, bar_height, 0), colormap)
+    font, scale, white = cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255)
+    ticks = 5
+    for i in range(ticks + 1):
+        x = margin + round(i * (width - 2 * margin - 1) / ticks)
+        text = f"{top * i / ticks:g}"
+        size = cv2.getTextSize(text, font, scale, 1)[0][0]
+        cv2.putText(strip, text, (min(max(0, x - size // 2), width - size), 34), font, scale, white, 1, cv2.LINE_AA)
+    cv2.putText(strip, f"{label}; {note}" if note else label, (margin, 48), font, scale, white, 1, cv2.LINE_AA)
+    return np.concatenate([image_bgr, strip], axis=0)
 
 
 def write_png(path, image_bgr):

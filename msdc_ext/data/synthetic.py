@@ -159,7 +159,8 @@ class _Layer:
             self.gy = _uniform(g, 0.1, 0.6) * (config.max_disp * 0.9 - self.d0) / max(1.0, H - self.horizon)
             self.cy = self.horizon
         if kind == "background":  # lifted so that its slant does not take the frame's corners below lo
-            self.d0 = max(self.d0, lo + abs(self.gx) * max(self.cx, W - self.cx) + abs(self.gy) * max(self.cy, H - self.cy))
+            corner = abs(self.gx) * max(self.cx, W - self.cx) + abs(self.gy) * max(self.cy, H - self.cy)
+            self.d0 = max(self.d0, lo + corner)
         self.curve = None
         if torch.rand((), generator=g).item() < config.curved_prob:
             if torch.rand((), generator=g).item() < 0.5:  # bowl/dome: max slope 2 * k * extent / 2 <= 0.3

@@ -215,7 +215,8 @@ class MSDCNet(nn.Module):
 
     def forward(self, left, right):
         if left.shape != right.shape or left.dim() != 4 or left.shape[1] != 3:
-            raise ValueError(f"left and right must both be [B, 3, H, W], got {tuple(left.shape)} and {tuple(right.shape)}")
+            raise ValueError(f"left and right must both be [B, 3, H, W], got {tuple(left.shape)} and "
+                             f"{tuple(right.shape)}")
         H, W = left.shape[-2:]
         if H % self.multiple or W % self.multiple:
             raise ValueError(f"image height and width must be multiples of {self.multiple}, got {H}x{W}; "

@@ -1,0 +1,84 @@
+"""Checkpoints: the training state written atomically, read back with errors that name the file,
+and the fp16 weights file that `predict`, `eval` and `demo` load.
+
+A training checkpoint holds model, optimizer, scaler, step, RNG states and the run's config; a
+weights file holds the model (fp16), the config and the step. Both are dicts with "model" and
+"config" entries, so either loads for inference.
+"""
+import os
+import random
+
+import numpy as np
+import torch
+
+__all__ = ["save_checkpoint", "read_checkpoint", "export_weights", "rng_state", "set_rng_state",
+           "describe_model", "check_same_model"]
+
+# the config entries that fix the network's shape: a checkpoint only loads into the same ones
+MODEL_KEYS = ("model", "max_disp", "recovery")
+
+
+def rng_state():
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state):
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _atomic_save(state, path):
+    """torch.save to a temporary file in the same folder, then a rename: a crash mid-write leaves
+    the previous file intact."""
+    temporary = f"{path}.tmp.{os.getpid()}"
+    torch.save(state, temporary)
+    os.replace(temporary, path)
+
+
+def save_checkpoint(path, model, optimizer, scaler, step, config):
+    """The whole training state; `config` is a dict (the run's TrainConfig as a dict)."""
+    _atomic_save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                  "scaler": scaler.state_dict() if scaler is not None else None, "step": step,
+                  "rng": rng_state(), "config": dict(config)}, path)
+
+
+def read_checkpoint(path):
+    """The dict saved at `path`. A missing file is a FileNotFoundError; a truncated, corrupt or
+    foreign file a ValueError; both name the file."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"checkpoint {path!r} does not exist")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as error:  # torch.load raises many kinds (UnpicklingError, RuntimeError, EOFError)
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise ValueError(f"checkpoint {path!r} is corrupt or truncated ({reason})") from None
+    if not isinstance(state, dict) or "model" not in state or "config" not in state:
+        raise ValueError(f"{path!r} is not an msdc_ext checkpoint (expected 'model' and 'config' entries)")
+    return state
+
+
+def describe_model(config):
+    """"model 'compact', max_disp 192" for a config dict."""
+    return f"model {config.get('model')!r}, max_disp {config.get('max_disp')}"
+
+
+def check_same_model(path, saved_config, config):
+    """A ValueError unless the checkpoint at `path` was trained with the network that `config` asks for."""
+    if any(saved_config.get(key, "trilinear" if key == "recovery" else None) != config[key] for key in MODEL_KEYS):
+        raise ValueError(f"checkpoint {path!r} was trained with {describe_model(saved_config)}, recovery "
+                         f"{saved_config.get('recovery', 'trilinear')!r}; this run asks for {describe_model(config)}, "
+                         f"recovery {config['recovery']!r}")
+
+
+def export_weights(checkpoint_path, weights_path):
+    """The model of a training checkpoint as an fp16 weights file (about half the size of the fp32
+    weights, a sixth of the checkpoint), with its config and step."""
+    state = read_checkpoint(checkpoint_path)
+    model = {k: v.half() if v.is_floating_point() else v for k, v in state["model"].items()}
+    _atomic_save({"model": model, "config": state["config"], "step": state.get("step")}, weights_path)

@@ -1,0 +1,142 @@
+"""The training run's options: one dataclass, whose fields are the `python -m msdc_ext train` flags
+and the keys of a YAML/JSON config file. Each field carries its help text."""
+import dataclasses
+import json
+from dataclasses import dataclass, field
+
+from .inference import MODEL_PRESETS
+from .models import MSDCNet
+from .runtime import AMP_MODES
+
+__all__ = ["TrainConfig", "field_help"]
+
+
+def option(default, help, choices=None):
+    """A dataclass field with its help text (and allowed values) for the command line."""
+    return field(default=default, metadata={"help": help, "choices": choices})
+
+
+def field_help(f):
+    """The help text of a TrainConfig field, with its allowed values."""
+    text = f.metadata.get("help", "")
+    choices = f.metadata.get("choices")
+    return f"{text}; one of {', '.join(map(str, choices))}" if choices else text
+
+
+@dataclass
+class TrainConfig:
+    """Options of a training run: flags of `python -m msdc_ext train`, or keys of a YAML/JSON file
+    given with --config (the flags win). The paper's recipe by default: Adam at a constant lr 1e-3,
+    batch 8, 256x512 crops, max_disp 192, the smooth-L1 loss.
+
+    A run writes into --out-dir: checkpoint.pt (model, optimizer, step, RNG states, config; written
+    atomically), config.json, metrics.jsonl and tensorboard/. --resume auto continues from its
+    checkpoint at the exact step, with the same pairs in the same order; on the CPU in fp32 a
+    resumed run is bitwise the uninterrupted one.
+    """
+    out_dir: str = option("runs/msdcnet", "folder for checkpoint.pt, config.json, metrics.jsonl and tensorboard/")
+    # data
+    dataset: str = option("synthetic", "training data: synthetic renders pairs on the fly, the others read "
+                          "--data-root", ("synthetic", "sceneflow", "kitti2015", "kitti2012"))
+    data_root: str = option("", "dataset folder (not needed for synthetic)")
+    train_size: int = option(200_000, "synthetic pairs in the training set, rendered on demand")
+    val_size: int = option(64, "synthetic validation pairs, rendered from seed + 1 (0: no validation)")
+    crop: tuple = option((256, 512), "training crop, height and width, multiples of 32")
+    photometric: bool = option(True, "colour jitter: the same in both views, or (20 % of pairs) different")
+    flip_prob: float = option(0.0, "probability of the view-swapping horizontal flip")
+    eraser_prob: float = option(0.5, "probability of 1-2 occluding patches in the right view")
+    vertical_shift: float = option(1.0, "largest vertical misalignment of the right view in px (half the pairs; "
+                                   "0: off)")
+    # model
+    model: str = option("paper", "network: paper (4.72M parameters), compact (0.37M, trainable on a CPU) or "
+                        "small (for tests)", tuple(MODEL_PRESETS))
+    max_disp: int = option(192, "disparity range in px, a multiple of 32")
+    recovery: str = option("trilinear", "scale recovery: fused trilinear upsampling + soft-argmin, or learned "
+                           "transposed convs", ("trilinear", "deconv"))
+    ops: str = option("ext", "the fused msdc_ext kernels or the pure-PyTorch references", ("ext", "reference"))
+    sync_bn: bool = option(False, "SyncBatchNorm across processes under torchrun")
+    # optimisation
+    batch_size: int = option(8, "pairs per step and process")
+    lr: float = option(1e-3, "Adam learning rate")
+    lr_milestones: tuple[int, ...] = option((), "steps after which the lr is multiplied by --lr-decay (the paper "
+                                            "keeps it constant)")
+    lr_decay: float = option(0.1, "lr factor at each milestone")
+    betas: tuple = option((0.9, 0.999), "Adam betas")
+    steps: int = option(100_000, "total training steps")
+    amp: str = option("auto", "mixed precision: auto is bf16 on CUDA and none on the CPU; fp16 adds a GradScaler",
+                      AMP_MODES)
+    compile: bool = option(False, "torch.compile the model")
+    cudnn_benchmark: bool = option(True, "cuDNN autotuning of the convolutions")
+    grad_clip: float = option(0.0, "gradient-norm clip (0: off)")
+    # bookkeeping
+    seed: int = option(0, "seed of the model's initialisation, the data order, the augmentation and the "
+                       "synthetic pairs")
+    workers: int = option(4, "DataLoader worker processes (0: load in the training process)")
+    device: str = option("", "cpu, cuda or cuda:N (empty: cuda if available)")
+    log_every: int = option(20, "steps between log lines")
+    eval_every: int = option(1000, "steps between validations")
+    checkpoint_every: int = option(500, "steps between checkpoints")
+    image_every: int = option(1000, "steps between disparity images in TensorBoard")
+    tensorboard: bool = option(True, "write TensorBoard scalars and images")
+    progress: bool = option(True, "show a progress bar")
+    resume: str = option("", "auto (out_dir/checkpoint.pt if present), a checkpoint path, or empty to start fresh")
+    time_limit: float = option(0.0, "seconds after which the run stops with a checkpoint (0: none)")
+    extra: dict = field(default_factory=dict, metadata={"help": "free-form notes kept in config.json"})
+
+    def __post_init__(self):
+        self.crop, self.betas, self.lr_milestones = tuple(self.crop), tuple(self.betas), tuple(self.lr_milestones)
+        for f in dataclasses.fields(self):
+            choices = f.metadata.get("choices")
+            if choices and getattr(self, f.name) not in choices:
+                raise ValueError(f"{f.name} must be one of {', '.join(map(str, choices))}, "
+                                 f"got {getattr(self, f.name)!r}")
+        checks = [
+            (self.dataset == "synthetic" or self.data_root, f"data_root is required for dataset {self.dataset!r}"),
+            (isinstance(self.max_disp, int) and self.max_disp > 0 and self.max_disp % MSDCNet.multiple == 0,
+             f"max_disp must be a positive multiple of {MSDCNet.multiple}, got {self.max_disp}"),
+            (len(self.crop) == 2 and all(c > 0 and c % MSDCNet.multiple == 0 for c in self.crop),
+             f"crop must be (height, width), multiples of {MSDCNet.multiple}, got {self.crop}"),
+            (self.batch_size > 0, f"batch_size must be positive, got {self.batch_size}"),
+            (self.steps > 0, f"steps must be positive, got {self.steps}"),
+            (self.lr > 0, f"lr must be positive, got {self.lr}"),
+            (all(isinstance(m, int) and m > 0 for m in self.lr_milestones)
+             and list(self.lr_milestones) == sorted(set(self.lr_milestones)),
+             f"lr_milestones must be increasing positive step numbers, got {self.lr_milestones}"),
+            (0 < self.lr_decay <= 1, f"lr_decay must be in (0, 1], got {self.lr_decay}"),
+            (0 <= self.flip_prob <= 1 and 0 <= self.eraser_prob <= 1,
+             f"flip_prob and eraser_prob must be in [0, 1], got {self.flip_prob} and {self.eraser_prob}"),
+            (self.vertical_shift >= 0, f"vertical_shift must be >= 0, got {self.vertical_shift}"),
+            (self.train_size > 0 and self.val_size >= 0, "train_size must be positive and val_size >= 0"),
+            (self.workers >= 0, f"workers must be >= 0, got {self.workers}"),
+            (min(self.log_every, self.eval_every, self.checkpoint_every, self.image_every) > 0,
+             "log_every, eval_every, checkpoint_every and image_every must be positive"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(message)
+
+    @classmethod
+    def from_file(cls, path, **overrides):
+        """A YAML (.yaml/.yml) or JSON file of TrainConfig fields, with `overrides` on top."""
+        try:
+            with open(path) as f:
+                text = f.read()
+        except OSError as error:
+            raise ValueError(f"config file {path!r} cannot be read ({error.strerror})") from None
+        try:
+            if path.endswith((".yaml", ".yml")):
+                import yaml
+
+                values = yaml.safe_load(text) or {}
+            else:
+                values = json.loads(text)
+        except Exception as error:  # yaml.YAMLError or json.JSONDecodeError
+            language = "YAML" if path.endswith((".yaml", ".yml")) else "JSON"
+            raise ValueError(f"config file {path!r} is not valid {language} ({str(error).splitlines()[0]})") from None
+        if not isinstance(values, dict):
+            raise ValueError(f"{path}: expected a mapping of TrainConfig fields")
+        unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"{path}: unknown TrainConfig fields {sorted(unknown)}")
+        values.update(overrides)
+        return cls(**values)

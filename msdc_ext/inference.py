@@ -1,0 +1,89 @@
+"""Inference: building MSDC-Net from a config, loading checkpoints, predicting disparity for
+images of any size, and evaluating on a dataset (Table 1 metrics, D1 and per-band figures)."""
+import torch
+
+from .checkpoint import describe_model, read_checkpoint
+from .metrics import KITTI2015Metrics, disparity_metrics, labelled_mask
+from .models import MSDCNet, crop_to, msdcnet_compact, msdcnet_small, pad_to_multiple
+from .runtime import autocast, progress_bar
+
+__all__ = ["MODEL_PRESETS", "DISPARITY_BANDS", "build_model", "load_checkpoint", "predict_disparity", "evaluate"]
+
+MODEL_PRESETS = {"paper": MSDCNet, "compact": msdcnet_compact, "small": msdcnet_small}
+
+# the ranges evaluate() reports separately, so that a range gap can't hide in an average
+DISPARITY_BANDS = ((0, 48), (48, 96), (96, 192))
+
+
+def build_model(config):
+    """The network a config dict describes ("model", "max_disp", and optionally "recovery", "ops")."""
+    return MODEL_PRESETS[config["model"]](max_disp=config["max_disp"], recovery=config.get("recovery", "trilinear"),
+                                          ops=config.get("ops", "ext"))
+
+
+def load_checkpoint(path, device="cpu"):
+    """A training checkpoint or a weights file -> (model in eval mode, config dict)."""
+    state = read_checkpoint(path)
+    config = state["config"]
+    if config.get("model") not in MODEL_PRESETS:
+        raise ValueError(f"checkpoint {path!r} names an unknown model {config.get('model')!r}; "
+                         f"expected one of {sorted(MODEL_PRESETS)}")
+    model = build_model(config)
+    try:
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["model"].items()})
+    except RuntimeError as error:
+        raise ValueError(f"checkpoint {path!r}: its weights do not fit {describe_model(config)} "
+                         f"({str(error).splitlines()[0]})") from None
+    return model.to(device).eval(), config
+
+
+@torch.no_grad()
+def predict_disparity(model, left, right, amp="none"):
+    """Disparity [B, H, W] (float32) for images [B, 3, H, W] of any size: padded to the network's
+    multiple and cropped back. `amp` is a resolved mode ("none", "bf16" or "fp16")."""
+    left_padded, size = pad_to_multiple(left)
+    right_padded, _ = pad_to_multiple(right)
+    with autocast(left.device, amp):
+        disparity = model(left_padded, right_padded)
+    return crop_to(disparity.float(), size)
+
+
+def evaluate(model, dataset, device, max_disp, amp="none", limit=None, bands=DISPARITY_BANDS, progress=False):
+    """Metrics of `model` on the first `limit` items of `dataset`, over the labelled pixels
+    (0 < gt < max_disp and the dataset's valid mask), pooled over all pixels as Scene Flow does:
+    EPE (= MAE), RMS, >1/2/3/5 px, and KITTI's D1 (> 3 px and > 5 %); D1-bg / D1-fg where the
+    dataset has foreground maps (KITTI 2015's obj_map); and "band_<lo>_<hi>" dicts of EPE and
+    >3 px for ground truth in each band of `bands` inside the range. Returns {} with no item."""
+    was_training = model.training
+    model.eval()
+    count = len(dataset) if limit is None else min(limit, len(dataset))
+    bar = progress_bar(count, "evaluating") if progress else None
+    errors, truths, d1 = [], [], KITTI2015Metrics()
+    foreground_maps = hasattr(dataset, "foreground")
+    for index in range(count):
+        left, right, gt, valid = dataset[index]
+        pred = predict_disparity(model, left[None].to(device), right[None].to(device), amp)[0].cpu()
+        mask = labelled_mask(gt, max_disp, valid)
+        errors.append(pred[mask])
+        truths.append(gt[mask])
+        d1.update(pred, gt, mask, dataset.foreground(index) if foreground_maps else None)
+        if bar is not None:
+            bar.update()
+    if bar is not None:
+        bar.close()
+    model.train(was_training)
+    if not errors:
+        return {}
+    pred, truth = torch.cat(errors), torch.cat(truths)
+    metrics = disparity_metrics(pred, truth, thresholds=(1, 2, 3, 5))
+    d1_metrics = d1.compute()
+    metrics["d1_all"] = d1_metrics["d1_all"]
+    if foreground_maps:
+        metrics.update(d1_bg=d1_metrics["d1_bg"], d1_fg=d1_metrics["d1_fg"])
+    for lo, hi in bands:
+        if lo >= max_disp:
+            continue
+        inside = (truth >= lo) & (truth < min(hi, max_disp))
+        band = disparity_metrics(pred[inside], truth[inside], thresholds=(3,))
+        metrics[f"band_{lo}_{hi}"] = {"epe": band["epe"], "bad_3": band["bad_3"], "pixels": band["pixels"]}
+    return metrics

@@ -1,0 +1,61 @@
+"""Where and in what precision the model runs: device strings and the mixed-precision modes shared by
+training, evaluation, prediction and the benchmarks."""
+import contextlib
+import re
+
+import torch
+
+__all__ = ["AMP_MODES", "resolve_device", "resolve_amp", "autocast_dtype", "autocast", "progress_bar"]
+
+# "auto" is bf16 on CUDA and none (fp32) on the CPU: PyTorch's bf16 CPU kernels neither reproduce
+# bitwise from run to run nor keep MSDC-Net's training finite (tests/test_train.py shows both).
+AMP_MODES = ("auto", "bf16", "fp16", "none")
+
+
+def resolve_device(name=""):
+    """A torch.device from "cpu", "cuda" or "cuda:N" ("" picks cuda when available). Anything else,
+    or CUDA where this torch has none, is a ValueError that says which."""
+    if not name:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if not isinstance(name, str) or not re.fullmatch(r"cpu|cuda(:\d+)?", name):
+        raise ValueError(f"device must be cpu, cuda or cuda:N, got {name!r}")
+    device = torch.device(name)
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            build = "this torch is a CPU-only build" if torch.version.cuda is None else "no CUDA GPU is visible"
+            raise ValueError(f"device {name!r} was asked for, but {build} (torch {torch.__version__}); "
+                             "use --device cpu")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ValueError(f"device {name!r} does not exist: {torch.cuda.device_count()} CUDA device(s) are visible")
+    return device
+
+
+def resolve_amp(amp, device):
+    """The concrete mode for `device`: "auto" becomes "bf16" on CUDA and "none" elsewhere."""
+    if amp not in AMP_MODES:
+        raise ValueError(f"amp must be one of {', '.join(AMP_MODES)}, got {amp!r}")
+    if amp == "auto":
+        return "bf16" if torch.device(device).type == "cuda" else "none"
+    return amp
+
+
+def autocast_dtype(amp):
+    """torch.bfloat16, torch.float16 or None (fp32) for a resolved mode."""
+    return {"bf16": torch.bfloat16, "fp16": torch.float16, "none": None}[amp]
+
+
+def autocast(device, amp):
+    """torch.autocast for a resolved mode, or a no-op context for "none"."""
+    dtype = autocast_dtype(amp)
+    if dtype is None:
+        return contextlib.nullcontext()
+    return torch.autocast(torch.device(device).type, dtype=dtype)
+
+
+def progress_bar(total, desc, initial=0):
+    """A tqdm bar (it is an optional dependency: the [train] extra), or None without it."""
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    return tqdm(total=total, initial=initial, desc=desc, dynamic_ncols=True)
