@@ -1,0 +1,121 @@
+#!/usr/bin/env bash
+# The GPU test and benchmark suite in one command, for an NVIDIA GPU with nvcc (built for sm_90,
+# H100/H200, unless TORCH_CUDA_ARCH_LIST says otherwise). Run it from the repository root:
+#   bash benchmarks/gpu_suite.sh [build] [test|test-cuda] [sanitize] [bench] [bench-ab] [timing] [ncu]
+#                                [bench-train] [profile] [train]
+# Steps (default: build test bench sanitize):
+#   build        compiles the extension in place (and each A/B tree, see bench-ab)
+#   test         the whole test suite; test-cuda only the CUDA tests (TEST_SELECT: a pytest -k filter)
+#   sanitize     compute-sanitizer memcheck and racecheck over the CUDA op tests
+#   bench        benchmarks/bench_ops.py in float32 and bfloat16 (BENCH_DTYPES, BENCH_ARGS)
+#   bench-ab     this tree's ops against other trees in the same run: AB_BASE names their folders
+#                (ab_* folders are git-ignored: `mkdir ab_base && git archive main | tar -x -C ab_base`)
+#   timing, ncu  gwc_volume's time split (bench_gwc_timing.py), plain or under Nsight Compute
+#   bench-train  benchmarks/bench_train.py: training-step throughput of each path
+#   profile      benchmarks/profile_step.py: where a training step's GPU time goes
+#   train        one time-boxed leg of benchmarks/gpu_train.sh, until 70 s before DEADLINE
+# JSON goes under $OUT (default /tmp/msdc_out), logs under $LOG_DIR (default $OUT); a summary prints last.
+set -uo pipefail
+OUT=${OUT:-/tmp/msdc_out}
+LOG_DIR=${LOG_DIR:-$OUT}
+mkdir -p "$OUT" "$LOG_DIR"
+# The in-place build is imported from the repo root (benchmarks/ scripts need it on the path).
+export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0} MAX_JOBS=${MAX_JOBS:-16}
+steps=${*:-build test bench sanitize}
+AB_BASE=${AB_BASE:-ab_base}
+summary=()
+note() { summary+=("$1"); echo "== $1"; }
+
+{ nvidia-smi; python -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)"; nvcc --version; } \
+  > "$LOG_DIR/build.log" 2>&1
+grep -E "H100|H200|torch|release" "$LOG_DIR/build.log"
+
+# DEADLINE (seconds from the start, default 570) caps every step's timeout, so that the summary and
+# the files under $OUT are written before a job's wall-clock limit (600 s by default).
+DEADLINE=${DEADLINE:-570}
+budget() { local left=$((DEADLINE - SECONDS)); echo $(( left < $1 ? left : $1 )); }
+for step in $steps; do
+  start=$SECONDS
+  if [ "$(budget 1000)" -lt 20 ]; then note "$step skipped: deadline"; continue; fi
+  case $step in
+    build)
+      bases=()
+      for base in $AB_BASE; do [ -d "$base" ] && bases+=("$base"); done
+      export MAX_JOBS=$(( (MAX_JOBS + ${#bases[@]}) / (1 + ${#bases[@]}) ))  # the jobs shared, side by side
+      pids=()
+      for base in "${bases[@]}"; do
+        (cd "$base" && FORCE_CUDA=1 python setup.py build_ext --inplace > "$LOG_DIR/build_$base.log" 2>&1) &
+        pids+=($!)
+      done
+      FORCE_CUDA=1 python setup.py build_ext --inplace >> "$LOG_DIR/build.log" 2>&1
+      rc=$?; grep -E "msdc_ext:|error" "$LOG_DIR/build.log" | head -20
+      for i in "${!pids[@]}"; do
+        wait ${pids[$i]} || { tail -20 "$LOG_DIR/build_${bases[$i]}.log"; note "build of ${bases[$i]} FAILED"; }
+      done
+      [ $rc -ne 0 ] && { tail -40 "$LOG_DIR/build.log"; note "build FAILED"; break; } ;;
+    test)
+      # PYTEST_ARGS: e.g. "-n 6" (with pytest-xdist) for a shorter run
+      timeout $(budget 240) python -m pytest -q -rs ${PYTEST_ARGS:-} tests > "$LOG_DIR/pytest.log" 2>&1
+      rc=$?; tail -15 "$LOG_DIR/pytest.log" ;;
+    test-cuda)  # only the tests that touch the GPU (TEST_SELECT: a pytest -k filter)
+      timeout $(budget 200) python -m pytest -q -rs ${PYTEST_ARGS:-} -m cuda -k "${TEST_SELECT:-}" tests > "$LOG_DIR/pytest.log" 2>&1
+      rc=$?; tail -15 "$LOG_DIR/pytest.log" ;;
+    sanitize)
+      # gradcheck and opcheck launch thousands of tiny kernels: too slow under the sanitizer.
+      # SANITIZE_SELECT narrows the tests (pytest -k) for quick re-runs.
+      select=${SANITIZE_SELECT:-"not compile and not reduce_overhead and not gradcheck and not opcheck"}
+      for tool in memcheck racecheck; do
+        timeout $(budget ${SANITIZE_SECONDS:-150}) compute-sanitizer --tool $tool --error-exitcode 3 python -m pytest -q -x -m cuda \
+          -k "$select" tests/test_cost_volume.py tests/test_soft_argmin.py tests/test_gwc_volume.py \
+          tests/test_upsample_soft_argmin.py tests/test_autocast.py \
+          > "$LOG_DIR/sanitizer_$tool.log" 2>&1
+        rc=$?; tail -4 "$LOG_DIR/sanitizer_$tool.log"; note "compute-sanitizer $tool rc=$rc ($((SECONDS - start)) s)"
+      done ;;
+    bench)  # BENCH_DTYPES narrows the dtypes, BENCH_SECONDS caps each, BENCH_ARGS adds options (--ops ...);
+            # torch.compile baselines only in float32
+      rc=0
+      for dtype in ${BENCH_DTYPES:-float32 bfloat16}; do
+        extra=$([ "$dtype" = float32 ] || echo "--no-compile --repeats 30")
+        timeout $(budget ${BENCH_SECONDS:-300}) python benchmarks/bench_ops.py --device cuda --dtype $dtype $extra ${BENCH_ARGS:-} \
+          --json "$OUT/ops_cuda_$dtype.json" 2>&1 | tee -a "$LOG_DIR/bench.log"
+        rc=$((rc | $?))
+      done ;;
+    bench-ab)  # BENCH_ARGS as for bench (--ops ..., --dtype ...); AB_ROUNDS alternations of each base and this tree
+      rc=0
+      for base in $AB_BASE; do
+        timeout $(budget ${BENCH_SECONDS:-300}) python benchmarks/bench_ab.py --base "$base" --rounds ${AB_ROUNDS:-2} \
+          --device cuda ${BENCH_ARGS:-} --json "$OUT/ab_$base.json" 2>&1 | tee -a "$LOG_DIR/bench_ab.log"
+        rc=$((rc | PIPESTATUS[0]))
+      done ;;
+    timing|ncu)  # this tree's bench_gwc_timing.py on each tree's msdc_ext: the same timing code on all
+      rc=0
+      for tree in . $AB_BASE; do
+        [ -d "$tree" ] || continue
+        name=$([ "$tree" = . ] && echo this || basename "$tree")
+        if [ "$step" = timing ]; then
+          command=(python "$PWD/benchmarks/bench_gwc_timing.py")
+        else  # the second fwd and bwd launches, at the card's own clocks
+          command=(ncu --clock-control none -k regex:gwc --launch-skip 2 --launch-count 2 --section SpeedOfLight
+                   --section Occupancy --section WarpStateStats --section MemoryWorkloadAnalysis
+                   python "$PWD/benchmarks/bench_gwc_timing.py" --profile)
+        fi
+        (cd "$tree" && PYTHONPATH=$PWD timeout $(budget 90) "${command[@]}") > "$LOG_DIR/${step}_$name.log" 2>&1
+        tree_rc=$?; rc=$((rc | tree_rc))
+        echo "-- $step $name rc=$tree_rc"; tail -12 "$LOG_DIR/${step}_$name.log"
+      done ;;
+    bench-train)
+      timeout $(budget 300) python benchmarks/bench_train.py --json "$OUT/train_cuda.json" 2>&1
+      rc=$? ;;
+    profile)
+      timeout $(budget ${PROFILE_SECONDS:-240}) python benchmarks/profile_step.py ${PROFILE_ARGS:-} \
+        --json "$OUT/profile.json" 2>&1 | grep -v "^USDT" | tee "$LOG_DIR/profile.log"
+      rc=${PIPESTATUS[0]} ;;
+    train)
+      TRAIN_SECONDS=$(( $(budget 1000) - 70 )) timeout $(budget 1000) bash benchmarks/gpu_train.sh 2>&1 \
+        | tee "$LOG_DIR/train.log" | tail -30
+      rc=${PIPESTATUS[0]} ;;
+    *) echo "unknown step $step"; rc=2 ;;
+  esac
+  note "$step rc=$rc ($((SECONDS - start)) s)"
+done
+printf '%s\n' "${summary[@]}"

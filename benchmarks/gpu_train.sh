@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# One time-boxed leg of an MSDC-Net training run on a GPU, for machines that are lent for minutes
+# and pass files back only up to a size:
+#   1. joins the parts in STATE_IN (written by tools/checkpoint_split.py on the last leg) into
+#      RUN/checkpoint.pt, unless that file is there already;
+#   2. trains for TRAIN_SECONDS (--resume auto: the same step, data and RNG state as an
+#      uninterrupted run);
+#   3. splits the checkpoint into parts under STATE_OUT, byte for byte, for the next leg;
+#   4. evaluates the weights on the held-out synthetic pairs and on the Middlebury Motorcycle pair
+#      (read only; nothing is tuned on it).
+#   RUN_ARGS: the network, data and schedule; they must be the same on every leg of a run.
+#   usage: STATE_IN=runs/gpu_state STATE_OUT=$OUT/state bash benchmarks/gpu_train.sh
+set -uo pipefail
+OUT=${OUT:-/tmp/msdc_out}
+RUN=${RUN:-runs/gpu}
+STATE_IN=${STATE_IN:-runs/gpu_state}
+STATE_OUT=${STATE_OUT:-$OUT/state}
+RUN_ARGS=${RUN_ARGS:-"--model paper --max-disp 192 --crop 256 512 --batch-size 8 --amp bf16 --compile"}
+if [ -f "$STATE_IN/manifest.json" ] && [ ! -f "$RUN/checkpoint.pt" ]; then
+  python tools/checkpoint_split.py join "$STATE_IN" "$RUN/checkpoint.pt" || exit 1
+fi
+python -m msdc_ext train $RUN_ARGS --out-dir "$RUN" --resume auto --time-limit "${TRAIN_SECONDS:-300}" \
+  --steps 1000000 --workers "${WORKERS:-14}" --log-every 100 --eval-every 1000000 \
+  --checkpoint-every 1000 --val-size 0 --no-progress --no-tensorboard
+rc=$?
+python tools/checkpoint_split.py split "$RUN/checkpoint.pt" "$STATE_OUT" || exit 1
+cp "$RUN/metrics.jsonl" "$OUT/metrics.jsonl"
+python -m msdc_ext eval --checkpoint "$RUN/checkpoint.pt" --no-progress --limit "${EVAL_PAIRS:-64}"
+python -m msdc_ext demo --checkpoint "$RUN/checkpoint.pt" --out "${DEMO_OUT:-/tmp/msdc_demo}" --no-legend
+exit $rc

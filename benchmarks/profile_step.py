@@ -1,0 +1,252 @@
+"""Where one MSDC-Net training step goes: the paper model at B8, 256x512, D192, bf16 by default.
+
+For each path (eager, and torch.compile of the model) it profiles a few steps with
+torch.profiler and sums the GPU kernel time by layer kind: 2D conv, 3D conv, 3D transposed conv,
+BN/ReLU and the residual adds, the fused msdc_ext ops, the optimizer, and the rest. A kernel is
+charged to the nearest enclosing operator that names a kind; Inductor's fused Triton kernels
+(BN, ReLU, adds) count as BN/ReLU. It also reports the step time, the model's TFLOP/s by
+torch.utils.flop_counter and the peak memory.
+
+Then, for every distinct 3D conv of the model, the conv alone (forward, and forward + backward)
+against a bf16 matrix product of the same implicit-GEMM size (M = output positions, N = output
+channels, K = input channels x 27), timed with torch.matmul in the same run: the card's
+practical ceiling for that layer.
+
+    python benchmarks/profile_step.py --json $OUT/profile.json           # on a GPU
+    python benchmarks/profile_step.py --small --device cpu --paths eager  # the logic, on a CPU
+"""
+import argparse
+import collections
+import json
+import statistics
+import time
+
+import torch
+import torch.nn.functional as F
+from torch.profiler import ProfilerActivity, profile
+from torch.utils.flop_counter import FlopCounterMode
+
+from msdc_ext.models import MSDCNet, msdcnet_small
+from msdc_ext.train import train_step
+
+KINDS = ("2D conv", "3D conv", "3D transposed conv", "BN/ReLU/adds", "fused ops", "optimizer", "other")
+_ELEMENTWISE = ("batch_norm", "relu", "threshold_backward", "aten::add", "aten::cat", "hardtanh")
+
+
+def _conv_kind(event, transposed_arg):
+    shapes = event.input_shapes
+    dims = len(shapes[0]) if shapes and shapes[0] else 0
+    concrete = getattr(event, "concrete_inputs", None) or []
+    transposed = len(concrete) > transposed_arg and concrete[transposed_arg] is True
+    if dims == 4:
+        return "2D conv"
+    return "3D transposed conv" if transposed else "3D conv"
+
+
+def classify(event):
+    """The kind an operator's kernels belong to, from it or its nearest classifiable ancestor."""
+    node = event
+    while node is not None:
+        name = node.name
+        if name.startswith("msdc_ext::"):
+            return "fused ops"
+        if name.startswith("Optimizer.") or "Adam" in name or name.startswith("aten::_foreach") \
+                or name == "aten::_fused_adam_":
+            return "optimizer"
+        if name == "aten::convolution_backward":  # (grad, input, weight, bias_sizes, stride, ..., transposed, ...)
+            return _conv_kind(node, 7)
+        if name in ("aten::convolution", "aten::_convolution"):  # (input, weight, bias, stride, ..., transposed, ...)
+            return _conv_kind(node, 6)
+        if any(key in name for key in _ELEMENTWISE):
+            return "BN/ReLU/adds"
+        node = node.cpu_parent
+    return "other"
+
+
+def kernel_time_by_kind(prof, device_type):
+    """{kind: ms} summed over the profile, and the total."""
+    totals = collections.Counter()
+    for event in prof.events():
+        if device_type == "cuda":
+            kernels = getattr(event, "kernels", None) or []
+            for kernel in kernels:
+                kind = "BN/ReLU/adds" if kernel.name.startswith("triton_") and classify(event) == "other" \
+                    else classify(event)
+                totals[kind] += kernel.duration / 1e3  # us -> ms
+        elif event.self_cpu_time_total > 0 and event.device_type == torch.autograd.DeviceType.CPU:
+            totals[classify(event)] += event.self_cpu_time_total / 1e3
+    return {kind: totals.get(kind, 0.0) for kind in KINDS}
+
+
+def _sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def step_flops(model, left, right, max_disp, amp):
+    gt = torch.rand(left.shape[0], *left.shape[-2:], device=left.device) * (max_disp - 1)
+    optimizer = torch.optim.SGD(model.parameters(), lr=0.0)  # counts forward + backward, no update
+    with FlopCounterMode(display=False) as counter:
+        train_step(model, model.parameters(), optimizer, None, left, right, gt, None, max_disp, amp)
+    return counter.get_total_flops()
+
+
+def profile_path(name, model, device, batch, height, width, max_disp, amp, steps, warmup):
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    forward = torch.compile(model) if name == "compiled" else model
+    left = torch.rand(batch, 3, height, width, device=device)
+    right = torch.rand(batch, 3, height, width, device=device)
+    gt = torch.rand(batch, height, width, device=device) * (max_disp - 1)
+
+    def step():
+        train_step(forward, model.parameters(), optimizer, None, left, right, gt, None, max_disp, amp)
+
+    started = time.perf_counter()
+    for _ in range(warmup):
+        step()
+    _sync(device)
+    warmup_s = time.perf_counter() - started
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    times = []
+    for _ in range(steps):
+        start = time.perf_counter()
+        step()
+        _sync(device)
+        times.append(time.perf_counter() - start)
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    with profile(activities=activities, record_shapes=True) as prof:
+        for _ in range(2):
+            step()
+        _sync(device)
+    by_kind = {kind: ms / 2 for kind, ms in kernel_time_by_kind(prof, device.type).items()}
+    result = {"path": name, "step_ms": 1e3 * statistics.median(times), "warmup_s": warmup_s,
+              "kernel_ms_by_kind": by_kind, "kernel_ms_total": sum(by_kind.values())}
+    if device.type == "cuda":
+        result["peak_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
+    return result
+
+
+def _median_ms(fn, device, repeats):
+    fn()
+    _sync(device)
+    if device.type != "cuda":
+        start = time.perf_counter()
+        for _ in range(repeats):
+            fn()
+        return 1e3 * (time.perf_counter() - start) / repeats
+    events = [(torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)) for _ in range(repeats)]
+    for begin, end in events:
+        begin.record()
+        fn()
+        end.record()
+    torch.cuda.synchronize(device)
+    return statistics.median(begin.elapsed_time(end) for begin, end in events)
+
+
+def conv3d_against_gemm(model, left, right, dtype, repeats):
+    """Each distinct Conv3d / ConvTranspose3d input shape of one forward: conv ms and TFLOP/s,
+    forward and forward + backward, next to a matmul of the same implicit-GEMM size."""
+    device = left.device
+    seen, layers = set(), []
+
+    def record(module, inputs, output):
+        key = (type(module).__name__, tuple(inputs[0].shape), module.in_channels, module.out_channels,
+               module.stride, tuple(output.shape))
+        if key not in seen:
+            seen.add(key)
+            layers.append((module, key))
+
+    hooks = [m.register_forward_hook(record) for m in model.modules()
+             if isinstance(m, (torch.nn.Conv3d, torch.nn.ConvTranspose3d))]
+    with torch.no_grad():
+        model(left, right)
+    for hook in hooks:
+        hook.remove()
+    rows = []
+    for module, (kind, in_shape, c_in, c_out, stride, out_shape) in layers:
+        weight = module.weight.detach().to(dtype).requires_grad_()
+        x = torch.randn(in_shape, device=device, dtype=dtype, requires_grad=True)
+        transposed = kind == "ConvTranspose3d"
+        conv = (lambda x, w: F.conv_transpose3d(x, w, None, stride, 1, output_padding=1)) if transposed else \
+            (lambda x, w: F.conv3d(x, w, None, stride, 1))
+        grad = torch.randn(out_shape, device=device, dtype=dtype)
+        # implicit GEMM of the forward: one row per output position (a transposed conv is the
+        # backward-data of a conv, so its rows are its input positions)
+        positions = (in_shape[0] * in_shape[2] * in_shape[3] * in_shape[4]) if transposed else \
+            (out_shape[0] * out_shape[2] * out_shape[3] * out_shape[4])
+        M, N, K = positions, c_out if not transposed else c_in, (c_in if not transposed else c_out) * 27
+        flops = 2 * M * N * K
+        a = torch.randn(M, K, device=device, dtype=dtype)
+        b = torch.randn(K, N, device=device, dtype=dtype)
+        forward_ms = _median_ms(lambda: conv(x, weight), device, repeats)
+        both_ms = _median_ms(lambda: torch.autograd.grad(conv(x, weight), (x, weight), grad), device, repeats)
+        gemm_ms = _median_ms(lambda: a @ b, device, repeats)
+        rows.append({"kind": kind, "input": list(in_shape), "output": list(out_shape), "gemm_mnk": [M, N, K],
+                     "forward_ms": forward_ms, "forward_tflops": flops / forward_ms / 1e9,
+                     "fwd_bwd_ms": both_ms, "fwd_bwd_tflops": 3 * flops / both_ms / 1e9,
+                     "gemm_ms": gemm_ms, "gemm_tflops": flops / gemm_ms / 1e9,
+                     "forward_over_gemm": forward_ms / gemm_ms, "fwd_bwd_over_3_gemms": both_ms / (3 * gemm_ms)})
+    return rows
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--height", type=int, default=256)
+    parser.add_argument("--width", type=int, default=512)
+    parser.add_argument("--amp", default="bf16", choices=["bf16", "none"])
+    parser.add_argument("--paths", nargs="*", default=["eager", "compiled"], choices=["eager", "compiled"])
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=20, help="timed runs of each 3D conv and GEMM")
+    parser.add_argument("--small", action="store_true", help="the small test network at 64x128, D32 (CPU check)")
+    parser.add_argument("--json")
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    torch.backends.cudnn.benchmark = True
+    max_disp = 32 if args.small else 192
+    if args.small:
+        args.batch, args.height, args.width = min(args.batch, 2), 64, 128
+
+    def new_model():
+        torch.manual_seed(0)
+        return (msdcnet_small if args.small else MSDCNet)(max_disp=max_disp).to(device).train()
+
+    env = {"device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+           "torch": torch.__version__, "cuda": torch.version.cuda, "date": time.strftime("%Y-%m-%d"),
+           "batch": args.batch, "size": [args.height, args.width], "max_disp": max_disp, "amp": args.amp}
+    report = {"env": env, "paths": [], "conv3d": []}
+
+    def save():
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(report, f, indent=1)
+
+    left = torch.rand(args.batch, 3, args.height, args.width, device=device)
+    right = torch.rand_like(left)
+    report["flops_per_step"] = step_flops(new_model(), left, right, max_disp, args.amp)
+    print(f"# {env}\n# model FLOP per step (fwd + bwd): {report['flops_per_step'] / 1e12:.3f} T", flush=True)
+    for path in args.paths:
+        row = profile_path(path, new_model(), device, args.batch, args.height, args.width, max_disp, args.amp,
+                           args.steps, args.warmup)
+        row["model_tflops"] = report["flops_per_step"] / row["step_ms"] / 1e9
+        report["paths"].append(row)
+        save()
+        shares = ", ".join(f"{k} {v:.1f}" for k, v in row["kernel_ms_by_kind"].items())
+        print(f"{path}: {row['step_ms']:.1f} ms/step, {row['model_tflops']:.1f} TFLOP/s, "
+              f"peak {row.get('peak_memory_gb', float('nan')):.2f} GB; kernel ms: {shares} "
+              f"(sum {row['kernel_ms_total']:.1f})", flush=True)
+    dtype = torch.bfloat16 if args.amp == "bf16" else torch.float32
+    report["conv3d"] = conv3d_against_gemm(new_model().to(dtype), left.to(dtype), right.to(dtype), dtype,
+                                           args.repeats)
+    save()
+    print(f"{'kind':<16}{'input':<28}{'fwd ms':>8}{'fwd TF/s':>9}{'f+b ms':>8}{'f+b TF/s':>9}{'GEMM TF/s':>10}")
+    for r in report["conv3d"]:
+        print(f"{r['kind']:<16}{str(r['input']):<28}{r['forward_ms']:>8.3f}{r['forward_tflops']:>9.1f}"
+              f"{r['fwd_bwd_ms']:>8.3f}{r['fwd_bwd_tflops']:>9.1f}{r['gemm_tflops']:>10.1f}")
+
+
+if __name__ == "__main__":
+    main()
