@@ -18,6 +18,7 @@ practical ceiling for that layer.
 import argparse
 import collections
 import json
+import math
 import statistics
 import time
 
@@ -147,12 +148,11 @@ def _median_ms(fn, device, repeats):
 def conv3d_against_gemm(model, left, right, dtype, repeats):
     """Each distinct Conv3d / ConvTranspose3d input shape of one forward: conv ms and TFLOP/s,
     forward and forward + backward, next to a matmul of the same implicit-GEMM size."""
-    device = left.device
     seen, layers = set(), []
 
     def record(module, inputs, output):
         key = (type(module).__name__, tuple(inputs[0].shape), module.in_channels, module.out_channels,
-               module.stride, tuple(output.shape))
+               module.stride, tuple(output.shape))  # the arguments of _time_conv3d
         if key not in seen:
             seen.add(key)
             layers.append((module, key))
@@ -163,31 +163,36 @@ def conv3d_against_gemm(model, left, right, dtype, repeats):
         model(left, right)
     for hook in hooks:
         hook.remove()
-    rows = []
-    for module, (kind, in_shape, c_in, c_out, stride, out_shape) in layers:
-        weight = module.weight.detach().to(dtype).requires_grad_()
-        x = torch.randn(in_shape, device=device, dtype=dtype, requires_grad=True)
-        transposed = kind == "ConvTranspose3d"
-        conv = (lambda x, w: F.conv_transpose3d(x, w, None, stride, 1, output_padding=1)) if transposed else \
-            (lambda x, w: F.conv3d(x, w, None, stride, 1))
-        grad = torch.randn(out_shape, device=device, dtype=dtype)
-        # implicit GEMM of the forward: one row per output position (a transposed conv is the
-        # backward-data of a conv, so its rows are its input positions)
-        positions = (in_shape[0] * in_shape[2] * in_shape[3] * in_shape[4]) if transposed else \
-            (out_shape[0] * out_shape[2] * out_shape[3] * out_shape[4])
-        M, N, K = positions, c_out if not transposed else c_in, (c_in if not transposed else c_out) * 27
-        flops = 2 * M * N * K
-        a = torch.randn(M, K, device=device, dtype=dtype)
-        b = torch.randn(K, N, device=device, dtype=dtype)
-        forward_ms = _median_ms(lambda: conv(x, weight), device, repeats)
-        both_ms = _median_ms(lambda: torch.autograd.grad(conv(x, weight), (x, weight), grad), device, repeats)
-        gemm_ms = _median_ms(lambda: a @ b, device, repeats)
-        rows.append({"kind": kind, "input": list(in_shape), "output": list(out_shape), "gemm_mnk": [M, N, K],
-                     "forward_ms": forward_ms, "forward_tflops": flops / forward_ms / 1e9,
-                     "fwd_bwd_ms": both_ms, "fwd_bwd_tflops": 3 * flops / both_ms / 1e9,
-                     "gemm_ms": gemm_ms, "gemm_tflops": flops / gemm_ms / 1e9,
-                     "forward_over_gemm": forward_ms / gemm_ms, "fwd_bwd_over_3_gemms": both_ms / (3 * gemm_ms)})
-    return rows
+    return [_time_conv3d(module, *key, dtype, repeats) for module, key in layers]
+
+
+def _time_conv3d(module, kind, in_shape, c_in, c_out, stride, out_shape, dtype, repeats):
+    device = module.weight.device
+    weight = module.weight.detach().to(dtype).requires_grad_()
+    x = torch.randn(in_shape, device=device, dtype=dtype, requires_grad=True)
+    transposed = kind == "ConvTranspose3d"
+    if transposed:
+        def conv():
+            return F.conv_transpose3d(x, weight, None, stride, 1, output_padding=1)
+    else:
+        def conv():
+            return F.conv3d(x, weight, None, stride, 1)
+    grad = torch.randn(out_shape, device=device, dtype=dtype)
+    # the forward's implicit GEMM: a row per output position, K = input channels x 27 (a transposed
+    # conv is a conv's data gradient, so its rows are its input positions)
+    positions = in_shape[0] * math.prod(in_shape[2:]) if transposed else out_shape[0] * math.prod(out_shape[2:])
+    M, N, K = positions, c_in if transposed else c_out, 27 * (c_out if transposed else c_in)
+    flops = 2 * M * N * K
+    a = torch.randn(M, K, device=device, dtype=dtype)
+    b = torch.randn(K, N, device=device, dtype=dtype)
+    forward_ms = _median_ms(conv, device, repeats)
+    both_ms = _median_ms(lambda: torch.autograd.grad(conv(), (x, weight), grad), device, repeats)
+    gemm_ms = _median_ms(lambda: a @ b, device, repeats)
+    return {"kind": kind, "input": list(in_shape), "output": list(out_shape), "gemm_mnk": [M, N, K],
+            "forward_ms": forward_ms, "forward_tflops": flops / forward_ms / 1e9,
+            "fwd_bwd_ms": both_ms, "fwd_bwd_tflops": 3 * flops / both_ms / 1e9,
+            "gemm_ms": gemm_ms, "gemm_tflops": flops / gemm_ms / 1e9,
+            "forward_over_gemm": forward_ms / gemm_ms, "fwd_bwd_over_3_gemms": both_ms / (3 * gemm_ms)}
 
 
 def main():
