@@ -68,9 +68,11 @@ def describe_model(config):
     return f"model {config.get('model')!r}, max_disp {config.get('max_disp')}"
 
 
-def check_same_model(path, saved_config, config):
-    """A ValueError unless the checkpoint at `path` was trained with the network that `config` asks for."""
-    if any(saved_config.get(key, "trilinear" if key == "recovery" else None) != config[key] for key in MODEL_KEYS):
+def check_same_model(path, saved_config, config, keys=MODEL_KEYS):
+    """A ValueError unless the checkpoint at `path` was trained with the network that `config` asks
+    for (its `keys`: the 3D convs share their weights across disparities, so initialising from
+    another max_disp checks only "model" and "recovery")."""
+    if any(saved_config.get(key, "trilinear" if key == "recovery" else None) != config[key] for key in keys):
         raise ValueError(f"checkpoint {path!r} was trained with {describe_model(saved_config)}, recovery "
                          f"{saved_config.get('recovery', 'trilinear')!r}; this run asks for {describe_model(config)}, "
                          f"recovery {config['recovery']!r}")

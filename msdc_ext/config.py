@@ -80,6 +80,8 @@ class TrainConfig:
     tensorboard: bool = option(True, "write TensorBoard scalars and images")
     progress: bool = option(True, "show a progress bar")
     resume: str = option("", "auto (out_dir/checkpoint.pt if present), a checkpoint path, or empty to start fresh")
+    init: str = option("", "weights to start a fresh run from (fine-tuning): a checkpoint or weights file of the "
+                       "same network at any max_disp; ignored when the run resumes")
     time_limit: float = option(0.0, "seconds after which the run stops with a checkpoint (0: none)")
     extra: dict = field(default_factory=dict, metadata={"help": "free-form notes kept in config.json"})
 

@@ -35,7 +35,7 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from .checkpoint import check_same_model, read_checkpoint, save_checkpoint, set_rng_state
+from .checkpoint import check_same_model, describe_model, read_checkpoint, save_checkpoint, set_rng_state
 from .config import TrainConfig
 from .data.datasets import make_dataset
 from .data.io import colorize_disparity
@@ -226,6 +226,9 @@ def train(config):
     run_config = dataclasses.asdict(config)
     if state is not None:
         check_same_model(resume_path, state["config"], run_config)
+    initial = read_checkpoint(config.init) if config.init and state is None else None
+    if initial is not None:
+        check_same_model(config.init, initial["config"], run_config, keys=("model", "recovery"))
     rank, world_size = _distributed(device)
     if device.type == "cuda":
         torch.cuda.set_device(device)
@@ -240,6 +243,10 @@ def train(config):
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, betas=config.betas)
     scaler = torch.amp.GradScaler(device.type) if amp == "fp16" else None
     step = 0
+    if initial is not None:
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in initial["model"].items()})
+        if rank == 0:
+            print(f"msdc_ext train: initialised from {config.init} ({describe_model(initial['config'])})", flush=True)
     if state is not None:
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
