@@ -77,7 +77,7 @@ setup(
     extras_require={
         "data": ["opencv-python-headless", "scikit-image"],  # image files, the synthetic textures, the demo pair
         "train": ["pyyaml", "tqdm", "tensorboard"],  # config files, progress bars, logging (with [data])
-        "test": ["pytest", "expecttest", "ruff"],
+        "test": ["pytest", "expecttest"],
     },
     ext_modules=[extension()],
     cmdclass={"build_ext": BuildExtension},

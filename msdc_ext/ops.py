@@ -15,13 +15,35 @@ __all__ = ["cost_volume", "gwc_volume", "correlation_volume", "soft_argmin", "up
 _ops = torch.ops.msdc_ext
 
 
+# Wrong types are TypeErrors named here, before the op: None where a tensor goes, and bool where
+# an int goes (Python takes True for 1). Values (a max_disp of 0, a 3-D tensor) are checked by
+# the kernels, so that torch.ops.msdc_ext.* reject them too.
+def _check_tensors(**tensors):
+    for name, value in tensors.items():
+        if not isinstance(value, Tensor):
+            raise TypeError(f"{name} must be a Tensor, got {'None' if value is None else type(value).__name__}")
+
+
+def _check_not_bool(**values):
+    for name, value in values.items():
+        if isinstance(value, bool):
+            raise TypeError(f"{name} must be an int, got the bool {value}")
+
+
+def _check_positive_int(name, value):
+    """The nn.Module forms check their arguments when they are built."""
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise ValueError(f"{name} must be a positive int, got {value!r}")
+
+
 def cost_volume(left: Tensor, right: Tensor, max_disp: int, *, mask_left: bool = True) -> Tensor:
     """Concatenation cost volume (GC-Net, PSMNet, MSDC-Net).
 
     Args:
         left, right: features ``[B, C, H, W]`` of the left and right views, same dtype and device.
-        max_disp: number of disparities D (> 0). A left pixel (h, w) matches right pixel
-            (h, w - d) for 0 <= d < D.
+        max_disp: number of disparities D (a positive int). A left pixel (h, w) matches right
+            pixel (h, w - d) for 0 <= d < D. D may exceed W: disparities d >= W match nothing,
+            and their planes are zero.
         mask_left: zero the left half where w < d, as PSMNet, GwcNet and GC-Net do. With
             ``False`` the left features are kept everywhere (FoundationStereo, Fast-ACVNet).
 
@@ -30,6 +52,8 @@ def cost_volume(left: Tensor, right: Tensor, max_disp: int, *, mask_left: bool =
         ``out[:, C:, d, h, w] = right[:, :, h, w - d]``, zero where w < d.
         The backward is a gather, so gradients are bitwise deterministic.
     """
+    _check_tensors(left=left, right=right)
+    _check_not_bool(max_disp=max_disp)
     return _ops.cost_volume(left, right, max_disp, mask_left=mask_left)
 
 
@@ -38,20 +62,22 @@ def gwc_volume(left: Tensor, right: Tensor, max_disp: int, groups: int) -> Tenso
 
     Args:
         left, right: features ``[B, C, H, W]``; ``groups`` must divide C.
-        max_disp: number of disparities D (> 0).
-        groups: number of channel groups G.
+        max_disp: number of disparities D (a positive int; D > W is allowed, as for cost_volume).
+        groups: number of channel groups G (a positive int).
 
     Returns:
         ``[B, G, D, H, W]``: ``out[:, g, d, h, w]`` is the mean over group g's C/G channels of
         ``left[:, c, h, w] * right[:, c, h, w - d]``, and 0 where w < d. Deterministic backward.
     """
+    _check_tensors(left=left, right=right)
+    _check_not_bool(max_disp=max_disp, groups=groups)
     return _ops.gwc_volume(left, right, max_disp, groups)
 
 
 def correlation_volume(left: Tensor, right: Tensor, max_disp: int) -> Tensor:
     """Correlation volume (DispNetC-style, mean over channels): ``gwc_volume`` with one group,
     ``[B, C, H, W] x 2 -> [B, D, H, W]``."""
-    return _ops.gwc_volume(left, right, max_disp, 1).squeeze(1)
+    return gwc_volume(left, right, max_disp, 1).squeeze(1)
 
 
 def soft_argmin(cost: Tensor, *, negate: bool = True) -> Tensor:
@@ -69,6 +95,7 @@ def soft_argmin(cost: Tensor, *, negate: bool = True) -> Tensor:
         probability (shared among ties), a pixel whose scores are all -inf gets the uniform
         distribution, and NaN propagates.
     """
+    _check_tensors(cost=cost)
     return _ops.soft_argmin(cost, negate=negate)[0]
 
 
@@ -88,6 +115,8 @@ def upsample_soft_argmin(cost: Tensor, scale: int = 4, *, negate: bool = True) -
         ``[B, sH', sW']`` disparity in full-resolution units (0 <= d < sD'), float32 for
         float16/bfloat16 costs.
     """
+    _check_tensors(cost=cost)
+    _check_not_bool(scale=scale)
     return _ops.upsample_soft_argmin(cost, scale, negate=negate)[0]
 
 
@@ -96,8 +125,7 @@ class CostVolume(nn.Module):
 
     def __init__(self, max_disp: int, *, mask_left: bool = True):
         super().__init__()
-        if isinstance(max_disp, bool) or not isinstance(max_disp, int) or max_disp <= 0:
-            raise ValueError(f"max_disp must be a positive int, got {max_disp!r}")
+        _check_positive_int("max_disp", max_disp)
         self.max_disp = max_disp
         self.mask_left = mask_left
 
@@ -113,9 +141,8 @@ class GwcVolume(nn.Module):
 
     def __init__(self, max_disp: int, groups: int):
         super().__init__()
-        for name, value in (("max_disp", max_disp), ("groups", groups)):
-            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        _check_positive_int("max_disp", max_disp)
+        _check_positive_int("groups", groups)
         self.max_disp, self.groups = max_disp, groups
 
     def forward(self, left: Tensor, right: Tensor) -> Tensor:
@@ -144,8 +171,7 @@ class UpsampleSoftArgmin(nn.Module):
 
     def __init__(self, scale: int = 4, *, negate: bool = True):
         super().__init__()
-        if isinstance(scale, bool) or not isinstance(scale, int) or scale < 1:
-            raise ValueError(f"scale must be a positive int, got {scale!r}")
+        _check_positive_int("scale", scale)
         self.scale, self.negate = scale, negate
 
     def forward(self, cost: Tensor) -> Tensor:

@@ -1,0 +1,226 @@
+"""The command line as a user meets it: help with defaults, one-line errors with exit code 2, no
+files written for a bad request, resume messages, reproducible CPU defaults, the pictures' legend."""
+import json
+import os
+import re
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from msdc_ext import cli
+from msdc_ext.config import TrainConfig
+from msdc_ext.models import msdcnet_small
+from msdc_ext.train import train
+
+SMALL_TRAIN = ["--model", "small", "--max-disp", "32", "--crop", "64", "96", "--batch-size", "2", "--workers", "0",
+               "--val-size", "0", "--no-progress", "--no-tensorboard", "--device", "cpu", "--log-every", "1"]
+
+
+def run_error(capsys, argv):
+    """Runs argv, which must fail: returns the one line it printed on stderr."""
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+def small_checkpoint(path):
+    torch.save({"model": msdcnet_small().state_dict(),
+                "config": {"model": "small", "max_disp": 32, "recovery": "trilinear"}}, path)
+    return str(path)
+
+
+def write_pair(folder, size=(45, 70), right_size=None):
+    image = (np.random.default_rng(0).random((*size, 3)) * 255).astype(np.uint8)
+    right = image if right_size is None else cv2.resize(image, right_size[::-1])
+    cv2.imwrite(str(folder / "left.png"), image)
+    cv2.imwrite(str(folder / "right.png"), right)
+    return str(folder / "left.png"), str(folder / "right.png")
+
+
+def option_blocks(help_text):
+    """{option: its help text} from argparse's --help output."""
+    blocks, current = {}, None
+    for line in help_text.splitlines():
+        match = re.match(r"^  (-\S+)", line)
+        if match:
+            current = match.group(1).rstrip(",")
+            blocks[current] = line
+        elif current and line.startswith("    "):
+            blocks[current] += " " + line.strip()
+        else:
+            current = None
+    return blocks
+
+
+@pytest.mark.parametrize("command", ["train", "eval", "predict", "demo", "bench"])
+def test_every_option_says_its_default(command, capsys):
+    with pytest.raises(SystemExit):
+        cli.main([command, "--help"])
+    blocks = option_blocks(capsys.readouterr().out)
+    assert len(blocks) > 3
+    missing = [option for option, text in blocks.items() if option != "-h" and "default" not in text]
+    assert not missing
+    if command == "train":  # one field, one flag, and the CPU recipe as an example
+        fields = [f for f in TrainConfig.__dataclass_fields__ if f != "extra"]
+        assert len(blocks) == len(fields) + 3  # -h, --debug, --config
+
+
+def test_train_help_shows_the_cpu_recipe(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["train", "--help"])
+    assert "--model compact" in capsys.readouterr().out
+
+
+def test_device_errors(capsys, tmp_path):
+    left, right = write_pair(tmp_path)
+    for device in ("gpu", "cpu:1", "cuda:x"):
+        line = run_error(capsys, ["predict", left, right, "--out", str(tmp_path / "o"), "--device", device])
+        assert line == f"python -m msdc_ext predict: device must be cpu, cuda or cuda:N, got '{device}'"
+    if not torch.cuda.is_available():
+        for argv in (["predict", left, right, "--out", str(tmp_path / "o")], ["demo"]):
+            line = run_error(capsys, [*argv, "--device", "cuda"])
+            assert re.fullmatch(rf"python -m msdc_ext {argv[0]}: device 'cuda' was asked for, but (this torch is a "
+                                r"CPU-only build|no CUDA GPU is visible) .*; use --device cpu", line)
+    assert not os.path.exists(tmp_path / "o")
+
+
+def test_corrupt_and_foreign_checkpoints_name_the_file(capsys, tmp_path):
+    left, right = write_pair(tmp_path)
+    good = small_checkpoint(tmp_path / "good.pt")
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(open(good, "rb").read()[:5000])
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a checkpoint at all")
+    for path in (truncated, garbage):
+        line = run_error(capsys, ["predict", left, right, "--out", str(tmp_path / "o"), "--checkpoint", str(path)])
+        assert line.startswith(f"python -m msdc_ext predict: checkpoint '{path}' is corrupt or truncated")
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": 1}, foreign)
+    line = run_error(capsys, ["eval", "--checkpoint", str(foreign)])
+    assert line == f"python -m msdc_ext eval: '{foreign}' is not an msdc_ext checkpoint (expected 'model' and " \
+                   "'config' entries)"
+    misfit = tmp_path / "misfit.pt"  # the small network's weights, labelled compact
+    torch.save({"model": msdcnet_small().state_dict(), "config": {"model": "compact", "max_disp": 96}}, misfit)
+    line = run_error(capsys, ["demo", "--checkpoint", str(misfit), "--out", str(tmp_path / "o")])
+    assert line.startswith(f"python -m msdc_ext demo: checkpoint '{misfit}': its weights do not fit model "
+                           "'compact', max_disp 96")
+
+
+def test_debug_shows_the_traceback(tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        cli.main(["eval", "--checkpoint", str(tmp_path / "none.pt"), "--debug"])
+
+
+def test_mismatched_image_sizes(capsys, tmp_path):
+    left, right = write_pair(tmp_path, (45, 70), right_size=(45, 71))
+    line = run_error(capsys, ["predict", left, right, "--out", str(tmp_path / "o"),
+                              "--checkpoint", small_checkpoint(tmp_path / "s.pt")])
+    assert line == (f"python -m msdc_ext predict: the left image {left} is 70x45 (WxH) but the right image {right} "
+                    "is 71x45; a stereo pair has one size")
+
+
+def test_config_file_errors(capsys, tmp_path):
+    missing = tmp_path / "missing.yaml"
+    assert run_error(capsys, ["train", "--config", str(missing)]) == \
+        f"python -m msdc_ext train: config file '{missing}' cannot be read (No such file or directory)"
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("model: [small\n")
+    assert run_error(capsys, ["train", "--config", str(broken)]).startswith(
+        f"python -m msdc_ext train: config file '{broken}' is not valid YAML")
+    broken_json = tmp_path / "broken.json"
+    broken_json.write_text("{model: small}")
+    assert run_error(capsys, ["train", "--config", str(broken_json)]).startswith(
+        f"python -m msdc_ext train: config file '{broken_json}' is not valid JSON")
+
+
+def test_nothing_is_written_before_the_request_is_valid(capsys, tmp_path):
+    out = tmp_path / "run"
+    assert run_error(capsys, ["train", "--max-disp", "48", "--out-dir", str(out)]) == \
+        "python -m msdc_ext train: max_disp must be a positive multiple of 32, got 48"
+    assert run_error(capsys, ["train", *SMALL_TRAIN, "--device", "gpu", "--out-dir", str(out)]).endswith(
+        "device must be cpu, cuda or cuda:N, got 'gpu'")
+    assert run_error(capsys, ["train", *SMALL_TRAIN, "--resume", str(tmp_path / "none.pt"), "--out-dir", str(out)]) \
+        == f"python -m msdc_ext train: resume: checkpoint '{tmp_path / 'none.pt'}' does not exist"
+    assert not out.exists()
+
+
+def test_resume_says_where_it_resumed_and_when_there_is_nothing_to_do(capsys, tmp_path):
+    out = str(tmp_path / "run")
+    cli.main(["train", *SMALL_TRAIN, "--steps", "2", "--out-dir", out])
+    capsys.readouterr()
+    cli.main(["train", *SMALL_TRAIN, "--steps", "3", "--out-dir", out, "--resume", "auto"])
+    printed = capsys.readouterr().out
+    assert f"msdc_ext train: resumed from {out}/checkpoint.pt at step 2" in printed
+    assert json.loads(printed.strip().splitlines()[-1])["final"]["step"] == 3
+    cli.main(["train", *SMALL_TRAIN, "--steps", "3", "--out-dir", out, "--resume", "auto"])
+    printed = capsys.readouterr().out.strip().splitlines()
+    assert printed[-1] == f"msdc_ext train: {out}/checkpoint.pt is already at step 3 of --steps 3; nothing to train"
+    # another network on the same folder: say what the checkpoint holds, write nothing
+    line = run_error(capsys, ["train", *SMALL_TRAIN, "--max-disp", "64", "--steps", "5", "--out-dir", out,
+                              "--resume", "auto"])
+    assert line == (f"python -m msdc_ext train: checkpoint '{out}/checkpoint.pt' was trained with model 'small', "
+                    "max_disp 32, recovery 'trilinear'; this run asks for model 'small', max_disp 64, recovery "
+                    "'trilinear'")
+    assert torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)["step"] == 3
+
+
+def test_default_cpu_training_is_fp32_and_bitwise_reproducible(tmp_path):
+    """amp defaults to auto, which is fp32 on the CPU: two identical runs with the default
+    augmentation and a data worker give the same losses and weights, bit for bit."""
+    runs = []
+    for name in ("a", "b"):
+        config = TrainConfig(out_dir=str(tmp_path / name), model="small", max_disp=32, crop=(64, 96), batch_size=2,
+                             steps=6, val_size=0, workers=1, device="cpu", log_every=1, progress=False,
+                             tensorboard=False, train_size=64)
+        assert config.amp == "auto"
+        train(config)
+        losses = [json.loads(line)["loss"] for line in open(tmp_path / name / "metrics.jsonl")]
+        runs.append((losses, torch.load(tmp_path / name / "checkpoint.pt", weights_only=False)["model"]))
+    (losses_a, weights_a), (losses_b, weights_b) = runs
+    assert len(losses_a) == 6 and losses_a == losses_b
+    assert all(torch.equal(weights_a[k], weights_b[k]) for k in weights_a)
+
+
+def test_bench_small_is_quick_and_honours_amp(capsys):
+    cli.main(["bench", "--small", "--device", "cpu", "--no-progress"])
+    rows = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
+    assert [(r["ops"], r["amp"]) for r in rows] == [("reference", "none"), ("ext", "none"), ("ext", "bf16")]
+    assert all(r["size"] == [64, 128] and r["batch"] == 2 for r in rows)
+    cli.main(["bench", "--small", "--device", "cpu", "--no-progress", "--amp", "auto", "--steps", "1"])
+    rows = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
+    assert [(r["ops"], r["amp"]) for r in rows] == [("reference", "none"), ("ext", "none")]
+
+
+def test_predict_legend_and_the_kitti_encoding(capsys, tmp_path):
+    left, right = write_pair(tmp_path)
+    checkpoint = small_checkpoint(tmp_path / "s.pt")
+    cli.main(["predict", left, right, "--out", str(tmp_path / "plain"), "--checkpoint", checkpoint])
+    cli.main(["predict", left, right, "--out", str(tmp_path / "legend"), "--checkpoint", checkpoint, "--legend"])
+    plain = cv2.imread(str(tmp_path / "plain/disparity.png"))
+    legend = cv2.imread(str(tmp_path / "legend/disparity.png"))
+    assert plain.shape == (45, 70, 3) and legend.shape[0] > 45 and legend.shape[1] == 70
+    assert np.array_equal(legend[:45], plain)  # the picture itself is unchanged; the scale is below it
+    kitti = cv2.imread(str(tmp_path / "plain/disparity_kitti.png"), cv2.IMREAD_UNCHANGED)
+    from msdc_ext.data.io import read_pfm
+
+    np.testing.assert_allclose(kitti / 256.0, np.clip(read_pfm(str(tmp_path / "plain/disparity.pfm")), 1 / 256, None),
+                               atol=1 / 512)
+
+
+def test_ops_refuse_none_and_bool():
+    import msdc_ext
+
+    left = torch.randn(1, 2, 3, 4)
+    with pytest.raises(TypeError, match="right must be a Tensor, got None"):
+        msdc_ext.cost_volume(left, None, 4)
+    for call, name in ((lambda: msdc_ext.cost_volume(left, left, True), "max_disp"),
+                       (lambda: msdc_ext.gwc_volume(left, left, 4, True), "groups"),
+                       (lambda: msdc_ext.upsample_soft_argmin(left, True), "scale")):
+        with pytest.raises(TypeError, match=f"{name} must be an int, got the bool True"):
+            call()
+    assert msdc_ext.cost_volume(left, left, 9).shape == (1, 4, 9, 3, 4)  # D > W: allowed, and zero beyond W
