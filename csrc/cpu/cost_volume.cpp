@@ -18,8 +18,8 @@ namespace {
 // right[b, c, :, :W-d] into columns w >= d.
 template <typename scalar_t>
 void cost_volume_planes(
-    const scalar_t* left, const scalar_t* right, scalar_t* out, int64_t B, int64_t C, int64_t D,
-    int64_t H, int64_t W, bool mask_left) {
+    const scalar_t* left, const scalar_t* right, scalar_t* out, int64_t B, int64_t C, int64_t D, int64_t H, int64_t W,
+    bool mask_left) {
   const int64_t plane = H * W;
   at::parallel_for(0, B * 2 * C * D, 1, [&](int64_t begin, int64_t end) {
     for (int64_t index = begin; index < end; ++index) {
@@ -48,8 +48,8 @@ void cost_volume_planes(
 // result is deterministic and needs no atomics.
 template <typename scalar_t>
 void cost_volume_grad_rows(
-    const scalar_t* grad, scalar_t* grad_left, scalar_t* grad_right, int64_t B, int64_t C,
-    int64_t D, int64_t H, int64_t W, bool mask_left) {
+    const scalar_t* grad, scalar_t* grad_left, scalar_t* grad_right, int64_t B, int64_t C, int64_t D, int64_t H,
+    int64_t W, bool mask_left) {
   using acc_t = at::opmath_type<scalar_t>;
   const int64_t rows = B * C * H;
   const int64_t plane = H * W;  // stride between consecutive d
@@ -97,27 +97,25 @@ at::Tensor cost_volume_forward_kernel(
   if (out.numel() == 0) return out;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, left.scalar_type(), "cost_volume_cpu", [&] {
     cost_volume_planes<scalar_t>(
-        left.const_data_ptr<scalar_t>(), right.const_data_ptr<scalar_t>(), out.data_ptr<scalar_t>(),
-        B, C, max_disp, H, W, mask_left);
+        left.const_data_ptr<scalar_t>(), right.const_data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), B, C, max_disp, H,
+        W, mask_left);
   });
   return out;
 }
 
-std::tuple<at::Tensor, at::Tensor> cost_volume_backward_kernel(
-    const at::Tensor& grad_in, bool mask_left) {
+std::tuple<at::Tensor, at::Tensor> cost_volume_backward_kernel(const at::Tensor& grad_in, bool mask_left) {
   check_cost_volume_grad(grad_in);
   TORCH_CHECK(grad_in.is_cpu(), "grad_volume must be a CPU tensor for the CPU kernel");
   const auto grad = grad_in.contiguous();
-  const int64_t B = grad.size(0), C = grad.size(1) / 2, D = grad.size(2), H = grad.size(3),
-                W = grad.size(4);
+  const int64_t B = grad.size(0), C = grad.size(1) / 2, D = grad.size(2), H = grad.size(3), W = grad.size(4);
   auto grad_left = at::empty({B, C, H, W}, grad.options());
   auto grad_right = at::empty({B, C, H, W}, grad.options());
   if (grad_left.numel() == 0) return {grad_left, grad_right};
   if (D == 0) return {grad_left.zero_(), grad_right.zero_()};
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, grad.scalar_type(), "cost_volume_backward_cpu", [&] {
     cost_volume_grad_rows<scalar_t>(
-        grad.const_data_ptr<scalar_t>(), grad_left.data_ptr<scalar_t>(),
-        grad_right.data_ptr<scalar_t>(), B, C, D, H, W, mask_left);
+        grad.const_data_ptr<scalar_t>(), grad_left.data_ptr<scalar_t>(), grad_right.data_ptr<scalar_t>(), B, C, D, H, W,
+        mask_left);
   });
   return {grad_left, grad_right};
 }

@@ -16,8 +16,8 @@ namespace {
 // output plane (b, g, d) per work item, accumulated in opmath over the channels.
 template <typename scalar_t>
 void gwc_planes(
-    const scalar_t* left, const scalar_t* right, scalar_t* out, int64_t B, int64_t C, int64_t G,
-    int64_t D, int64_t H, int64_t W) {
+    const scalar_t* left, const scalar_t* right, scalar_t* out, int64_t B, int64_t C, int64_t G, int64_t D, int64_t H,
+    int64_t W) {
   using acc_t = at::opmath_type<scalar_t>;
   const int64_t group_channels = C / G, plane = H * W;
   const acc_t inv = acc_t(1) / acc_t(group_channels);
@@ -45,8 +45,8 @@ void gwc_planes(
 //   grad_right[c, h, x] = sum_d grad[g, d, h, x + d] * left[c, h, x + d]  / (C / G)
 template <typename scalar_t>
 void gwc_grad_rows(
-    const scalar_t* grad, const scalar_t* left, const scalar_t* right, scalar_t* grad_left,
-    scalar_t* grad_right, int64_t B, int64_t C, int64_t G, int64_t D, int64_t H, int64_t W) {
+    const scalar_t* grad, const scalar_t* left, const scalar_t* right, scalar_t* grad_left, scalar_t* grad_right,
+    int64_t B, int64_t C, int64_t G, int64_t D, int64_t H, int64_t W) {
   using acc_t = at::opmath_type<scalar_t>;
   const int64_t group_channels = C / G, plane = H * W;
   const acc_t inv = acc_t(1) / acc_t(group_channels);
@@ -81,8 +81,9 @@ at::Tensor gwc_volume_forward_kernel(
   auto out = at::empty({B, groups, max_disp, H, W}, left.options());
   if (out.numel() == 0) return out;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, left.scalar_type(), "gwc_volume_cpu", [&] {
-    gwc_planes<scalar_t>(left.const_data_ptr<scalar_t>(), right.const_data_ptr<scalar_t>(),
-                         out.data_ptr<scalar_t>(), B, C, groups, max_disp, H, W);
+    gwc_planes<scalar_t>(
+        left.const_data_ptr<scalar_t>(), right.const_data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), B, C, groups,
+        max_disp, H, W);
   });
   return out;
 }
@@ -101,9 +102,9 @@ std::tuple<at::Tensor, at::Tensor> gwc_volume_backward_kernel(
   if (grad_left.numel() == 0) return {grad_left, grad_right};
   if (D == 0) return {grad_left.zero_(), grad_right.zero_()};
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, left.scalar_type(), "gwc_volume_backward_cpu", [&] {
-    gwc_grad_rows<scalar_t>(grad.const_data_ptr<scalar_t>(), left.const_data_ptr<scalar_t>(),
-                            right.const_data_ptr<scalar_t>(), grad_left.data_ptr<scalar_t>(),
-                            grad_right.data_ptr<scalar_t>(), B, C, G, D, H, W);
+    gwc_grad_rows<scalar_t>(
+        grad.const_data_ptr<scalar_t>(), left.const_data_ptr<scalar_t>(), right.const_data_ptr<scalar_t>(),
+        grad_left.data_ptr<scalar_t>(), grad_right.data_ptr<scalar_t>(), B, C, G, D, H, W);
   });
   return {grad_left, grad_right};
 }

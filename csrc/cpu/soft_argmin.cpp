@@ -34,8 +34,8 @@ void for_each_tile(int64_t B, int64_t P, const Fn& fn) {
 // among ties); a pixel whose scores are all -inf gets the uniform distribution; NaN propagates.
 template <typename scalar_t>
 void soft_argmin_tiles(
-    const scalar_t* cost, at::opmath_type<scalar_t>* disparity, at::opmath_type<scalar_t>* logsumexp,
-    int64_t B, int64_t D, int64_t P, bool negate) {
+    const scalar_t* cost, at::opmath_type<scalar_t>* disparity, at::opmath_type<scalar_t>* logsumexp, int64_t B,
+    int64_t D, int64_t P, bool negate) {
   using acc_t = at::opmath_type<scalar_t>;
   const acc_t sign = negate ? acc_t(-1) : acc_t(1);
   for_each_tile(B, P, [&](int64_t b, int64_t p0, int64_t n) {
@@ -71,9 +71,8 @@ void soft_argmin_tiles(
 // d disparity / d cost_d = sign * p_d * (d - disparity), with p_d rebuilt from logsumexp.
 template <typename scalar_t>
 void soft_argmin_grad_tiles(
-    const at::opmath_type<scalar_t>* grad_disparity, const scalar_t* cost,
-    const at::opmath_type<scalar_t>* disparity, const at::opmath_type<scalar_t>* logsumexp,
-    scalar_t* grad_cost, int64_t B, int64_t D, int64_t P, bool negate) {
+    const at::opmath_type<scalar_t>* grad_disparity, const scalar_t* cost, const at::opmath_type<scalar_t>* disparity,
+    const at::opmath_type<scalar_t>* logsumexp, scalar_t* grad_cost, int64_t B, int64_t D, int64_t P, bool negate) {
   using acc_t = at::opmath_type<scalar_t>;
   const acc_t sign = negate ? acc_t(-1) : acc_t(1);
   for_each_tile(B, P, [&](int64_t b, int64_t p0, int64_t n) {
@@ -109,8 +108,7 @@ std::tuple<at::Tensor, at::Tensor> soft_argmin_forward_kernel(const at::Tensor& 
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, cost.scalar_type(), "soft_argmin_cpu", [&] {
     using acc_t = at::opmath_type<scalar_t>;
     soft_argmin_tiles<scalar_t>(
-        cost.const_data_ptr<scalar_t>(), disparity.data_ptr<acc_t>(), logsumexp.data_ptr<acc_t>(),
-        B, D, H * W, negate);
+        cost.const_data_ptr<scalar_t>(), disparity.data_ptr<acc_t>(), logsumexp.data_ptr<acc_t>(), B, D, H * W, negate);
   });
   return {disparity, logsumexp};
 }
@@ -130,9 +128,8 @@ at::Tensor soft_argmin_backward_kernel(
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, cost.scalar_type(), "soft_argmin_backward_cpu", [&] {
     using acc_t = at::opmath_type<scalar_t>;
     soft_argmin_grad_tiles<scalar_t>(
-        grad.const_data_ptr<acc_t>(), cost.const_data_ptr<scalar_t>(),
-        disparity.const_data_ptr<acc_t>(), logsumexp.const_data_ptr<acc_t>(),
-        grad_cost.data_ptr<scalar_t>(), B, D, H * W, negate);
+        grad.const_data_ptr<acc_t>(), cost.const_data_ptr<scalar_t>(), disparity.const_data_ptr<acc_t>(),
+        logsumexp.const_data_ptr<acc_t>(), grad_cost.data_ptr<scalar_t>(), B, D, H * W, negate);
   });
   return grad_cost;
 }

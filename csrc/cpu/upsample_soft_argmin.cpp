@@ -97,9 +97,9 @@ void upsample_soft_argmin_rows(
 // order: deterministic, no atomics, and no [sD', sH', sW'] volume.
 template <typename scalar_t>
 void upsample_soft_argmin_grad_rows(
-    const at::opmath_type<scalar_t>* grad_disparity, const scalar_t* cost,
-    const at::opmath_type<scalar_t>* disparity, const at::opmath_type<scalar_t>* logsumexp,
-    scalar_t* grad_cost, const UpsampleGeometry<scalar_t>& geo, int64_t B, bool negate) {
+    const at::opmath_type<scalar_t>* grad_disparity, const scalar_t* cost, const at::opmath_type<scalar_t>* disparity,
+    const at::opmath_type<scalar_t>* logsumexp, scalar_t* grad_cost, const UpsampleGeometry<scalar_t>& geo, int64_t B,
+    bool negate) {
   using acc_t = at::opmath_type<scalar_t>;
   const acc_t sign = negate ? acc_t(-1) : acc_t(1);
   const int64_t D = geo.D, H = geo.H, W = geo.W, OW = geo.OW, s = geo.scale;
@@ -159,8 +159,8 @@ std::tuple<at::Tensor, at::Tensor> upsample_soft_argmin_forward_kernel(
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, cost.scalar_type(), "upsample_soft_argmin_cpu", [&] {
     using acc_t = at::opmath_type<scalar_t>;
     const UpsampleGeometry<scalar_t> geo(D, H, W, scale);
-    upsample_soft_argmin_rows<scalar_t>(cost.const_data_ptr<scalar_t>(), disparity.data_ptr<acc_t>(),
-                                        logsumexp.data_ptr<acc_t>(), geo, B, negate);
+    upsample_soft_argmin_rows<scalar_t>(
+        cost.const_data_ptr<scalar_t>(), disparity.data_ptr<acc_t>(), logsumexp.data_ptr<acc_t>(), geo, B, negate);
   });
   return {disparity, logsumexp};
 }
@@ -177,13 +177,14 @@ at::Tensor upsample_soft_argmin_backward_kernel(
   const int64_t B = cost.size(0), D = cost.size(1), H = cost.size(2), W = cost.size(3);
   auto grad_cost = at::empty_like(cost);
   if (grad_cost.numel() == 0) return grad_cost;
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, cost.scalar_type(), "upsample_soft_argmin_backward_cpu", [&] {
-    using acc_t = at::opmath_type<scalar_t>;
-    const UpsampleGeometry<scalar_t> geo(D, H, W, scale);
-    upsample_soft_argmin_grad_rows<scalar_t>(
-        grad.const_data_ptr<acc_t>(), cost.const_data_ptr<scalar_t>(), disparity.const_data_ptr<acc_t>(),
-        logsumexp.const_data_ptr<acc_t>(), grad_cost.data_ptr<scalar_t>(), geo, B, negate);
-  });
+  AT_DISPATCH_FLOATING_TYPES_AND2(
+      at::kHalf, at::kBFloat16, cost.scalar_type(), "upsample_soft_argmin_backward_cpu", [&] {
+        using acc_t = at::opmath_type<scalar_t>;
+        const UpsampleGeometry<scalar_t> geo(D, H, W, scale);
+        upsample_soft_argmin_grad_rows<scalar_t>(
+            grad.const_data_ptr<acc_t>(), cost.const_data_ptr<scalar_t>(), disparity.const_data_ptr<acc_t>(),
+            logsumexp.const_data_ptr<acc_t>(), grad_cost.data_ptr<scalar_t>(), geo, B, negate);
+      });
   return grad_cost;
 }
 

@@ -32,6 +32,8 @@ inline float exp_vectorizable(float x) {
   return x < -87.3f ? 0.0f : p * scale;
 }
 
-inline double exp_vectorizable(double x) { return std::exp(x); }
+inline double exp_vectorizable(double x) {
+  return std::exp(x);
+}
 
 }  // namespace msdc_ext

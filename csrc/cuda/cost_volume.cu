@@ -21,8 +21,8 @@ namespace {
 // shifts it by one column and costs one new load.
 template <typename scalar_t, int N>
 __global__ void cost_volume_forward_cuda_kernel(
-    const scalar_t* __restrict__ left, const scalar_t* __restrict__ right, scalar_t* __restrict__ out,
-    int C, int D, int H, int W, int64_t packs, bool mask_left) {
+    const scalar_t* __restrict__ left, const scalar_t* __restrict__ right, scalar_t* __restrict__ out, int C, int D,
+    int H, int W, int64_t packs, bool mask_left) {
   const int64_t index = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
   if (index >= packs) return;
   const bool is_right = blockIdx.y == 1;
@@ -52,8 +52,8 @@ __global__ void cost_volume_forward_cuda_kernel(
 // Left: one thread per 16-byte pack of grad_left, reading aligned packs of the left half.
 template <typename scalar_t, int N>
 __global__ void cost_volume_backward_left_cuda_kernel(
-    const scalar_t* __restrict__ grad, scalar_t* __restrict__ grad_left, int C, int D, int H, int W,
-    int64_t packs, bool mask_left) {
+    const scalar_t* __restrict__ grad, scalar_t* __restrict__ grad_left, int C, int D, int H, int W, int64_t packs,
+    bool mask_left) {
   using acc_t = at::opmath_type<scalar_t>;
   const int64_t index = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
   if (index >= packs) return;
@@ -83,8 +83,7 @@ __global__ void cost_volume_backward_left_cuda_kernel(
 // every d a warp reads 32 consecutive elements (the shift by d breaks 16-byte alignment).
 template <typename scalar_t>
 __global__ void cost_volume_backward_right_cuda_kernel(
-    const scalar_t* __restrict__ grad, scalar_t* __restrict__ grad_right, int C, int D, int H, int W,
-    int64_t pixels) {
+    const scalar_t* __restrict__ grad, scalar_t* __restrict__ grad_right, int C, int D, int H, int W, int64_t pixels) {
   using acc_t = at::opmath_type<scalar_t>;
   const int64_t index = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
   if (index >= pixels) return;
@@ -102,8 +101,9 @@ __global__ void cost_volume_backward_right_cuda_kernel(
 
 void check_cuda_sizes(int64_t H, int64_t W, int64_t C, int64_t D) {
   constexpr int64_t int_max = std::numeric_limits<int>::max();
-  TORCH_CHECK(H * W <= int_max && C * 2 <= int_max && D <= int_max,
-              "cost_volume on CUDA supports H * W, 2C and max_disp up to 2^31 - 1");
+  TORCH_CHECK(
+      H * W <= int_max && C * 2 <= int_max && D <= int_max,
+      "cost_volume on CUDA supports H * W, 2C and max_disp up to 2^31 - 1");
 }
 
 at::Tensor cost_volume_forward_kernel(
@@ -126,8 +126,8 @@ at::Tensor cost_volume_forward_kernel(
       constexpr int N = decltype(pack_size)::value;
       const int64_t packs = B * C * H * (W / N);
       const dim3 grid((packs + kThreads - 1) / kThreads, 2);
-      cost_volume_forward_cuda_kernel<scalar_t, N><<<grid, kThreads, 0, stream>>>(
-          l, r, o, C, max_disp, H, W, packs, mask_left);
+      cost_volume_forward_cuda_kernel<scalar_t, N>
+          <<<grid, kThreads, 0, stream>>>(l, r, o, C, max_disp, H, W, packs, mask_left);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
   });
@@ -153,13 +153,13 @@ std::tuple<at::Tensor, at::Tensor> cost_volume_backward_kernel(const at::Tensor&
     with_pack_size<scalar_t>(W, {g, gl}, [&](auto pack_size) {
       constexpr int N = decltype(pack_size)::value;
       const int64_t packs = B * C * H * (W / N);
-      cost_volume_backward_left_cuda_kernel<scalar_t, N><<<(packs + kThreads - 1) / kThreads, kThreads, 0, stream>>>(
-          g, gl, C, D, H, W, packs, mask_left);
+      cost_volume_backward_left_cuda_kernel<scalar_t, N>
+          <<<(packs + kThreads - 1) / kThreads, kThreads, 0, stream>>>(g, gl, C, D, H, W, packs, mask_left);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
     const int64_t pixels = B * C * H * W;
-    cost_volume_backward_right_cuda_kernel<scalar_t><<<(pixels + kThreads - 1) / kThreads, kThreads, 0, stream>>>(
-        g, gr, C, D, H, W, pixels);
+    cost_volume_backward_right_cuda_kernel<scalar_t>
+        <<<(pixels + kThreads - 1) / kThreads, kThreads, 0, stream>>>(g, gr, C, D, H, W, pixels);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
   return {grad_left, grad_right};

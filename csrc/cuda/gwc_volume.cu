@@ -228,14 +228,14 @@ __device__ __forceinline__ GridPosition grid_position(Index index, int inner_blo
 // each thread sums 4 pixels x 8 disparities over the group's channels, so the volume (the
 // dominant traffic) is written once in whole packs.
 constexpr int kForwardTile = 32 * 4;
-constexpr int kForwardDisparities = 8;      // per thread
+constexpr int kForwardDisparities = 8;        // per thread
 constexpr int kForwardBlockDisparities = 64;  // per block: 8 warps of threads
-constexpr int kForwardChannels = 8;         // staged at a time
+constexpr int kForwardChannels = 8;           // staged at a time
 
 template <typename scalar_t, int N>
 __global__ void gwc_volume_forward_cuda_kernel(
-    const scalar_t* __restrict__ left, const scalar_t* __restrict__ right, scalar_t* __restrict__ out,
-    int C, int G, int D, int H, int W, int tiles_per_row, int disparity_blocks) {
+    const scalar_t* __restrict__ left, const scalar_t* __restrict__ right, scalar_t* __restrict__ out, int C, int G,
+    int D, int H, int W, int tiles_per_row, int disparity_blocks) {
   using acc_t = at::opmath_type<scalar_t>;
   constexpr int P = 4, J = kForwardDisparities, T = kForwardTile;
   constexpr int right_span = T + kForwardBlockDisparities;  // right[w0 - d_first - 64 ..) to w0 - d_first + T
@@ -253,7 +253,7 @@ __global__ void gwc_volume_forward_cuda_kernel(
   auto staged_right = [&](int k) {  // right[w0 - d_first - 64 + v]
     return QuadRow<acc_t, stride>{staged_right_values + 4 * k};
   };
-  const int quad = threadIdx.x % 32;  // pixels w0 + 4 * quad + i
+  const int quad = threadIdx.x % 32;                  // pixels w0 + 4 * quad + i
   const int d_tile = d_first + threadIdx.x / 32 * J;  // disparities d_tile + j
   // right[w - d] with w = w0 + 4q + i, d = d_tile + j sits at v = 4 * right_quad + i - j
   const int right_quad = quad + (kForwardBlockDisparities - (d_tile - d_first)) / 4;
@@ -265,16 +265,16 @@ __global__ void gwc_volume_forward_cuda_kernel(
     for (int i = 0; i < P; ++i) acc[j][i] = acc_t(0);
 
   zero_tile_margins<scalar_t, N>(kForwardChannels, w0, T, W, staged_left);
-  zero_tile_margins<scalar_t, N>(kForwardChannels, w0 - d_first - kForwardBlockDisparities, right_span, W,
-                                 staged_right);
+  zero_tile_margins<scalar_t, N>(
+      kForwardChannels, w0 - d_first - kForwardBlockDisparities, right_span, W, staged_right);
   for (int c0 = 0; c0 < group_channels; c0 += kForwardChannels) {
     __syncthreads();  // everyone is done with the previous channels
     const auto channel_row = [&](const scalar_t* features) {
       return [=](int k) { return c0 + k < group_channels ? features + feature_row + (c0 + k) * plane_size : nullptr; };
     };
     stage_rows_any<scalar_t, N>(kForwardChannels, w0, T, W, channel_row(left), staged_left);
-    stage_rows_any<scalar_t, N>(kForwardChannels, w0 - d_first - kForwardBlockDisparities, right_span, W,
-                                channel_row(right), staged_right);
+    stage_rows_any<scalar_t, N>(
+        kForwardChannels, w0 - d_first - kForwardBlockDisparities, right_span, W, channel_row(right), staged_right);
     commit_staged<scalar_t>();
     wait_staged<scalar_t>(false);
     __syncthreads();
@@ -479,7 +479,7 @@ __global__ void __launch_bounds__(32 * kWarpRowWarps, 5) gwc_volume_backward_war
   const int64_t plane_size = int64_t(H) * W;
   const int64_t feature_row = ((at.b * C + c0) * H + at.h) * W;
   const scalar_t* grad_row = grad + at.bg * D * plane_size + int64_t(at.h) * W;
-  const int w = P * lane;  // this lane's pixels: w + i
+  const int w = P * lane;           // this lane's pixels: w + i
   auto staged_right = [&](int k) {  // right[c0 + k, h, u]
     return QuadRow<acc_t, stride>{staged_right_values[warp_in_block] + 4 * k};
   };
@@ -642,13 +642,14 @@ __global__ void __launch_bounds__(kStagedMaxThreads, 2) gwc_volume_backward_stag
   // the gradient rows are read a quad at a time, the feature rows one column at a time
   constexpr int feature_stride = kOddQuadStride<kStagedChannels>, grad_stride = kAlignedQuadStride<kStagedRows>;
 
-  extern __shared__ __align__(32) unsigned char staged_bytes[];  // 32: a quad of fp64
+  extern __shared__ __align__(32) unsigned char staged_bytes[];      // 32: a quad of fp64
   acc_t* const grad_tiles = reinterpret_cast<acc_t*>(staged_bytes);  // two buffers, chunk parity
   const int grad_tile_size = span / 4 * grad_stride;
   acc_t* const right_tile = grad_tiles + 2 * grad_tile_size;
   acc_t* const left_tile = right_tile + span / 4 * feature_stride;
-  auto staged_right = [&](int k) { return QuadRow<acc_t, feature_stride>{right_tile + 4 * k}; };  // right[w0 - halo + v]
-  auto staged_left = [&](int k) { return QuadRow<acc_t, feature_stride>{left_tile + 4 * k}; };    // left[w0 + u]
+  // channel k's staged rows: right[w0 - halo + v] and left[w0 + u]
+  auto staged_right = [&](int k) { return QuadRow<acc_t, feature_stride>{right_tile + 4 * k}; };
+  auto staged_left = [&](int k) { return QuadRow<acc_t, feature_stride>{left_tile + 4 * k}; };
 
   const int64_t plane_size = int64_t(H) * W;
   const int64_t feature_row = ((b * C + c0) * H + h) * W;
@@ -660,8 +661,7 @@ __global__ void __launch_bounds__(kStagedMaxThreads, 2) gwc_volume_backward_stag
   const auto stage_grad_chunk = [&](int d0) {
     acc_t* const buffer = grad_tiles + (d0 / kStagedRows % 2) * grad_tile_size;
     stage_rows_any<scalar_t, N>(
-        kStagedRows, w0, span, W,
-        [&](int t) { return d0 + t < D ? grad_row + int64_t(d0 + t) * plane_size : nullptr; },
+        kStagedRows, w0, span, W, [&](int t) { return d0 + t < D ? grad_row + int64_t(d0 + t) * plane_size : nullptr; },
         [&](int t) { return QuadRow<acc_t, grad_stride>{buffer + 4 * t}; });
   };
   zero_tile_margins<scalar_t, N>(kStagedChannels, w0 - halo, span, W, staged_right);
@@ -759,8 +759,9 @@ __global__ void __launch_bounds__(kStagedMaxThreads, 2) gwc_volume_backward_stag
 
 void check_cuda_sizes(int64_t H, int64_t W, int64_t C, int64_t D) {
   constexpr int64_t int_max = std::numeric_limits<int>::max();
-  TORCH_CHECK(H * W <= int_max && C <= int_max && D <= int_max,
-              "gwc_volume on CUDA supports H * W, C and max_disp up to 2^31 - 1");
+  TORCH_CHECK(
+      H * W <= int_max && C <= int_max && D <= int_max,
+      "gwc_volume on CUDA supports H * W, C and max_disp up to 2^31 - 1");
 }
 
 at::Tensor gwc_volume_forward_kernel(
@@ -784,13 +785,14 @@ at::Tensor gwc_volume_forward_kernel(
       const int64_t tiles_per_row = (W + kForwardTile - 1) / kForwardTile;
       const int64_t disparity_blocks = (max_disp + kForwardBlockDisparities - 1) / kForwardBlockDisparities;
       const int64_t blocks = B * groups * H * tiles_per_row * disparity_blocks;
-      TORCH_CHECK(blocks <= std::numeric_limits<int>::max(), "gwc_volume on CUDA supports up to 2^31 - 1 rows x ",
-                  "tiles x disparity blocks, got ", blocks);
+      TORCH_CHECK(
+          blocks <= std::numeric_limits<int>::max(), "gwc_volume on CUDA supports up to 2^31 - 1 rows x ",
+          "tiles x disparity blocks, got ", blocks);
       // a single disparity block needs only the warps that have disparities
-      const int64_t warps = std::min<int64_t>((max_disp + kForwardDisparities - 1) / kForwardDisparities,
-                                              kForwardBlockDisparities / kForwardDisparities);
-      gwc_volume_forward_cuda_kernel<scalar_t, N><<<blocks, warps * 32, 0, stream>>>(
-          l, r, o, C, groups, max_disp, H, W, tiles_per_row, disparity_blocks);
+      const int64_t warps = std::min<int64_t>(
+          (max_disp + kForwardDisparities - 1) / kForwardDisparities, kForwardBlockDisparities / kForwardDisparities);
+      gwc_volume_forward_cuda_kernel<scalar_t, N>
+          <<<blocks, warps * 32, 0, stream>>>(l, r, o, C, groups, max_disp, H, W, tiles_per_row, disparity_blocks);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
   });
@@ -809,8 +811,8 @@ struct StagedTile {
 StagedTile staged_backward_tile(int64_t W, int64_t D, int64_t element_size, int device) {
   const int64_t halo = (D + kStagedRows - 1) / kStagedRows * kStagedRows;
   const auto bytes = [&](int64_t width) {
-    return (width + halo) / 4 * (2 * kAlignedQuadStride<kStagedRows> + 2 * kOddQuadStride<kStagedChannels>) *
-           element_size;
+    return (width + halo) / 4 *
+           (2 * kAlignedQuadStride<kStagedRows> + 2 * kOddQuadStride<kStagedChannels>)*element_size;
   };
   int64_t width = std::min<int64_t>((W + kStagedTileStep - 1) / kStagedTileStep, kStagedMaxWidth / kStagedTileStep) *
                   kStagedTileStep;
@@ -852,29 +854,32 @@ std::tuple<at::Tensor, at::Tensor> gwc_volume_backward_kernel(
         const int64_t chunks_per_group = (C / G + K - 1) / K;
         const int64_t warps = B * G * H * chunks_per_group;
         const int64_t blocks = (warps + kWarpRowWarps - 1) / kWarpRowWarps;
-        TORCH_CHECK(blocks <= std::numeric_limits<int>::max(), "gwc_volume backward on CUDA supports up to 2^31 - 1 ",
-                    "blocks of ", kWarpRowWarps, " rows x channel chunks, got ", blocks);
-        gwc_volume_backward_warp_row_kernel<scalar_t, N><<<blocks, 32 * kWarpRowWarps, 0, stream>>>(
-            g, l, r, gl, gr, C, G, D, H, W, chunks_per_group, warps);
-      } else if (const auto staged = staged_backward_tile(W, D, sizeof(at::opmath_type<scalar_t>), grad.get_device());
-                 staged.width > 0) {
+        TORCH_CHECK(
+            blocks <= std::numeric_limits<int>::max(), "gwc_volume backward on CUDA supports up to 2^31 - 1 ",
+            "blocks of ", kWarpRowWarps, " rows x channel chunks, got ", blocks);
+        gwc_volume_backward_warp_row_kernel<scalar_t, N>
+            <<<blocks, 32 * kWarpRowWarps, 0, stream>>>(g, l, r, gl, gr, C, G, D, H, W, chunks_per_group, warps);
+      } else if (
+          const auto staged = staged_backward_tile(W, D, sizeof(at::opmath_type<scalar_t>), grad.get_device());
+          staged.width > 0) {
         const auto kernel = gwc_volume_backward_staged_kernel<scalar_t, N>;
         if (staged.shared_bytes > kDefaultSharedBytes) {
-          C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                              int(staged.shared_bytes)));
+          C10_CUDA_CHECK(
+              cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(staged.shared_bytes)));
         }
         const int64_t tiles_per_row = (W + staged.width - 1) / staged.width;
         const int64_t chunks_per_group = (C / G + kStagedChannels - 1) / kStagedChannels;
         const int64_t blocks = B * G * H * tiles_per_row * chunks_per_group;
-        TORCH_CHECK(blocks <= std::numeric_limits<int>::max(), "gwc_volume backward on CUDA supports up to 2^31 - 1 ",
-                    "rows x tiles x channel chunks, got ", blocks);
+        TORCH_CHECK(
+            blocks <= std::numeric_limits<int>::max(), "gwc_volume backward on CUDA supports up to 2^31 - 1 ",
+            "rows x tiles x channel chunks, got ", blocks);
         kernel<<<blocks, staged.width / kStagedPixels * kStagedThreadsPerQuad, staged.shared_bytes, stream>>>(
             g, l, r, gl, gr, C, G, D, H, W, staged.width, tiles_per_row, chunks_per_group);
       } else {
         const int64_t tiles_per_group = (C / G + kChannelTile<N> - 1) / kChannelTile<N>;
         const int64_t packs = B * G * tiles_per_group * H * (W / N);
-        gwc_volume_backward_unstaged_kernel<scalar_t, N><<<(packs + kThreads - 1) / kThreads, kThreads, 0, stream>>>(
-            g, l, r, gl, gr, C, G, D, H, W, packs);
+        gwc_volume_backward_unstaged_kernel<scalar_t, N>
+            <<<(packs + kThreads - 1) / kThreads, kThreads, 0, stream>>>(g, l, r, gl, gr, C, G, D, H, W, packs);
       }
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });

@@ -68,8 +68,12 @@ __device__ __forceinline__ RowPosition row_position(int64_t index, int channels,
   return p;
 }
 
-__device__ __forceinline__ float fast_exp(float x) { return __expf(x); }
-__device__ __forceinline__ double fast_exp(double x) { return exp(x); }
+__device__ __forceinline__ float fast_exp(float x) {
+  return __expf(x);
+}
+__device__ __forceinline__ double fast_exp(double x) {
+  return exp(x);
+}
 
 constexpr int kThreads = 256;
 

@@ -82,8 +82,8 @@ int forward_chunks(int64_t packs, int64_t D) {
   C10_CUDA_CHECK(cudaDeviceGetAttribute(&threads_per_multiprocessor, cudaDevAttrMaxThreadsPerMultiProcessor, device));
   const int64_t resident = int64_t(multiprocessors) * threads_per_multiprocessor;
   if (2 * packs >= resident) return 1;
-  const int64_t wanted = std::min<int64_t>({kMaxForwardChunks, (2 * resident + packs - 1) / packs,
-                                            std::max<int64_t>(1, D / 16)});
+  const int64_t wanted =
+      std::min<int64_t>({kMaxForwardChunks, (2 * resident + packs - 1) / packs, std::max<int64_t>(1, D / 16)});
   int chunks = 1;
   while (2 * chunks <= wanted) chunks *= 2;  // a power of two divides the block evenly
   return chunks;
@@ -98,9 +98,8 @@ constexpr int kBackwardDisparityChunk = 16;
 template <typename scalar_t, int N>
 __global__ void soft_argmin_backward_cuda_kernel(
     const at::opmath_type<scalar_t>* __restrict__ grad_disparity, const scalar_t* __restrict__ cost,
-    const at::opmath_type<scalar_t>* __restrict__ disparity,
-    const at::opmath_type<scalar_t>* __restrict__ logsumexp, scalar_t* __restrict__ grad_cost, int D,
-    int64_t P, int64_t packs, bool negate) {
+    const at::opmath_type<scalar_t>* __restrict__ disparity, const at::opmath_type<scalar_t>* __restrict__ logsumexp,
+    scalar_t* __restrict__ grad_cost, int D, int64_t P, int64_t packs, bool negate) {
   using acc_t = at::opmath_type<scalar_t>;
   const int64_t index = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
   if (index >= packs) return;
@@ -156,8 +155,8 @@ std::tuple<at::Tensor, at::Tensor> soft_argmin_forward_kernel(const at::Tensor& 
       const int64_t packs = B * P / N;
       const int chunks = forward_chunks(packs, D);
       const dim3 block(kThreads / chunks, chunks);
-      soft_argmin_forward_cuda_kernel<scalar_t, N><<<(packs + block.x - 1) / block.x, block, 0, stream>>>(
-          c, disp, lse, D, P, packs, negate);
+      soft_argmin_forward_cuda_kernel<scalar_t, N>
+          <<<(packs + block.x - 1) / block.x, block, 0, stream>>>(c, disp, lse, D, P, packs, negate);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
   });
@@ -188,8 +187,8 @@ at::Tensor soft_argmin_backward_kernel(
       const int64_t packs = B * P / N;
       const dim3 grid((packs + kThreads - 1) / kThreads, (D + kBackwardDisparityChunk - 1) / kBackwardDisparityChunk);
       soft_argmin_backward_cuda_kernel<scalar_t, N><<<grid, kThreads, 0, stream>>>(
-          grad.const_data_ptr<acc_t>(), c, disparity.const_data_ptr<acc_t>(), logsumexp.const_data_ptr<acc_t>(),
-          gc, D, P, packs, negate);
+          grad.const_data_ptr<acc_t>(), c, disparity.const_data_ptr<acc_t>(), logsumexp.const_data_ptr<acc_t>(), gc, D,
+          P, packs, negate);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
   });

@@ -71,9 +71,9 @@ struct DisparityWalk {
   const PixelTaps<scalar_t>& V;
   int D;
   acc_t ratio;
-  int j = 0;                  // the lower tap i0 of the current k
-  acc_t j_value = acc_t(0);   // acc_t(j), kept alongside j
-  acc_t v_lo, v_hi;           // V(j), V(min(j + 1, D - 1))
+  int j = 0;                 // the lower tap i0 of the current k
+  acc_t j_value = acc_t(0);  // acc_t(j), kept alongside j
+  acc_t v_lo, v_hi;          // V(j), V(min(j + 1, D - 1))
   acc_t w0 = acc_t(1), w1 = acc_t(0);
 
   __device__ DisparityWalk(const PixelTaps<scalar_t>& taps, int D_, int OD)
@@ -106,8 +106,7 @@ struct DisparityWalk {
 template <typename scalar_t>
 __global__ void upsample_soft_argmin_forward_cuda_kernel(
     const scalar_t* __restrict__ cost, at::opmath_type<scalar_t>* __restrict__ disparity,
-    at::opmath_type<scalar_t>* __restrict__ logsumexp, int D, int H, int W, int scale, int64_t pixels,
-    bool negate) {
+    at::opmath_type<scalar_t>* __restrict__ logsumexp, int D, int H, int W, int scale, int64_t pixels, bool negate) {
   using acc_t = at::opmath_type<scalar_t>;
   const int64_t index = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
   if (index >= pixels) return;
@@ -136,8 +135,7 @@ template <typename scalar_t>
 __global__ void upsample_soft_argmin_grad_values_cuda_kernel(
     const at::opmath_type<scalar_t>* __restrict__ grad_disparity, const scalar_t* __restrict__ cost,
     const at::opmath_type<scalar_t>* __restrict__ disparity, const at::opmath_type<scalar_t>* __restrict__ logsumexp,
-    at::opmath_type<scalar_t>* __restrict__ grad_values, int D, int H, int W, int scale, int64_t pixels,
-    bool negate) {
+    at::opmath_type<scalar_t>* __restrict__ grad_values, int D, int H, int W, int scale, int64_t pixels, bool negate) {
   using acc_t = at::opmath_type<scalar_t>;
   const int64_t index = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
   if (index >= pixels) return;
@@ -234,9 +232,9 @@ __global__ void upsample_soft_argmin_grad_cost_cuda_kernel(
 
 void check_cuda_sizes(const at::Tensor& cost, int64_t scale) {
   constexpr int64_t int_max = std::numeric_limits<int>::max();
-  TORCH_CHECK(cost.size(1) * scale <= int_max && cost.size(2) * scale <= int_max &&
-                  cost.size(3) * scale <= int_max,
-              "upsample_soft_argmin on CUDA supports upsampled sizes up to 2^31 - 1");
+  TORCH_CHECK(
+      cost.size(1) * scale <= int_max && cost.size(2) * scale <= int_max && cost.size(3) * scale <= int_max,
+      "upsample_soft_argmin on CUDA supports upsampled sizes up to 2^31 - 1");
 }
 
 std::tuple<at::Tensor, at::Tensor> upsample_soft_argmin_forward_kernel(
@@ -285,24 +283,28 @@ at::Tensor upsample_soft_argmin_backward_kernel(
   const int64_t item_values = D * H * W * scale * scale;
   const int64_t chunk = std::max<int64_t>(1, std::min(B, kGradValuesBudget / item_values));
   const auto stream = c10::cuda::getCurrentCUDAStream();
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, cost.scalar_type(), "upsample_soft_argmin_backward_cuda", [&] {
-    using acc_t = at::opmath_type<scalar_t>;
-    auto grad_values = at::empty({chunk * item_values}, cost.options().dtype(disparity.scalar_type()));
-    const int64_t out_plane = H * W * scale * scale, cost_item = D * H * W;
-    for (int64_t b0 = 0; b0 < B; b0 += chunk) {
-      const int64_t items = std::min(chunk, B - b0);
-      const int64_t pixels = items * out_plane, elements = items * cost_item;
-      upsample_soft_argmin_grad_values_cuda_kernel<scalar_t><<<(pixels + kThreads - 1) / kThreads, kThreads, 0, stream>>>(
-          grad.const_data_ptr<acc_t>() + b0 * out_plane, cost.const_data_ptr<scalar_t>() + b0 * cost_item,
-          disparity.const_data_ptr<acc_t>() + b0 * out_plane, logsumexp.const_data_ptr<acc_t>() + b0 * out_plane,
-          grad_values.data_ptr<acc_t>(), D, H, W, scale, pixels, negate);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-      upsample_soft_argmin_grad_cost_cuda_kernel<acc_t, scalar_t><<<(elements + kThreads - 1) / kThreads, kThreads, 0, stream>>>(
-          grad_values.const_data_ptr<acc_t>(), grad_cost.data_ptr<scalar_t>() + b0 * cost_item, D, H, W, scale,
-          elements);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-    }
-  });
+  AT_DISPATCH_FLOATING_TYPES_AND2(
+      at::kHalf, at::kBFloat16, cost.scalar_type(), "upsample_soft_argmin_backward_cuda", [&] {
+        using acc_t = at::opmath_type<scalar_t>;
+        auto grad_values = at::empty({chunk * item_values}, cost.options().dtype(disparity.scalar_type()));
+        const int64_t out_plane = H * W * scale * scale, cost_item = D * H * W;
+        for (int64_t b0 = 0; b0 < B; b0 += chunk) {
+          const int64_t items = std::min(chunk, B - b0);
+          const int64_t pixels = items * out_plane, elements = items * cost_item;
+          upsample_soft_argmin_grad_values_cuda_kernel<scalar_t>
+              <<<(pixels + kThreads - 1) / kThreads, kThreads, 0, stream>>>(
+                  grad.const_data_ptr<acc_t>() + b0 * out_plane, cost.const_data_ptr<scalar_t>() + b0 * cost_item,
+                  disparity.const_data_ptr<acc_t>() + b0 * out_plane,
+                  logsumexp.const_data_ptr<acc_t>() + b0 * out_plane, grad_values.data_ptr<acc_t>(), D, H, W, scale,
+                  pixels, negate);
+          C10_CUDA_KERNEL_LAUNCH_CHECK();
+          upsample_soft_argmin_grad_cost_cuda_kernel<acc_t, scalar_t>
+              <<<(elements + kThreads - 1) / kThreads, kThreads, 0, stream>>>(
+                  grad_values.const_data_ptr<acc_t>(), grad_cost.data_ptr<scalar_t>() + b0 * cost_item, D, H, W, scale,
+                  elements);
+          C10_CUDA_KERNEL_LAUNCH_CHECK();
+        }
+      });
   return grad_cost;
 }
 
