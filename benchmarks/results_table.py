@@ -1,25 +1,220 @@
-"""Markdown table of a bench_ops.py JSON file, for benchmarks/RESULTS.md.
+"""Write benchmarks/RESULTS.md from benchmarks/results/*.json.
 
-    python benchmarks/results_table.py ops_cuda_float32.json
+    python benchmarks/results_table.py           # regenerate RESULTS.md
+    python benchmarks/results_table.py --check   # exit 1 if RESULTS.md differs from what this would write
+
+Each JSON file holds one run: {"card", "torch", "cuda", "date", "commit", "command", "note" (optional), "kind",
+"results": [rows]}. kind "ops" rows are bench_ops.py rows; "gwc_timing", "train_step", "op_share" and "ddp" rows
+are the small rows the renderers below read. Output depends only on the files, read in sorted order.
 """
+import argparse
 import json
 import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+RESULTS_DIR, OUTPUT = HERE / "results", HERE / "RESULTS.md"
+PYTORCH_PATH = {"cost_volume": "loop (PSMNet)", "gwc_volume": "loop (GwcNet)", "soft_argmin": "softmax+sum (PSMNet)",
+                "upsample_soft_argmin": "interpolate+softmax"}
+NONE = "–"
+
+HOW_TO = """\
+```
+python benchmarks/bench_ops.py --device cpu --json cpu_ops.json   # every op on the CPU, against its PyTorch paths
+bash benchmarks/gpu_suite.sh build test bench sanitize            # on a GPU machine; bench_ops.py JSON under $OUT
+bash benchmarks/gpu_suite.sh build timing                         # gwc_volume's time split (bench_gwc_timing.py)
+python benchmarks/bench_train.py --json train.json                # the MSDC-Net training step, configs a-d
+python benchmarks/results_table.py                                # then rewrite this page
+```
+
+To add figures, put the benchmark's rows (bench_ops.py's `results`, bench_train.py's `steps`) in
+`benchmarks/results/<card>_<content>.json` with the fields above: card, torch, cuda, date, the short hash of the
+commit measured, the exact command, an optional one-sentence note, and kind. Replace the file that held the same
+figures instead of adding one beside it, then run the generator; `--check` (run by the tests) fails while this
+page is out of date."""
+
+LIMITS = [
+    "soft_argmin at KITTI's B1 D192 384x1248 reaches 63.7 % (H100) and 64.8 % (H200) of copy forward + backward, "
+    "against 77.8 % and 70.1 % at the B8 full-resolution shape.",
+    "cost_volume's forward at KITTI's B1 shape reaches 86.0 % of copy on the H100, against 91.5 % at the B8 "
+    "training shape.",
+    "upsample_soft_argmin's % of copy (2.9 % and 3.9 % forward + backward on the H100) counts only the "
+    "low-resolution cost and the per-pixel outputs, so it is not the head's figure of merit: that is the speed-up "
+    "over interpolate + softmax (10.8-12.9x on the GPUs) and the peak memory (72 MB against 3076 MB at B8).",
+    "cost_volume's CPU forward (54.05 ms, only 1.3x the PSMNet loop) is bound by first-touch page faults of its "
+    "fresh 101 MB output: `torch.empty(n).fill_(1)` of that size takes 52-55 ms on the same machine, against "
+    "14 ms into memory already mapped.",
+    "soft_argmin's CPU backward (29.46 ms, 1.7x the PyTorch head) spends about 27 ms on the same first touch of "
+    "its fresh 50 MB gradient.",
+    "gwc_volume through autograd at GwcNet's size takes 0.502 ms back to back on the H200, against 0.436 ms for "
+    "the same kernels as raw ops: that path is bound by the host's autograd and launch overhead, not by the GPU.",
+    "Data-parallel scaling is measured only on the 2-core CPU with gloo (2 processes at 90.4 % efficiency); "
+    "there is no multi-GPU figure.",
+]
+
+NOT_MEASURED = [
+    "cost_volume on the H200.",
+    "gwc_volume's current kernels on the H100, and on either GPU against the GwcNet loop or torch.compile, "
+    "with peak memory.",
+    "torch.compile baselines for soft_argmin on either GPU and for upsample_soft_argmin on the H100.",
+    "bfloat16 and float16 on the GPU.",
+    "The training step with the current upsample_soft_argmin kernel, and data-parallel scaling on GPUs "
+    "(`python benchmarks/bench_ddp.py --nprocs 1 2 4 8 --json ddp.json`).",
+    "The synthetic generator's throughput since its last change "
+    "(`python benchmarks/bench_synthetic.py --pairs 24 --workers 0 2`).",
+]
 
 
-def table(path):
-    with open(path) as f:
-        data = json.load(f)
-    env = data["env"]
-    lines = [f"{env['device']}, torch {env['torch']}, CUDA {env['cuda']}, {env['dtype']}, {env['date']}", "",
-             "| op | shape | impl | mode | ms | GB/s | % copy | peak extra MB | speedup |",
-             "|---|---|---|---|---:|---:|---:|---:|---:|"]
-    for r in data["results"]:
-        peak = "-" if r["peak_extra_MB"] is None else f"{r['peak_extra_MB']:.0f}"
-        lines.append(f"| {r['op']} | {r['shape']} | {r['impl']} | {r['mode']} | {r['ms']:.3f} | {r['GB/s']:.0f} "
-                     f"| {r['pct_copy']:.0f} % | {peak} | {r['ext_speedup']:.1f}x |")
-    return "\n".join(lines)
+def num(x):
+    """A figure as stored when it has at most 5 significant digits, else to 4."""
+    if x is None:
+        return NONE
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, int) or abs(x) >= 1e4:
+        return f"{x:.0f}"
+    text = repr(x)
+    return text if len(text.replace(".", "").lstrip("-0")) <= 5 else f"{x:.4g}"
+
+
+def pct(x):
+    return NONE if x is None else f"{x} %" if isinstance(x, int) else f"{x:.1f} %"
+
+
+def times(x):
+    return NONE if x is None else f"{x:.1f}x"
+
+
+def mb(x):
+    return NONE if x is None else f"{x:.0f}"
+
+
+def table(header, rows):
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    return lines + ["| " + " | ".join(row) + " |" for row in rows]
+
+
+def groups(rows, *keys):
+    """Rows grouped by keys, in order of first appearance."""
+    out = {}
+    for r in rows:
+        out.setdefault(tuple(r[k] for k in keys), []).append(r)
+    return out
+
+
+def main_rows(ref, src):
+    """(op, cells) of the main table for each op and shape of one file."""
+    rows = src["results"]
+    if src["kind"] == "gwc_timing":
+        raw = {r["mode"]: r for r in rows if r["path"] == "raw ops" and r["timer"] == "back to back"}
+        first = rows[0]
+        found = [(first["op"], first["shape"], first["dtype"], raw.get("fwd", {}), raw.get("fwd+bwd", {}), {}, {})]
+    else:
+        found = []
+        for (op, shape, dtype), group in groups(rows, "op", "shape", "dtype").items():
+            both = {r["impl"]: r for r in group if r["mode"] == "fwd+bwd"}
+            fwd = next((r for r in group if r["impl"] == "msdc_ext" and r["mode"] == "fwd"), {})
+            comp = next((r for impl, r in both.items() if impl.startswith("compile")), {})
+            found.append((op, shape, dtype, fwd, both.get("msdc_ext", {}), both.get(PYTORCH_PATH[op], {}), comp))
+    out = []
+    for op, shape, dtype, fwd, both, base, comp in found:
+        peaks = both.get("peak_extra_MB"), base.get("peak_extra_MB")
+        peak = NONE if peaks == (None, None) else f"{mb(peaks[0])} / {mb(peaks[1])}"
+        out.append((op, [op, shape, src["card"], dtype, num(fwd.get("ms")), pct(fwd.get("pct_copy")),
+                         num(both.get("ms")), pct(both.get("pct_copy")), times(base.get("ext_speedup")),
+                         times(comp.get("ext_speedup")), peak, src["date"], f"`{src['commit']}`", f"[{ref}]"]))
+    return out
+
+
+def ops_detail(src):
+    rows = []
+    for (op, shape, impl), group in groups(src["results"], "op", "shape", "impl").items():
+        m = {r["mode"]: r for r in group}
+        fwd, bwd, both = m.get("fwd", {}), m.get("bwd", {}), m.get("fwd+bwd", {})
+        speedup = NONE if impl == "msdc_ext" else times(both.get("ext_speedup"))
+        rows.append([op, shape, impl, num(fwd.get("ms")), num(bwd.get("ms")), num(both.get("ms")),
+                     pct(fwd.get("pct_copy")), pct(both.get("pct_copy")), mb(both.get("peak_extra_MB")), speedup])
+    return table(["op", "shape", "impl", "fwd ms", "bwd ms", "fwd+bwd ms", "fwd % copy", "fwd+bwd % copy",
+                  "fwd+bwd peak extra MB", "fwd+bwd speed-up"], rows)
+
+
+def gwc_detail(src):
+    return table(["path", "timer", "mode", "ms", "% copy"],
+                 [[r["path"], r["timer"], r["mode"], num(r["ms"]), pct(r["pct_copy"])] for r in src["results"]])
+
+
+def train_detail(src):
+    return table(["config", "ops", "amp", "torch.compile", "batch", "ms/step", "samples/s", "peak GB"],
+                 [[f"({r['config']})", r["ops"], r["amp"], num(r["compile"]), num(r["batch"]), f"{r['step_ms']:.1f}",
+                   f"{r['samples_per_s']:.1f}", f"{r['peak_memory_gb']:.2f}"] for r in src["results"]])
+
+
+def op_share_detail(src):
+    return table(["setting", "cost volume ms", "head ms"],
+                 [[r["setting"], num(r["cost_volume_ms"]), num(r["head_ms"])] for r in src["results"]])
+
+
+def ddp_detail(src):
+    return table(["processes", "global batch", "samples/s", "samples/s a process", "efficiency"],
+                 [[num(r["nprocs"]), num(r["global_batch"]), num(r["samples_per_s"]),
+                   num(r["per_process_samples_per_s"]), pct(r["efficiency_pct"])] for r in src["results"]])
+
+
+SECTIONS = [("ops", "Every implementation", ops_detail), ("gwc_timing", "gwc_volume's time split", gwc_detail),
+            ("train_step", "MSDC-Net training step", train_detail),
+            ("op_share", "op_share: the two fused ops alone at the model's shapes", op_share_detail),
+            ("ddp", "Data-parallel smoke run", ddp_detail)]
+
+
+def render(sources):
+    refs = {name: i for i, name in enumerate(sources, 1)}
+    main = sorted((op, refs[name], i, cells) for name, src in sources.items() if src["kind"] in ("ops", "gwc_timing")
+                  for i, (op, cells) in enumerate(main_rows(refs[name], src)))
+    out = ["# Benchmark results", "",
+           "Generated by `python benchmarks/results_table.py` from `benchmarks/results/*.json`; edit those, not this "
+           "file. GPU figures compare only within one run on one card.", "",
+           "## Current figures", ""]
+    out += table(["op", "shape", "card", "dtype", "fwd ms", "fwd % copy", "fwd+bwd ms", "fwd+bwd % copy",
+                  "vs PyTorch", "vs torch.compile", "peak extra MB, ours / PyTorch", "date", "commit", "source"],
+                 [cells for *_, cells in main])
+    out += ["", "Speed-ups are forward + backward: the other path's time over msdc_ext's. The PyTorch path is the "
+            "PSMNet loop (cost_volume), the GwcNet loop (gwc_volume; correlation_volume is its G = 1 case), softmax "
+            "+ sum (soft_argmin) and interpolate + softmax (upsample_soft_argmin). % copy is the op's bytes (inputs "
+            "read once, outputs written once) over their time, against a copy of the forward's bytes timed the "
+            "same way in the same run. Peak extra memory is above the inputs, forward + backward. Each source's "
+            "note says how it was timed.", "", "## Sources", ""]
+    for name, src in sources.items():
+        cuda = f", CUDA {src['cuda']}" if src["cuda"] else ""
+        note = f" {src['note']}" if src.get("note") else ""
+        out.append(f"{refs[name]}. `{name}`: {src['card']}, torch {src['torch']}{cuda}, {src['date']}, commit "
+                   f"`{src['commit']}`: `{src['command']}`.{note}")
+    for kind, title, render_rows in SECTIONS:
+        for name, src in sources.items():
+            if src["kind"] == kind:
+                out += ["", f"## {title}: {src['card']}, {src['date']}, `{src['commit']}` [{refs[name]}]", ""]
+                out += render_rows(src)
+    out += ["", "## How to reproduce", "", HOW_TO, "", "## Known limits", ""] + [f"- {x}" for x in LIMITS]
+    out += ["", "## Not in these tables", ""] + [f"- {x}" for x in NOT_MEASURED]
+    return "\n".join(out) + "\n"
+
+
+def load(directory=RESULTS_DIR):
+    return {path.name: json.loads(path.read_text()) for path in sorted(directory.glob("*.json"))}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--check", action="store_true", help="exit 1 if RESULTS.md is out of date")
+    args = parser.parse_args()
+    text = render(load())
+    if args.check:
+        if not OUTPUT.exists() or OUTPUT.read_text() != text:
+            print(f"{OUTPUT.relative_to(HERE.parent)} is out of date: run python benchmarks/results_table.py")
+            return 1
+        return 0
+    OUTPUT.write_text(text)
+    return 0
 
 
 if __name__ == "__main__":
-    for path in sys.argv[1:]:
-        print(table(path) + "\n")
+    sys.exit(main())
