@@ -14,9 +14,9 @@
 #   bench-train  benchmarks/bench_train.py: training-step throughput of each path
 #   profile      benchmarks/profile_step.py: where a training step's GPU time goes
 #   train        one time-boxed leg of benchmarks/gpu_train.sh, until 70 s before DEADLINE
-# JSON goes under $OUT (default /tmp/msdc_out), logs under $LOG_DIR (default $OUT); a summary prints last.
+# JSON goes under $OUT (default runs/gpu_suite), logs under $LOG_DIR (default $OUT); a summary prints last.
 set -uo pipefail
-OUT=${OUT:-/tmp/msdc_out}
+export OUT=${OUT:-runs/gpu_suite}
 LOG_DIR=${LOG_DIR:-$OUT}
 mkdir -p "$OUT" "$LOG_DIR"
 # The in-place build is imported from the repo root (benchmarks/ scripts need it on the path).

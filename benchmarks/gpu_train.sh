@@ -11,7 +11,7 @@
 #   RUN_ARGS: the network, data and schedule; they must be the same on every leg of a run.
 #   usage: STATE_IN=runs/gpu_state STATE_OUT=$OUT/state bash benchmarks/gpu_train.sh
 set -uo pipefail
-OUT=${OUT:-/tmp/msdc_out}
+OUT=${OUT:-runs/gpu_train}
 RUN=${RUN:-runs/gpu}
 STATE_IN=${STATE_IN:-runs/gpu_state}
 STATE_OUT=${STATE_OUT:-$OUT/state}
@@ -26,5 +26,5 @@ rc=$?
 python tools/checkpoint_split.py split "$RUN/checkpoint.pt" "$STATE_OUT" || exit 1
 cp "$RUN/metrics.jsonl" "$OUT/metrics.jsonl"
 python -m msdc_ext eval --checkpoint "$RUN/checkpoint.pt" --no-progress --limit "${EVAL_PAIRS:-64}"
-python -m msdc_ext demo --checkpoint "$RUN/checkpoint.pt" --out "${DEMO_OUT:-/tmp/msdc_demo}" --no-legend
+python -m msdc_ext demo --checkpoint "$RUN/checkpoint.pt" --out "${DEMO_OUT:-$RUN/demo}" --no-legend
 exit $rc

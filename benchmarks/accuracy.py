@@ -1,0 +1,151 @@
+"""The shipped weights against classical stereo, side by side: MSDC-Net and OpenCV's SGBM (HH mode,
+block 3, its holes filled as the KITTI devkit does) on the held-out synthetic pairs (384x768,
+0-192 px, never trained on) and on the Middlebury Motorcycle pair (evaluation only).
+
+Writes a Markdown table and JSON of EPE, bad-1/2/3/5, D1 and the per-band figures, and one
+picture: for Motorcycle and the first synthetic pair, the left image, the ground truth, ours,
+SGBM and both error maps (turbo disparity, jet error capped at 5 px, black = no ground truth).
+
+    python benchmarks/accuracy.py --out accuracy/                       # the bundled weights
+    python benchmarks/accuracy.py --checkpoint runs/paper/checkpoint.pt --limit 16 --out accuracy/
+"""
+import argparse
+import json
+import os
+import time
+
+import cv2
+import numpy as np
+import torch
+
+from msdc_ext.data import io
+from msdc_ext.data.datasets import make_dataset
+from msdc_ext.data.synthetic import SyntheticConfig
+from msdc_ext.inference import DISPARITY_BANDS, load_checkpoint, predict_disparity
+from msdc_ext.metrics import KITTI2015Metrics, disparity_metrics, fill_holes, labelled_mask
+from msdc_ext.runtime import resolve_amp, resolve_device
+
+DEFAULT_WEIGHTS = os.path.join(os.path.dirname(__file__), "..", "msdc_ext", "weights", "msdcnet_synthetic.pt")
+
+
+def sgbm(left, right, num_disparities):
+    """OpenCV SGBM in its full 8-path mode (HH), block 3, on [3, H, W] tensors in [0, 1]; pixels it
+    leaves invalid are filled along each row as the KITTI devkit does."""
+    block = 3
+    matcher = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num_disparities, blockSize=block,
+                                    P1=8 * 3 * block**2, P2=32 * 3 * block**2, disp12MaxDiff=1,
+                                    uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                                    mode=cv2.STEREO_SGBM_MODE_HH)
+
+    def grey(image):
+        return cv2.cvtColor((image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR)
+
+    raw = matcher.compute(grey(left), grey(right)).astype(np.float32) / 16.0
+    filled, _ = fill_holes(raw, raw >= 0)
+    return filled
+
+
+class Scores:
+    """Pooled metrics over every labelled pixel of every pair, and D1."""
+
+    def __init__(self, max_disp):
+        self.max_disp, self.pred, self.truth, self.d1 = max_disp, [], [], KITTI2015Metrics()
+
+    def add(self, pred, gt, valid):
+        pred, gt = torch.as_tensor(pred, dtype=torch.float32), torch.as_tensor(gt, dtype=torch.float32)
+        mask = labelled_mask(gt, self.max_disp, torch.as_tensor(valid))
+        self.pred.append(pred[mask])
+        self.truth.append(gt[mask])
+        self.d1.update(pred, gt, mask)
+
+    def result(self):
+        pred, truth = torch.cat(self.pred), torch.cat(self.truth)
+        metrics = disparity_metrics(pred, truth, thresholds=(1, 2, 3, 5))
+        metrics["d1_all"] = self.d1.compute()["d1_all"]
+        for lo, hi in DISPARITY_BANDS:
+            inside = (truth >= lo) & (truth < min(hi, self.max_disp))
+            if inside.any():
+                band = disparity_metrics(pred[inside], truth[inside], thresholds=(3,))
+                metrics[f"band_{lo}_{hi}"] = {k: band[k] for k in ("epe", "bad_3", "pixels")}
+        return metrics
+
+
+def picture_row(left, gt, valid, ours, theirs, max_disp):
+    colour = [io.colorize_disparity(d, max_disp, valid if d is gt else None) for d in (gt, ours, theirs)]
+    errors = [io.colorize_error(d, gt, valid) for d in (ours, theirs)]
+    image = cv2.cvtColor((left.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR)
+    return np.concatenate([image, *colour, *errors], axis=1)
+
+
+def markdown(rows):
+    lines = ["| data | method | EPE px | >1 px | >2 px | >3 px | >5 px | D1 | 0-48 EPE | 48-96 EPE | 96-192 EPE |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for row in rows:
+        m = row["metrics"]
+        bands = [f"{m[k]['epe']:.2f}" if k in m else "–" for k in ("band_0_48", "band_48_96", "band_96_192")]
+        lines.append(f"| {row['data']} | {row['method']} | {m['epe']:.3f} | {m['bad_1']:.2f} % | {m['bad_2']:.2f} % | "
+                     f"{m['bad_3']:.2f} % | {m['bad_5']:.2f} % | {m['d1_all']:.2f} % | " + " | ".join(bands) + " |")
+    return "\n".join(lines)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", default=DEFAULT_WEIGHTS)
+    parser.add_argument("--device", default="")
+    parser.add_argument("--amp", default="auto")
+    parser.add_argument("--limit", type=int, default=64, help="held-out synthetic pairs")
+    parser.add_argument("--height", type=int, default=384)
+    parser.add_argument("--width", type=int, default=768)
+    parser.add_argument("--max-disp", type=int, default=192, help="the synthetic range, and SGBM's there")
+    parser.add_argument("--motorcycle-disparities", type=int, default=64,
+                        help="SGBM's range on Motorcycle: its ground truth spans 7-60 px, rounded up to 16")
+    parser.add_argument("--out", default="accuracy")
+    args = parser.parse_args()
+    device = resolve_device(args.device)
+    amp = resolve_amp(args.amp, device)
+    model, config = load_checkpoint(args.checkpoint, device)
+    os.makedirs(args.out, exist_ok=True)
+    import skimage.data
+
+    left_np, right_np, gt_np = skimage.data.stereo_motorcycle()
+    motorcycle = (io.image_tensor(left_np), io.image_tensor(right_np), torch.from_numpy(np.nan_to_num(gt_np, posinf=0)),
+                  torch.from_numpy(np.isfinite(gt_np) & (gt_np > 0)))
+    synthetic = make_dataset("synthetic", split="val", size=args.limit,
+                             synthetic=SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp))
+    rows, pictures, seconds = [], [], {"ours": 0.0, "sgbm": 0.0}
+    for data, pairs, sgbm_range, max_disp in (("Motorcycle 741x500", [motorcycle], args.motorcycle_disparities, 192),
+                                              (f"synthetic {args.width}x{args.height}, {args.limit} pairs",
+                                               (synthetic[i] for i in range(args.limit)), args.max_disp,
+                                               args.max_disp)):
+        ours, theirs = Scores(max_disp), Scores(max_disp)
+        for index, (left, right, gt, valid) in enumerate(pairs):
+            start = time.perf_counter()
+            pred = predict_disparity(model, left[None].to(device), right[None].to(device), amp)[0].cpu().numpy()
+            seconds["ours"] += time.perf_counter() - start
+            start = time.perf_counter()
+            classical = sgbm(left, right, sgbm_range)
+            seconds["sgbm"] += time.perf_counter() - start
+            ours.add(pred, gt, valid)
+            theirs.add(classical, gt, valid)
+            if index == 0:
+                pictures.append(picture_row(left, gt.numpy(), valid.numpy(), pred, classical, max_disp))
+        rows.append({"data": data, "method": f"MSDC-Net ({config['model']}, max_disp {config['max_disp']})",
+                     "metrics": ours.result()})
+        rows.append({"data": data, "method": f"SGBM HH, block 3, {sgbm_range} disparities, filled",
+                     "metrics": theirs.result()})
+        print(markdown(rows[-2:]).splitlines()[-2], "\n" + markdown(rows[-2:]).splitlines()[-1], flush=True)
+    width = max(p.shape[1] for p in pictures)
+    picture = np.concatenate([np.pad(p, ((0, 4), (0, width - p.shape[1]), (0, 0))) for p in pictures], axis=0)
+    io.write_png(os.path.join(args.out, "accuracy.png"), picture)
+    table = markdown(rows)
+    with open(os.path.join(args.out, "accuracy.md"), "w") as f:
+        f.write("Columns of accuracy.png: left, ground truth, MSDC-Net, SGBM, MSDC-Net error, SGBM error.\n\n"
+                f"{table}\n")
+    with open(os.path.join(args.out, "accuracy.json"), "w") as f:
+        json.dump({"checkpoint": os.path.basename(args.checkpoint), "device": str(device), "amp": amp,
+                   "seconds": seconds, "rows": rows}, f, indent=1)
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
