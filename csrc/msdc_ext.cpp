@@ -32,4 +32,13 @@ TORCH_LIBRARY(msdc_ext, m) {
   m.def(
       "_upsample_soft_argmin_backward(Tensor grad_disparity, Tensor cost, Tensor disparity, "
       "Tensor logsumexp, int scale, bool negate) -> Tensor");
+  // conv3d(cost_volume(left, right, max_disp, mask_left), weight [F, 2C, 3, 3, 3], padding=1, stride)
+  // -> [B, F, D_out, H_out, W_out], without the [B, 2C, D, H, W] volume (csrc/concat_volume_conv3d.h).
+  m.def(
+      "concat_volume_conv3d(Tensor left, Tensor right, Tensor weight, int max_disp, *, int stride=1, "
+      "bool mask_left=True) -> Tensor");
+  // (grad_left, grad_right, grad_weight)
+  m.def(
+      "_concat_volume_conv3d_backward(Tensor grad, Tensor left, Tensor right, Tensor weight, int max_disp, "
+      "int stride, bool mask_left) -> (Tensor, Tensor, Tensor)");
 }

@@ -14,6 +14,7 @@ from .ops import (  # noqa: E402
     GwcVolume,
     SoftArgmin,
     UpsampleSoftArgmin,
+    concat_volume_conv3d,
     correlation_volume,
     cost_volume,
     gwc_volume,
@@ -22,5 +23,5 @@ from .ops import (  # noqa: E402
 )
 
 __all__ = ["cost_volume", "gwc_volume", "correlation_volume", "soft_argmin", "upsample_soft_argmin",
-           "CostVolume", "GwcVolume", "SoftArgmin", "UpsampleSoftArgmin"]
+           "concat_volume_conv3d", "CostVolume", "GwcVolume", "SoftArgmin", "UpsampleSoftArgmin"]
 __version__ = "0.1.0"

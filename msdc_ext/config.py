@@ -54,6 +54,7 @@ class TrainConfig:
     recovery: str = option("trilinear", "scale recovery: fused trilinear upsampling + soft-argmin, or learned "
                            "transposed convs", ("trilinear", "deconv"))
     ops: str = option("ext", "the fused msdc_ext kernels or the pure-PyTorch references", ("ext", "reference"))
+    fused_stem: bool = option(False, "compute the 3D module's first conv from the features, without the cost volume")
     sync_bn: bool = option(False, "SyncBatchNorm across processes under torchrun")
     # optimisation
     batch_size: int = option(8, "pairs per step and process")

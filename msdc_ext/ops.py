@@ -10,7 +10,7 @@ import torch
 from torch import Tensor, nn
 
 __all__ = ["cost_volume", "gwc_volume", "correlation_volume", "soft_argmin", "upsample_soft_argmin",
-           "CostVolume", "GwcVolume", "SoftArgmin", "UpsampleSoftArgmin"]
+           "concat_volume_conv3d", "CostVolume", "GwcVolume", "SoftArgmin", "UpsampleSoftArgmin"]
 
 _ops = torch.ops.msdc_ext
 
@@ -118,6 +118,33 @@ def upsample_soft_argmin(cost: Tensor, scale: int = 4, *, negate: bool = True) -
     _check_tensors(cost=cost)
     _check_not_bool(scale=scale)
     return _ops.upsample_soft_argmin(cost, scale, negate=negate)[0]
+
+
+def concat_volume_conv3d(left: Tensor, right: Tensor, weight: Tensor, max_disp: int, *, stride: int = 1,
+                         mask_left: bool = True) -> Tensor:
+    """The first 3D conv of a concatenation-volume network, without the volume.
+
+    Equals ``F.conv3d(cost_volume(left, right, max_disp, mask_left=mask_left), weight, stride=stride,
+    padding=1)``, the volume's zero padding at d < 0 and d >= D and its mask included, but never
+    builds the ``[B, 2C, D, H, W]`` volume: each 3x3x3 tap reads the same left plane at every
+    disparity and the same right plane shifted by it, so the op runs 3x1 convs of each view once
+    (a factor D fewer operations than the conv3d) and gathers their 18 shifted planes into each
+    output element. The backward is a gather too: no float atomics, deterministic gradients.
+
+    Args:
+        left, right: features ``[B, C, H, W]``.
+        weight: ``[F, 2C, 3, 3, 3]``, the layout of ``nn.Conv3d(2C, F, 3, bias=False).weight``.
+        max_disp: number of disparities D of the volume (a positive int).
+        stride: the conv's stride, the same in D, H and W.
+        mask_left: as in :func:`cost_volume`.
+
+    Returns:
+        ``[B, F, D_out, H_out, W_out]`` with ``n_out = (n - 1) // stride + 1``, in the inputs' dtype
+        (float16/bfloat16 inputs are convolved and summed in float32).
+    """
+    _check_tensors(left=left, right=right, weight=weight)
+    _check_not_bool(max_disp=max_disp, stride=stride)
+    return _ops.concat_volume_conv3d(left, right, weight, max_disp, stride=stride, mask_left=mask_left)
 
 
 class CostVolume(nn.Module):
@@ -260,6 +287,28 @@ def _upsample_soft_argmin_backward_fake(grad_disparity, cost, disparity, logsume
     return cost.new_empty(cost.shape)
 
 
+def _check_concat_volume_conv3d(left, right, weight, max_disp, stride):
+    _check_features(left, right, max_disp)
+    torch._check(weight.dim() == 5 and weight.shape[1] == 2 * left.shape[1] and tuple(weight.shape[2:]) == (3, 3, 3),
+                 lambda: f"weight must be [F, 2C, 3, 3, 3] with 2C = {2 * left.shape[1]}, got {tuple(weight.shape)}")
+    torch._check(weight.dtype == left.dtype, lambda: f"weight must have the features' dtype {left.dtype}")
+    torch._check(stride > 0, lambda: f"stride must be a positive integer, got {stride}")
+    B, _, H, W = left.shape
+    return [B, weight.shape[0], *((n - 1) // stride + 1 for n in (max_disp, H, W))]
+
+
+@torch.library.register_fake("msdc_ext::concat_volume_conv3d")
+def _concat_volume_conv3d_fake(left, right, weight, max_disp, *, stride=1, mask_left=True):
+    return left.new_empty(_check_concat_volume_conv3d(left, right, weight, max_disp, stride))
+
+
+@torch.library.register_fake("msdc_ext::_concat_volume_conv3d_backward")
+def _concat_volume_conv3d_backward_fake(grad, left, right, weight, max_disp, stride, mask_left):
+    torch._check(list(grad.shape) == _check_concat_volume_conv3d(left, right, weight, max_disp, stride),
+                 lambda: f"grad must have the output's shape, got {tuple(grad.shape)}")
+    return left.new_empty(left.shape), right.new_empty(right.shape), weight.new_empty(weight.shape)
+
+
 @torch.library.register_fake("msdc_ext::_soft_argmin_backward")
 def _soft_argmin_backward_fake(grad_disparity, cost, disparity, logsumexp, negate):
     torch._check(cost.dim() == 4, lambda: f"cost must be a 4-D tensor [B, D, H, W], got {cost.dim()}-D")
@@ -358,6 +407,26 @@ torch.library.register_autograd(
     setup_context=_upsample_soft_argmin_setup_context)
 
 
+def _concat_volume_conv3d_setup_context(ctx, inputs, keyword_only_inputs, output):
+    left, right, weight, ctx.max_disp = inputs
+    ctx.stride = keyword_only_inputs.get("stride", 1)
+    ctx.mask_left = keyword_only_inputs.get("mask_left", True)
+    ctx.save_for_backward(left, right, weight)
+
+
+def _concat_volume_conv3d_backward(ctx, grad):
+    if not any(ctx.needs_input_grad[:3]):
+        return None, None, None, None
+    left, right, weight = ctx.saved_tensors
+    grads = _ops._concat_volume_conv3d_backward(grad, left, right, weight, ctx.max_disp, ctx.stride, ctx.mask_left)
+    return (*(g if need else None for g, need in zip(grads, ctx.needs_input_grad[:3])), None)
+
+
+torch.library.register_autograd(
+    "msdc_ext::concat_volume_conv3d", _concat_volume_conv3d_backward,
+    setup_context=_concat_volume_conv3d_setup_context)
+
+
 # Autocast. These ops are bandwidth-bound and accumulate in float32 whatever their input dtype, so
 # under torch.autocast they take their inputs as they come: bf16/fp16 features stay bf16/fp16.
 # Only inputs of mixed floating dtypes (say a bf16 conv output next to an fp32 tensor) are promoted
@@ -386,3 +455,25 @@ def _register_autocast_passthrough(name):
 
 for _name in ("cost_volume", "gwc_volume", "soft_argmin", "upsample_soft_argmin"):
     _register_autocast_passthrough(_name)
+
+
+# concat_volume_conv3d is a convolution: under autocast it runs in the autocast dtype, as conv3d does,
+# and sums in float32 whatever that dtype.
+def _register_autocast_lower_precision(name):
+    op = getattr(_ops, name).default
+
+    def make_kernel(autocast_key, device_type):
+        def kernel(_keyset, *args, **kwargs):
+            dtype = torch.get_autocast_dtype(device_type)
+            args = tuple(a.to(dtype) if isinstance(a, Tensor) and a.is_floating_point() else a for a in args)
+            with torch._C._ExcludeDispatchKeyGuard(torch._C.DispatchKeySet(autocast_key)):
+                return op(*args, **kwargs)
+
+        return kernel
+
+    for key_name, device_type in (("AutocastCPU", "cpu"), ("AutocastCUDA", "cuda")):
+        _autocast_library.impl(name, make_kernel(getattr(torch._C.DispatchKey, key_name), device_type), key_name,
+                               with_keyset=True)
+
+
+_register_autocast_lower_precision("concat_volume_conv3d")

@@ -5,7 +5,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 __all__ = ["cost_volume_loop", "cost_volume", "gwc_volume_loop", "correlation_volume_loop", "soft_argmin",
-           "upsample_soft_argmin"]
+           "upsample_soft_argmin", "concat_volume_conv3d"]
 
 
 def cost_volume_loop(left: Tensor, right: Tensor, max_disp: int, *, mask_left: bool = True) -> Tensor:
@@ -64,3 +64,9 @@ def upsample_soft_argmin(cost: Tensor, scale: int = 4, *, negate: bool = True) -
     volume = F.interpolate(cost[:, None], size=(scale * D, scale * H, scale * W), mode="trilinear",
                            align_corners=False)[:, 0]
     return soft_argmin(volume, negate=negate)
+
+
+def concat_volume_conv3d(left: Tensor, right: Tensor, weight: Tensor, max_disp: int, *, stride: int = 1,
+                         mask_left: bool = True) -> Tensor:
+    """The volume, then the conv: what a PSMNet-style network's first 3D layer does."""
+    return F.conv3d(cost_volume(left, right, max_disp, mask_left=mask_left), weight, stride=stride, padding=1)

@@ -75,3 +75,20 @@ def test_loss_matches_the_paper():
     assert nothing.item() == 0 and nothing.requires_grad
     with pytest.raises(ValueError, match="same shape"):
         msdc_smooth_l1(pred, gt[:, :2], 192)
+
+
+@pytest.mark.parametrize("ops", ["ext", "reference"])
+def test_fused_stem_is_the_same_network(ops):
+    torch.manual_seed(0)
+    plain = msdcnet_small(ops=ops).double()
+    fused = msdcnet_small(ops=ops, fused_stem=True).double()
+    fused.load_state_dict(plain.state_dict())  # the same modules: checkpoints load either way
+    left, right = torch.rand(2, 3, 64, 96, dtype=torch.float64), torch.rand(2, 3, 64, 96, dtype=torch.float64)
+    outputs = []
+    for model in (plain, fused):
+        disparity = model(left, right)
+        disparity.square().mean().backward()
+        outputs.append((disparity.detach(), [p.grad for p in model.parameters()]))
+    torch.testing.assert_close(outputs[1][0], outputs[0][0], rtol=0, atol=1e-9)
+    for a, b in zip(outputs[1][1], outputs[0][1]):
+        torch.testing.assert_close(a, b, rtol=1e-7, atol=1e-9)

@@ -36,7 +36,9 @@ Choices where the paper is vague, and why:
   level 4 is reached and left by one strided conv each, with no 256-to-256 layer.
 
 ``ops="ext"`` runs the fused msdc_ext kernels, ``ops="reference"`` the pure-PyTorch references
-(`msdc_ext.reference`); both give the same output.
+(`msdc_ext.reference`); both give the same output. ``fused_stem=True`` computes the 3D module's
+first conv straight from the unary features (`msdc_ext.concat_volume_conv3d`), so the cost volume
+is never built; the weights are the same modules either way, so checkpoints load into both.
 """
 import torch
 import torch.nn as nn
@@ -145,7 +147,11 @@ class MultiScaleResidual3D(nn.Module):
 
     def features(self, volume):
         """The level-1 matching features [B, base, D/4, H/4, W/4] before the output convs."""
-        skips, x = [], self.stem(volume)
+        return self.after_stem(self.stem(volume))
+
+    def after_stem(self, x):
+        """features() from the stem's output on."""
+        skips = []
         for level in range(3):
             x = self.encoder[level](x)
             skips.append(x)
@@ -158,6 +164,9 @@ class MultiScaleResidual3D(nn.Module):
 
     def forward(self, volume):
         return self.head(self.features(volume))[:, 0]
+
+    def forward_from_stem(self, x):
+        return self.head(self.after_stem(x))[:, 0]
 
 
 class DeconvRecovery(nn.Module):
@@ -179,7 +188,7 @@ class MSDCNet(nn.Module):
     multiple = 32  # 1/4 for the volume, then three 3D subsamplings
 
     def __init__(self, max_disp=192, width=32, fusion_channels=128, dense_layers=16, unit_layers=4, base_3d=32,
-                 blocks_3d=(3, 1, 1), up_blocks_3d=(3, 1), recovery="trilinear", ops="ext"):
+                 blocks_3d=(3, 1, 1), up_blocks_3d=(3, 1), recovery="trilinear", ops="ext", fused_stem=False):
         super().__init__()
         if max_disp % 32:
             raise ValueError(f"max_disp must be a multiple of 32 (D/4 is subsampled 3 times), got {max_disp}")
@@ -187,7 +196,7 @@ class MSDCNet(nn.Module):
             raise ValueError(f"recovery must be 'trilinear' or 'deconv', got {recovery!r}")
         if ops not in ("ext", "reference"):
             raise ValueError(f"ops must be 'ext' or 'reference', got {ops!r}")
-        self.max_disp, self.recovery, self.ops = max_disp, recovery, ops
+        self.max_disp, self.recovery, self.ops, self.fused_stem = max_disp, recovery, ops, fused_stem
         self.features = MultiScaleFusion2D(width, fusion_channels, dense_layers, unit_layers)
         self.matching = MultiScaleResidual3D(2 * width, base_3d, blocks_3d, up_blocks_3d)
         self.scale_recovery = DeconvRecovery() if recovery == "deconv" else None
@@ -201,9 +210,15 @@ class MSDCNet(nn.Module):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
 
-    def _cost_volume(self, left, right):
-        D = self.max_disp // 4
-        return fused_ops.cost_volume(left, right, D) if self.ops == "ext" else reference.cost_volume(left, right, D)
+    def _stem(self, left, right):
+        """The 3D stem's output from the unary features. With fused_stem, its first conv runs on the
+        features without the cost volume (`msdc_ext.concat_volume_conv3d`): the same weights, the
+        same result."""
+        D, ops = self.max_disp // 4, fused_ops if self.ops == "ext" else reference
+        if not self.fused_stem:
+            return self.matching.stem(ops.cost_volume(left, right, D))
+        (conv, batch_norm, relu), rest = self.matching.stem[0], self.matching.stem[1:]
+        return rest(relu(batch_norm(ops.concat_volume_conv3d(left, right, conv.weight, D))))
 
     def _regress(self, cost):
         """The soft-argmin of equation (1) over the recovered H x W x D cost."""
@@ -224,7 +239,7 @@ class MSDCNet(nn.Module):
         # both views through the shared 2D module in one batch
         features = self.features(torch.cat([left, right], 0))
         left_features, right_features = features.chunk(2, 0)
-        cost = self.matching(self._cost_volume(left_features, right_features))
+        cost = self.matching.forward_from_stem(self._stem(left_features, right_features))
         return self._regress(cost)
 
 

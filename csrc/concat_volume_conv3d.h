@@ -1,0 +1,133 @@
+// concat_volume_conv3d: conv3d(cost_volume(left, right, D), weight, padding=1, stride=s) without the volume.
+//
+// The volume's left half is left[c, y, x'] at every disparity d' (masked where x' < d'), and its right half
+// is right[c, y, x' - d']. So each 3x3x3 tap (kd, ky, kx) of the conv reads the same 2-D plane at every
+// d', shifted by d' in the right half. Summing over c and ky first gives, per (kd, kx), one 3x1 conv of
+// each view, the "taps" [B, 9F, H_out, W], which cost a factor D fewer operations than the conv3d. The
+// output is then a gather of 18 tap planes per element (9 left, 9 right shifted by d'), with the
+// volume's zero padding in d and x and its mask applied exactly:
+//   out[b, f, do, yo, xo] = sum over kd, kx with d' = s*do + kd - 1 in [0, D) and x' = s*xo + kx - 1 in [0, W) of
+//       taps_left[b, kd, kx, f, yo, x']        where x' >= d' (or everywhere if !mask_left)
+//     + taps_right[b, kd, kx, f, yo, x' - d']  where x' >= d'.
+// The backward gathers the output gradient back onto the taps (a sum over do per tap element, no atomics)
+// and hands them to the 3x1 conv's own backward for the gradients of left, right and weight.
+// The taps are computed and gathered in float32 for float16/bfloat16 inputs (float64 for float64).
+#pragma once
+#include <ATen/ATen.h>
+
+#include <tuple>
+
+#include "checks.h"
+
+namespace msdc_ext {
+
+struct ConcatConvShape {
+  int64_t B, C, H, W, F, D, stride, D_out, H_out, W_out;
+};
+
+// output size of a 3-tap, padding-1 conv over n >= 1 positions
+inline int64_t conv3_out(int64_t n, int64_t stride) {
+  return (n - 1) / stride + 1;
+}
+
+inline ConcatConvShape check_concat_volume_conv3d(
+    const at::Tensor& left, const at::Tensor& right, const at::Tensor& weight, int64_t max_disp, int64_t stride) {
+  check_cost_volume_inputs(left, right, max_disp);
+  TORCH_CHECK(
+      weight.dim() == 5, "weight must be a 5-D tensor [F, 2C, 3, 3, 3] (nn.Conv3d's layout), got ", weight.dim(), "-D");
+  TORCH_CHECK(
+      weight.size(1) == 2 * left.size(1) && weight.size(2) == 3 && weight.size(3) == 3 && weight.size(4) == 3,
+      "weight must be [F, 2C, 3, 3, 3] with 2C = ", 2 * left.size(1), " for features of ", left.size(1),
+      " channels, got ", weight.sizes());
+  TORCH_CHECK(
+      weight.scalar_type() == left.scalar_type(), "weight must have the features' dtype ", left.scalar_type(), ", got ",
+      weight.scalar_type());
+  TORCH_CHECK(
+      weight.device() == left.device(), "weight must be on the features' device ", left.device(), ", got ",
+      weight.device());
+  TORCH_CHECK(stride > 0, "stride must be a positive integer, got ", stride);
+  TORCH_CHECK(left.size(1) > 0 && weight.size(0) > 0, "the features and the weight need at least one channel");
+  TORCH_CHECK(
+      left.size(2) > 0 && left.size(3) > 0, "left and right must have a height and width of at least 1, got ",
+      left.sizes());
+  const int64_t H = left.size(2), W = left.size(3);
+  return {
+      left.size(0),         left.size(1),        H, W, weight.size(0), max_disp, stride, conv3_out(max_disp, stride),
+      conv3_out(H, stride), conv3_out(W, stride)};
+}
+
+inline at::ScalarType concat_conv_compute_type(at::ScalarType type) {
+  return type == at::kDouble ? at::kDouble : at::kFloat;
+}
+
+// One half (0: left, 1: right) of an nn.Conv3d weight [F, 2C, kd, ky, kx] as the weight of the
+// 3x1 taps conv: [kd, kx, F, C, ky] -> [9F, C, 3, 1].
+inline at::Tensor taps_weight(const at::Tensor& weight, int64_t half, int64_t C) {
+  const int64_t F = weight.size(0);
+  return weight.narrow(1, half * C, C).permute({2, 4, 0, 1, 3}).reshape({9 * F, C, 3, 1});
+}
+
+// The taps conv's weight gradient [9F, C, 3, 1] back in nn.Conv3d's layout [F, C, kd, ky, kx].
+inline at::Tensor conv3d_weight_half(const at::Tensor& taps_grad, int64_t F, int64_t C) {
+  return taps_grad.reshape({3, 3, F, C, 3}).permute({2, 3, 0, 4, 1});
+}
+
+inline at::Tensor features_taps(const at::Tensor& features, const at::Tensor& weight_taps, int64_t stride) {
+  return at::conv2d(features, weight_taps, {}, {stride, 1}, {1, 0});
+}
+
+// Forward: GatherForward(taps_left, taps_right, out, shape, mask_left) fills out [B, F, D_out, H_out, W_out]
+// from the two taps tensors [B, 9F, H_out, W] of the compute type.
+template <typename GatherForward>
+at::Tensor concat_volume_conv3d_forward(
+    const at::Tensor& left, const at::Tensor& right, const at::Tensor& weight, int64_t max_disp, int64_t stride,
+    bool mask_left, GatherForward gather) {
+  const auto shape = check_concat_volume_conv3d(left, right, weight, max_disp, stride);
+  auto out = at::empty({shape.B, shape.F, shape.D_out, shape.H_out, shape.W_out}, left.options());
+  if (out.numel() == 0) return out;
+  const auto compute = concat_conv_compute_type(left.scalar_type());
+  const auto weight_c = weight.to(compute);
+  const auto taps_left = features_taps(left.to(compute), taps_weight(weight_c, 0, shape.C), stride).contiguous();
+  const auto taps_right = features_taps(right.to(compute), taps_weight(weight_c, 1, shape.C), stride).contiguous();
+  gather(taps_left, taps_right, out, shape, mask_left);
+  return out;
+}
+
+// Backward: GatherBackward(grad, grad_taps_left, grad_taps_right, shape, mask_left) fills the two
+// [B, 9F, H_out, W] tensors of the compute type from grad [B, F, D_out, H_out, W_out] (contiguous).
+template <typename GatherBackward>
+std::tuple<at::Tensor, at::Tensor, at::Tensor> concat_volume_conv3d_backward(
+    const at::Tensor& grad_in, const at::Tensor& left, const at::Tensor& right, const at::Tensor& weight,
+    int64_t max_disp, int64_t stride, bool mask_left, GatherBackward gather) {
+  const auto shape = check_concat_volume_conv3d(left, right, weight, max_disp, stride);
+  TORCH_CHECK(
+      grad_in.dim() == 5 && grad_in.size(0) == shape.B && grad_in.size(1) == shape.F &&
+          grad_in.size(2) == shape.D_out && grad_in.size(3) == shape.H_out && grad_in.size(4) == shape.W_out,
+      "grad must be [B, F, D_out, H_out, W_out] = [", shape.B, ", ", shape.F, ", ", shape.D_out, ", ", shape.H_out,
+      ", ", shape.W_out, "], got ", grad_in.sizes());
+  TORCH_CHECK(
+      grad_in.scalar_type() == left.scalar_type() && grad_in.device() == left.device(),
+      "grad must have the features' dtype and device");
+  if (shape.B == 0) return {at::zeros_like(left), at::zeros_like(right), at::zeros_like(weight)};
+  const auto compute = concat_conv_compute_type(left.scalar_type());
+  const auto grad = grad_in.contiguous();
+  const auto options = left.options().dtype(compute);
+  auto grad_taps_left = at::empty({shape.B, 9 * shape.F, shape.H_out, shape.W}, options);
+  auto grad_taps_right = at::empty({shape.B, 9 * shape.F, shape.H_out, shape.W}, options);
+  gather(grad, grad_taps_left, grad_taps_right, shape, mask_left);
+  const auto weight_c = weight.to(compute);
+  at::Tensor grads[2];
+  at::Tensor weight_grads[2];
+  const at::Tensor* features[2] = {&left, &right};
+  const at::Tensor* grad_taps[2] = {&grad_taps_left, &grad_taps_right};
+  for (int64_t half = 0; half < 2; ++half) {
+    auto [grad_features, grad_weight_taps, grad_bias] = at::convolution_backward(
+        *grad_taps[half], features[half]->to(compute), taps_weight(weight_c, half, shape.C), c10::nullopt, {stride, 1},
+        {1, 0}, {1, 1}, false, {0, 0}, 1, {true, true, false});
+    grads[half] = grad_features.to(left.scalar_type());
+    weight_grads[half] = conv3d_weight_half(grad_weight_taps, shape.F, shape.C);
+  }
+  return {grads[0], grads[1], at::cat({weight_grads[0], weight_grads[1]}, 1).to(weight.scalar_type()).contiguous()};
+}
+
+}  // namespace msdc_ext
