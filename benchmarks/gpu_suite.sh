@@ -2,7 +2,7 @@
 # The GPU test and benchmark suite in one command, for an NVIDIA GPU with nvcc (built for sm_90,
 # H100/H200, unless TORCH_CUDA_ARCH_LIST says otherwise). Run it from the repository root:
 #   bash benchmarks/gpu_suite.sh [build] [test|test-cuda] [sanitize] [bench] [bench-ab] [timing] [ncu]
-#                                [bench-train] [profile] [train]
+#                                [bench-train] [bench-concat] [profile] [train]
 # Steps (default: build test bench sanitize):
 #   build        compiles the extension in place (and each A/B tree, see bench-ab)
 #   test         the whole test suite; test-cuda only the CUDA tests (TEST_SELECT: a pytest -k filter)
@@ -12,6 +12,7 @@
 #                (ab_* folders are git-ignored: `mkdir ab_base && git archive main | tar -x -C ab_base`)
 #   timing, ncu  gwc_volume's time split (bench_gwc_timing.py), plain or under Nsight Compute
 #   bench-train  benchmarks/bench_train.py: training-step throughput of each path
+#   bench-concat benchmarks/bench_concat_conv.py: concat_volume_conv3d against cost_volume + conv3d
 #   profile      benchmarks/profile_step.py: where a training step's GPU time goes
 #   train        one time-boxed leg of benchmarks/gpu_train.sh, until 70 s before DEADLINE
 # JSON goes under $OUT (default runs/gpu_suite), logs under $LOG_DIR (default $OUT); a summary prints last.
@@ -67,7 +68,7 @@ for step in $steps; do
       for tool in memcheck racecheck; do
         timeout $(budget ${SANITIZE_SECONDS:-150}) compute-sanitizer --tool $tool --error-exitcode 3 python -m pytest -q -x -m cuda \
           -k "$select" tests/test_cost_volume.py tests/test_soft_argmin.py tests/test_gwc_volume.py \
-          tests/test_upsample_soft_argmin.py tests/test_autocast.py \
+          tests/test_upsample_soft_argmin.py tests/test_concat_volume_conv3d.py tests/test_autocast.py \
           > "$LOG_DIR/sanitizer_$tool.log" 2>&1
         rc=$?; tail -4 "$LOG_DIR/sanitizer_$tool.log"; note "compute-sanitizer $tool rc=$rc ($((SECONDS - start)) s)"
       done ;;
@@ -105,6 +106,9 @@ for step in $steps; do
       done ;;
     bench-train)
       timeout $(budget 300) python benchmarks/bench_train.py --json "$OUT/train_cuda.json" 2>&1
+      rc=$? ;;
+    bench-concat)
+      timeout $(budget 200) python benchmarks/bench_concat_conv.py --json "$OUT/concat_conv.json" 2>&1
       rc=$? ;;
     profile)
       timeout $(budget ${PROFILE_SECONDS:-240}) python benchmarks/profile_step.py ${PROFILE_ARGS:-} \
