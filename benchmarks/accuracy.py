@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from msdc_ext.data import io
-from msdc_ext.data.datasets import make_dataset
+from msdc_ext.data.datasets import make_dataset, motorcycle_pair
 from msdc_ext.data.synthetic import SyntheticConfig
 from msdc_ext.inference import DISPARITY_BANDS, load_checkpoint, predict_disparity
 from msdc_ext.metrics import KITTI2015Metrics, disparity_metrics, fill_holes, labelled_mask
@@ -105,11 +105,7 @@ def main():
     amp = resolve_amp(args.amp, device)
     model, config = load_checkpoint(args.checkpoint, device)
     os.makedirs(args.out, exist_ok=True)
-    import skimage.data
-
-    left_np, right_np, gt_np = skimage.data.stereo_motorcycle()
-    motorcycle = (io.image_tensor(left_np), io.image_tensor(right_np), torch.from_numpy(np.nan_to_num(gt_np, posinf=0)),
-                  torch.from_numpy(np.isfinite(gt_np) & (gt_np > 0)))
+    motorcycle = motorcycle_pair()
     synthetic = make_dataset("synthetic", split="val", size=args.limit,
                              synthetic=SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp))
     rows, pictures, seconds = [], [], {"ours": 0.0, "sgbm": 0.0}
@@ -128,7 +124,7 @@ def main():
             ours.add(pred, gt, valid)
             theirs.add(classical, gt, valid)
             if index == 0:
-                pictures.append(picture_row(left, gt.numpy(), valid.numpy(), pred, classical, max_disp))
+                pictures.append(picture_row(left, gt.numpy(), valid.numpy() > 0, pred, classical, max_disp))
         rows.append({"data": data, "method": f"MSDC-Net ({config['model']}, max_disp {config['max_disp']})",
                      "metrics": ours.result()})
         rows.append({"data": data, "method": f"SGBM HH, block 3, {sgbm_range} disparities, filled",

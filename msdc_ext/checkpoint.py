@@ -14,8 +14,10 @@ import torch
 __all__ = ["save_checkpoint", "read_checkpoint", "export_weights", "rng_state", "set_rng_state",
            "describe_model", "check_same_model"]
 
-# the config entries that fix the network's shape: a checkpoint only loads into the same ones
-MODEL_KEYS = ("model", "max_disp", "recovery")
+# the config entries that fix the network's shape (with their defaults, for checkpoints that
+# predate an entry): a checkpoint only loads into the same ones
+MODEL_KEYS = {"model": None, "max_disp": None, "recovery": "trilinear", "features": "multiscale",
+              "matching": "multiscale"}
 
 
 def rng_state():
@@ -64,18 +66,24 @@ def read_checkpoint(path):
 
 
 def describe_model(config):
-    """"model 'compact', max_disp 192" for a config dict."""
-    return f"model {config.get('model')!r}, max_disp {config.get('max_disp')}"
+    """"model 'compact', max_disp 192" for a config dict, with its variant when it is not the paper's."""
+    text = f"model {config.get('model')!r}, max_disp {config.get('max_disp')}"
+    variant = [f"{key} {config[key]!r}" for key in ("features", "matching")
+               if config.get(key, "multiscale") != "multiscale"]
+    return ", ".join([text, *variant])
 
 
-def check_same_model(path, saved_config, config, keys=MODEL_KEYS):
+def check_same_model(path, saved_config, config, keys=tuple(MODEL_KEYS)):
     """A ValueError unless the checkpoint at `path` was trained with the network that `config` asks
     for (its `keys`: the 3D convs share their weights across disparities, so initialising from
-    another max_disp checks only "model" and "recovery")."""
-    if any(saved_config.get(key, "trilinear" if key == "recovery" else None) != config[key] for key in keys):
+    another max_disp leaves "max_disp" out)."""
+    def entry(c, key):
+        return c.get(key, MODEL_KEYS[key])
+
+    if any(entry(saved_config, key) != entry(config, key) for key in keys):
         raise ValueError(f"checkpoint {path!r} was trained with {describe_model(saved_config)}, recovery "
-                         f"{saved_config.get('recovery', 'trilinear')!r}; this run asks for {describe_model(config)}, "
-                         f"recovery {config['recovery']!r}")
+                         f"{entry(saved_config, 'recovery')!r}; this run asks for {describe_model(config)}, "
+                         f"recovery {entry(config, 'recovery')!r}")
 
 
 def export_weights(checkpoint_path, weights_path):

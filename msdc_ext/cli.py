@@ -1,4 +1,4 @@
-"""Command line: `python -m msdc_ext train|eval|predict|demo|bench`.
+"""Command line: `python -m msdc_ext train|eval|predict|demo|bench|ablation`.
 
 Each command parses its flags and calls the library. A bad request (a flag, a file, a device, a
 checkpoint) ends with one line on stderr, `python -m msdc_ext <command>: <what is wrong>`, and
@@ -18,7 +18,7 @@ import torch
 
 from .config import TrainConfig, field_help
 from .data import io
-from .data.datasets import DATASETS, make_dataset
+from .data.datasets import DATASETS, make_dataset, motorcycle_pair
 from .data.synthetic import SyntheticConfig
 from .inference import DISPARITY_BANDS, evaluate, load_checkpoint, predict_disparity
 from .metrics import disparity_metrics
@@ -111,26 +111,23 @@ def evaluate_command(args):
 def demo(args):
     """The bundled network on the Middlebury Motorcycle pair shipped with scikit-image (evaluation
     only: it is never used for training or tuning)."""
-    import skimage.data
-
     device = resolve_device(args.device)
     amp = resolve_amp(args.amp, device)
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     model, config = _load(args.checkpoint, device)
-    left_np, right_np, gt = skimage.data.stereo_motorcycle()
-    left, right = _pair(io.image_tensor(left_np), io.image_tensor(right_np), "motorcycle left", "motorcycle right")
+    left, right, gt, valid = motorcycle_pair()
     start = time.perf_counter()
-    disparity = predict_disparity(model, left.to(device), right.to(device), amp)[0].cpu().numpy()
+    disparity = predict_disparity(model, left[None].to(device), right[None].to(device), amp)[0].cpu().numpy()
     elapsed = time.perf_counter() - start
-    valid = np.isfinite(gt) & (gt > 0)
-    metrics = disparity_metrics(disparity, np.nan_to_num(gt, posinf=0.0), valid, thresholds=(1, 2, 3))
+    gt, valid = gt.numpy(), valid.numpy() > 0
+    metrics = disparity_metrics(disparity, gt, valid, thresholds=(1, 2, 3))
     paths = _write_outputs(args.out, disparity, config["max_disp"], args.legend)
-    error = io.colorize_error(disparity, np.nan_to_num(gt, posinf=0.0), valid)
+    error = io.colorize_error(disparity, gt, valid)
     if args.legend:
         error = io.add_colour_bar(error, io._cv2().COLORMAP_JET, 5, "|error| (px), 5 and more saturate")
     error_path = os.path.join(args.out, "error.png")
     io.write_png(error_path, error)
-    print(f"MSDC-Net on Middlebury Motorcycle ({left.shape[3]}x{left.shape[2]}), {elapsed:.1f} s on {device}")
+    print(f"MSDC-Net on Middlebury Motorcycle ({left.shape[2]}x{left.shape[1]}), {elapsed:.1f} s on {device}")
     print(f"EPE {metrics['epe']:.3f} px  bad-1 {metrics['bad_1']:.2f} %  bad-2 {metrics['bad_2']:.2f} %  "
           f"bad-3 {metrics['bad_3']:.2f} %  ({metrics['pixels']} labelled px)")
     print("wrote " + ", ".join([*paths.values(), error_path]))
@@ -161,6 +158,18 @@ def bench(args):
     if not args.small:
         print(json.dumps({"op_share_ext": op_share(device, sizes["batch"], sizes["height"], sizes["width"],
                                                    sizes["max_disp"])}))
+
+
+def ablation(args):
+    from .ablation import markdown_table, run_ablation  # it trains: loaded only for this command
+
+    run_ablation(args.model_width, args.out_dir, steps=args.steps, time_limit=args.time_limit, limit=args.limit,
+                 eval_size=tuple(args.eval_size), device=args.device, amp=args.amp, progress=args.progress,
+                 motorcycle=args.motorcycle,
+                 crop=tuple(args.crop), batch_size=args.batch_size, workers=args.workers, seed=args.seed,
+                 val_size=0, tensorboard=False, log_every=args.log_every, checkpoint_every=args.checkpoint_every)
+    with open(os.path.join(args.out_dir, "table.json")) as f:
+        print(markdown_table(json.load(f)))
 
 
 def _train_config(args):
@@ -279,6 +288,29 @@ def build_parser():
         sub.add_argument(f"--{name}", type=int, default=None, help=help)
     sub.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="show a progress bar")
     sub.set_defaults(run=bench)
+
+    sub = add("ablation", "the paper's Table 1: train the four variants the same way, evaluate and tabulate them",
+              [runtime_options(checkpoint=False)])
+    sub.add_argument("--width", dest="model_width", default="compact", choices=["compact", "paper"],
+                     help="the network width of all four variants")
+    budget = sub.add_mutually_exclusive_group(required=True)
+    budget.add_argument("--steps", type=int, help="training steps per variant (default: none; or --time-limit)")
+    budget.add_argument("--time-limit", type=float, help="training seconds per variant (default: none; or --steps)")
+    sub.add_argument("--limit", type=int, default=64, help="held-out synthetic pairs to evaluate on")
+    sub.add_argument("--eval-size", type=int, nargs=2, default=[384, 768], metavar=("HEIGHT", "WIDTH"),
+                     help="size of the held-out synthetic pairs")
+    sub.add_argument("--out-dir", default="runs/ablation", help="one folder per variant, and table.md / table.json")
+    sub.add_argument("--crop", type=int, nargs=2, default=[256, 512], metavar=("HEIGHT", "WIDTH"),
+                     help="training crop")
+    sub.add_argument("--batch-size", type=int, default=8, help="pairs per step")
+    sub.add_argument("--workers", type=int, default=4, help="DataLoader worker processes")
+    sub.add_argument("--seed", type=int, default=0, help="the same seed for every variant")
+    sub.add_argument("--log-every", type=int, default=20, help="steps between log lines")
+    sub.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints")
+    sub.add_argument("--motorcycle", action=argparse.BooleanOptionalAction, default=True,
+                     help="also evaluate on the Middlebury Motorcycle pair (read only)")
+    sub.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="show progress bars")
+    sub.set_defaults(run=ablation)
     return parser
 
 

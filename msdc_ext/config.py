@@ -50,6 +50,10 @@ class TrainConfig:
     # model
     model: str = option("paper", "network: paper (4.72M parameters), compact (0.37M, trainable on a CPU) or "
                         "small (for tests)", tuple(MODEL_PRESETS))
+    features: str = option("multiscale", "the 2D module: the paper's multi-scale fusion, or the single-scale "
+                           "ablation variant", ("multiscale", "single"))
+    matching: str = option("multiscale", "the 3D module: the paper's multi-scale residual one, or the "
+                           "single-scale ablation variant", ("multiscale", "single"))
     max_disp: int = option(192, "disparity range in px, a multiple of 32")
     recovery: str = option("trilinear", "scale recovery: fused trilinear upsampling + soft-argmin, or learned "
                            "transposed convs", ("trilinear", "deconv"))

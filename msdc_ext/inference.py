@@ -17,9 +17,11 @@ DISPARITY_BANDS = ((0, 48), (48, 96), (96, 192))
 
 def build_model(config):
     """The network a config dict describes ("model", "max_disp", and optionally "recovery", "ops",
-    "fused_stem")."""
-    return MODEL_PRESETS[config["model"]](max_disp=config["max_disp"], recovery=config.get("recovery", "trilinear"),
-                                          ops=config.get("ops", "ext"), fused_stem=config.get("fused_stem", False))
+    "fused_stem", and the ablation variant's "features" and "matching")."""
+    return MODEL_PRESETS[config["model"]](
+        max_disp=config["max_disp"], recovery=config.get("recovery", "trilinear"), ops=config.get("ops", "ext"),
+        fused_stem=config.get("fused_stem", False), features=config.get("features", "multiscale"),
+        matching=config.get("matching", "multiscale"))
 
 
 def load_checkpoint(path, device="cpu"):

@@ -228,7 +228,7 @@ def train(config):
         check_same_model(resume_path, state["config"], run_config)
     initial = read_checkpoint(config.init) if config.init and state is None else None
     if initial is not None:
-        check_same_model(config.init, initial["config"], run_config, keys=("model", "recovery"))
+        check_same_model(config.init, initial["config"], run_config, keys=("model", "recovery", "features", "matching"))
     rank, world_size = _distributed(device)
     if device.type == "cuda":
         torch.cuda.set_device(device)

@@ -4,7 +4,7 @@ import torch
 
 from msdc_ext.inference import predict_disparity
 from msdc_ext.losses import msdc_smooth_l1
-from msdc_ext.models import MSDCNet, count_parameters, crop_to, msdcnet_small, pad_to_multiple
+from msdc_ext.models import MSDCNet, count_parameters, crop_to, msdcnet_compact, msdcnet_small, pad_to_multiple
 
 
 def test_paper_configuration_counts():
@@ -92,3 +92,49 @@ def test_fused_stem_is_the_same_network(ops):
     torch.testing.assert_close(outputs[1][0], outputs[0][0], rtol=0, atol=1e-9)
     for a, b in zip(outputs[1][1], outputs[0][1]):
         torch.testing.assert_close(a, b, rtol=1e-7, atol=1e-9)
+
+
+# Table 1 of the paper: (features, matching) -> parameters
+PAPER_VARIANTS = {("single", "single"): 4.4e6, ("single", "multiscale"): 4.4e6, ("multiscale", "single"): 4.6e6,
+                  ("multiscale", "multiscale"): 4.6e6}
+
+
+@pytest.mark.parametrize("variant", list(PAPER_VARIANTS))
+def test_ablation_variants_have_the_papers_parameter_counts(variant):
+    features, matching = variant
+    paper = count_parameters(MSDCNet(features=features, matching=matching))
+    assert abs(paper - PAPER_VARIANTS[variant]) <= 0.1 * PAPER_VARIANTS[variant]
+    # the compact width keeps the same proportions to its own full network
+    compact, full = count_parameters(msdcnet_compact(features=features, matching=matching)), \
+        count_parameters(msdcnet_compact())
+    assert abs(compact / full - PAPER_VARIANTS[variant] / 4.6e6) <= 0.1 * PAPER_VARIANTS[variant] / 4.6e6
+
+
+@pytest.mark.parametrize("variant", list(PAPER_VARIANTS))
+def test_ablation_variants_shapes_ops_and_a_training_step(variant):
+    features, matching = variant
+    torch.manual_seed(0)
+    model = msdcnet_small(features=features, matching=matching, single_2d_blocks=2, single_3d_width=8,
+                          single_3d_blocks=2).double()
+    assert model.variant == variant
+    left, right = torch.rand(2, 3, 64, 96, dtype=torch.float64), torch.rand(2, 3, 64, 96, dtype=torch.float64)
+    results = []
+    for ops in ("ext", "reference"):
+        model.ops = ops
+        model.zero_grad()
+        disparity = model(left, right)
+        assert disparity.shape == (2, 64, 96)
+        disparity.square().mean().backward()
+        results.append((disparity.detach(), [p.grad.clone() for p in model.parameters()]))
+    torch.testing.assert_close(results[0][0], results[1][0], rtol=1e-9, atol=1e-9)
+    for a, b in zip(results[0][1], results[1][1]):
+        torch.testing.assert_close(a, b, rtol=1e-7, atol=1e-9)
+    model = model.float()
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    before = [p.detach().clone() for p in model.parameters()]
+    loss = msdc_smooth_l1(model(left.float(), right.float()), torch.rand(2, 64, 96) * 30, 32)
+    loss.backward()
+    optimizer.step()
+    assert torch.isfinite(loss) and any(not torch.equal(a, b) for a, b in zip(before, model.parameters()))
+    with pytest.raises(ValueError, match="features must be 'multiscale' or 'single'"):
+        msdcnet_small(features="dense")

@@ -23,7 +23,8 @@ from . import io
 from .synthetic import SyntheticConfig, render_stereo_pair
 from .transforms import horizontal_flip_swap
 
-__all__ = ["SceneFlow", "KITTI2012", "KITTI2015", "Middlebury2014", "Synthetic", "DATASETS", "make_dataset"]
+__all__ = ["SceneFlow", "KITTI2012", "KITTI2015", "Middlebury2014", "Synthetic", "DATASETS", "make_dataset",
+           "motorcycle_pair"]
 
 
 def _image(path):
@@ -255,3 +256,14 @@ def make_dataset(name, root="", split="train", *, transform=None, flip_prob=0.0,
     if name == "middlebury":
         return Middlebury2014(root, transform=transform)
     return (KITTI2015 if name == "kitti2015" else KITTI2012)(root, split, transform=transform)
+
+
+def motorcycle_pair():
+    """The Middlebury 2014 Motorcycle pair that ships with scikit-image (741x500, ground truth
+    7-60 px): (left, right, disparity, valid) like a dataset item, disparity 0 where unknown. For
+    evaluation and the demo only: nothing trains, tunes or picks a checkpoint on it."""
+    import skimage.data
+
+    left, right, disparity = skimage.data.stereo_motorcycle()
+    valid = np.isfinite(disparity) & (disparity > 0)
+    return _sample(io.image_tensor(left), io.image_tensor(right), np.where(valid, disparity, 0), valid)

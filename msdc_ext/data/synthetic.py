@@ -57,7 +57,7 @@ class SyntheticConfig:
 
     def __post_init__(self):
         if self.height < 8 or self.width < 8:
-            raise ValueError(f"height and width must be at least 8, got {self.height}x{self.width}")
+            raise ValueError(f"height and width must be at least 8, got {self.width}x{self.height} (WxH)")
         if self.max_disp < 2:
             raise ValueError(f"max_disp must be at least 2, got {self.max_disp}")
         if not (0 <= self.objects[0] <= self.objects[1]):

@@ -35,6 +35,21 @@ Choices where the paper is vague, and why:
   10 % band. The 3D module holds most of them: a 256-channel 3x3x3 layer alone costs 0.9-1.8M, so
   level 4 is reached and left by one strided conv each, with no 256-to-256 layer.
 
+The ablation variants of Table 1 are ``features="single"`` and ``matching="single"``; the paper
+gives their parameter counts (4.4M for single-scale 2D with either 3D module, 4.6M for
+single-scale 3D with the multi-scale 2D module) but not their layers, so these were chosen:
+
+* ``SingleScale2D``: a 5x5 stride-2 conv, 14 residual blocks of two 3x3 convs at 1/2 resolution,
+  and a 5x5 stride-2 conv to the same 32-channel unary features at 1/4 (0.29M parameters). 14
+  blocks bring the single-scale-2D + multi-scale-3D network to the paper's 4.4M (4.41M).
+* ``SingleScaleResidual3D``: two stem convs to 64 channels and 17 residual blocks of two
+  3x3x3 convs, all at 1/4 resolution, then the multi-scale module's head (4.07M). 64 channels and
+  17 blocks bring the multi-scale-2D + single-scale-3D network to 4.66M (paper: 4.6M); both
+  single-scale modules together give 4.36M (paper: 4.4M). At equal parameters the single-scale
+  module does several times the multi-scale one's arithmetic, since all its layers run at 1/4.
+* The ``compact`` preset sizes its variants the same way relative to its own total: 22 blocks of
+  16 channels in 2D, 16 blocks of 16 channels in 3D (0.359M, 0.358M, 0.372M against 0.372M).
+
 ``ops="ext"`` runs the fused msdc_ext kernels, ``ops="reference"`` the pure-PyTorch references
 (`msdc_ext.reference`); both give the same output. ``fused_stem=True`` computes the 3D module's
 first conv straight from the unary features (`msdc_ext.concat_volume_conv3d`), so the cost volume
@@ -128,7 +143,28 @@ def upsample3d_bn_relu(in_channels, out_channels):
         nn.BatchNorm3d(out_channels), nn.ReLU(inplace=True))
 
 
-class MultiScaleResidual3D(nn.Module):
+class _Matching3D(nn.Module):
+    """A 3D matching module: `stem` (two convs from the cost volume), `after_stem` and `head`.
+    MSDCNet calls the stem itself, so that it can fuse its first conv with the volume."""
+
+    def features(self, volume):
+        """The matching features [B, base, D/4, H/4, W/4] before the output convs."""
+        return self.after_stem(self.stem(volume))
+
+    def forward(self, volume):
+        return self.head(self.features(volume))[:, 0]
+
+    def forward_from_stem(self, x):
+        return self.head(self.after_stem(x))[:, 0]
+
+
+def matching_head(in_channels, width):
+    """Three convs to a one-channel cost, the last without BN/ReLU."""
+    return nn.Sequential(conv3d_bn_relu(in_channels, width), conv3d_bn_relu(width, width),
+                         nn.Conv3d(width, 1, 3, 1, 1, bias=False))
+
+
+class MultiScaleResidual3D(_Matching3D):
     """Cost volume [B, 2C, D/4, H/4, W/4] -> matching cost [B, D/4, H/4, W/4] over four levels."""
 
     def __init__(self, in_channels, base=32, blocks=(3, 1, 1), up_blocks=(3, 1)):
@@ -142,15 +178,10 @@ class MultiScaleResidual3D(nn.Module):
         # residual blocks after the merges at levels 1 and 2 (level 3 passes straight on)
         self.decoder = nn.ModuleList(nn.Sequential(*(ResidualBlock3D(widths[level]) for _ in range(n)))
                                      for level, n in enumerate(up_blocks))
-        self.head = nn.Sequential(conv3d_bn_relu(base, base), conv3d_bn_relu(base, base),
-                                  nn.Conv3d(base, 1, 3, 1, 1, bias=False))
-
-    def features(self, volume):
-        """The level-1 matching features [B, base, D/4, H/4, W/4] before the output convs."""
-        return self.after_stem(self.stem(volume))
+        self.head = matching_head(base, base)
 
     def after_stem(self, x):
-        """features() from the stem's output on."""
+        """The level-1 matching features from the stem's output, through the four levels."""
         skips = []
         for level in range(3):
             x = self.encoder[level](x)
@@ -162,11 +193,44 @@ class MultiScaleResidual3D(nn.Module):
                 x = self.decoder[level](x)
         return x
 
-    def forward(self, volume):
-        return self.head(self.features(volume))[:, 0]
 
-    def forward_from_stem(self, x):
-        return self.head(self.after_stem(x))[:, 0]
+class SingleScaleResidual3D(_Matching3D):
+    """Table 1's single-scale 3D module: the cost volume stays at 1/4 resolution, with no
+    subsampling, no transposed convs and no cross-level skips. Two stem convs to `width` channels,
+    `blocks` residual blocks, then the same head as the multi-scale module (from `head_width`)."""
+
+    def __init__(self, in_channels, width=64, blocks=17, head_width=32):
+        super().__init__()
+        self.stem = nn.Sequential(conv3d_bn_relu(in_channels, width), conv3d_bn_relu(width, width))
+        self.body = nn.Sequential(*(ResidualBlock3D(width) for _ in range(blocks)))
+        self.head = matching_head(width, head_width)
+
+    def after_stem(self, x):
+        return self.body(x)
+
+
+class ResidualBlock2D(nn.Module):
+    def __init__(self, channels):
+        super().__init__()
+        self.body = nn.Sequential(conv2d_bn_relu(channels, channels, 3),
+                                  nn.Conv2d(channels, channels, 3, 1, 1, bias=False), nn.BatchNorm2d(channels))
+
+    def forward(self, x):
+        return F.relu(x + self.body(x), inplace=True)
+
+
+class SingleScale2D(nn.Module):
+    """Table 1's single-scale 2D module: the same unary features [B, width, H/4, W/4] with no
+    multi-scale fusion. A 5x5 stride-2 conv, `blocks` 3x3 residual blocks at 1/2 resolution, then a
+    5x5 stride-2 conv (all conv-BN-ReLU)."""
+
+    def __init__(self, width=32, blocks=14):
+        super().__init__()
+        self.body = nn.Sequential(conv2d_bn_relu(3, width, 5, 2), *(ResidualBlock2D(width) for _ in range(blocks)),
+                                  conv2d_bn_relu(width, width, 5, 2))
+
+    def forward(self, image):
+        return self.body(image)
 
 
 class DeconvRecovery(nn.Module):
@@ -188,8 +252,13 @@ class MSDCNet(nn.Module):
     multiple = 32  # 1/4 for the volume, then three 3D subsamplings
 
     def __init__(self, max_disp=192, width=32, fusion_channels=128, dense_layers=16, unit_layers=4, base_3d=32,
-                 blocks_3d=(3, 1, 1), up_blocks_3d=(3, 1), recovery="trilinear", ops="ext", fused_stem=False):
+                 blocks_3d=(3, 1, 1), up_blocks_3d=(3, 1), recovery="trilinear", ops="ext", fused_stem=False,
+                 features="multiscale", matching="multiscale", single_2d_blocks=14, single_3d_width=64,
+                 single_3d_blocks=17):
         super().__init__()
+        for name, value in (("features", features), ("matching", matching)):
+            if value not in ("multiscale", "single"):
+                raise ValueError(f"{name} must be 'multiscale' or 'single', got {value!r}")
         if max_disp % 32:
             raise ValueError(f"max_disp must be a multiple of 32 (D/4 is subsampled 3 times), got {max_disp}")
         if recovery not in ("trilinear", "deconv"):
@@ -197,8 +266,11 @@ class MSDCNet(nn.Module):
         if ops not in ("ext", "reference"):
             raise ValueError(f"ops must be 'ext' or 'reference', got {ops!r}")
         self.max_disp, self.recovery, self.ops, self.fused_stem = max_disp, recovery, ops, fused_stem
-        self.features = MultiScaleFusion2D(width, fusion_channels, dense_layers, unit_layers)
-        self.matching = MultiScaleResidual3D(2 * width, base_3d, blocks_3d, up_blocks_3d)
+        self.variant = (features, matching)
+        self.features = MultiScaleFusion2D(width, fusion_channels, dense_layers, unit_layers) \
+            if features == "multiscale" else SingleScale2D(width, single_2d_blocks)
+        self.matching = MultiScaleResidual3D(2 * width, base_3d, blocks_3d, up_blocks_3d) if matching == "multiscale" \
+            else SingleScaleResidual3D(2 * width, single_3d_width, single_3d_blocks, base_3d)
         self.scale_recovery = DeconvRecovery() if recovery == "deconv" else None
         self._init_weights()
 
@@ -234,7 +306,7 @@ class MSDCNet(nn.Module):
                              f"{tuple(right.shape)}")
         H, W = left.shape[-2:]
         if H % self.multiple or W % self.multiple:
-            raise ValueError(f"image height and width must be multiples of {self.multiple}, got {H}x{W}; "
+            raise ValueError(f"image height and width must be multiples of {self.multiple}, got {W}x{H} (WxH); "
                              "pad with msdc_ext.models.pad_to_multiple")
         # both views through the shared 2D module in one batch
         features = self.features(torch.cat([left, right], 0))
@@ -252,10 +324,10 @@ def msdcnet_small(**overrides):
 
 
 def msdcnet_compact(**overrides):
-    """Half the 2D width and a quarter of the 3D width (about 0.2M parameters): a configuration that
-    trains in well under an hour on a laptop CPU."""
+    """Half the 2D width and a quarter of the 3D width (0.37M parameters): a configuration that
+    trains on a CPU. Its single-scale variants are sized as the paper width's are (see MSDCNet)."""
     config = dict(width=16, fusion_channels=64, dense_layers=8, unit_layers=4, base_3d=8, blocks_3d=(1, 1, 1),
-                  up_blocks_3d=(1, 1))
+                  up_blocks_3d=(1, 1), single_2d_blocks=22, single_3d_width=16, single_3d_blocks=16)
     config.update(overrides)
     return MSDCNet(**config)
 

@@ -1,0 +1,156 @@
+"""The paper's Table 1, reproducible: `python -m msdc_ext ablation` trains the four variants of
+MSDC-Net the same way (the same synthetic data, seed, crops, schedule and budget), evaluates them on
+the same held-out synthetic pairs and on the Middlebury Motorcycle pair (read only), and writes
+Table 1's columns, with the paper's figures beside ours, as Markdown and JSON.
+
+Each variant trains in <out_dir>/<variant>/ with --resume auto, and the table is rewritten after
+every variant, so a run that is cut short keeps its finished rows and a second run goes on where
+the first stopped. The budget is --steps per variant, or --time-limit seconds of training per
+variant (the seconds spent are kept in <out_dir>/<variant>/budget.json).
+"""
+import dataclasses
+import json
+import os
+import statistics
+import time
+
+import torch
+
+from .config import TrainConfig
+from .data.datasets import make_dataset, motorcycle_pair
+from .data.synthetic import SyntheticConfig
+from .inference import evaluate, load_checkpoint, predict_disparity
+from .metrics import disparity_metrics
+from .models import count_parameters
+from .runtime import resolve_amp, resolve_device
+from .train import train
+
+__all__ = ["VARIANTS", "PAPER_TABLE_1", "run_ablation", "markdown_table"]
+
+# (features, matching, the paper's name for the variant)
+VARIANTS = (
+    ("single", "single", "Single scale 2D and 3D conv"),
+    ("single", "multiscale", "Single scale 2D conv w Multi-Scale Residual 3D conv"),
+    ("multiscale", "single", "Single scale 3D conv w Multi-Scale Fusion 2D conv"),
+    ("multiscale", "multiscale", "MSDC-Net"),
+)
+
+# Table 1 of the paper: Scene Flow test set, 50 epochs of Scene Flow training; time in s on a 1080 Ti
+PAPER_TABLE_1 = {
+    ("single", "single"): {"bad_1": 28.7, "bad_3": 18.2, "bad_5": 16.4, "mae": 7.34, "rms": 24.8, "params": 4.4e6,
+                           "time_s": 0.76},
+    ("single", "multiscale"): {"bad_1": 14.9, "bad_3": 9.5, "bad_5": 8.1, "mae": 3.6, "rms": 17.9, "params": 4.4e6,
+                               "time_s": 0.62},
+    ("multiscale", "single"): {"bad_1": 15.8, "bad_3": 9.2, "bad_5": 7.4, "mae": 3.8, "rms": 16.2, "params": 4.6e6,
+                               "time_s": 0.74},
+    ("multiscale", "multiscale"): {"bad_1": 11.6, "bad_3": 8.7, "bad_5": 6.4, "mae": 1.6, "rms": 11.3,
+                                   "params": 4.6e6, "time_s": 0.75},
+}
+
+
+def _name(features, matching):
+    return f"{features}2d_{matching}3d"
+
+
+def _spent_seconds(folder):
+    path = os.path.join(folder, "budget.json")
+    if not os.path.isfile(path):
+        return 0.0
+    with open(path) as f:
+        return json.load(f)["seconds"]
+
+
+def _train_variant(config, time_limit):
+    """Trains (or resumes) one variant within its budget; returns the seconds trained so far."""
+    spent = _spent_seconds(config.out_dir)
+    if time_limit:
+        remaining = time_limit - spent
+        if remaining <= 0:
+            return spent
+        config = dataclasses.replace(config, time_limit=remaining)
+    start = time.perf_counter()
+    train(config)
+    spent += time.perf_counter() - start
+    with open(os.path.join(config.out_dir, "budget.json"), "w") as f:
+        json.dump({"seconds": spent}, f)
+    return spent
+
+
+def _forward_seconds(model, left, right, device, amp, repeats=3):
+    """Median seconds of one B=1 prediction at the evaluation size, after one warm-up."""
+    predict_disparity(model, left[None].to(device), right[None].to(device), amp)
+    times = []
+    for _ in range(repeats):
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        start = time.perf_counter()
+        predict_disparity(model, left[None].to(device), right[None].to(device), amp)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def run_ablation(width="compact", out_dir="runs/ablation", steps=None, time_limit=None, limit=64,
+                 eval_size=(384, 768), device="", amp="auto", progress=True, motorcycle=True, **train_options):
+    """Trains and evaluates the four variants; returns the table's rows (also written to
+    <out_dir>/table.json and table.md after each variant). `motorcycle=False` leaves out the
+    Motorcycle columns (for a quick run)."""
+    if (steps is None) == (time_limit is None):
+        raise ValueError("give exactly one budget per variant: steps or time_limit")
+    device = resolve_device(device)
+    amp = resolve_amp(amp, device)
+    held_out = make_dataset("synthetic", split="val", size=limit, seed=train_options.get("seed", 0),
+                            synthetic=SyntheticConfig(height=eval_size[0], width=eval_size[1], max_disp=192))
+    real_pair = motorcycle_pair() if motorcycle else None
+    rows = []
+    for features, matching, label in VARIANTS:
+        folder = os.path.join(out_dir, _name(features, matching))
+        config = TrainConfig(out_dir=folder, model=width, features=features, matching=matching,
+                             steps=steps if steps is not None else 10**9, resume="auto", device=str(device), amp=amp,
+                             progress=progress, **train_options)
+        seconds = _train_variant(config, time_limit)
+        model, saved = load_checkpoint(os.path.join(folder, "checkpoint.pt"), device)
+        synthetic = evaluate(model, held_out, device, 192, amp, limit, progress=progress)
+        real = None
+        if real_pair is not None:
+            left, right, gt, valid = real_pair
+            pred = predict_disparity(model, left[None].to(device), right[None].to(device), amp)[0].cpu()
+            real = disparity_metrics(pred, gt, valid > 0, thresholds=(2,))
+        state = torch.load(os.path.join(folder, "checkpoint.pt"), map_location="cpu", weights_only=False)
+        rows.append({"variant": label, "features": features, "matching": matching, "params": count_parameters(model),
+                     "steps": state["step"], "train_seconds": seconds, "synthetic": synthetic,
+                     "motorcycle": {"epe": real["epe"], "bad_2": real["bad_2"]} if real else None,
+                     "forward_s": _forward_seconds(model, *held_out[0][:2], device, amp),
+                     "paper": PAPER_TABLE_1[(features, matching)]})
+        report = {"width": width, "device": str(device), "amp": amp,
+                  "budget": {"steps": steps, "time_limit": time_limit},
+                  "eval": {"pairs": limit, "size": list(eval_size), "range": [0, 192]},
+                  "train": {k: v for k, v in dataclasses.asdict(config).items()
+                            if k not in ("out_dir", "features", "matching", "resume", "extra")},
+                  "rows": rows}
+        with open(os.path.join(out_dir, "table.json"), "w") as f:
+            json.dump(report, f, indent=1)
+        with open(os.path.join(out_dir, "table.md"), "w") as f:
+            f.write(markdown_table(report) + "\n")
+    return rows
+
+
+def markdown_table(report):
+    """Table 1's columns for our rows and the paper's, from a table.json report."""
+    lines = [f"Width {report['width']}, {report['device']}, amp {report['amp']}; held-out synthetic pairs: "
+             f"{report['eval']['pairs']} at {report['eval']['size'][1]}x{report['eval']['size'][0]}, 0-192 px. "
+             "Paper: Scene Flow test set, after 50 epochs of Scene Flow; its times are on a 1080 Ti.", "",
+             "| variant | source | >1 px | >3 px | >5 px | MAE (EPE) | RMS | params | time (s) | steps | "
+             "Motorcycle EPE | Motorcycle >2 px |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for row in report["rows"]:
+        s, p = row["synthetic"], row["paper"]
+        real = row["motorcycle"]
+        real = f"{real['epe']:.2f} | {real['bad_2']:.1f} %" if real else "– | –"
+        lines.append(f"| {row['variant']} | ours | {s['bad_1']:.1f} % | {s['bad_3']:.1f} % | {s['bad_5']:.1f} % | "
+                     f"{s['epe']:.2f} | {s['rms']:.2f} | {row['params'] / 1e6:.2f}M | {row['forward_s']:.2f} | "
+                     f"{row['steps']} | {real} |")
+        lines.append(f"| | paper | {p['bad_1']} % | {p['bad_3']} % | {p['bad_5']} % | {p['mae']} | {p['rms']} | "
+                     f"{p['params'] / 1e6:.1f}M | {p['time_s']} | | | |")
+    return "\n".join(lines)

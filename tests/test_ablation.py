@@ -1,0 +1,53 @@
+"""python -m msdc_ext ablation in CI size: the four variants train, evaluate and tabulate; a second
+run resumes them; a run cut short keeps its finished rows."""
+import json
+import math
+
+import pytest
+
+from msdc_ext import ablation, cli
+
+TINY = ["--width", "compact", "--limit", "4", "--crop", "64", "128", "--batch-size", "2", "--eval-size", "64", "128",
+        "--workers", "0", "--no-progress", "--log-every", "10", "--checkpoint-every", "10"]
+
+
+def table(folder):
+    with open(folder / "table.json") as f:
+        return json.load(f)
+
+
+def test_ablation_end_to_end_then_resumed(tmp_path, capsys):
+    cli.main(["ablation", "--steps", "20", *TINY, "--out-dir", str(tmp_path)])
+    report = table(tmp_path)
+    assert [(r["features"], r["matching"]) for r in report["rows"]] == [v[:2] for v in ablation.VARIANTS]
+    for row in report["rows"]:
+        assert row["steps"] == 20 and row["params"] > 3e5 and row["forward_s"] > 0
+        assert all(math.isfinite(row["synthetic"][k]) for k in ("epe", "bad_1", "bad_3", "bad_5", "rms"))
+        assert math.isfinite(row["motorcycle"]["epe"]) and row["paper"] == ablation.PAPER_TABLE_1[
+            (row["features"], row["matching"])]
+    printed = capsys.readouterr().out
+    assert "| MSDC-Net | ours |" in printed and "| | paper | 11.6 % |" in printed
+    assert (tmp_path / "table.md").read_text().strip() == ablation.markdown_table(report)
+    # a second run with a larger budget resumes every variant where it stopped
+    cli.main(["ablation", "--steps", "22", *TINY, "--no-motorcycle", "--out-dir", str(tmp_path)])
+    assert "resumed from" in capsys.readouterr().out
+    assert [r["steps"] for r in table(tmp_path)["rows"]] == [22] * 4
+
+
+def test_a_run_cut_short_keeps_its_finished_rows(tmp_path, monkeypatch):
+    trained = []
+
+    def train_twice_then_stop(config):
+        if len(trained) == 2:
+            raise KeyboardInterrupt
+        trained.append(config.out_dir)
+        return original(config)
+
+    original = ablation.train
+    monkeypatch.setattr(ablation, "train", train_twice_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        cli.main(["ablation", "--steps", "2", *TINY, "--no-motorcycle", "--out-dir", str(tmp_path)])
+    rows = table(tmp_path)["rows"]
+    assert len(rows) == 2 and rows[1]["motorcycle"] is None
+    with pytest.raises(SystemExit):  # exactly one budget
+        cli.main(["ablation", *TINY, "--out-dir", str(tmp_path)])
