@@ -1,8 +1,11 @@
-"""Training-step throughput of MSDC-Net: `python -m msdc_ext bench` and benchmarks/bench_train.py.
+"""MSDC-Net's speed: `python -m msdc_ext bench` and benchmarks/bench_train.py.
 
-One step = forward, the smooth-L1 loss, backward and an Adam update on random images, timed after
-warm-up; peak memory is what the step allocates on the GPU. `op_share` times the cost volume and
-the disparity head alone (forward + backward at the model's shapes) to give their share of a step.
+- `train_step_throughput`: one training step (forward, the smooth-L1 loss, backward and an Adam
+  update on random images), timed after warm-up; peak memory is what the step allocates on the GPU.
+- `op_share`: the cost volume and the disparity head alone (forward + backward at the model's
+  shapes), to give their share of a step.
+- `inference_latency`: one B=1 prediction at a given size, eager in fp32 or bf16, compiled, or
+  replayed from a captured CUDA graph.
 """
 import statistics
 import time
@@ -10,10 +13,11 @@ import time
 import torch
 
 from . import ops, reference
-from .models import MSDCNet, msdcnet_small
+from .inference import predict_disparity
+from .models import MSDCNet, msdcnet_small, pad_to_multiple
 from .train import train_step
 
-__all__ = ["train_step_throughput", "op_share"]
+__all__ = ["train_step_throughput", "op_share", "inference_latency", "INFERENCE_PATHS"]
 
 
 def _sync(device):
@@ -89,3 +93,59 @@ def op_share(device, batch=8, height=256, width=512, max_disp=192, ops_impl="ext
         torch.autograd.grad(out, cost, torch.ones_like(out))
 
     return {"cost_volume_ms": _time_ms(volume, device), "head_ms": _time_ms(head, device)}
+
+
+# path: (amp, how the forward runs)
+INFERENCE_PATHS = {"eager fp32": ("none", "eager"), "eager bf16": ("bf16", "eager"),
+                   "compiled bf16": ("bf16", "compiled"), "CUDA graph bf16": ("bf16", "graph")}
+
+
+def inference_latency(device, height, width, path, repeats=10, warmup=3, small=False):
+    """Median ms and peak memory (GB, CUDA only) of one B=1 prediction at height x width (padded to
+    the network's multiple, as predict does) on the paper network, by one of INFERENCE_PATHS."""
+    device = torch.device(device)
+    amp, mode = INFERENCE_PATHS[path]
+    if mode == "graph" and device.type != "cuda":
+        raise ValueError("CUDA graphs need a CUDA device")
+    torch.backends.cudnn.benchmark = True
+    model = (msdcnet_small() if small else MSDCNet()).to(device).eval()
+    generator = torch.Generator(device="cpu").manual_seed(0)
+    left = torch.rand(1, 3, height, width, generator=generator).to(device)
+    right = torch.rand(1, 3, height, width, generator=generator).to(device)
+    if mode == "eager":
+        def run():
+            return predict_disparity(model, left, right, amp)
+    else:
+        left_padded, right_padded = pad_to_multiple(left)[0], pad_to_multiple(right)[0]
+        forward = torch.compile(model) if mode == "compiled" else model
+
+        def run():
+            with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16):
+                return forward(left_padded, right_padded)
+
+        if mode == "graph":
+            side = torch.cuda.Stream(device)
+            side.wait_stream(torch.cuda.current_stream(device))
+            with torch.cuda.stream(side):
+                for _ in range(warmup):  # cuDNN's autotuning happens here, outside the capture
+                    run()
+            torch.cuda.current_stream(device).wait_stream(side)
+            graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(graph):
+                run()
+            run = graph.replay
+    for _ in range(warmup):
+        run()
+    _sync(device)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        run()
+        _sync(device)
+        times.append(time.perf_counter() - start)
+    result = {"path": path, "size": [height, width], "ms": 1e3 * statistics.median(times)}
+    if device.type == "cuda":
+        result["peak_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
+    return result

@@ -133,10 +133,29 @@ def demo(args):
     print("wrote " + ", ".join([*paths.values(), error_path]))
 
 
+# the paper's B=1 times (1080 Ti) and PSMNet's, to put bench --inference's beside
+PAPER_INFERENCE_S = {"KITTI 384x1248": 0.7, "Scene Flow 540x960": 0.75, "PSMNet, KITTI": 0.41}
+
+
+def bench_inference(args, device):
+    from .benchmark import INFERENCE_PATHS, inference_latency
+
+    paths = list(INFERENCE_PATHS) if device.type == "cuda" else ["eager fp32"]
+    sizes = [(64, 128)] if args.small else [(384, 1248), (540, 960)]
+    print(json.dumps({"paper_seconds": PAPER_INFERENCE_S}))
+    for height, width in sizes:
+        for path in paths:
+            row = inference_latency(device, height, width, path, repeats=args.steps or (3 if args.small else 10),
+                                    warmup=args.warmup or 1, small=args.small)
+            print(json.dumps(row), flush=True)
+
+
 def bench(args):
     from .benchmark import op_share, train_step_throughput
 
     device = resolve_device(args.device)
+    if args.inference:
+        return bench_inference(args, device)
     sizes = dict(batch=2, height=64, width=128, max_disp=32, steps=3, warmup=1) if args.small else \
         dict(batch=8, height=256, width=512, max_disp=192, steps=10, warmup=3)
     sizes.update({k: getattr(args, k) for k in sizes if getattr(args, k) is not None})
@@ -279,6 +298,9 @@ def build_parser():
               [runtime_options(checkpoint=False, amp_default=None)])
     sub.add_argument("--small", action="store_true", help="the small test network at 64x128, batch 2, D32: a quick "
                      "CPU run")
+    sub.add_argument("--inference", action="store_true", help="B=1 prediction latency of the paper network at KITTI's "
+                     "384x1248 and Scene Flow's 540x960: eager fp32 and bf16, compiled, CUDA graph (CUDA only but "
+                     "eager fp32)")
     for name, help in (("batch", "pairs per step (default: 8, or 2 with --small)"),
                        ("height", "image height (default: 256, or 64 with --small)"),
                        ("width", "image width (default: 512, or 128 with --small)"),

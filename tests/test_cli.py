@@ -224,3 +224,10 @@ def test_ops_refuse_none_and_bool():
         with pytest.raises(TypeError, match=f"{name} must be an int, got the bool True"):
             call()
     assert msdc_ext.cost_volume(left, left, 9).shape == (1, 4, 9, 3, 4)  # D > W: allowed, and zero beyond W
+
+
+def test_bench_inference_small(capsys):
+    cli.main(["bench", "--inference", "--small", "--device", "cpu", "--steps", "1"])
+    lines = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
+    assert lines[0]["paper_seconds"]["KITTI 384x1248"] == 0.7
+    assert [(r["path"], r["size"]) for r in lines[1:]] == [("eager fp32", [64, 128])] and lines[1]["ms"] > 0
