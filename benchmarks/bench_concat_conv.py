@@ -7,38 +7,18 @@ at MSDC-Net's stem shape and GwcNet's concat branch, in float32 and bfloat16.
 """
 import argparse
 import json
-import statistics
 import time
 
 import torch
 import torch.nn.functional as F
 
 import msdc_ext
+from msdc_ext.benchmark import median_ms
 
 # name: (B, C, H, W, F, D): features [B, C, H, W] at 1/4 resolution, F output channels, D = max_disp / 4
 SHAPES = {"msdcnet B8 C32 D48 64x128 F32": (8, 32, 64, 128, 32, 48),
           "gwcnet-concat B8 C12 D48 64x128 F32": (8, 12, 64, 128, 32, 48)}
 SMALL = {"small B2 C8 D12 16x32 F8": (2, 8, 16, 32, 8, 12)}
-
-
-def _median_ms(fn, device, repeats):
-    for _ in range(3):
-        fn()
-    if device.type != "cuda":
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            fn()
-            times.append(1e3 * (time.perf_counter() - start))
-        return statistics.median(times)
-    torch.cuda.synchronize(device)
-    events = [(torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)) for _ in range(repeats)]
-    for begin, end in events:
-        begin.record()
-        fn()
-        end.record()
-    torch.cuda.synchronize(device)
-    return statistics.median(begin.elapsed_time(end) for begin, end in events)
 
 
 def _peak_mb(fn, device):
@@ -67,8 +47,8 @@ def measure(name, shape, dtype, device, repeats):
             return torch.autograd.grad(forward(), (left, right, weight), grad)
 
         with torch.no_grad():
-            forward_ms = _median_ms(forward, device, repeats)
-        both_ms = _median_ms(forward_backward, device, repeats)
+            forward_ms = median_ms(forward, device, repeats)
+        both_ms = median_ms(forward_backward, device, repeats)
         peak = _peak_mb(forward_backward, device)
         rows.append({"shape": name, "dtype": str(dtype).split(".")[-1], "path": path, "fwd_ms": forward_ms,
                      "fwd_bwd_ms": both_ms, "peak_extra_mb": peak, "fwd_tflops": flops / forward_ms / 1e9,

@@ -13,7 +13,7 @@ import time
 
 import torch
 
-from msdc_ext.benchmark import op_share, train_step_throughput
+from msdc_ext.benchmark import op_share, step_arguments, train_step_throughput
 
 CONFIGS = [("a", "reference", "none", False), ("b", "ext", "none", False), ("c", "ext", "bf16", False),
            ("d", "ext", "bf16", True)]
@@ -21,11 +21,7 @@ CONFIGS = [("a", "reference", "none", False), ("b", "ext", "none", False), ("c",
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--batch", type=int, default=8)
-    parser.add_argument("--height", type=int, default=256)
-    parser.add_argument("--width", type=int, default=512)
-    parser.add_argument("--steps", type=int, default=10)
+    step_arguments(parser)
     parser.add_argument("--configs", default="abcd", help="which of a, b, c, d to run")
     parser.add_argument("--small", action="store_true", help="the small model (a CPU smoke run)")
     parser.add_argument("--json")

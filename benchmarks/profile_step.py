@@ -27,6 +27,7 @@ import torch.nn.functional as F
 from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
+from msdc_ext.benchmark import median_ms, step_arguments, timed_runs
 from msdc_ext.models import MSDCNet, msdcnet_small
 from msdc_ext.train import train_step
 
@@ -103,18 +104,10 @@ def profile_path(name, model, device, batch, height, width, max_disp, amp, steps
         train_step(forward, model.parameters(), optimizer, None, left, right, gt, None, max_disp, amp)
 
     started = time.perf_counter()
-    for _ in range(warmup):
-        step()
+    step()  # the first step compiles
     _sync(device)
     warmup_s = time.perf_counter() - started
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
-    times = []
-    for _ in range(steps):
-        start = time.perf_counter()
-        step()
-        _sync(device)
-        times.append(time.perf_counter() - start)
+    times = timed_runs(step, device, steps, warmup - 1)
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
     with profile(activities=activities, record_shapes=True) as prof:
         for _ in range(2):
@@ -126,23 +119,6 @@ def profile_path(name, model, device, batch, height, width, max_disp, amp, steps
     if device.type == "cuda":
         result["peak_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
     return result
-
-
-def _median_ms(fn, device, repeats):
-    fn()
-    _sync(device)
-    if device.type != "cuda":
-        start = time.perf_counter()
-        for _ in range(repeats):
-            fn()
-        return 1e3 * (time.perf_counter() - start) / repeats
-    events = [(torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)) for _ in range(repeats)]
-    for begin, end in events:
-        begin.record()
-        fn()
-        end.record()
-    torch.cuda.synchronize(device)
-    return statistics.median(begin.elapsed_time(end) for begin, end in events)
 
 
 def conv3d_against_gemm(model, left, right, dtype, repeats):
@@ -185,9 +161,9 @@ def _time_conv3d(module, kind, in_shape, c_in, c_out, stride, out_shape, dtype, 
     flops = 2 * M * N * K
     a = torch.randn(M, K, device=device, dtype=dtype)
     b = torch.randn(K, N, device=device, dtype=dtype)
-    forward_ms = _median_ms(conv, device, repeats)
-    both_ms = _median_ms(lambda: torch.autograd.grad(conv(), (x, weight), grad), device, repeats)
-    gemm_ms = _median_ms(lambda: a @ b, device, repeats)
+    forward_ms = median_ms(conv, device, repeats)
+    both_ms = median_ms(lambda: torch.autograd.grad(conv(), (x, weight), grad), device, repeats)
+    gemm_ms = median_ms(lambda: a @ b, device, repeats)
     return {"kind": kind, "input": list(in_shape), "output": list(out_shape), "gemm_mnk": [M, N, K],
             "forward_ms": forward_ms, "forward_tflops": flops / forward_ms / 1e9,
             "fwd_bwd_ms": both_ms, "fwd_bwd_tflops": 3 * flops / both_ms / 1e9,
@@ -197,14 +173,10 @@ def _time_conv3d(module, kind, in_shape, c_in, c_out, stride, out_shape, dtype, 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--batch", type=int, default=8)
-    parser.add_argument("--height", type=int, default=256)
-    parser.add_argument("--width", type=int, default=512)
+    step_arguments(parser)
     parser.add_argument("--amp", default="bf16", choices=["bf16", "none"])
     parser.add_argument("--paths", nargs="*", default=["eager", "compiled"], choices=["eager", "compiled"])
-    parser.add_argument("--steps", type=int, default=10)
-    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--warmup", type=int, default=3, help="untimed steps first (at least 1: it compiles)")
     parser.add_argument("--repeats", type=int, default=20, help="timed runs of each 3D conv and GEMM")
     parser.add_argument("--small", action="store_true", help="the small test network at 64x128, D32 (CPU check)")
     parser.add_argument("--json")

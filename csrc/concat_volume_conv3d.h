@@ -40,11 +40,9 @@ inline ConcatConvShape check_concat_volume_conv3d(
       "weight must be [F, 2C, 3, 3, 3] with 2C = ", 2 * left.size(1), " for features of ", left.size(1),
       " channels, got ", weight.sizes());
   TORCH_CHECK(
-      weight.scalar_type() == left.scalar_type(), "weight must have the features' dtype ", left.scalar_type(), ", got ",
-      weight.scalar_type());
-  TORCH_CHECK(
-      weight.device() == left.device(), "weight must be on the features' device ", left.device(), ", got ",
-      weight.device());
+      weight.scalar_type() == left.scalar_type() && weight.device() == left.device(),
+      "weight must have the features' dtype and device (", left.scalar_type(), " on ", left.device(), "), got ",
+      weight.scalar_type(), " on ", weight.device());
   TORCH_CHECK(stride > 0, "stride must be a positive integer, got ", stride);
   TORCH_CHECK(left.size(1) > 0 && weight.size(0) > 0, "the features and the weight need at least one channel");
   TORCH_CHECK(

@@ -17,12 +17,55 @@ from .inference import predict_disparity
 from .models import MSDCNet, msdcnet_small, pad_to_multiple
 from .train import train_step
 
-__all__ = ["train_step_throughput", "op_share", "inference_latency", "INFERENCE_PATHS"]
+__all__ = ["train_step_throughput", "op_share", "inference_latency", "INFERENCE_PATHS", "timed_runs", "median_ms",
+           "step_arguments"]
 
 
 def _sync(device):
     if device.type == "cuda":
         torch.cuda.synchronize(device)
+
+
+def timed_runs(run, device, repeats, warmup):
+    """Seconds of each of `repeats` synchronized calls of run(), after `warmup` calls; the peak
+    memory statistics are reset after the warm-up."""
+    for _ in range(warmup):
+        run()
+    _sync(device)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        run()
+        _sync(device)
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def median_ms(fn, device, repeats):
+    """Median ms of fn() over `repeats` calls after 3 warm-up calls: CUDA events around each call
+    on a GPU (the GPU's time, calls back to back), the wall clock on a CPU."""
+    if device.type != "cuda":
+        return 1e3 * statistics.median(timed_runs(fn, device, repeats, 3))
+    for _ in range(3):
+        fn()
+    events = [(torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)) for _ in range(repeats)]
+    for begin, end in events:
+        begin.record()
+        fn()
+        end.record()
+    torch.cuda.synchronize(device)
+    return statistics.median(begin.elapsed_time(end) for begin, end in events)
+
+
+def step_arguments(parser, steps=10):
+    """The options every training-step benchmark takes: device, batch, size, timed steps."""
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--height", type=int, default=256)
+    parser.add_argument("--width", type=int, default=512)
+    parser.add_argument("--steps", type=int, default=steps, help="timed steps")
 
 
 def train_step_throughput(device, batch=8, height=256, width=512, max_disp=192, ops_impl="ext", amp="none",
@@ -45,17 +88,7 @@ def train_step_throughput(device, batch=8, height=256, width=512, max_disp=192, 
         if progress is not None:
             progress()
 
-    for _ in range(warmup):
-        step()
-    _sync(device)
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
-    times = []
-    for _ in range(steps):
-        start = time.perf_counter()
-        step()
-        _sync(device)
-        times.append(time.perf_counter() - start)
+    times = timed_runs(step, device, steps, warmup)
     result = {"ops": ops_impl, "amp": amp, "compile": compile, "batch": batch, "size": [height, width],
               "step_ms": 1e3 * statistics.median(times), "samples_per_s": batch / statistics.median(times)}
     if device.type == "cuda":
@@ -134,17 +167,7 @@ def inference_latency(device, height, width, path, repeats=10, warmup=3, small=F
             with torch.cuda.graph(graph):
                 run()
             run = graph.replay
-    for _ in range(warmup):
-        run()
-    _sync(device)
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        _sync(device)
-        times.append(time.perf_counter() - start)
+    times = timed_runs(run, device, repeats, warmup)
     result = {"path": path, "size": [height, width], "ms": 1e3 * statistics.median(times)}
     if device.type == "cuda":
         result["peak_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30

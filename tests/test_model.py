@@ -18,9 +18,9 @@ def test_paper_configuration_counts():
     assert len(batch_norms) == 68
 
 
-@pytest.mark.parametrize("recovery", ["trilinear", "deconv"])
-def test_ext_and_reference_ops_agree(recovery):
-    model = msdcnet_small(recovery=recovery).double()
+def assert_ext_and_reference_agree(model):
+    """The float64 model's output and every gradient are the same on the fused ops and on the references."""
+    model = model.double()
     left, right = torch.rand(2, 3, 64, 96, dtype=torch.float64), torch.rand(2, 3, 64, 96, dtype=torch.float64)
     results = []
     for ops in ("ext", "reference"):
@@ -34,6 +34,11 @@ def test_ext_and_reference_ops_agree(recovery):
     torch.testing.assert_close(ours, theirs, rtol=1e-9, atol=1e-9)
     for a, b in zip(our_grads, their_grads):
         torch.testing.assert_close(a, b, rtol=1e-7, atol=1e-9)
+
+
+@pytest.mark.parametrize("recovery", ["trilinear", "deconv"])
+def test_ext_and_reference_ops_agree(recovery):
+    assert_ext_and_reference_agree(msdcnet_small(recovery=recovery))
 
 
 def test_output_range_and_any_size_by_padding():
@@ -115,24 +120,14 @@ def test_ablation_variants_shapes_ops_and_a_training_step(variant):
     features, matching = variant
     torch.manual_seed(0)
     model = msdcnet_small(features=features, matching=matching, single_2d_blocks=2, single_3d_width=8,
-                          single_3d_blocks=2).double()
+                          single_3d_blocks=2)
     assert model.variant == variant
-    left, right = torch.rand(2, 3, 64, 96, dtype=torch.float64), torch.rand(2, 3, 64, 96, dtype=torch.float64)
-    results = []
-    for ops in ("ext", "reference"):
-        model.ops = ops
-        model.zero_grad()
-        disparity = model(left, right)
-        assert disparity.shape == (2, 64, 96)
-        disparity.square().mean().backward()
-        results.append((disparity.detach(), [p.grad.clone() for p in model.parameters()]))
-    torch.testing.assert_close(results[0][0], results[1][0], rtol=1e-9, atol=1e-9)
-    for a, b in zip(results[0][1], results[1][1]):
-        torch.testing.assert_close(a, b, rtol=1e-7, atol=1e-9)
+    assert_ext_and_reference_agree(model)
     model = model.float()
+    left, right = torch.rand(2, 3, 64, 96), torch.rand(2, 3, 64, 96)
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
     before = [p.detach().clone() for p in model.parameters()]
-    loss = msdc_smooth_l1(model(left.float(), right.float()), torch.rand(2, 64, 96) * 30, 32)
+    loss = msdc_smooth_l1(model(left, right), torch.rand(2, 64, 96) * 30, 32)
     loss.backward()
     optimizer.step()
     assert torch.isfinite(loss) and any(not torch.equal(a, b) for a, b in zip(before, model.parameters()))

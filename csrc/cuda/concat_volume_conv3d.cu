@@ -31,6 +31,24 @@ int blocks_for(int64_t threads) {
   return int((threads + kThreads - 1) / kThreads);
 }
 
+// The offset of row yo of tap (kd, kx)'s plane for (b, f) in a taps tensor [B, 3, 3, F, H_out, W].
+__device__ __forceinline__ int64_t tap_row(int64_t b, int kd, int kx, int64_t f, int yo, const Dims& s) {
+  return (((b * 3 + kd) * 3 + kx) * s.F + f) * (int64_t(s.H_out) * s.W) + int64_t(yo) * s.W;
+}
+
+// The volume's disparity that output plane dout reads through kd, or -1 where it reads the zero padding.
+__device__ __forceinline__ int tap_disparity(int dout, int kd, const Dims& s) {
+  const int d = s.stride * dout + kd - 1;
+  return d >= 0 && d < s.D ? d : -1;
+}
+
+// The next (fastest-varying) coordinate of size n off a linear index.
+__device__ __forceinline__ int next_coordinate(int64_t& rest, int n) {
+  const int coordinate = int(rest % n);
+  rest /= n;
+  return coordinate;
+}
+
 // One thread per output element, x fastest, so that neighbouring threads read neighbouring tap columns.
 // Each tap plane of a (b, f) slab is read by every do, from L2.
 template <typename scalar_t, typename acc_t>
@@ -39,24 +57,19 @@ __global__ void gather_taps_kernel(
     int64_t total, bool mask_left) {
   const int64_t index = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
   if (index >= total) return;
-  const int xo = int(index % s.W_out);
-  int64_t rest = index / s.W_out;
-  const int yo = int(rest % s.H_out);
-  rest /= s.H_out;
-  const int dout = int(rest % s.D_out);
-  const int64_t bf = rest / s.D_out;  // b * F + f
+  int64_t bf = index;  // -> b * F + f
+  const int xo = next_coordinate(bf, s.W_out), yo = next_coordinate(bf, s.H_out), dout = next_coordinate(bf, s.D_out);
   const int64_t b = bf / s.F, f = bf % s.F;
-  const int64_t tap_plane = int64_t(s.H_out) * s.W;
   acc_t acc = 0;
 #pragma unroll
   for (int kd = 0; kd < 3; ++kd) {
-    const int d = s.stride * dout + kd - 1;
-    if (d < 0 || d >= s.D) continue;
+    const int d = tap_disparity(dout, kd, s);
+    if (d < 0) continue;
 #pragma unroll
     for (int kx = 0; kx < 3; ++kx) {
       const int x = s.stride * xo + kx - 1;
       if (x < 0 || x >= s.W) continue;
-      const int64_t offset = (((b * 3 + kd) * 3 + kx) * s.F + f) * tap_plane + int64_t(yo) * s.W;
+      const int64_t offset = tap_row(b, kd, kx, f, yo, s);
       if (x >= d) {
         acc += taps_left[offset + x] + taps_right[offset + x - d];
       } else if (!mask_left) {
@@ -84,10 +97,8 @@ __global__ void gather_grad_kernel(
     int64_t total, bool mask_left) {
   const int64_t index = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
   if (index >= total) return;
-  const int x = int(index % s.W);
-  int64_t rest = index / s.W;
-  const int yo = int(rest % s.H_out);
-  const int64_t bf = rest / s.H_out;
+  int64_t bf = index;  // -> b * F + f
+  const int x = next_coordinate(bf, s.W), yo = next_coordinate(bf, s.H_out);
   const int64_t b = bf / s.F, f = bf % s.F;
   const int64_t out_plane = int64_t(s.H_out) * s.W_out;
   const scalar_t* g = grad + bf * s.D_out * out_plane + int64_t(yo) * s.W_out;
@@ -95,13 +106,11 @@ __global__ void gather_grad_kernel(
 #pragma unroll
   for (int kx = 0; kx < 3; ++kx) left_column[kx] = reading_column(x, kx, s);
   acc_t left[3][3] = {}, right[3][3] = {};
-  for (int dout = 0; dout < s.D_out; ++dout) {
+  for (int dout = 0; dout < s.D_out; ++dout) {  // nvcc unrolls the 3 x 3 taps by itself
     const scalar_t* g_plane = g + dout * out_plane;
-#pragma unroll
     for (int kd = 0; kd < 3; ++kd) {
-      const int d = s.stride * dout + kd - 1;
-      if (d < 0 || d >= s.D) continue;
-#pragma unroll
+      const int d = tap_disparity(dout, kd, s);
+      if (d < 0) continue;
       for (int kx = 0; kx < 3; ++kx) {
         if ((!mask_left || x >= d) && left_column[kx] >= 0) left[kd][kx] += acc_t(g_plane[left_column[kx]]);
         if (x + d < s.W) {  // right column x is read at x + d
@@ -111,12 +120,11 @@ __global__ void gather_grad_kernel(
       }
     }
   }
-  const int64_t tap_plane = int64_t(s.H_out) * s.W;
 #pragma unroll
   for (int kd = 0; kd < 3; ++kd) {
 #pragma unroll
     for (int kx = 0; kx < 3; ++kx) {
-      const int64_t at = (((b * 3 + kd) * 3 + kx) * s.F + f) * tap_plane + int64_t(yo) * s.W + x;
+      const int64_t at = tap_row(b, kd, kx, f, yo, s) + x;
       grad_left[at] = left[kd][kx];
       grad_right[at] = right[kd][kx];
     }
