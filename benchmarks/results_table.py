@@ -4,8 +4,9 @@
     python benchmarks/results_table.py --check   # exit 1 if RESULTS.md differs from what this would write
 
 Each JSON file holds one run: {"card", "torch", "cuda", "date", "commit", "command", "note" (optional), "kind",
-"results": [rows]}. kind "ops" rows are bench_ops.py rows; "gwc_timing", "train_step", "op_share" and "ddp" rows
-are the small rows the renderers below read. Output depends only on the files, read in sorted order.
+"results": [rows]}. kind "ops" rows are bench_ops.py rows; "gwc_timing", "train_step", "op_share", "ddp" and
+"training_stability" rows are the small rows the renderers below read. Output depends only on the files, read in
+sorted order.
 """
 import argparse
 import json
@@ -50,6 +51,9 @@ LIMITS = [
     "the same kernels as raw ops: that path is bound by the host's autograd and launch overhead, not by the GPU.",
     "Data-parallel scaling is measured only on the 2-core CPU with gloo (2 processes at 90.4 % efficiency); "
     "there is no multi-GPU figure.",
+    "bf16 training on the CPU is neither finite nor reproducible (4 of 6 short runs finite, none bitwise equal): "
+    "oneDNN's bf16 conv3d weight gradient differs in 299 of 300 identical calls, so `--amp auto` is fp32 there "
+    "(20 of 20 runs finite and bitwise equal).",
 ]
 
 NOT_MEASURED = [
@@ -62,6 +66,9 @@ NOT_MEASURED = [
     "(`python benchmarks/bench_ddp.py --nprocs 1 2 4 8 --json ddp.json`).",
     "The synthetic generator's throughput since its last change "
     "(`python benchmarks/bench_synthetic.py --pairs 24 --workers 0 2`).",
+    "concat_volume_conv3d on a GPU (`bash benchmarks/gpu_suite.sh build test-cuda bench-concat`), the training "
+    "step's profile by layer kind (`bash benchmarks/gpu_suite.sh build profile`) and B=1 inference latency "
+    "(`python -m msdc_ext bench --inference`).",
 ]
 
 
@@ -160,10 +167,18 @@ def ddp_detail(src):
                    num(r["per_process_samples_per_s"]), pct(r["efficiency_pct"])] for r in src["results"]])
 
 
+def stability_detail(src):
+    return table(["check", "runs", "steps", "finite", "bitwise identical", "differing from the first"],
+                 [[r["check"], num(r["runs"]), num(r["steps"]) if r["steps"] else "–", num(r["finite"]),
+                   "yes" if r["bitwise_identical"] else "no", num(r["differing"]) if "differing" in r else "–"]
+                  for r in src["results"]])
+
+
 SECTIONS = [("ops", "Every implementation", ops_detail), ("gwc_timing", "gwc_volume's time split", gwc_detail),
             ("train_step", "MSDC-Net training step", train_detail),
             ("op_share", "op_share: the two fused ops alone at the model's shapes", op_share_detail),
-            ("ddp", "Data-parallel smoke run", ddp_detail)]
+            ("ddp", "Data-parallel smoke run", ddp_detail),
+            ("training_stability", "Short CPU trainings: finite and reproducible?", stability_detail)]
 
 
 def render(sources):
