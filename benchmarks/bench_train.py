@@ -1,11 +1,14 @@
 """MSDC-Net training throughput: samples/s and peak memory of one training step (B=8, 256x512,
 D=192 by default) for
   (a) reference ops, fp32, eager;   (b) ext ops, fp32, eager;   (c) ext ops, bf16 autocast;
-  (d) ext ops, bf16, torch.compile of the model (the fastest path, when it compiles);
+  (d) ext ops, bf16, torch.compile of the model (the fastest path so far);
+  (e)-(j) one change each against (d): the fused stem (concat_volume_conv3d), channels_last_3d in the 3D
+  module, fused Adam, Inductor's max-autotune, CUDA graphs (reduce-overhead), twice the batch;
 plus the forward+backward time of the cost volume and the disparity head alone, to give their
 share of a step. The JSON is rewritten after every row, so a run cut short keeps what it measured.
 
     python benchmarks/bench_train.py --json $OUT/train_cuda.json
+    python benchmarks/bench_train.py --configs de --json $OUT/train_cuda.json   # (d) and one candidate
 """
 import argparse
 import json
@@ -15,14 +18,24 @@ import torch
 
 from msdc_ext.benchmark import op_share, step_arguments, train_step_throughput
 
-CONFIGS = [("a", "reference", "none", False), ("b", "ext", "none", False), ("c", "ext", "bf16", False),
-           ("d", "ext", "bf16", True)]
+# (name, what it is, train_step_throughput's options); e-j each change one thing against (d)
+FASTEST = dict(ops_impl="ext", amp="bf16", compile=True)
+CONFIGS = [("a", "reference ops, fp32", dict(ops_impl="reference", amp="none")),
+           ("b", "ext ops, fp32", dict(ops_impl="ext", amp="none")),
+           ("c", "ext ops, bf16", dict(ops_impl="ext", amp="bf16")),
+           ("d", "ext ops, bf16, torch.compile", FASTEST),
+           ("e", "(d) + fused stem", dict(FASTEST, fused_stem=True)),
+           ("f", "(d) + channels_last_3d", dict(FASTEST, channels_last=True)),
+           ("g", "(d) + fused Adam", dict(FASTEST, fused_adam=True)),
+           ("h", "(d), max-autotune without CUDA graphs", dict(FASTEST, compile_mode="max-autotune-no-cudagraphs")),
+           ("i", "(d), reduce-overhead (CUDA graphs)", dict(FASTEST, compile_mode="reduce-overhead")),
+           ("j", "(d) at twice the batch", dict(FASTEST, batch_scale=2))]
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     step_arguments(parser)
-    parser.add_argument("--configs", default="abcd", help="which of a, b, c, d to run")
+    parser.add_argument("--configs", default="abcdefghij", help="which of the configs a-j to run")
     parser.add_argument("--small", action="store_true", help="the small model (a CPU smoke run)")
     parser.add_argument("--json")
     args = parser.parse_args()
@@ -38,26 +51,28 @@ def main():
                 json.dump(report, f, indent=1)
 
     print("# " + ", ".join(f"{k}={v}" for k, v in env.items()), flush=True)
-    print(f"{'cfg':<4}{'ops':<11}{'amp':<6}{'compile':<9}{'ms/step':>9}{'samples/s':>11}{'peak GB':>9}")
-    for name, ops_impl, amp, compile in CONFIGS:
+    print(f"{'cfg':<4}{'what':<42}{'batch':>6}{'ms/step':>9}{'samples/s':>11}{'peak GB':>9}")
+    for name, label, options in CONFIGS:
         if name not in args.configs:
             continue
+        options = dict(options)
+        batch = args.batch * options.pop("batch_scale", 1)
         try:
-            row = train_step_throughput(device, args.batch, args.height, args.width, 192 if not args.small else 32,
-                                        ops_impl, amp, compile, steps=args.steps, small=args.small)
+            row = train_step_throughput(device, batch, args.height, args.width, 192 if not args.small else 32,
+                                        steps=args.steps, small=args.small, **options)
         except torch.OutOfMemoryError as error:
-            row = {"ops": ops_impl, "amp": amp, "compile": compile, "error": f"out of memory: {error}"[:200]}
+            row = {"error": f"out of memory: {error}"[:200]}
         except Exception as error:  # a compile failure is a result to report, not a crash
-            row = {"ops": ops_impl, "amp": amp, "compile": compile, "error": repr(error)[:300]}
-        row["config"] = name
+            row = {"error": repr(error)[:300]}
+        row.update(config=name, label=label)
         report["steps"].append(row)
         save()
         if "error" in row:
-            print(f"{name:<4}{ops_impl:<11}{amp:<6}{str(compile):<9} {row['error']}", flush=True)
+            print(f"{name:<4}{label:<42} {row['error']}", flush=True)
         else:
             peak = row.get("peak_memory_gb", float("nan"))
-            print(f"{name:<4}{ops_impl:<11}{amp:<6}{str(compile):<9}{row['step_ms']:9.1f}{row['samples_per_s']:11.2f}"
-                  f"{peak:9.2f}", flush=True)
+            print(f"{name:<4}{label:<42}{batch:>6}{row['step_ms']:9.1f}{row['samples_per_s']:11.2f}{peak:9.2f}",
+                  flush=True)
         if device.type == "cuda":
             torch.cuda.empty_cache()
     if not args.small:

@@ -69,14 +69,21 @@ def step_arguments(parser, steps=10):
 
 
 def train_step_throughput(device, batch=8, height=256, width=512, max_disp=192, ops_impl="ext", amp="none",
-                          compile=False, steps=10, warmup=3, small=False, progress=None):
+                          compile=False, steps=10, warmup=3, small=False, progress=None, fused_stem=False,
+                          channels_last=False, fused_adam=False, compile_mode=None):
     """Median samples/s and peak memory (GB, CUDA only) of one training step, the one `train` runs
-    (`msdc_ext.train.train_step`). `amp` is a resolved mode; `progress` is called after each step."""
+    (`msdc_ext.train.train_step`). `amp` is a resolved mode; `progress` is called after each step.
+    The candidates for a faster step: `fused_stem` (the stem's first conv without the volume),
+    `channels_last` (the 3D module's weights in channels_last_3d), `fused_adam` (Adam's fused
+    kernel) and `compile_mode` (torch.compile's mode, e.g. "reduce-overhead" for CUDA graphs)."""
     device = torch.device(device)
     torch.backends.cudnn.benchmark = True
-    model = (msdcnet_small if small else MSDCNet)(max_disp=max_disp, ops=ops_impl).to(device).train()
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
-    forward = torch.compile(model) if compile else model
+    model = (msdcnet_small if small else MSDCNet)(max_disp=max_disp, ops=ops_impl, fused_stem=fused_stem)
+    model = model.to(device).train()
+    if channels_last:
+        model.matching.to(memory_format=torch.channels_last_3d)
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3, fused=fused_adam or None)
+    forward = torch.compile(model, mode=compile_mode) if compile else model
     generator = torch.Generator(device="cpu").manual_seed(0)
     left = torch.rand(batch, 3, height, width, generator=generator).to(device)
     right = torch.rand(batch, 3, height, width, generator=generator).to(device)
@@ -89,7 +96,8 @@ def train_step_throughput(device, batch=8, height=256, width=512, max_disp=192, 
             progress()
 
     times = timed_runs(step, device, steps, warmup)
-    result = {"ops": ops_impl, "amp": amp, "compile": compile, "batch": batch, "size": [height, width],
+    result = {"ops": ops_impl, "amp": amp, "compile": compile, "compile_mode": compile_mode, "fused_stem": fused_stem,
+              "channels_last": channels_last, "fused_adam": fused_adam, "batch": batch, "size": [height, width],
               "step_ms": 1e3 * statistics.median(times), "samples_per_s": batch / statistics.median(times)}
     if device.type == "cuda":
         result["peak_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
