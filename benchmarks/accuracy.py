@@ -1,5 +1,5 @@
 """The shipped weights against classical stereo, side by side: MSDC-Net and OpenCV's SGBM (HH mode,
-block 3, its holes filled as the KITTI devkit does) on the held-out synthetic pairs (384x768,
+block 3, its holes filled as the KITTI devkit does) on the held-out synthetic pairs (768x384,
 0-192 px, never trained on) and on the Middlebury Motorcycle pair (evaluation only).
 
 Writes a Markdown table and JSON of EPE, bad-1/2/3/5, D1 and the per-band figures, and one
@@ -16,16 +16,13 @@ import time
 
 import cv2
 import numpy as np
-import torch
 
 from msdc_ext.data import io
 from msdc_ext.data.datasets import make_dataset, motorcycle_pair
 from msdc_ext.data.synthetic import SyntheticConfig
-from msdc_ext.inference import DISPARITY_BANDS, load_checkpoint, predict_disparity
-from msdc_ext.metrics import KITTI2015Metrics, disparity_metrics, fill_holes, labelled_mask
+from msdc_ext.inference import BUNDLED_WEIGHTS, DISPARITY_BANDS, load_checkpoint, predict_disparity
+from msdc_ext.metrics import PooledMetrics, fill_holes
 from msdc_ext.runtime import resolve_amp, resolve_device
-
-DEFAULT_WEIGHTS = os.path.join(os.path.dirname(__file__), "..", "msdc_ext", "weights", "msdcnet_synthetic.pt")
 
 
 def sgbm(left, right, num_disparities):
@@ -37,37 +34,12 @@ def sgbm(left, right, num_disparities):
                                     uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
                                     mode=cv2.STEREO_SGBM_MODE_HH)
 
-    def grey(image):
+    def to_bgr8(image):
         return cv2.cvtColor((image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR)
 
-    raw = matcher.compute(grey(left), grey(right)).astype(np.float32) / 16.0
+    raw = matcher.compute(to_bgr8(left), to_bgr8(right)).astype(np.float32) / 16.0
     filled, _ = fill_holes(raw, raw >= 0)
     return filled
-
-
-class Scores:
-    """Pooled metrics over every labelled pixel of every pair, and D1."""
-
-    def __init__(self, max_disp):
-        self.max_disp, self.pred, self.truth, self.d1 = max_disp, [], [], KITTI2015Metrics()
-
-    def add(self, pred, gt, valid):
-        pred, gt = torch.as_tensor(pred, dtype=torch.float32), torch.as_tensor(gt, dtype=torch.float32)
-        mask = labelled_mask(gt, self.max_disp, torch.as_tensor(valid))
-        self.pred.append(pred[mask])
-        self.truth.append(gt[mask])
-        self.d1.update(pred, gt, mask)
-
-    def result(self):
-        pred, truth = torch.cat(self.pred), torch.cat(self.truth)
-        metrics = disparity_metrics(pred, truth, thresholds=(1, 2, 3, 5))
-        metrics["d1_all"] = self.d1.compute()["d1_all"]
-        for lo, hi in DISPARITY_BANDS:
-            inside = (truth >= lo) & (truth < min(hi, self.max_disp))
-            if inside.any():
-                band = disparity_metrics(pred[inside], truth[inside], thresholds=(3,))
-                metrics[f"band_{lo}_{hi}"] = {k: band[k] for k in ("epe", "bad_3", "pixels")}
-        return metrics
 
 
 def picture_row(left, gt, valid, ours, theirs, max_disp):
@@ -90,7 +62,7 @@ def markdown(rows):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--checkpoint", default=DEFAULT_WEIGHTS)
+    parser.add_argument("--checkpoint", default=BUNDLED_WEIGHTS)
     parser.add_argument("--device", default="")
     parser.add_argument("--amp", default="auto")
     parser.add_argument("--limit", type=int, default=64, help="held-out synthetic pairs")
@@ -113,7 +85,7 @@ def main():
                                               (f"synthetic {args.width}x{args.height}, {args.limit} pairs",
                                                (synthetic[i] for i in range(args.limit)), args.max_disp,
                                                args.max_disp)):
-        ours, theirs = Scores(max_disp), Scores(max_disp)
+        ours, theirs = PooledMetrics(max_disp, DISPARITY_BANDS), PooledMetrics(max_disp, DISPARITY_BANDS)
         for index, (left, right, gt, valid) in enumerate(pairs):
             start = time.perf_counter()
             pred = predict_disparity(model, left[None].to(device), right[None].to(device), amp)[0].cpu().numpy()
@@ -121,14 +93,14 @@ def main():
             start = time.perf_counter()
             classical = sgbm(left, right, sgbm_range)
             seconds["sgbm"] += time.perf_counter() - start
-            ours.add(pred, gt, valid)
-            theirs.add(classical, gt, valid)
+            ours.update(pred, gt, valid)
+            theirs.update(classical, gt, valid)
             if index == 0:
                 pictures.append(picture_row(left, gt.numpy(), valid.numpy() > 0, pred, classical, max_disp))
         rows.append({"data": data, "method": f"MSDC-Net ({config['model']}, max_disp {config['max_disp']})",
-                     "metrics": ours.result()})
+                     "metrics": ours.compute()})
         rows.append({"data": data, "method": f"SGBM HH, block 3, {sgbm_range} disparities, filled",
-                     "metrics": theirs.result()})
+                     "metrics": theirs.compute()})
         print(markdown(rows[-2:]).splitlines()[-2], "\n" + markdown(rows[-2:]).splitlines()[-1], flush=True)
     width = max(p.shape[1] for p in pictures)
     picture = np.concatenate([np.pad(p, ((0, 4), (0, width - p.shape[1]), (0, 0))) for p in pictures], axis=0)

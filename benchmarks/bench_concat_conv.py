@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 
 import msdc_ext
-from msdc_ext.benchmark import median_ms
+from msdc_ext.benchmark import median_call_ms
 
 # name: (B, C, H, W, F, D): features [B, C, H, W] at 1/4 resolution, F output channels, D = max_disp / 4
 SHAPES = {"msdcnet B8 C32 D48 64x128 F32": (8, 32, 64, 128, 32, 48),
@@ -47,8 +47,8 @@ def measure(name, shape, dtype, device, repeats):
             return torch.autograd.grad(forward(), (left, right, weight), grad)
 
         with torch.no_grad():
-            forward_ms = median_ms(forward, device, repeats)
-        both_ms = median_ms(forward_backward, device, repeats)
+            forward_ms = median_call_ms(forward, device, repeats)
+        both_ms = median_call_ms(forward_backward, device, repeats)
         peak = _peak_mb(forward_backward, device)
         rows.append({"shape": name, "dtype": str(dtype).split(".")[-1], "path": path, "fwd_ms": forward_ms,
                      "fwd_bwd_ms": both_ms, "peak_extra_mb": peak, "fwd_tflops": flops / forward_ms / 1e9,

@@ -6,16 +6,16 @@ agree bit for bit.
     python benchmarks/cpu_training_stability.py --runs 20 --steps 30                # the default: fp32
     python benchmarks/cpu_training_stability.py --runs 10 --steps 30 --amp bf16     # PyTorch's bf16 CPU path
     python benchmarks/cpu_training_stability.py --amp bf16 --locate                 # the first non-finite layer
-    python benchmarks/cpu_training_stability.py --kernel                            # the kernel at fault
+    python benchmarks/cpu_training_stability.py --kernel --threads 1                # the kernel at fault
 
 --locate runs steps with a hook on every module's forward output and every parameter's gradient,
 and prints the first module (in execution order) whose output or gradient is not finite. In bf16
 it finds the weight gradient of a 3D conv (16 -> 16 channels at 2x4x8) with finite inputs and
 output gradient. --kernel repeats that conv's backward on fixed bf16 tensors through oneDNN and
 through PyTorch's native kernel: with torch 2.13.0's oneDNN 3.12 the oneDNN weight gradient
-differs between identical calls and is sometimes not finite, on one thread too (so it reads memory
-it did not write, rather than racing); the native kernel is bitwise stable. That is why `--amp
-auto` means fp32 on the CPU.
+differs between identical calls and is often not finite (with 2 threads; it has been seen with one
+thread too, though not in every run), while the native kernel is bitwise stable. That is why
+`--amp auto` means fp32 on the CPU.
 """
 import argparse
 import json
@@ -88,10 +88,10 @@ def locate(steps, amp):
 def repeat_conv3d_backward(calls=300, shape=(2, 16, 2, 4, 8)):
     """Counts, for oneDNN and the native kernel, the calls whose bf16 gradients are not finite or
     differ from the first call's, on the same inputs."""
-    generator = torch.Generator().manual_seed(0)
-    x = torch.randn(shape, generator=generator).bfloat16()
-    weight = (0.1 * torch.randn(shape[1], shape[1], 3, 3, 3, generator=generator)).bfloat16()
-    grad = (0.01 * torch.randn(shape, generator=generator)).bfloat16()
+    torch.manual_seed(0)
+    x = torch.randn(shape).bfloat16()
+    weight = (0.1 * torch.randn(shape[1], shape[1], 3, 3, 3)).bfloat16()
+    grad = (0.01 * torch.randn(shape)).bfloat16()
     options = dict(bias_sizes=None, stride=[1] * 3, padding=[1] * 3, dilation=[1] * 3, transposed=False,
                    output_padding=[0] * 3, groups=1, output_mask=[True, True, False])
     for onednn in (True, False):
@@ -104,8 +104,8 @@ def repeat_conv3d_backward(calls=300, shape=(2, 16, 2, 4, 8)):
                     first = (grad_input.clone(), grad_weight.clone())
                 else:
                     differ += int(not (torch.equal(first[0], grad_input) and torch.equal(first[1], grad_weight)))
-        print(f"conv3d backward, bf16, {shape}, {'oneDNN' if onednn else 'native'}: {nonfinite} of {calls} calls "
-              f"not finite, {differ} differ from the first", flush=True)
+        print(f"conv3d backward, bf16, {shape}, {torch.get_num_threads()} threads, {'oneDNN' if onednn else 'native'}: "
+              f"{nonfinite} of {calls} calls not finite, {differ} differ from the first", flush=True)
 
 
 def main():
@@ -115,8 +115,11 @@ def main():
     parser.add_argument("--amp", default="auto", choices=["auto", "none", "bf16"])
     parser.add_argument("--locate", action="store_true", help="find the first non-finite layer instead")
     parser.add_argument("--kernel", action="store_true", help="repeat the faulty conv3d backward instead")
+    parser.add_argument("--threads", type=int, help="torch's CPU threads (default: torch's own choice)")
     parser.add_argument("--json", help="write the per-run results here")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if args.kernel:
         repeat_conv3d_backward()
         return

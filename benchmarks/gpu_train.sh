@@ -16,6 +16,7 @@ RUN=${RUN:-runs/gpu}
 STATE_IN=${STATE_IN:-runs/gpu_state}
 STATE_OUT=${STATE_OUT:-$OUT/state}
 RUN_ARGS=${RUN_ARGS:-"--model paper --max-disp 192 --crop 256 512 --batch-size 8 --amp bf16 --compile"}
+mkdir -p "$OUT"
 if [ -f "$STATE_IN/manifest.json" ] && [ ! -f "$RUN/checkpoint.pt" ]; then
   python tools/checkpoint_split.py join "$STATE_IN" "$RUN/checkpoint.pt" || exit 1
 fi

@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
-from msdc_ext.benchmark import median_ms, step_arguments, timed_runs
+from msdc_ext.benchmark import median_call_ms, step_arguments, synchronize, timed_runs
 from msdc_ext.models import MSDCNet, msdcnet_small
 from msdc_ext.train import train_step
 
@@ -80,11 +80,6 @@ def kernel_time_by_kind(prof, device_type):
     return {kind: totals.get(kind, 0.0) for kind in KINDS}
 
 
-def _sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def step_flops(model, left, right, max_disp, amp):
     gt = torch.rand(left.shape[0], *left.shape[-2:], device=left.device) * (max_disp - 1)
     optimizer = torch.optim.SGD(model.parameters(), lr=0.0)  # counts forward + backward, no update
@@ -105,14 +100,14 @@ def profile_path(name, model, device, batch, height, width, max_disp, amp, steps
 
     started = time.perf_counter()
     step()  # the first step compiles
-    _sync(device)
+    synchronize(device)
     warmup_s = time.perf_counter() - started
     times = timed_runs(step, device, steps, warmup - 1)
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
     with profile(activities=activities, record_shapes=True) as prof:
         for _ in range(2):
             step()
-        _sync(device)
+        synchronize(device)
     by_kind = {kind: ms / 2 for kind, ms in kernel_time_by_kind(prof, device.type).items()}
     result = {"path": name, "step_ms": 1e3 * statistics.median(times), "warmup_s": warmup_s,
               "kernel_ms_by_kind": by_kind, "kernel_ms_total": sum(by_kind.values())}
@@ -161,9 +156,9 @@ def _time_conv3d(module, kind, in_shape, c_in, c_out, stride, out_shape, dtype, 
     flops = 2 * M * N * K
     a = torch.randn(M, K, device=device, dtype=dtype)
     b = torch.randn(K, N, device=device, dtype=dtype)
-    forward_ms = median_ms(conv, device, repeats)
-    both_ms = median_ms(lambda: torch.autograd.grad(conv(), (x, weight), grad), device, repeats)
-    gemm_ms = median_ms(lambda: a @ b, device, repeats)
+    forward_ms = median_call_ms(conv, device, repeats)
+    both_ms = median_call_ms(lambda: torch.autograd.grad(conv(), (x, weight), grad), device, repeats)
+    gemm_ms = median_call_ms(lambda: a @ b, device, repeats)
     return {"kind": kind, "input": list(in_shape), "output": list(out_shape), "gemm_mnk": [M, N, K],
             "forward_ms": forward_ms, "forward_tflops": flops / forward_ms / 1e9,
             "fwd_bwd_ms": both_ms, "fwd_bwd_tflops": 3 * flops / both_ms / 1e9,

@@ -42,18 +42,18 @@ LIMITS = [
     "upsample_soft_argmin's % of copy (2.9 % and 3.9 % forward + backward on the H100) counts only the "
     "low-resolution cost and the per-pixel outputs, so it is not the head's figure of merit: that is the speed-up "
     "over interpolate + softmax (10.8-12.9x on the GPUs) and the peak memory (72 MB against 3076 MB at B8).",
-    "cost_volume's CPU forward (54.05 ms, only 1.3x the PSMNet loop) is bound by first-touch page faults of its "
-    "fresh 101 MB output: `torch.empty(n).fill_(1)` of that size takes 52-55 ms on the same machine, against "
-    "14 ms into memory already mapped.",
-    "soft_argmin's CPU backward (29.46 ms, 1.7x the PyTorch head) spends about 27 ms on the same first touch of "
-    "its fresh 50 MB gradient.",
+    "cost_volume's CPU forward (54.05 ms, against 70.06 ms for the PSMNet loop) is bound by first-touch page "
+    "faults of its fresh 101 MB output: `torch.empty(n).fill_(1)` of that size takes 52-55 ms on the same "
+    "machine, against 14 ms into memory already mapped.",
+    "soft_argmin's CPU backward (29.46 ms, against 50.54 ms for the PyTorch head) spends about 27 ms on the same "
+    "first touch of its fresh 50 MB gradient.",
     "gwc_volume through autograd at GwcNet's size takes 0.502 ms back to back on the H200, against 0.436 ms for "
     "the same kernels as raw ops: that path is bound by the host's autograd and launch overhead, not by the GPU.",
     "Data-parallel scaling is measured only on the 2-core CPU with gloo (2 processes at 90.4 % efficiency); "
     "there is no multi-GPU figure.",
     "bf16 training on the CPU is neither finite nor reproducible (4 of 6 short runs finite, none bitwise equal): "
-    "oneDNN's bf16 conv3d weight gradient differs in 299 of 300 identical calls, so `--amp auto` is fp32 there "
-    "(20 of 20 runs finite and bitwise equal).",
+    "oneDNN's bf16 conv3d weight gradient differs in 299 of 300 identical calls and is not finite in all 300, so "
+    "`--amp auto` is fp32 there (20 of 20 runs finite and bitwise equal).",
 ]
 
 NOT_MEASURED = [

@@ -16,16 +16,18 @@ import time
 
 import torch
 
+from .checkpoint import read_checkpoint
 from .config import TrainConfig
 from .data.datasets import make_dataset, motorcycle_pair
 from .data.synthetic import SyntheticConfig
 from .inference import evaluate, load_checkpoint, predict_disparity
 from .metrics import disparity_metrics
 from .models import count_parameters
+from .paper import TABLE_1
 from .runtime import resolve_amp, resolve_device
 from .train import train
 
-__all__ = ["VARIANTS", "PAPER_TABLE_1", "run_ablation", "markdown_table"]
+__all__ = ["VARIANTS", "run_ablation", "markdown_table"]
 
 # (features, matching, the paper's name for the variant)
 VARIANTS = (
@@ -34,19 +36,6 @@ VARIANTS = (
     ("multiscale", "single", "Single scale 3D conv w Multi-Scale Fusion 2D conv"),
     ("multiscale", "multiscale", "MSDC-Net"),
 )
-
-# Table 1 of the paper: Scene Flow test set, 50 epochs of Scene Flow training; time in s on a 1080 Ti
-PAPER_TABLE_1 = {
-    ("single", "single"): {"bad_1": 28.7, "bad_3": 18.2, "bad_5": 16.4, "mae": 7.34, "rms": 24.8, "params": 4.4e6,
-                           "time_s": 0.76},
-    ("single", "multiscale"): {"bad_1": 14.9, "bad_3": 9.5, "bad_5": 8.1, "mae": 3.6, "rms": 17.9, "params": 4.4e6,
-                               "time_s": 0.62},
-    ("multiscale", "single"): {"bad_1": 15.8, "bad_3": 9.2, "bad_5": 7.4, "mae": 3.8, "rms": 16.2, "params": 4.6e6,
-                               "time_s": 0.74},
-    ("multiscale", "multiscale"): {"bad_1": 11.6, "bad_3": 8.7, "bad_5": 6.4, "mae": 1.6, "rms": 11.3,
-                                   "params": 4.6e6, "time_s": 0.75},
-}
-
 
 def _name(features, matching):
     return f"{features}2d_{matching}3d"
@@ -110,19 +99,20 @@ def run_ablation(width="compact", out_dir="runs/ablation", steps=None, time_limi
                              steps=steps if steps is not None else 10**9, resume="auto", device=str(device), amp=amp,
                              progress=progress, **train_options)
         seconds = _train_variant(config, time_limit)
-        model, saved = load_checkpoint(os.path.join(folder, "checkpoint.pt"), device)
+        checkpoint = os.path.join(folder, "checkpoint.pt")
+        state = read_checkpoint(checkpoint)
+        model, _ = load_checkpoint(checkpoint, device, state=state)
         synthetic = evaluate(model, held_out, device, 192, amp, limit, progress=progress)
         real = None
         if real_pair is not None:
             left, right, gt, valid = real_pair
             pred = predict_disparity(model, left[None].to(device), right[None].to(device), amp)[0].cpu()
             real = disparity_metrics(pred, gt, valid > 0, thresholds=(2,))
-        state = torch.load(os.path.join(folder, "checkpoint.pt"), map_location="cpu", weights_only=False)
         rows.append({"variant": label, "features": features, "matching": matching, "params": count_parameters(model),
                      "steps": state["step"], "train_seconds": seconds, "synthetic": synthetic,
                      "motorcycle": {"epe": real["epe"], "bad_2": real["bad_2"]} if real else None,
                      "forward_s": _forward_seconds(model, *held_out[0][:2], device, amp),
-                     "paper": PAPER_TABLE_1[(features, matching)]})
+                     "paper": TABLE_1[(features, matching)]})
         report = {"width": width, "device": str(device), "amp": amp,
                   "budget": {"steps": steps, "time_limit": time_limit},
                   "eval": {"pairs": limit, "size": list(eval_size), "range": [0, 192]},
@@ -140,7 +130,7 @@ def markdown_table(report):
     """Table 1's columns for our rows and the paper's, from a table.json report."""
     lines = [f"Width {report['width']}, {report['device']}, amp {report['amp']}; held-out synthetic pairs: "
              f"{report['eval']['pairs']} at {report['eval']['size'][1]}x{report['eval']['size'][0]}, 0-192 px. "
-             "Paper: Scene Flow test set, after 50 epochs of Scene Flow; its times are on a 1080 Ti.", "",
+             "Paper: Scene Flow test set, after 50 epochs of Scene Flow; its own times (it trained on 1080 Tis).", "",
              "| variant | source | >1 px | >3 px | >5 px | MAE (EPE) | RMS | params | time (s) | steps | "
              "Motorcycle EPE | Motorcycle >2 px |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]

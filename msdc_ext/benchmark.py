@@ -13,15 +13,15 @@ import time
 import torch
 
 from . import ops, reference
-from .inference import predict_disparity
 from .models import MSDCNet, msdcnet_small, pad_to_multiple
+from .runtime import autocast
 from .train import train_step
 
-__all__ = ["train_step_throughput", "op_share", "inference_latency", "INFERENCE_PATHS", "timed_runs", "median_ms",
-           "step_arguments"]
+__all__ = ["train_step_throughput", "op_share", "inference_latency", "INFERENCE_PATHS", "timed_runs", "median_call_ms",
+           "step_arguments", "synchronize"]
 
 
-def _sync(device):
+def synchronize(device):
     if device.type == "cuda":
         torch.cuda.synchronize(device)
 
@@ -31,19 +31,19 @@ def timed_runs(run, device, repeats, warmup):
     memory statistics are reset after the warm-up."""
     for _ in range(warmup):
         run()
-    _sync(device)
+    synchronize(device)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         run()
-        _sync(device)
+        synchronize(device)
         times.append(time.perf_counter() - start)
     return times
 
 
-def median_ms(fn, device, repeats):
+def median_call_ms(fn, device, repeats):
     """Median ms of fn() over `repeats` calls after 3 warm-up calls: CUDA events around each call
     on a GPU (the GPU's time, calls back to back), the wall clock on a CPU."""
     if device.type != "cuda":
@@ -104,19 +104,9 @@ def train_step_throughput(device, batch=8, height=256, width=512, max_disp=192, 
     return result
 
 
-def _time_ms(fn, device, repeats=10):
-    fn()
-    _sync(device)
-    start = time.perf_counter()
-    for _ in range(repeats):
-        fn()
-    _sync(device)
-    return 1e3 * (time.perf_counter() - start) / repeats
-
-
 def op_share(device, batch=8, height=256, width=512, max_disp=192, ops_impl="ext", dtype=torch.float32,
              features=32):
-    """Forward + backward ms of the cost volume and of the disparity head at the model's shapes."""
+    """Forward + backward ms (median of 10) of the cost volume and of the disparity head at the model's shapes."""
     device = torch.device(device)
     D, H, W = max_disp // 4, height // 4, width // 4
     left = torch.randn(batch, features, H, W, device=device, dtype=dtype, requires_grad=True)
@@ -133,7 +123,7 @@ def op_share(device, batch=8, height=256, width=512, max_disp=192, ops_impl="ext
         out = head_op(cost, 4)
         torch.autograd.grad(out, cost, torch.ones_like(out))
 
-    return {"cost_volume_ms": _time_ms(volume, device), "head_ms": _time_ms(head, device)}
+    return {"cost_volume_ms": median_call_ms(volume, device, 10), "head_ms": median_call_ms(head, device, 10)}
 
 
 # path: (amp, how the forward runs)
@@ -142,8 +132,8 @@ INFERENCE_PATHS = {"eager fp32": ("none", "eager"), "eager bf16": ("bf16", "eage
 
 
 def inference_latency(device, height, width, path, repeats=10, warmup=3, small=False):
-    """Median ms and peak memory (GB, CUDA only) of one B=1 prediction at height x width (padded to
-    the network's multiple, as predict does) on the paper network, by one of INFERENCE_PATHS."""
+    """Median ms and peak memory (GB, CUDA only) of the paper network's forward on one B=1 pair of
+    height x width, padded to the network's multiple as predict pads it, by one of INFERENCE_PATHS."""
     device = torch.device(device)
     amp, mode = INFERENCE_PATHS[path]
     if mode == "graph" and device.type != "cuda":
@@ -151,30 +141,25 @@ def inference_latency(device, height, width, path, repeats=10, warmup=3, small=F
     torch.backends.cudnn.benchmark = True
     model = (msdcnet_small() if small else MSDCNet()).to(device).eval()
     generator = torch.Generator(device="cpu").manual_seed(0)
-    left = torch.rand(1, 3, height, width, generator=generator).to(device)
-    right = torch.rand(1, 3, height, width, generator=generator).to(device)
-    if mode == "eager":
-        def run():
-            return predict_disparity(model, left, right, amp)
-    else:
-        left_padded, right_padded = pad_to_multiple(left)[0], pad_to_multiple(right)[0]
-        forward = torch.compile(model) if mode == "compiled" else model
+    left = pad_to_multiple(torch.rand(1, 3, height, width, generator=generator).to(device))[0]
+    right = pad_to_multiple(torch.rand(1, 3, height, width, generator=generator).to(device))[0]
+    forward = torch.compile(model) if mode == "compiled" else model
 
-        def run():
-            with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16):
-                return forward(left_padded, right_padded)
+    def run():
+        with torch.no_grad(), autocast(device, amp):
+            return forward(left, right)
 
-        if mode == "graph":
-            side = torch.cuda.Stream(device)
-            side.wait_stream(torch.cuda.current_stream(device))
-            with torch.cuda.stream(side):
-                for _ in range(warmup):  # cuDNN's autotuning happens here, outside the capture
-                    run()
-            torch.cuda.current_stream(device).wait_stream(side)
-            graph = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(graph):
+    if mode == "graph":
+        side = torch.cuda.Stream(device)
+        side.wait_stream(torch.cuda.current_stream(device))
+        with torch.cuda.stream(side):
+            for _ in range(warmup):  # cuDNN's autotuning happens here, outside the capture
                 run()
-            run = graph.replay
+        torch.cuda.current_stream(device).wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            run()
+        run = graph.replay
     times = timed_runs(run, device, repeats, warmup)
     result = {"path": path, "size": [height, width], "ms": 1e3 * statistics.median(times)}
     if device.type == "cuda":

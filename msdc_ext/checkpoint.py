@@ -50,18 +50,31 @@ def save_checkpoint(path, model, optimizer, scaler, step, config):
                   "rng": rng_state(), "config": dict(config)}, path)
 
 
+# A checkpoint holds tensors, plain Python values and numpy's RNG state; torch.load's weights-only
+# unpickler rebuilds exactly those (these globals rebuild a numpy array and nothing else), so a
+# file from elsewhere cannot run code when it is loaded.
+_MULTIARRAY = np._core.multiarray if hasattr(np, "_core") else np.core.multiarray  # numpy 2 / numpy 1
+_NUMPY_ARRAY_GLOBALS = [_MULTIARRAY._reconstruct, np.ndarray, np.dtype, type(np.dtype(np.uint32))]
+
+
 def read_checkpoint(path):
     """The dict saved at `path`. A missing file is a FileNotFoundError; a truncated, corrupt or
     foreign file a ValueError; both name the file."""
     if not os.path.isfile(path):
         raise FileNotFoundError(f"checkpoint {path!r} does not exist")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        with torch.serialization.safe_globals(_NUMPY_ARRAY_GLOBALS):
+            state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch.load raises many kinds (UnpicklingError, RuntimeError, EOFError)
         reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise ValueError(f"checkpoint {path!r} is corrupt or truncated ({reason})") from None
+        raise ValueError(f"checkpoint {path!r} is corrupt, truncated or not an msdc_ext file ({reason})") from None
     if not isinstance(state, dict) or "model" not in state or "config" not in state:
         raise ValueError(f"{path!r} is not an msdc_ext checkpoint (expected 'model' and 'config' entries)")
+    config = state["config"]
+    if not isinstance(config, dict) or not isinstance(config.get("model"), str) \
+            or not isinstance(config.get("max_disp"), int) or not isinstance(state["model"], dict):
+        raise ValueError(f"{path!r} is not an msdc_ext checkpoint (its config must name the 'model' and its "
+                         "'max_disp')")
     return state
 
 

@@ -20,11 +20,11 @@ from .config import TrainConfig, field_help
 from .data import io
 from .data.datasets import DATASETS, make_dataset, motorcycle_pair
 from .data.synthetic import SyntheticConfig
-from .inference import DISPARITY_BANDS, evaluate, load_checkpoint, predict_disparity
+from .inference import BUNDLED_WEIGHTS, DISPARITY_BANDS, evaluate, load_checkpoint, predict_disparity
 from .metrics import disparity_metrics
+from .paper import INFERENCE_SECONDS
 from .runtime import AMP_MODES, progress_bar, resolve_amp, resolve_device
 
-DEFAULT_WEIGHTS = os.path.join(os.path.dirname(__file__), "weights", "msdcnet_synthetic.pt")
 TRAIN_EXAMPLE = """example, a run that trains on 2 CPU cores (the compact network at the paper's range):
   python -m msdc_ext train --model compact --crop 128 256 --batch-size 4 --workers 1 \\
       --out-dir runs/compact --time-limit 3600 --resume auto
@@ -36,13 +36,14 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
 
     def _get_help_string(self, action):
         text = action.help or ""
-        if action.option_strings and "(default" not in text and action.default is not argparse.SUPPRESS:
-            text += " (default: %(default)s)"
+        if action.option_strings and "(default" not in text and action.default is not argparse.SUPPRESS \
+                and not action.required:
+            text += " (default: none)" if action.default in (None, "") else " (default: %(default)s)"
         return text
 
 
 def _load(path, device):
-    if path == DEFAULT_WEIGHTS and not os.path.isfile(path):
+    if path == BUNDLED_WEIGHTS and not os.path.isfile(path):
         raise FileNotFoundError(f"the bundled weights {path} are missing from this install; pass --checkpoint")
     return load_checkpoint(path, device)
 
@@ -51,10 +52,7 @@ def _write_outputs(out_dir, disparity, max_disp, legend):
     """Colour PNG, KITTI 16-bit PNG and PFM of one [H, W] disparity map; returns the paths."""
     os.makedirs(out_dir, exist_ok=True)
     paths = {name: os.path.join(out_dir, name) for name in ("disparity.png", "disparity_kitti.png", "disparity.pfm")}
-    colour = io.colorize_disparity(disparity, max_disp)
-    if legend:
-        colour = io.add_colour_bar(colour, io._cv2().COLORMAP_TURBO, max_disp, "disparity (px)", note=None)
-    io.write_png(paths["disparity.png"], colour)
+    io.write_png(paths["disparity.png"], io.colorize_disparity(disparity, max_disp, legend=legend))
     io.write_kitti_disparity(paths["disparity_kitti.png"], np.clip(disparity, 0, None))
     io.write_pfm(paths["disparity.pfm"], disparity)
     return paths
@@ -122,19 +120,12 @@ def demo(args):
     gt, valid = gt.numpy(), valid.numpy() > 0
     metrics = disparity_metrics(disparity, gt, valid, thresholds=(1, 2, 3))
     paths = _write_outputs(args.out, disparity, config["max_disp"], args.legend)
-    error = io.colorize_error(disparity, gt, valid)
-    if args.legend:
-        error = io.add_colour_bar(error, io._cv2().COLORMAP_JET, 5, "|error| (px), 5 and more saturate")
     error_path = os.path.join(args.out, "error.png")
-    io.write_png(error_path, error)
+    io.write_png(error_path, io.colorize_error(disparity, gt, valid, legend=args.legend))
     print(f"MSDC-Net on Middlebury Motorcycle ({left.shape[2]}x{left.shape[1]}), {elapsed:.1f} s on {device}")
     print(f"EPE {metrics['epe']:.3f} px  bad-1 {metrics['bad_1']:.2f} %  bad-2 {metrics['bad_2']:.2f} %  "
           f"bad-3 {metrics['bad_3']:.2f} %  ({metrics['pixels']} labelled px)")
     print("wrote " + ", ".join([*paths.values(), error_path]))
-
-
-# the paper's B=1 times (1080 Ti) and PSMNet's, to put bench --inference's beside
-PAPER_INFERENCE_S = {"KITTI 384x1248": 0.7, "Scene Flow 540x960": 0.75, "PSMNet, KITTI": 0.41}
 
 
 def bench_inference(args, device):
@@ -142,7 +133,7 @@ def bench_inference(args, device):
 
     paths = list(INFERENCE_PATHS) if device.type == "cuda" else ["eager fp32"]
     sizes = [(64, 128)] if args.small else [(384, 1248), (540, 960)]
-    print(json.dumps({"paper_seconds": PAPER_INFERENCE_S}))
+    print(json.dumps({"paper_seconds": INFERENCE_SECONDS}))
     for height, width in sizes:
         for path in paths:
             row = inference_latency(device, height, width, path, repeats=args.steps or (3 if args.small else 10),
@@ -247,13 +238,13 @@ def build_parser():
 
     def runtime_options(checkpoint=True, amp_default="auto"):
         options = argparse.ArgumentParser(add_help=False)
-        options.add_argument("--device", default="", help="cpu, cuda or cuda:N; empty: cuda if available")
+        options.add_argument("--device", default="", help="cpu, cuda or cuda:N (default: cuda if available, else cpu)")
         options.add_argument("--amp", default=amp_default, choices=AMP_MODES,
                              help="mixed precision; auto is bf16 on CUDA and none on the CPU" if amp_default else
                              "mixed precision of both paths (default: three rows, the PyTorch ops and ours in fp32, "
                              "ours in bf16)")
         if checkpoint:
-            options.add_argument("--checkpoint", default=DEFAULT_WEIGHTS,
+            options.add_argument("--checkpoint", default=BUNDLED_WEIGHTS,
                                  help="training checkpoint or weights file (default: the bundled weights)")
         return options
 
@@ -278,7 +269,8 @@ def build_parser():
     sub.add_argument("--seed", type=int, default=0, help="synthetic: the training seed; the pairs come from seed + 1")
     sub.add_argument("--height", type=int, default=384, help="synthetic pair height")
     sub.add_argument("--width", type=int, default=768, help="synthetic pair width")
-    sub.add_argument("--max-disp", type=int, default=192, help="the evaluated range: pixels with 0 < gt < this")
+    sub.add_argument("--max-disp", type=int, default=192, help="the evaluated range, pixels with 0 < gt < this, "
+                     "whatever the network's own (a network of a smaller range is charged for the rest)")
     sub.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="show a progress bar")
     sub.set_defaults(run=evaluate_command)
 
@@ -286,7 +278,7 @@ def build_parser():
               "and PFM", [runtime_options(), legend(False)])
     sub.add_argument("left", help="left image (PNG, JPEG, ...)")
     sub.add_argument("right", help="right image, the same size")
-    sub.add_argument("--out", required=True, help="output folder")
+    sub.add_argument("--out", required=True, help="output folder (required)")
     sub.set_defaults(run=predict)
 
     sub = add("demo", "the bundled network on the Middlebury Motorcycle pair (evaluation only)",
@@ -294,13 +286,14 @@ def build_parser():
     sub.add_argument("--out", default="demo_output", help="output folder")
     sub.set_defaults(run=demo)
 
-    sub = add("bench", "training-step throughput: the PyTorch ops against the fused ones, fp32 and bf16",
+    sub = add("bench", "training-step throughput (the PyTorch ops against the fused ones, fp32 and bf16), or with "
+              "--inference the B=1 prediction latency",
               [runtime_options(checkpoint=False, amp_default=None)])
     sub.add_argument("--small", action="store_true", help="the small test network at 64x128, batch 2, D32: a quick "
                      "CPU run")
-    sub.add_argument("--inference", action="store_true", help="B=1 prediction latency of the paper network at KITTI's "
-                     "384x1248 and Scene Flow's 540x960: eager fp32 and bf16, compiled, CUDA graph (CUDA only but "
-                     "eager fp32)")
+    sub.add_argument("--inference", action="store_true",
+                     help="B=1 prediction latency of the paper network at KITTI's 1248x384 (WxH) and Scene Flow's "
+                     "960x540: eager fp32 and bf16, compiled, CUDA graph (on CUDA; eager fp32 alone on the CPU)")
     for name, help in (("batch", "pairs per step (default: 8, or 2 with --small)"),
                        ("height", "image height (default: 256, or 64 with --small)"),
                        ("width", "image width (default: 512, or 128 with --small)"),

@@ -23,6 +23,29 @@ def field_help(f):
     return f"{text}; one of {', '.join(map(str, choices))}" if choices else text
 
 
+def _check_type(f, value):
+    """A ValueError unless `value` has the type of field f's default (ints pass for floats)."""
+    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+    if isinstance(default, bool):
+        ok, kind = isinstance(value, bool), "true or false"
+    elif isinstance(default, int):
+        ok, kind = isinstance(value, int) and not isinstance(value, bool), "an integer"
+    elif isinstance(default, float):
+        ok, kind = isinstance(value, (int, float)) and not isinstance(value, bool), "a number"
+    elif isinstance(default, str):
+        ok, kind = isinstance(value, str), "a string"
+    elif isinstance(default, tuple):
+        element = type(default[0]) if default else int
+        ok = isinstance(value, (tuple, list)) and all(
+            isinstance(v, (int, float) if element is float else element) and not isinstance(v, bool) for v in value)
+        ok = ok and (not default or f.name == "lr_milestones" or len(value) == len(default))
+        kind = f"a list of {len(default) or 'any number of'} {'numbers' if element is float else 'integers'}"
+    else:
+        ok, kind = isinstance(value, dict), "a mapping"
+    if not ok:
+        raise ValueError(f"{f.name} must be {kind}, got {value!r}")
+
+
 @dataclass
 class TrainConfig:
     """Options of a training run: flags of `python -m msdc_ext train`, or keys of a YAML/JSON file
@@ -91,6 +114,8 @@ class TrainConfig:
     extra: dict = field(default_factory=dict, metadata={"help": "free-form notes kept in config.json"})
 
     def __post_init__(self):
+        for f in dataclasses.fields(self):
+            _check_type(f, getattr(self, f.name))
         self.crop, self.betas, self.lr_milestones = tuple(self.crop), tuple(self.betas), tuple(self.lr_milestones)
         for f in dataclasses.fields(self):
             choices = f.metadata.get("choices")
@@ -114,6 +139,9 @@ class TrainConfig:
              f"flip_prob and eraser_prob must be in [0, 1], got {self.flip_prob} and {self.eraser_prob}"),
             (self.vertical_shift >= 0, f"vertical_shift must be >= 0, got {self.vertical_shift}"),
             (self.train_size > 0 and self.val_size >= 0, "train_size must be positive and val_size >= 0"),
+            # synthetic pair i of seed s is rendered from s * 1_000_003 + i: more would reach seed s + 1's pairs
+            (self.train_size < 1_000_003, f"train_size must be below 1,000,003 (the held-out pairs' seeds start "
+                                          f"there), got {self.train_size}"),
             (self.workers >= 0, f"workers must be >= 0, got {self.workers}"),
             (min(self.log_every, self.eval_every, self.checkpoint_every, self.image_every) > 0,
              "log_every, eval_every, checkpoint_every and image_every must be positive"),
@@ -130,13 +158,14 @@ class TrainConfig:
                 text = f.read()
         except OSError as error:
             raise ValueError(f"config file {path!r} cannot be read ({error.strerror})") from None
-        try:
-            if path.endswith((".yaml", ".yml")):
+        if path.endswith((".yaml", ".yml")):
+            try:
                 import yaml
-
-                values = yaml.safe_load(text) or {}
-            else:
-                values = json.loads(text)
+            except ImportError:
+                raise ValueError(f"config file {path!r} is YAML, and PyYAML is not installed: pip install pyyaml "
+                                 "(or the [train] extra)") from None
+        try:
+            values = (yaml.safe_load(text) or {}) if path.endswith((".yaml", ".yml")) else json.loads(text)
         except Exception as error:  # yaml.YAMLError or json.JSONDecodeError
             language = "YAML" if path.endswith((".yaml", ".yml")) else "JSON"
             raise ValueError(f"config file {path!r} is not valid {language} ({str(error).splitlines()[0]})") from None

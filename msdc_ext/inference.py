@@ -1,13 +1,19 @@
 """Inference: building MSDC-Net from a config, loading checkpoints, predicting disparity for
 images of any size, and evaluating on a dataset (Table 1 metrics, D1 and per-band figures)."""
+import os
+
 import torch
 
 from .checkpoint import describe_model, read_checkpoint
-from .metrics import KITTI2015Metrics, disparity_metrics, labelled_mask
+from .metrics import PooledMetrics
 from .models import MSDCNet, crop_to, msdcnet_compact, msdcnet_small, pad_to_multiple
 from .runtime import autocast, progress_bar
 
-__all__ = ["MODEL_PRESETS", "DISPARITY_BANDS", "build_model", "load_checkpoint", "predict_disparity", "evaluate"]
+__all__ = ["MODEL_PRESETS", "DISPARITY_BANDS", "BUNDLED_WEIGHTS", "build_model", "load_checkpoint", "predict_disparity",
+           "evaluate"]
+
+# what predict, eval and demo load by default (msdc_ext/weights/WEIGHTS.md says how it was trained)
+BUNDLED_WEIGHTS = os.path.join(os.path.dirname(__file__), "weights", "msdcnet_synthetic.pt")
 
 MODEL_PRESETS = {"paper": MSDCNet, "compact": msdcnet_compact, "small": msdcnet_small}
 
@@ -24,9 +30,10 @@ def build_model(config):
         matching=config.get("matching", "multiscale"))
 
 
-def load_checkpoint(path, device="cpu"):
-    """A training checkpoint or a weights file -> (model in eval mode, config dict)."""
-    state = read_checkpoint(path)
+def load_checkpoint(path, device="cpu", state=None):
+    """A training checkpoint or a weights file -> (model in eval mode, config dict). `state` is
+    the file's content when the caller has read it already (with read_checkpoint)."""
+    state = read_checkpoint(path) if state is None else state
     config = state["config"]
     if config.get("model") not in MODEL_PRESETS:
         raise ValueError(f"checkpoint {path!r} names an unknown model {config.get('model')!r}; "
@@ -52,41 +59,22 @@ def predict_disparity(model, left, right, amp="none"):
 
 
 def evaluate(model, dataset, device, max_disp, amp="none", limit=None, bands=DISPARITY_BANDS, progress=False):
-    """Metrics of `model` on the first `limit` items of `dataset`, over the labelled pixels
-    (0 < gt < max_disp and the dataset's valid mask), pooled over all pixels as Scene Flow does:
-    EPE (= MAE), RMS, >1/2/3/5 px, and KITTI's D1 (> 3 px and > 5 %); D1-bg / D1-fg where the
-    dataset has foreground maps (KITTI 2015's obj_map); and "band_<lo>_<hi>" dicts of EPE and
-    >3 px for ground truth in each band of `bands` inside the range. Returns {} with no item."""
+    """metrics.PooledMetrics of `model` on the first `limit` items of `dataset`: over the labelled
+    pixels (0 < gt < max_disp and the dataset's valid mask), EPE (= MAE), RMS, >1/2/3/5 px and
+    KITTI's D1 (with D1-bg / D1-fg where the dataset has foreground maps, as KITTI 2015's obj_map),
+    and EPE and >3 px in each band of `bands` that has pixels. Returns {} with no item."""
     was_training = model.training
     model.eval()
     count = len(dataset) if limit is None else min(limit, len(dataset))
     bar = progress_bar(count, "evaluating") if progress else None
-    errors, truths, d1 = [], [], KITTI2015Metrics()
-    foreground_maps = hasattr(dataset, "foreground")
+    pooled = PooledMetrics(max_disp, bands)
     for index in range(count):
         left, right, gt, valid = dataset[index]
         pred = predict_disparity(model, left[None].to(device), right[None].to(device), amp)[0].cpu()
-        mask = labelled_mask(gt, max_disp, valid)
-        errors.append(pred[mask])
-        truths.append(gt[mask])
-        d1.update(pred, gt, mask, dataset.foreground(index) if foreground_maps else None)
+        pooled.update(pred, gt, valid, dataset.foreground(index) if hasattr(dataset, "foreground") else None)
         if bar is not None:
             bar.update()
     if bar is not None:
         bar.close()
     model.train(was_training)
-    if not errors:
-        return {}
-    pred, truth = torch.cat(errors), torch.cat(truths)
-    metrics = disparity_metrics(pred, truth, thresholds=(1, 2, 3, 5))
-    d1_metrics = d1.compute()
-    metrics["d1_all"] = d1_metrics["d1_all"]
-    if foreground_maps:
-        metrics.update(d1_bg=d1_metrics["d1_bg"], d1_fg=d1_metrics["d1_fg"])
-    for lo, hi in bands:
-        if lo >= max_disp:
-            continue
-        inside = (truth >= lo) & (truth < min(hi, max_disp))
-        band = disparity_metrics(pred[inside], truth[inside], thresholds=(3,))
-        metrics[f"band_{lo}_{hi}"] = {"epe": band["epe"], "bad_3": band["bad_3"], "pixels": band["pixels"]}
-    return metrics
+    return pooled.compute()

@@ -3,6 +3,7 @@
 - ``disparity_metrics``: EPE, >N px error rates, MAE and RMS (MSDC-Net Table 1, Scene Flow).
 - ``KITTI2015Metrics``: D1-bg / D1-fg / D1-all, outlier counts summed over images.
 - ``KITTI2012Metrics``: Out-Noc / Out-All at 2-5 px and Avg-Noc / Avg-All, averaged per image.
+- ``PooledMetrics``: the above pooled over the labelled pixels of many images, with D1 and per-band figures.
 - ``fill_holes``: the KITTI devkit's interpolation of sparse predictions, with their density.
 
 Inputs are tensors or arrays ``[..., H, W]``; ``valid`` masks select the labelled pixels.
@@ -10,7 +11,7 @@ Inputs are tensors or arrays ``[..., H, W]``; ``valid`` masks select the labelle
 import numpy as np
 import torch
 
-__all__ = ["labelled_mask", "disparity_metrics", "KITTI2015Metrics", "KITTI2012Metrics", "fill_holes"]
+__all__ = ["labelled_mask", "disparity_metrics", "KITTI2015Metrics", "KITTI2012Metrics", "PooledMetrics", "fill_holes"]
 
 
 def _as_tensor(x):
@@ -109,6 +110,42 @@ class KITTI2012Metrics:
         if not self.per_image:
             raise ValueError("KITTI2012Metrics.compute: no image was added with update()")
         return {key: float(np.nanmean([row[key] for row in self.per_image])) for key in self.per_image[0]}
+
+
+class PooledMetrics:
+    """Scene Flow's metrics pooled over every labelled pixel (0 < gt < max_disp and the image's
+    valid mask) of the images added, KITTI's D1 (with D1-bg / D1-fg where foreground maps are
+    given), and EPE and >3 px by ground-truth band."""
+
+    def __init__(self, max_disp, bands=()):
+        self.max_disp, self.bands = max_disp, bands
+        self.pred, self.truth, self.d1, self.foreground = [], [], KITTI2015Metrics(), False
+
+    def update(self, pred, gt, valid=None, foreground=None):
+        pred, gt = _as_tensor(pred).float(), _as_tensor(gt).float()
+        mask = labelled_mask(gt, self.max_disp, valid)
+        self.pred.append(pred[mask])
+        self.truth.append(gt[mask])
+        self.d1.update(pred, gt, mask, foreground)
+        self.foreground |= foreground is not None
+
+    def compute(self):
+        """{} before any image; else epe, mae, rms, bad_1/2/3/5, pixels, d1_all (d1_bg and d1_fg
+        with foreground maps), and band_<lo>_<hi> = {epe, bad_3, pixels} for each band with pixels."""
+        if not self.pred:
+            return {}
+        pred, truth = torch.cat(self.pred), torch.cat(self.truth)
+        metrics = disparity_metrics(pred, truth, thresholds=(1, 2, 3, 5))
+        d1 = self.d1.compute()
+        metrics["d1_all"] = d1["d1_all"]
+        if self.foreground:
+            metrics.update(d1_bg=d1["d1_bg"], d1_fg=d1["d1_fg"])
+        for lo, hi in self.bands:
+            inside = (truth >= lo) & (truth < min(hi, self.max_disp))
+            if inside.any():
+                band = disparity_metrics(pred[inside], truth[inside], thresholds=(3,))
+                metrics[f"band_{lo}_{hi}"] = {key: band[key] for key in ("epe", "bad_3", "pixels")}
+        return metrics
 
 
 def fill_holes(disparity, valid):

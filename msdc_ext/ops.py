@@ -129,7 +129,9 @@ def concat_volume_conv3d(left: Tensor, right: Tensor, weight: Tensor, max_disp: 
     builds the ``[B, 2C, D, H, W]`` volume: each 3x3x3 tap reads the same left plane at every
     disparity and the same right plane shifted by it, so the op runs 3x1 convs of each view once
     (a factor D fewer operations than the conv3d) and gathers their 18 shifted planes into each
-    output element. The backward is a gather too: no float atomics, deterministic gradients.
+    output element. The backward gathers too (no float atomics), then takes the 3x1 convs'
+    gradients from ATen: on CUDA that is cuDNN, which is bitwise deterministic only under
+    ``torch.backends.cudnn.deterministic = True``, as conv3d is.
 
     Args:
         left, right: features ``[B, C, H, W]``.

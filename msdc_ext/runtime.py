@@ -8,8 +8,8 @@ import torch
 __all__ = ["AMP_MODES", "resolve_device", "resolve_amp", "autocast_dtype", "autocast", "progress_bar"]
 
 # "auto" is bf16 on CUDA and none (fp32) on the CPU. On the CPU, oneDNN's bf16 conv3d weight
-# gradient reads memory it did not write: identical calls differ, and some return NaN, which stops
-# a short training run about one time in three (benchmarks/cpu_training_stability.py --kernel).
+# gradient differs between identical calls and is often NaN, which stops a short training run
+# about one time in three (benchmarks/cpu_training_stability.py --kernel).
 AMP_MODES = ("auto", "bf16", "fp16", "none")
 
 

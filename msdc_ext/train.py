@@ -17,7 +17,7 @@ resumed run sees exactly the pairs an uninterrupted one would, whatever the numb
 On the CPU in fp32 (the default there) the resumed run is bitwise the uninterrupted one; cuDNN's
 convolution backward is not bitwise reproducible.
 
-A CPU-trainable recipe (the compact network at the paper's range, about 2 steps/s on 2 cores):
+A CPU-trainable recipe (the compact network at the paper's range, about 2 pairs/s on 2 cores):
 
     python -m msdc_ext train --model compact --crop 128 256 --batch-size 4 --workers 1 \
         --out-dir runs/compact --time-limit 3600 --resume auto
@@ -194,6 +194,22 @@ class _Logger:
             self.jsonl.close()
 
 
+# what fixes which pairs a step sees: a resumed run must keep them to replay the same stream
+DATA_STREAM_KEYS = ("dataset", "data_root", "train_size", "crop", "batch_size", "seed")
+
+
+def _check_same_data_stream(path, saved_config, config):
+    changed = [f"{key} {saved_config.get(key)!r} -> {config[key]!r}" for key in DATA_STREAM_KEYS
+               if key in saved_config and _as_saved(saved_config[key]) != _as_saved(config[key])]
+    if changed:
+        raise ValueError(f"resume: checkpoint {path!r} was trained on another data stream ({', '.join(changed)}); "
+                         "resume with the same options, or start a new --out-dir with --init to fine-tune")
+
+
+def _as_saved(value):
+    return list(value) if isinstance(value, (list, tuple)) else value
+
+
 def _distributed(device):
     """(rank, world_size) from torchrun's environment; initialises the process group with the
     backend that suits the training device (gloo for --device cpu, even where CUDA is present)."""
@@ -226,6 +242,7 @@ def train(config):
     run_config = dataclasses.asdict(config)
     if state is not None:
         check_same_model(resume_path, state["config"], run_config)
+        _check_same_data_stream(resume_path, state["config"], run_config)
     initial = read_checkpoint(config.init) if config.init and state is None else None
     if initial is not None:
         check_same_model(config.init, initial["config"], run_config, keys=("model", "recovery", "features", "matching"))
@@ -260,12 +277,11 @@ def train(config):
             print(f"msdc_ext train: {resume_path} is already at step {step} of --steps {config.steps}; "
                   "nothing to train", flush=True)
         return {"step": step}
+    train_set, val_set = training_datasets(config)  # a missing data root fails here, before anything is written
     if rank == 0:
         os.makedirs(config.out_dir, exist_ok=True)
         with open(os.path.join(config.out_dir, "config.json"), "w") as f:
             json.dump(run_config, f, indent=1)
-
-    train_set, val_set = training_datasets(config)
     stream = _SeededStream(ShardedShuffle(len(train_set), config.seed, rank, world_size,
                                           start=step * config.batch_size))
     loader = DataLoader(_SeededItems(train_set), batch_size=config.batch_size, sampler=stream,

@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from msdc_ext import ablation, cli
+from msdc_ext import ablation, cli, paper
 
 TINY = ["--width", "compact", "--limit", "4", "--crop", "64", "128", "--batch-size", "2", "--eval-size", "64", "128",
         "--workers", "0", "--no-progress", "--log-every", "10", "--checkpoint-every", "10"]
@@ -23,7 +23,7 @@ def test_ablation_end_to_end_then_resumed(tmp_path, capsys):
     for row in report["rows"]:
         assert row["steps"] == 20 and row["params"] > 3e5 and row["forward_s"] > 0
         assert all(math.isfinite(row["synthetic"][k]) for k in ("epe", "bad_1", "bad_3", "bad_5", "rms"))
-        assert math.isfinite(row["motorcycle"]["epe"]) and row["paper"] == ablation.PAPER_TABLE_1[
+        assert math.isfinite(row["motorcycle"]["epe"]) and row["paper"] == paper.TABLE_1[
             (row["features"], row["matching"])]
     printed = capsys.readouterr().out
     assert "| MSDC-Net | ours |" in printed and "| | paper | 11.6 % |" in printed

@@ -57,13 +57,14 @@ def option_blocks(help_text):
     return blocks
 
 
-@pytest.mark.parametrize("command", ["train", "eval", "predict", "demo", "bench"])
+@pytest.mark.parametrize("command", ["train", "eval", "predict", "demo", "bench", "ablation"])
 def test_every_option_says_its_default(command, capsys):
     with pytest.raises(SystemExit):
         cli.main([command, "--help"])
     blocks = option_blocks(capsys.readouterr().out)
     assert len(blocks) > 3
-    missing = [option for option, text in blocks.items() if option != "-h" and "default" not in text]
+    missing = [option for option, text in blocks.items()
+               if option != "-h" and "default" not in text and "(required)" not in text]
     assert not missing
     if command == "train":  # one field, one flag, and the CPU recipe as an example
         fields = [f for f in TrainConfig.__dataclass_fields__ if f != "extra"]
@@ -98,12 +99,26 @@ def test_corrupt_and_foreign_checkpoints_name_the_file(capsys, tmp_path):
     garbage.write_bytes(b"not a checkpoint at all")
     for path in (truncated, garbage):
         line = run_error(capsys, ["predict", left, right, "--out", str(tmp_path / "o"), "--checkpoint", str(path)])
-        assert line.startswith(f"python -m msdc_ext predict: checkpoint '{path}' is corrupt or truncated")
+        assert line.startswith(f"python -m msdc_ext predict: checkpoint '{path}' is corrupt, truncated or not an "
+                               "msdc_ext file")
     foreign = tmp_path / "foreign.pt"
     torch.save({"weights": 1}, foreign)
     line = run_error(capsys, ["eval", "--checkpoint", str(foreign)])
     assert line == f"python -m msdc_ext eval: '{foreign}' is not an msdc_ext checkpoint (expected 'model' and " \
                    "'config' entries)"
+    unnamed = tmp_path / "unnamed.pt"
+    torch.save({"model": {}, "config": {"model": "small"}}, unnamed)
+    line = run_error(capsys, ["eval", "--checkpoint", str(unnamed)])
+    assert line.endswith("is not an msdc_ext checkpoint (its config must name the 'model' and its 'max_disp')")
+
+    class Payload:  # unpickling it would call print: the weights-only loader refuses it
+        def __reduce__(self):
+            return print, ("code ran",)
+
+    hostile = tmp_path / "hostile.pt"
+    torch.save({"model": {}, "config": {"model": "small", "max_disp": 32}, "extra": Payload()}, hostile)
+    line = run_error(capsys, ["eval", "--checkpoint", str(hostile)])
+    assert "corrupt, truncated or not an msdc_ext file" in line and "code ran" not in capsys.readouterr().out
     misfit = tmp_path / "misfit.pt"  # the small network's weights, labelled compact
     torch.save({"model": msdcnet_small().state_dict(), "config": {"model": "compact", "max_disp": 96}}, misfit)
     line = run_error(capsys, ["demo", "--checkpoint", str(misfit), "--out", str(tmp_path / "o")])
@@ -229,5 +244,5 @@ def test_ops_refuse_none_and_bool():
 def test_bench_inference_small(capsys):
     cli.main(["bench", "--inference", "--small", "--device", "cpu", "--steps", "1"])
     lines = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
-    assert lines[0]["paper_seconds"]["KITTI 384x1248"] == 0.7
+    assert lines[0]["paper_seconds"]["MSDC-Net, KITTI 1248x384"] == 0.7
     assert [(r["path"], r["size"]) for r in lines[1:]] == [("eager fp32", [64, 128])] and lines[1]["ms"] > 0

@@ -83,11 +83,16 @@ def test_gradcheck(device, stride):
         assert torch.autograd.gradcheck(op, (left, right, weight))
 
 
-def test_only_requested_gradients_are_returned(device):
-    left, right, weight = inputs((1, 2, 3, 4, 2, 3, 1), device)
-    weight.requires_grad_(True)
-    (grad_weight,) = torch.autograd.grad(msdc_ext.concat_volume_conv3d(left, right, weight, 3).sum(), (weight,))
-    assert left.grad is None and grad_weight.shape == weight.shape
+@pytest.mark.parametrize("wanted", [(0,), (1,), (2,), (0, 2)])
+def test_only_requested_gradients_are_computed_and_right(device, wanted):
+    tensors = inputs((1, 2, 3, 4, 2, 3, 1), device)
+    for i in wanted:
+        tensors[i].requires_grad_(True)
+    grads = torch.autograd.grad(msdc_ext.concat_volume_conv3d(*tensors, 3).sum(), [tensors[i] for i in wanted])
+    exact = [t.detach().clone().requires_grad_(True) for t in tensors]
+    want = torch.autograd.grad(reference.concat_volume_conv3d(*exact, 3).sum(), [exact[i] for i in wanted])
+    for got, expected in zip(grads, want):
+        torch.testing.assert_close(got, expected, rtol=0, atol=1e-10)
 
 
 @pytest.mark.parametrize("mask_left", [True, False])
@@ -115,10 +120,12 @@ def test_torch_compile_fullgraph_matches_eager(device):
 
 
 def test_backward_is_bitwise_deterministic(device):
+    """Our gathers are; the 3x1 convs' gradients are cuDNN's on CUDA, deterministic in its deterministic mode."""
     tensors = inputs((2, 4, 8, 24, 8, 12, 1), device, torch.float32, requires_grad=True)
     grad = torch.randn(2, 8, 12, 8, 24, device=device)
-    first = torch.autograd.grad(msdc_ext.concat_volume_conv3d(*tensors, 12), tensors, grad)
-    second = torch.autograd.grad(msdc_ext.concat_volume_conv3d(*tensors, 12), tensors, grad)
+    with torch.backends.cudnn.flags(enabled=True, benchmark=False, deterministic=True):
+        first = torch.autograd.grad(msdc_ext.concat_volume_conv3d(*tensors, 12), tensors, grad)
+        second = torch.autograd.grad(msdc_ext.concat_volume_conv3d(*tensors, 12), tensors, grad)
     assert all(torch.equal(a, b) for a, b in zip(first, second))
 
 

@@ -301,3 +301,54 @@ def test_synthetic_crops_equal_full_frame_evaluation(seed):
         occluded |= layer.mask(source, y) & (layer.disparity(source, y) > disparity + 1e-3) & (left_k != k)
     in_frame = match >= 0  # out-of-frame pixels are masked separately
     assert torch.equal(synthetic._hidden(layers, left_k, disparity, match, y, "right") & in_frame, occluded & in_frame)
+
+
+def test_augmentations_do_what_they_say():
+    generator = torch.Generator().manual_seed(0)
+    image = torch.rand(3, 64, 128, generator=generator)
+    # colour jitter: one draw for both views unless asymmetric
+    same_left, same_right = transforms.photometric_augment(image, image.clone(), generator, asymmetric_prob=0.0)
+    assert torch.equal(same_left, same_right) and not torch.equal(same_left, image)
+    left, right = transforms.photometric_augment(image, image.clone(), generator, asymmetric_prob=1.0)
+    assert not torch.equal(left, right) and 0 <= left.min() and left.max() <= 1
+    identity = transforms.colour_jitter(image, 1.0, 1.0, 1.0, 0.0, 1.0)
+    torch.testing.assert_close(identity, image, rtol=0, atol=1e-5)
+    # eraser: 1-2 boxes of the right view become its mean colour, the rest is untouched
+    erased = transforms.erase_patches(image, generator, prob=1.0)
+    changed = (erased != image).any(0)
+    assert 0 < changed.float().mean() < 0.5
+    torch.testing.assert_close(erased[:, changed], image.mean((1, 2))[:, None].expand(3, int(changed.sum())))
+    assert torch.equal(transforms.erase_patches(image, generator, prob=0.0), image)
+    # vertical misalignment: a sub-pixel shift of the rows, edge rows repeated
+    shifted = transforms.vertical_jitter(image, generator, prob=1.0, max_shift=1.0)
+    rows = torch.arange(64, dtype=torch.float32)[None, :, None].expand(3, 64, 128)
+    moved = transforms.vertical_jitter(rows, torch.Generator().manual_seed(0), prob=1.0, max_shift=1.0) - rows
+    assert moved[:, 1:-1].abs().max() <= 1 and torch.allclose(moved[:, 1:-1], moved[0, 1, 0].expand(3, 62, 128))
+    assert not torch.equal(shifted, image)
+
+
+def test_synthetic_surfaces_and_view_effects():
+    import msdc_ext.data.synthetic as synthetic
+
+    config = SyntheticConfig(height=96, width=160, max_disp=64, objects=(8, 8), thin_prob=1.0, photometric=False)
+    kinds = {layer.kind for seed in range(6) for layer in synthetic._make_layers(torch.Generator().manual_seed(seed),
+                                                                                 config)}
+    assert {"bar", "lattice"} <= kinds and not kinds & {"ellipse", "rectangle", "polygon", "blob"}
+    flat = synthetic._flat_texture(torch.Generator().manual_seed(0), 144, 288)
+    repeated = synthetic._repetitive_texture(torch.Generator().manual_seed(0), 144, 288)
+    assert flat.std((1, 2)).max() < 0.05 and repeated.std((1, 2)).max() > 0.1  # per channel
+    # the same scene with and without the view effects: the geometry is the same, the right view is not
+    effects = SyntheticConfig(height=64, width=128, max_disp=48, objects=(4, 4), specular_prob=1.0)
+    plain = SyntheticConfig(height=64, width=128, max_disp=48, objects=(4, 4), specular_prob=1.0, photometric=False)
+    a, b = render_stereo_pair(3, effects), render_stereo_pair(3, plain)
+    assert torch.equal(a["disparity"], b["disparity"]) and torch.equal(a["valid"], b["valid"])
+    assert (a["right"] - b["right"]).abs().mean() > 0.01
+    with pytest.raises(ValueError, match="_prob"):
+        SyntheticConfig(natural_texture_prob=0.6, flat_texture_prob=0.5)
+
+
+def test_synthetic_disparities_cover_the_range():
+    config = SyntheticConfig(height=128, width=256, max_disp=96)
+    disparities = torch.cat([render_stereo_pair(seed, config)["disparity"][render_stereo_pair(seed, config)["valid"]]
+                             for seed in range(4)])
+    assert (disparities >= 48).float().mean() > 0.15 and (disparities < 48).float().mean() > 0.15

@@ -19,7 +19,7 @@ def test_disparity_metrics_hand_computed():
     assert m["bad_2"] == pytest.approx(40.0) and m["bad_3"] == pytest.approx(20.0) and m["bad_5"] == pytest.approx(20.0)
 
 
-def test_valid_mask_with_max_disp_and_inf():
+def test_labelled_mask_with_max_disp_and_inf():
     gt = np.array([[0.0, 5.0, 192.0], [np.inf, 191.5, -1.0]])
     np.testing.assert_array_equal(metrics.labelled_mask(gt, max_disp=192).numpy(), [[0, 1, 0], [0, 1, 0]])
     m = metrics.disparity_metrics(np.zeros((2, 3)), gt, valid=metrics.labelled_mask(gt, 192))

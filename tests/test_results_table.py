@@ -26,3 +26,19 @@ def test_result_file_has_no_machine_paths_or_run_log(path):
     for prefix in ("/work/", "/home/", "/tmp/"):
         assert prefix not in text, f"{path.name} holds an absolute path ({prefix})"
     assert RUN_LOG_WORD not in text.lower(), f"{path.name} holds the word {RUN_LOG_WORD!r}"
+
+
+def test_every_figure_of_the_known_limits_is_in_the_generated_tables():
+    """The limits are prose written in results_table.py; each figure they quote must still stand in the tables and
+    notes generated from the JSON, so that a replaced measurement cannot leave a stale sentence behind."""
+    import re
+
+    sys.path.insert(0, str(BENCHMARKS))
+    import results_table
+
+    text = (BENCHMARKS / "RESULTS.md").read_text()
+    generated = text[:text.index("## How to reproduce")]
+    for limit in results_table.LIMITS:
+        for match in re.finditer(r"(\d+(?:\.\d+)?)(?:-(\d+(?:\.\d+)?))? ?(?:%|ms|x|MB)", limit):
+            for figure in filter(None, match.groups()):
+                assert re.search(rf"(?<![\d.]){re.escape(figure)}(?!\d|\.\d)", generated), (figure, limit)

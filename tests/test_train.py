@@ -61,6 +61,19 @@ def test_resume_repeats_the_uninterrupted_run(tmp_path):
         train(small_config(tmp_path, "other", steps=2, resume=str(tmp_path / "missing.pt")))
 
 
+def test_resume_with_a_data_worker_repeats_the_uninterrupted_run(tmp_path):
+    """Each pair's augmentation is seeded by its place in the stream, so a worker process (whose
+    RNG restarts with every run) changes nothing."""
+    common = dict(workers=1, photometric=True, eraser_prob=0.5, vertical_shift=1.0, flip_prob=0.5)
+    train(small_config(tmp_path, "straight", steps=4, **common))
+    train(small_config(tmp_path, "split", steps=2, **common))
+    train(small_config(tmp_path, "split", steps=4, resume="auto", **common))
+    straight, split = weights(tmp_path / "straight/checkpoint.pt"), weights(tmp_path / "split/checkpoint.pt")
+    assert all(torch.equal(straight[key], split[key]) for key in straight)
+    with pytest.raises(ValueError, match=r"another data stream \(batch_size 2 -> 4\)"):
+        train(small_config(tmp_path, "split", steps=6, resume="auto", batch_size=4, **common))
+
+
 def test_the_lr_schedule_follows_the_step_across_a_resume(tmp_path):
     def logged_lrs(name):
         lines = [json.loads(line) for line in open(tmp_path / name / "metrics.jsonl")]

@@ -1,8 +1,8 @@
 """Moves a training run between machines that pass files only up to a size (a job system's
 artifact limit, an upload cap): `split` cuts a checkpoint's bytes into numbered parts, `join`
 puts them back together byte for byte, so the joined file resumes the run exactly as the
-original would. `split` checks that the checkpoint loads before cutting it; `join` checks the
-parts' count and total size recorded in the manifest.
+original would. `split` checks that the checkpoint loads before cutting it (and removes the parts
+of an earlier split in the folder); `join` checks the size and SHA-256 recorded in the manifest.
 
     python tools/checkpoint_split.py split runs/paper/checkpoint.pt OUT/state --part-mib 15
     python tools/checkpoint_split.py join OUT/state runs/paper/checkpoint.pt
@@ -24,6 +24,9 @@ def split(checkpoint, folder, part_mib=15):
         data = f.read()
     size = part_mib * 2**20
     os.makedirs(folder, exist_ok=True)
+    for stale in os.listdir(folder):
+        if stale.startswith("part") or stale == MANIFEST:
+            os.remove(os.path.join(folder, stale))
     parts = []
     for index, start in enumerate(range(0, len(data), size)):
         name = f"part{index:03d}"

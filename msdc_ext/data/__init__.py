@@ -1,1 +1,2 @@
-"""Data layer: file formats of the stereo benchmarks (more to come: datasets, synthetic pairs)."""
+"""Data layer: the benchmarks' file formats (io), their datasets and the procedural synthetic pairs
+(datasets, synthetic), and the training transforms."""

@@ -11,7 +11,7 @@ import torch
 __all__ = [
     "read_pfm", "write_pfm", "read_kitti_disparity", "write_kitti_disparity", "read_middlebury_disparity",
     "read_kitti_object_map", "read_image", "image_tensor", "write_npy", "colorize_disparity", "colorize_error",
-    "add_colour_bar", "write_png",
+    "write_png",
 ]
 
 _KITTI_SCALE = 256.0
@@ -155,8 +155,9 @@ def write_npy(path, disparity):
     np.save(path, np.asarray(disparity, dtype=np.float32))
 
 
-def colorize_disparity(disparity, max_disp=None, valid=None):
-    """BGR uint8 image of a disparity map (OpenCV's turbo colormap: near = red); invalid = black."""
+def colorize_disparity(disparity, max_disp=None, valid=None, legend=False):
+    """BGR uint8 image of a disparity map (OpenCV's turbo colormap: near = red); invalid = black.
+    With `legend`, the scale in px is drawn in a strip below the map."""
     cv2 = _cv2()
     disparity = np.asarray(disparity, dtype=np.float32)
     valid = np.isfinite(disparity) if valid is None else (np.asarray(valid, dtype=bool) & np.isfinite(disparity))
@@ -164,24 +165,27 @@ def colorize_disparity(disparity, max_disp=None, valid=None):
     scaled = np.clip(np.where(valid, disparity, 0) / max(top, 1e-6) * 255, 0, 255).astype(np.uint8)
     image = cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO)
     image[~valid] = 0
-    return image
+    return _add_colour_bar(image, cv2.COLORMAP_TURBO, top, "disparity (px)", None) if legend else image
 
 
-def colorize_error(pred, gt, valid, max_error=5.0):
+def colorize_error(pred, gt, valid, max_error=5.0, legend=False):
     """BGR uint8 error map: |pred - gt| on OpenCV's jet colormap, saturating at ``max_error`` px
-    (blue = exact, red = >= max_error); pixels without ground truth are black."""
+    (blue = exact, red = >= max_error); pixels without ground truth are black. With `legend`,
+    the scale is drawn in a strip below the map."""
     cv2 = _cv2()
     valid = np.asarray(valid, dtype=bool)
     error = np.abs(np.asarray(pred, np.float32) - np.where(valid, np.asarray(gt, np.float32), 0))
     scaled = np.clip(error / max_error * 255, 0, 255).astype(np.uint8)
     image = cv2.applyColorMap(scaled, cv2.COLORMAP_JET)
     image[~valid] = 0
-    return image
+    if not legend:
+        return image
+    return _add_colour_bar(image, cv2.COLORMAP_JET, max_error, f"|error| (px), {max_error:g} and more saturate",
+                           "black = no ground truth")
 
 
-def add_colour_bar(image_bgr, colormap, top, label, note="black = no ground truth"):
-    """The image with a strip below it: the colormap from 0 to `top` with ticks in px, `label`
-    and `note`. `colormap` is an OpenCV COLORMAP_* constant, as used to colour the image."""
+def _add_colour_bar(image_bgr, colormap, top, label, note):
+    """The image with a strip below it: the colormap from 0 to `top` with ticks, `label` and `note`."""
     cv2 = _cv2()
     width = image_bgr.shape[1]
     margin, bar_height, strip_height = 10, 14, 52

@@ -280,7 +280,7 @@ class _Layer:
                                align_corners=True)[0, :, 0]
         if not self.view_effects:
             return colour
-        colour = colour * self.gains[view == "right"]
+        colour = colour * self.gains[1 if view == "right" else 0]
         if self.specular:
             hx, hy, radius, strength, shift = self.highlight
             hx = hx + shift if view == "right" else hx

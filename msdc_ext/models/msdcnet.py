@@ -147,12 +147,9 @@ class _Matching3D(nn.Module):
     """A 3D matching module: `stem` (two convs from the cost volume), `after_stem` and `head`.
     MSDCNet calls the stem itself, so that it can fuse its first conv with the volume."""
 
-    def features(self, volume):
-        """The matching features [B, base, D/4, H/4, W/4] before the output convs."""
-        return self.after_stem(self.stem(volume))
-
     def forward(self, volume):
-        return self.head(self.features(volume))[:, 0]
+        """Cost volume [B, 2C, D/4, H/4, W/4] -> matching cost [B, D/4, H/4, W/4]."""
+        return self.forward_from_stem(self.stem(volume))
 
     def forward_from_stem(self, x):
         return self.head(self.after_stem(x))[:, 0]
