@@ -315,13 +315,13 @@ def build_parser():
     sub.add_argument("--eval-size", type=int, nargs=2, default=[384, 768], metavar=("HEIGHT", "WIDTH"),
                      help="size of the held-out synthetic pairs")
     sub.add_argument("--out-dir", default="runs/ablation", help="one folder per variant, and table.md / table.json")
-    sub.add_argument("--crop", type=int, nargs=2, default=[256, 512], metavar=("HEIGHT", "WIDTH"),
+    defaults = TrainConfig()  # the training options the variants share, with train's defaults
+    sub.add_argument("--crop", type=int, nargs=2, default=list(defaults.crop), metavar=("HEIGHT", "WIDTH"),
                      help="training crop")
-    sub.add_argument("--batch-size", type=int, default=8, help="pairs per step")
-    sub.add_argument("--workers", type=int, default=4, help="DataLoader worker processes")
-    sub.add_argument("--seed", type=int, default=0, help="the same seed for every variant")
-    sub.add_argument("--log-every", type=int, default=20, help="steps between log lines")
-    sub.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints")
+    for name in ("batch_size", "workers", "seed", "log_every", "checkpoint_every"):
+        field = TrainConfig.__dataclass_fields__[name]
+        sub.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name),
+                         help=field_help(field).replace("%", "%%"))
     sub.add_argument("--motorcycle", action=argparse.BooleanOptionalAction, default=True,
                      help="also evaluate on the Middlebury Motorcycle pair (read only)")
     sub.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="show progress bars")
