@@ -176,7 +176,8 @@ def ablation(args):
     run_ablation(args.model_width, args.out_dir, steps=args.steps, time_limit=args.time_limit, limit=args.limit,
                  eval_size=tuple(args.eval_size), device=args.device, amp=args.amp, progress=args.progress,
                  motorcycle=args.motorcycle,
-                 crop=tuple(args.crop), batch_size=args.batch_size, workers=args.workers, seed=args.seed,
+                 crop=tuple(args.crop), max_disp=args.max_disp, batch_size=args.batch_size, workers=args.workers,
+                 seed=args.seed,
                  val_size=0, tensorboard=False, log_every=args.log_every, checkpoint_every=args.checkpoint_every)
     with open(os.path.join(args.out_dir, "table.json")) as f:
         print(markdown_table(json.load(f)))
@@ -318,7 +319,7 @@ def build_parser():
     defaults = TrainConfig()  # the training options the variants share, with train's defaults
     sub.add_argument("--crop", type=int, nargs=2, default=list(defaults.crop), metavar=("HEIGHT", "WIDTH"),
                      help="training crop")
-    for name in ("batch_size", "workers", "seed", "log_every", "checkpoint_every"):
+    for name in ("max_disp", "batch_size", "workers", "seed", "log_every", "checkpoint_every"):
         field = TrainConfig.__dataclass_fields__[name]
         sub.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name),
                          help=field_help(field).replace("%", "%%"))

@@ -7,8 +7,9 @@ import pytest
 
 from msdc_ext import ablation, cli, paper
 
-TINY = ["--width", "compact", "--limit", "4", "--crop", "64", "128", "--batch-size", "2", "--eval-size", "64", "128",
-        "--workers", "0", "--no-progress", "--log-every", "10", "--checkpoint-every", "10"]
+# the command of the CI check (--width compact --steps 20 --limit 4), at a small crop and range
+TINY = ["--width", "compact", "--limit", "4", "--crop", "32", "64", "--max-disp", "32", "--batch-size", "2",
+        "--eval-size", "64", "128", "--workers", "0", "--no-progress", "--log-every", "10", "--checkpoint-every", "10"]
 
 
 def table(folder):
@@ -21,7 +22,7 @@ def test_ablation_end_to_end_then_resumed(tmp_path, capsys):
     report = table(tmp_path)
     assert [(r["features"], r["matching"]) for r in report["rows"]] == [v[:2] for v in ablation.VARIANTS]
     for row in report["rows"]:
-        assert row["steps"] == 20 and row["params"] > 3e5 and row["forward_s"] > 0
+        assert row["steps"] == 20 and row["params"] > 3e5 and row["forward_s"] > 0 and row["train_seconds"] > 0
         assert all(math.isfinite(row["synthetic"][k]) for k in ("epe", "bad_1", "bad_3", "bad_5", "rms"))
         assert math.isfinite(row["motorcycle"]["epe"]) and row["paper"] == paper.TABLE_1[
             (row["features"], row["matching"])]
@@ -29,9 +30,9 @@ def test_ablation_end_to_end_then_resumed(tmp_path, capsys):
     assert "| MSDC-Net | ours |" in printed and "| | paper | 11.6 % |" in printed
     assert (tmp_path / "table.md").read_text().strip() == ablation.markdown_table(report)
     # a second run with a larger budget resumes every variant where it stopped
-    cli.main(["ablation", "--steps", "22", *TINY, "--no-motorcycle", "--out-dir", str(tmp_path)])
+    cli.main(["ablation", "--steps", "21", *TINY, "--no-motorcycle", "--out-dir", str(tmp_path)])
     assert "resumed from" in capsys.readouterr().out
-    assert [r["steps"] for r in table(tmp_path)["rows"]] == [22] * 4
+    assert [r["steps"] for r in table(tmp_path)["rows"]] == [21] * 4
 
 
 def test_a_run_cut_short_keeps_its_finished_rows(tmp_path, monkeypatch):
@@ -46,7 +47,7 @@ def test_a_run_cut_short_keeps_its_finished_rows(tmp_path, monkeypatch):
     original = ablation.train
     monkeypatch.setattr(ablation, "train", train_twice_then_stop)
     with pytest.raises(KeyboardInterrupt):
-        cli.main(["ablation", "--steps", "2", *TINY, "--no-motorcycle", "--out-dir", str(tmp_path)])
+        cli.main(["ablation", "--steps", "1", *TINY, "--no-motorcycle", "--out-dir", str(tmp_path)])
     rows = table(tmp_path)["rows"]
     assert len(rows) == 2 and rows[1]["motorcycle"] is None
     with pytest.raises(SystemExit):  # exactly one budget
