@@ -4,9 +4,9 @@
     python benchmarks/results_table.py --check   # exit 1 if RESULTS.md differs from what this would write
 
 Each JSON file holds one run: {"card", "torch", "cuda", "date", "commit", "command", "note" (optional), "kind",
-"results": [rows]}. kind "ops" rows are bench_ops.py rows; "gwc_timing", "train_step", "op_share", "ddp" and
-"training_stability" rows are the small rows the renderers below read. Output depends only on the files, read in
-sorted order.
+"results": [rows]}. kind "ops" rows are bench_ops.py rows, "accuracy" rows benchmarks/accuracy.py's; "gwc_timing",
+"train_step", "op_share", "ddp" and "training_stability" rows are the small rows the renderers below read. Output
+depends only on the files, read in sorted order.
 """
 import argparse
 import json
@@ -174,7 +174,20 @@ def stability_detail(src):
                   for r in src["results"]])
 
 
-SECTIONS = [("ops", "Every implementation", ops_detail), ("gwc_timing", "gwc_volume's time split", gwc_detail),
+def accuracy_detail(src):
+    def band(metrics, key):
+        return f"{metrics[key]['epe']:.2f}" if key in metrics else "–"
+
+    return table(["data", "method", "EPE px", ">1 px", ">2 px", ">3 px", ">5 px", "D1", "EPE 0-48", "EPE 48-96",
+                  "EPE 96-192"],
+                 [[r["data"], r["method"], f"{r['metrics']['epe']:.2f}",
+                   *(pct(r["metrics"][k]) for k in ("bad_1", "bad_2", "bad_3", "bad_5", "d1_all")),
+                   band(r["metrics"], "band_0_48"), band(r["metrics"], "band_48_96"),
+                   band(r["metrics"], "band_96_192")] for r in src["results"]])
+
+
+SECTIONS = [("accuracy", "Accuracy against classical stereo", accuracy_detail),
+            ("ops", "Every implementation", ops_detail), ("gwc_timing", "gwc_volume's time split", gwc_detail),
             ("train_step", "MSDC-Net training step", train_detail),
             ("op_share", "op_share: the two fused ops alone at the model's shapes", op_share_detail),
             ("ddp", "Data-parallel smoke run", ddp_detail),
