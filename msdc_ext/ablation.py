@@ -3,10 +3,12 @@ MSDC-Net the same way (the same synthetic data, seed, crops, schedule and budget
 the same held-out synthetic pairs and on the Middlebury Motorcycle pair (read only), and writes
 Table 1's columns, with the paper's figures beside ours, as Markdown and JSON.
 
-Each variant trains in <out_dir>/<variant>/ with --resume auto, and the table is rewritten after
-every variant, so a run that is cut short keeps its finished rows and a second run goes on where
-the first stopped. The budget is --steps per variant, or --time-limit seconds of training per
-variant (the seconds spent are kept in <out_dir>/<variant>/budget.json).
+Each variant trains in <out_dir>/<variant>/ with --resume auto and keeps its evaluated row in
+<out_dir>/<variant>/row.json. The table is rewritten from every finished row in <out_dir> after
+each variant, so a run that is cut short keeps its finished rows, a second run goes on where the
+first stopped, and processes given disjoint `variants` (one per core or GPU) fill one table. The
+budget is --steps per variant, or --time-limit seconds of training per variant (the seconds spent
+are kept in <out_dir>/<variant>/budget.json).
 """
 import dataclasses
 import json
@@ -23,30 +25,34 @@ from .data.synthetic import SyntheticConfig
 from .inference import evaluate, load_checkpoint, predict_disparity
 from .metrics import disparity_metrics
 from .models import count_parameters
-from .paper import TABLE_1
+from .paper import TABLE_1, TABLE_1_VARIANTS
 from .runtime import resolve_amp, resolve_device
 from .train import train
 
-__all__ = ["VARIANTS", "run_ablation", "markdown_table"]
+__all__ = ["run_ablation", "markdown_table"]
 
-# (features, matching, the paper's name for the variant)
-VARIANTS = (
-    ("single", "single", "Single scale 2D and 3D conv"),
-    ("single", "multiscale", "Single scale 2D conv w Multi-Scale Residual 3D conv"),
-    ("multiscale", "single", "Single scale 3D conv w Multi-Scale Fusion 2D conv"),
-    ("multiscale", "multiscale", "MSDC-Net"),
-)
+def _read_json(path):
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
 
-def _name(features, matching):
-    return f"{features}2d_{matching}3d"
+
+def _write_text(path, text):
+    """Written whole or not at all: other processes of the same table read these files."""
+    temporary = f"{path}.{os.getpid()}.tmp"
+    with open(temporary, "w") as f:
+        f.write(text)
+    os.replace(temporary, path)
+
+
+def _write_json(path, content):
+    _write_text(path, json.dumps(content, indent=1))
 
 
 def _spent_seconds(folder):
-    path = os.path.join(folder, "budget.json")
-    if not os.path.isfile(path):
-        return 0.0
-    with open(path) as f:
-        return json.load(f)["seconds"]
+    budget = _read_json(os.path.join(folder, "budget.json"))
+    return budget["seconds"] if budget else 0.0
 
 
 def _train_variant(config, time_limit):
@@ -60,8 +66,7 @@ def _train_variant(config, time_limit):
     start = time.perf_counter()
     train(config)
     spent += time.perf_counter() - start
-    with open(os.path.join(config.out_dir, "budget.json"), "w") as f:
-        json.dump({"seconds": spent}, f)
+    _write_json(os.path.join(config.out_dir, "budget.json"), {"seconds": spent})
     return spent
 
 
@@ -81,49 +86,67 @@ def _forward_seconds(model, left, right, device, amp, repeats=3):
 
 
 def run_ablation(width="compact", out_dir="runs/ablation", steps=None, time_limit=None, limit=64,
-                 eval_size=(384, 768), device="", amp="auto", progress=True, motorcycle=True, **train_options):
-    """Trains and evaluates the four variants; returns the table's rows (also written to
-    <out_dir>/table.json and table.md after each variant). `motorcycle=False` leaves out the
-    Motorcycle columns (for a quick run)."""
+                 eval_size=(384, 768), device="", amp="auto", progress=True, motorcycle=True,
+                 variants=tuple(TABLE_1_VARIANTS), **train_options):
+    """Trains and evaluates the given variants (names from paper.TABLE_1_VARIANTS); returns the
+    table's rows (also written to <out_dir>/table.json and table.md after each variant), which
+    include the rows that other runs finished in out_dir with the same evaluation.
+    `motorcycle=False` leaves out the Motorcycle columns (for a quick run)."""
     if (steps is None) == (time_limit is None):
         raise ValueError("give exactly one budget per variant: steps or time_limit")
+    unknown = sorted(set(variants) - set(TABLE_1_VARIANTS))
+    if unknown or not variants:
+        raise ValueError(f"variants must be some of {', '.join(TABLE_1_VARIANTS)}; "
+                         f"got {', '.join(unknown) or 'none'}")
     device = resolve_device(device)
     amp = resolve_amp(amp, device)
+    evaluation = {"pairs": limit, "size": list(eval_size), "range": [0, 192], "motorcycle": motorcycle}
     held_out = make_dataset("synthetic", split="val", size=limit, seed=train_options.get("seed", 0),
                             synthetic=SyntheticConfig(height=eval_size[0], width=eval_size[1], max_disp=192))
     real_pair = motorcycle_pair() if motorcycle else None
-    rows = []
-    for features, matching, label in VARIANTS:
-        folder = os.path.join(out_dir, _name(features, matching))
+    for name, (features, matching, label) in TABLE_1_VARIANTS.items():
+        if name not in variants:
+            continue
+        folder = os.path.join(out_dir, name)
         config = TrainConfig(out_dir=folder, model=width, features=features, matching=matching,
                              steps=steps if steps is not None else 10**9, resume="auto", device=str(device), amp=amp,
                              progress=progress, **train_options)
         seconds = _train_variant(config, time_limit)
         checkpoint = os.path.join(folder, "checkpoint.pt")
         state = read_checkpoint(checkpoint)
-        model, _ = load_checkpoint(checkpoint, device, state=state)
-        synthetic = evaluate(model, held_out, device, 192, amp, limit, progress=progress)
-        real = None
-        if real_pair is not None:
-            left, right, gt, valid = real_pair
-            pred = predict_disparity(model, left[None].to(device), right[None].to(device), amp)[0].cpu()
-            real = disparity_metrics(pred, gt, valid > 0, thresholds=(2,))
-        rows.append({"variant": label, "features": features, "matching": matching, "params": count_parameters(model),
-                     "steps": state["step"], "train_seconds": seconds, "synthetic": synthetic,
-                     "motorcycle": {"epe": real["epe"], "bad_2": real["bad_2"]} if real else None,
-                     "forward_s": _forward_seconds(model, *held_out[0][:2], device, amp),
-                     "paper": TABLE_1[(features, matching)]})
+        row = _read_json(os.path.join(folder, "row.json"))
+        if row is None or row["steps"] != state["step"] or row["eval"] != evaluation:
+            model, _ = load_checkpoint(checkpoint, device, state=state)
+            row = {"variant": label, "features": features, "matching": matching,
+                   "params": count_parameters(model), "steps": state["step"], "train_seconds": seconds,
+                   "eval": evaluation,
+                   "synthetic": evaluate(model, held_out, device, 192, amp, limit, progress=progress),
+                   "motorcycle": _motorcycle_metrics(model, real_pair, device, amp) if real_pair else None,
+                   "forward_s": _forward_seconds(model, *held_out[0][:2], device, amp),
+                   "paper": TABLE_1[(features, matching)]}
+            _write_json(os.path.join(folder, "row.json"), row)
+        rows = _finished_rows(out_dir, evaluation)
         report = {"width": width, "device": str(device), "amp": amp,
-                  "budget": {"steps": steps, "time_limit": time_limit},
-                  "eval": {"pairs": limit, "size": list(eval_size), "range": [0, 192]},
+                  "budget": {"steps": steps, "time_limit": time_limit}, "eval": evaluation,
                   "train": {k: v for k, v in dataclasses.asdict(config).items()
                             if k not in ("out_dir", "features", "matching", "resume", "extra")},
                   "rows": rows}
-        with open(os.path.join(out_dir, "table.json"), "w") as f:
-            json.dump(report, f, indent=1)
-        with open(os.path.join(out_dir, "table.md"), "w") as f:
-            f.write(markdown_table(report) + "\n")
+        _write_json(os.path.join(out_dir, "table.json"), report)
+        _write_text(os.path.join(out_dir, "table.md"), markdown_table(report) + "\n")
     return rows
+
+
+def _motorcycle_metrics(model, real_pair, device, amp):
+    left, right, gt, valid = real_pair
+    pred = predict_disparity(model, left[None].to(device), right[None].to(device), amp)[0].cpu()
+    real = disparity_metrics(pred, gt, valid > 0, thresholds=(2,))
+    return {"epe": real["epe"], "bad_2": real["bad_2"]}
+
+
+def _finished_rows(out_dir, evaluation):
+    """The rows of every variant evaluated in out_dir the given way, in Table 1's order."""
+    rows = (_read_json(os.path.join(out_dir, name, "row.json")) for name in TABLE_1_VARIANTS)
+    return [row for row in rows if row is not None and row["eval"] == evaluation]
 
 
 def markdown_table(report):

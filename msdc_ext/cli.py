@@ -22,7 +22,7 @@ from .data.datasets import DATASETS, make_dataset, motorcycle_pair
 from .data.synthetic import SyntheticConfig
 from .inference import BUNDLED_WEIGHTS, DISPARITY_BANDS, evaluate, load_checkpoint, predict_disparity
 from .metrics import disparity_metrics
-from .paper import INFERENCE_SECONDS
+from .paper import INFERENCE_SECONDS, TABLE_1_VARIANTS
 from .runtime import AMP_MODES, progress_bar, resolve_amp, resolve_device
 
 TRAIN_EXAMPLE = """example, a run that trains on 2 CPU cores (the compact network at the paper's range):
@@ -175,7 +175,7 @@ def ablation(args):
 
     run_ablation(args.model_width, args.out_dir, steps=args.steps, time_limit=args.time_limit, limit=args.limit,
                  eval_size=tuple(args.eval_size), device=args.device, amp=args.amp, progress=args.progress,
-                 motorcycle=args.motorcycle,
+                 motorcycle=args.motorcycle, variants=args.variants,
                  crop=tuple(args.crop), max_disp=args.max_disp, batch_size=args.batch_size, workers=args.workers,
                  seed=args.seed,
                  val_size=0, tensorboard=False, log_every=args.log_every, checkpoint_every=args.checkpoint_every)
@@ -316,6 +316,9 @@ def build_parser():
     sub.add_argument("--eval-size", type=int, nargs=2, default=[384, 768], metavar=("HEIGHT", "WIDTH"),
                      help="size of the held-out synthetic pairs")
     sub.add_argument("--out-dir", default="runs/ablation", help="one folder per variant, and table.md / table.json")
+    sub.add_argument("--variants", nargs="+", default=list(TABLE_1_VARIANTS), choices=TABLE_1_VARIANTS,
+                     metavar="VARIANT", help=f"the variants to train here (of {', '.join(TABLE_1_VARIANTS)}); "
+                                             "runs given disjoint variants and one --out-dir fill one table")
     defaults = TrainConfig()  # the training options the variants share, with train's defaults
     sub.add_argument("--crop", type=int, nargs=2, default=list(defaults.crop), metavar=("HEIGHT", "WIDTH"),
                      help="training crop")

@@ -20,7 +20,7 @@ def table(folder):
 def test_ablation_end_to_end_then_resumed(tmp_path, capsys):
     cli.main(["ablation", "--steps", "20", *TINY, "--out-dir", str(tmp_path)])
     report = table(tmp_path)
-    assert [(r["features"], r["matching"]) for r in report["rows"]] == [v[:2] for v in ablation.VARIANTS]
+    assert [(r["features"], r["matching"]) for r in report["rows"]] == [v[:2] for v in paper.TABLE_1_VARIANTS.values()]
     for row in report["rows"]:
         assert row["steps"] == 20 and row["params"] > 3e5 and row["forward_s"] > 0 and row["train_seconds"] > 0
         assert all(math.isfinite(row["synthetic"][k]) for k in ("epe", "bad_1", "bad_3", "bad_5", "rms"))
@@ -52,3 +52,24 @@ def test_a_run_cut_short_keeps_its_finished_rows(tmp_path, monkeypatch):
     assert len(rows) == 2 and rows[1]["motorcycle"] is None
     with pytest.raises(SystemExit):  # exactly one budget
         cli.main(["ablation", *TINY, "--out-dir", str(tmp_path)])
+
+
+def test_runs_of_disjoint_variants_fill_one_table(tmp_path, monkeypatch, capsys):
+    out = ["--steps", "1", *TINY, "--no-motorcycle", "--out-dir", str(tmp_path)]
+    cli.main(["ablation", *out, "--variants", "multiscale2d_multiscale3d"])
+    cli.main(["ablation", *out, "--variants", "single2d_single3d"])
+    assert [r["variant"] for r in table(tmp_path)["rows"]] == ["Single scale 2D and 3D conv", "MSDC-Net"]
+    # a finished variant keeps its row: run again, it is neither trained nor evaluated again
+    evaluated = []
+    monkeypatch.setattr(ablation, "evaluate", lambda *args, **kwargs: evaluated.append(args))
+    cli.main(["ablation", *out, "--variants", "multiscale2d_multiscale3d"])
+    assert evaluated == [] and len(table(tmp_path)["rows"]) == 2
+    # rows evaluated another way are not mixed into the table
+    monkeypatch.undo()
+    cli.main(["ablation", *out, "--variants", "multiscale2d_multiscale3d", "--limit", "2"])
+    rows = table(tmp_path)["rows"]
+    assert [r["variant"] for r in rows] == ["MSDC-Net"] and rows[0]["eval"]["pairs"] == 2
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as error:
+        cli.main(["ablation", *out, "--variants", "msdcnet"])
+    assert error.value.code == 2 and "--variants: invalid choice: 'msdcnet'" in capsys.readouterr().err
