@@ -5,8 +5,9 @@
 
 Each JSON file holds one run: {"card", "torch", "cuda", "date", "commit", "command", "note" (optional), "kind",
 "results": [rows]}. kind "ops" rows are bench_ops.py rows, "accuracy" rows benchmarks/accuracy.py's; "gwc_timing",
-"train_step", "op_share", "ddp" and "training_stability" rows are the small rows the renderers below read. Output
-depends only on the files, read in sorted order.
+"train_step", "op_share", "ddp" and "training_stability" rows are the small rows the renderers below read; kind
+"ablation" results are the table.json of `python -m msdc_ext ablation`. Output depends only on the files, read in
+sorted order.
 """
 import argparse
 import json
@@ -186,7 +187,14 @@ def accuracy_detail(src):
                    band(r["metrics"], "band_96_192")] for r in src["results"]])
 
 
+def ablation_detail(src):
+    from msdc_ext.ablation import markdown_table  # the table `python -m msdc_ext ablation` prints
+
+    return markdown_table(src["results"]).split("\n")
+
+
 SECTIONS = [("accuracy", "Accuracy against classical stereo", accuracy_detail),
+            ("ablation", "The paper's Table 1: the four variants trained alike", ablation_detail),
             ("ops", "Every implementation", ops_detail), ("gwc_timing", "gwc_volume's time split", gwc_detail),
             ("train_step", "MSDC-Net training step", train_detail),
             ("op_share", "op_share: the two fused ops alone at the model's shapes", op_share_detail),

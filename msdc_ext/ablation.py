@@ -150,20 +150,32 @@ def _finished_rows(out_dir, evaluation):
 
 
 def markdown_table(report):
-    """Table 1's columns for our rows and the paper's, from a table.json report."""
+    """Table 1's columns for our rows and the paper's, from a table.json report, and a sentence on
+    whether the two rank the variants alike."""
     lines = [f"Width {report['width']}, {report['device']}, amp {report['amp']}; held-out synthetic pairs: "
              f"{report['eval']['pairs']} at {report['eval']['size'][1]}x{report['eval']['size'][0]}, 0-192 px. "
              "Paper: Scene Flow test set, after 50 epochs of Scene Flow; its own times (it trained on 1080 Tis).", "",
              "| variant | source | >1 px | >3 px | >5 px | MAE (EPE) | RMS | params | time (s) | steps | "
-             "Motorcycle EPE | Motorcycle >2 px |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "training min | Motorcycle EPE | Motorcycle >2 px |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for row in report["rows"]:
         s, p = row["synthetic"], row["paper"]
         real = row["motorcycle"]
         real = f"{real['epe']:.2f} | {real['bad_2']:.1f} %" if real else "– | –"
         lines.append(f"| {row['variant']} | ours | {s['bad_1']:.1f} % | {s['bad_3']:.1f} % | {s['bad_5']:.1f} % | "
                      f"{s['epe']:.2f} | {s['rms']:.2f} | {row['params'] / 1e6:.2f}M | {row['forward_s']:.2f} | "
-                     f"{row['steps']} | {real} |")
+                     f"{row['steps']} | {row['train_seconds'] / 60:.0f} | {real} |")
         lines.append(f"| | paper | {p['bad_1']} % | {p['bad_3']} % | {p['bad_5']} % | {p['mae']} | {p['rms']} | "
-                     f"{p['params'] / 1e6:.1f}M | {p['time_s']} | | | |")
+                     f"{p['params'] / 1e6:.1f}M | {p['time_s']} | | | | |")
+    if len(report["rows"]) > 1:
+        lines += ["", ranking(report["rows"])]
     return "\n".join(lines)
+
+
+def ranking(rows):
+    """Whether our EPE ranks the rows as the paper's MAE does, in one sentence."""
+    ours = [row["variant"] for row in sorted(rows, key=lambda row: row["synthetic"]["epe"])]
+    papers = [row["variant"] for row in sorted(rows, key=lambda row: row["paper"]["mae"])]
+    verdict = "the same order as the paper's MAE" if ours == papers else (
+        "not the paper's order, which is " + " < ".join(papers))
+    return f"Ranked by EPE, best first: {' < '.join(ours)}: {verdict}."

@@ -73,3 +73,13 @@ def test_runs_of_disjoint_variants_fill_one_table(tmp_path, monkeypatch, capsys)
     with pytest.raises(SystemExit) as error:
         cli.main(["ablation", *out, "--variants", "msdcnet"])
     assert error.value.code == 2 and "--variants: invalid choice: 'msdcnet'" in capsys.readouterr().err
+
+
+def test_the_ranking_sentence_says_whether_it_agrees_with_the_paper():
+    def row(variant, epe, mae):
+        return {"variant": variant, "synthetic": {"epe": epe}, "paper": {"mae": mae}}
+
+    assert ablation.ranking([row("A", 3.0, 7.34), row("B", 1.0, 1.6)]) == (
+        "Ranked by EPE, best first: B < A: the same order as the paper's MAE.")
+    assert ablation.ranking([row("A", 1.0, 7.34), row("B", 2.0, 3.6), row("C", 3.0, 1.6)]) == (
+        "Ranked by EPE, best first: A < B < C: not the paper's order, which is C < B < A.")
