@@ -11,6 +11,8 @@ import random
 import numpy as np
 import torch
 
+from .data.io import write_atomically
+
 __all__ = ["save_checkpoint", "read_checkpoint", "export_weights", "rng_state", "set_rng_state",
            "describe_model", "check_same_model"]
 
@@ -35,17 +37,14 @@ def set_rng_state(state):
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def _atomic_save(state, path):
-    """torch.save to a temporary file in the same folder, then a rename: a crash mid-write leaves
-    the previous file intact."""
-    temporary = f"{path}.tmp.{os.getpid()}"
-    torch.save(state, temporary)
-    os.replace(temporary, path)
+def _save(state, path):
+    """torch.save, written whole or not at all: a crash mid-write keeps the previous file."""
+    write_atomically(path, lambda temporary: torch.save(state, temporary))
 
 
 def save_checkpoint(path, model, optimizer, scaler, step, config):
     """The whole training state; `config` is a dict (the run's TrainConfig as a dict)."""
-    _atomic_save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+    _save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                   "scaler": scaler.state_dict() if scaler is not None else None, "step": step,
                   "rng": rng_state(), "config": dict(config)}, path)
 
@@ -104,4 +103,4 @@ def export_weights(checkpoint_path, weights_path):
     weights, a sixth of the checkpoint), with its config and step."""
     state = read_checkpoint(checkpoint_path)
     model = {k: v.half() if v.is_floating_point() else v for k, v in state["model"].items()}
-    _atomic_save({"model": model, "config": state["config"], "step": state.get("step")}, weights_path)
+    _save({"model": model, "config": state["config"], "step": state.get("step")}, weights_path)

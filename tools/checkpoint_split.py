@@ -14,6 +14,7 @@ import os
 import sys
 
 from msdc_ext.checkpoint import read_checkpoint
+from msdc_ext.data.io import write_atomically
 
 MANIFEST = "manifest.json"
 
@@ -55,10 +56,12 @@ def join(folder, checkpoint):
         raise ValueError(f"the parts in {folder} do not add up to the checkpoint that was split "
                          f"({len(data)} of {manifest['bytes']} bytes, or a different checksum)")
     os.makedirs(os.path.dirname(checkpoint) or ".", exist_ok=True)
-    temporary = f"{checkpoint}.tmp.{os.getpid()}"
-    with open(temporary, "wb") as f:
-        f.write(data)
-    os.replace(temporary, checkpoint)
+
+    def write(temporary):
+        with open(temporary, "wb") as f:
+            f.write(data)
+
+    write_atomically(checkpoint, write)
 
 
 def main():

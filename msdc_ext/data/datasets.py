@@ -216,9 +216,7 @@ class Synthetic(Dataset):
         pair = render_stereo_pair(seed, self.config)
         keep = ("left", "right", "disparity", "valid", "right_disparity", "right_valid")
         arrays = {k: pair[k].numpy().astype(np.float16) if k in ("left", "right") else pair[k].numpy() for k in keep}
-        temporary = f"{path}.{os.getpid()}.tmp.npz"
-        np.savez(temporary, **arrays)
-        os.replace(temporary, path)
+        io.write_atomically(path, lambda temporary: np.savez(temporary, **arrays), suffix=".npz")
         return pair
 
     def __getitem__(self, index):

@@ -9,12 +9,22 @@ import numpy as np
 import torch
 
 __all__ = [
+    "write_atomically",
     "read_pfm", "write_pfm", "read_kitti_disparity", "write_kitti_disparity", "read_middlebury_disparity",
     "read_kitti_object_map", "read_image", "image_tensor", "write_npy", "colorize_disparity", "colorize_error",
     "write_png",
 ]
 
 _KITTI_SCALE = 256.0
+
+
+def write_atomically(path, write, suffix=""):
+    """`write(temporary_path)` into the same folder, then a rename over `path`: a crash mid-write
+    leaves the previous file intact, and a reader never sees half a file. `suffix` ends the
+    temporary name, for writers that add their own extension (np.savez's .npz)."""
+    temporary = f"{path}.{os.getpid()}.tmp{suffix}"
+    write(temporary)
+    os.replace(temporary, path)
 
 
 def _cv2():
