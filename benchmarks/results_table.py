@@ -4,10 +4,11 @@
     python benchmarks/results_table.py --check   # exit 1 if RESULTS.md differs from what this would write
 
 Each JSON file holds one run: {"card", "torch", "cuda", "date", "commit", "command", "note" (optional), "kind",
-"results": [rows]}. kind "ops" rows are bench_ops.py rows, "accuracy" rows benchmarks/accuracy.py's; "gwc_timing",
-"train_step", "op_share", "ddp" and "training_stability" rows are the small rows the renderers below read; kind
-"ablation" results are the table.json of `python -m msdc_ext ablation`. Output depends only on the files, read in
-sorted order.
+"results"}. "results" is a list of rows: bench_ops.py's for kind "ops", benchmarks/accuracy.py's for "accuracy", and
+for "gwc_timing", "train_step", "op_share", "ddp" and "training_stability" the small rows the renderers below read.
+For kind "ablation" it is the table.json that `python -m msdc_ext ablation` writes, rendered by that command's own
+`msdc_ext.ablation.markdown_table` (so rendering needs the package installed). Output depends only on the files,
+read in sorted order, and on that table format.
 """
 import argparse
 import json
@@ -25,11 +26,13 @@ HOW_TO = """\
 python benchmarks/bench_ops.py --device cpu --json cpu_ops.json   # every op on the CPU, against its PyTorch paths
 bash benchmarks/gpu_suite.sh build test bench sanitize            # on a GPU machine; bench_ops.py JSON under $OUT
 bash benchmarks/gpu_suite.sh build timing                         # gwc_volume's time split (bench_gwc_timing.py)
-python benchmarks/bench_train.py --json train.json                # the MSDC-Net training step, configs a-d
+python benchmarks/bench_train.py --json train.json                # the MSDC-Net training step, configs a-j
+python -m msdc_ext ablation --width compact --time-limit 3600     # Table 1's variants (the ablation source's command)
 python benchmarks/results_table.py                                # then rewrite this page
 ```
 
-To add figures, put the benchmark's rows (bench_ops.py's `results`, bench_train.py's `steps`) in
+To add figures, put the benchmark's rows (bench_ops.py's `results`, bench_train.py's `steps`, or the whole
+`table.json` of `python -m msdc_ext ablation`) in
 `benchmarks/results/<card>_<content>.json` with the fields above: card, torch, cuda, date, the short hash of the
 commit measured, the exact command, an optional one-sentence note, and kind. Replace the file that held the same
 figures instead of adding one beside it, then run the generator; `--check` (run by the tests) fails while this

@@ -3,14 +3,18 @@ MSDC-Net the same way (the same synthetic data, seed, crops, schedule and budget
 the same held-out synthetic pairs and on the Middlebury Motorcycle pair (read only), and writes
 Table 1's columns, with the paper's figures beside ours, as Markdown and JSON.
 
-Each variant trains in <out_dir>/<variant>/ with --resume auto and keeps its evaluated row in
-<out_dir>/<variant>/row.json. The table is rewritten from every finished row in <out_dir> after
-each variant, so a run that is cut short keeps its finished rows, a second run goes on where the
-first stopped, and processes given disjoint `variants` (one per core or GPU) fill one table. The
-budget is --steps per variant, or --time-limit seconds of training per variant (the seconds spent
-are kept in <out_dir>/<variant>/budget.json).
+Each variant trains in <out_dir>/<variant>/ with --resume auto and keeps its evaluated row, with
+the setup that made it, in <out_dir>/<variant>/row.json. After each variant the table is rewritten
+from every row in <out_dir> of the same setup, so a run that is cut short keeps its finished rows,
+a second run goes on where the first stopped, and processes given disjoint `variants` fill one
+table (for example one process per core, each with OMP_NUM_THREADS=1, so that each variant's times
+are those of one core). A variant's folder is locked while it trains, and a checkpoint trained with
+other options is refused. The budget is --steps per variant, or --time-limit seconds of training per
+variant (the seconds spent are kept in <out_dir>/<variant>/budget.json).
 """
+import contextlib
 import dataclasses
+import fcntl
 import json
 import os
 import statistics
@@ -21,6 +25,7 @@ import torch
 from .checkpoint import read_checkpoint
 from .config import TrainConfig
 from .data.datasets import make_dataset, motorcycle_pair
+from .data.io import write_atomically
 from .data.synthetic import SyntheticConfig
 from .inference import evaluate, load_checkpoint, predict_disparity
 from .metrics import disparity_metrics
@@ -29,25 +34,71 @@ from .paper import TABLE_1, TABLE_1_VARIANTS
 from .runtime import resolve_amp, resolve_device
 from .train import train
 
-__all__ = ["run_ablation", "markdown_table"]
+__all__ = ["run_ablation", "markdown_table", "ranking"]
+
+# TrainConfig fields that say where a run writes, how it reports and how long it runs, not how it
+# trains: rows (and checkpoints) that differ only in these belong to one table
+_BOOKKEEPING = {"out_dir", "resume", "extra", "steps", "time_limit", "device", "workers", "log_every", "eval_every",
+                "checkpoint_every", "image_every", "tensorboard", "progress", "val_size"}
+
 
 def _read_json(path):
     if not os.path.isfile(path):
         return None
     with open(path) as f:
-        return json.load(f)
+        try:
+            return json.load(f)
+        except json.JSONDecodeError as error:
+            raise ValueError(f"{path} is not a JSON file of python -m msdc_ext ablation ({error})") from None
 
 
 def _write_text(path, text):
-    """Written whole or not at all: other processes of the same table read these files."""
-    temporary = f"{path}.{os.getpid()}.tmp"
-    with open(temporary, "w") as f:
-        f.write(text)
-    os.replace(temporary, path)
+    def write(temporary):
+        with open(temporary, "w") as f:
+            f.write(text)
+
+    write_atomically(path, write)  # other processes of the same table read these files
 
 
 def _write_json(path, content):
     _write_text(path, json.dumps(content, indent=1))
+
+
+@contextlib.contextmanager
+def _locked(path, wait):
+    """An exclusive lock on the file at `path` for the block; without `wait`, a lock held by another
+    process is a ValueError."""
+    with open(path, "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        except BlockingIOError:
+            raise ValueError(f"{os.path.dirname(path)} is in use by another process ({path} is locked); "
+                             "give each process its own --variants") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _training_options(config):
+    """The fields of a config dict that say how it trains, as JSON would store them."""
+    return json.loads(json.dumps({k: v for k, v in config.items() if k not in _BOOKKEEPING}))
+
+
+def _check_trained_as(path, saved_config, config):
+    saved, wanted = _training_options(saved_config), _training_options(config)
+    changed = [f"{key} {saved.get(key)!r} -> {value!r}" for key, value in wanted.items() if saved.get(key) != value]
+    if changed:
+        raise ValueError(f"checkpoint {path!r} was trained with other options ({', '.join(changed)}); run with the "
+                         "options it was trained with, or give another --out-dir")
+
+
+def _setup(config, budget, evaluation, device):
+    """What a row of the table depends on: the training options that all variants share, the
+    budget, the evaluation and the kind of device."""
+    shared = {k: v for k, v in _training_options(dataclasses.asdict(config)).items()
+              if k not in ("features", "matching")}
+    return {"train": shared, "budget": budget, "eval": evaluation, "device": device.type}
 
 
 def _spent_seconds(folder):
@@ -64,9 +115,11 @@ def _train_variant(config, time_limit):
             return spent
         config = dataclasses.replace(config, time_limit=remaining)
     start = time.perf_counter()
-    train(config)
-    spent += time.perf_counter() - start
-    _write_json(os.path.join(config.out_dir, "budget.json"), {"seconds": spent})
+    try:
+        train(config)
+    finally:  # a run cut short has spent its seconds too
+        spent += time.perf_counter() - start
+        _write_json(os.path.join(config.out_dir, "budget.json"), {"seconds": spent})
     return spent
 
 
@@ -88,22 +141,23 @@ def _forward_seconds(model, left, right, device, amp, repeats=3):
 def run_ablation(width="compact", out_dir="runs/ablation", steps=None, time_limit=None, limit=64,
                  eval_size=(384, 768), device="", amp="auto", progress=True, motorcycle=True,
                  variants=tuple(TABLE_1_VARIANTS), **train_options):
-    """Trains and evaluates the given variants (names from paper.TABLE_1_VARIANTS); returns the
-    table's rows (also written to <out_dir>/table.json and table.md after each variant), which
-    include the rows that other runs finished in out_dir with the same evaluation.
-    `motorcycle=False` leaves out the Motorcycle columns (for a quick run)."""
+    """Trains and evaluates the given variants (names from paper.TABLE_1_VARIANTS, taken in Table
+    1's order); returns the table's report, also written to <out_dir>/table.json and table.md
+    after each variant, whose rows include those that other runs finished in out_dir with the same
+    setup. `motorcycle=False` leaves out the Motorcycle columns (for a quick run)."""
     if (steps is None) == (time_limit is None):
         raise ValueError("give exactly one budget per variant: steps or time_limit")
-    unknown = sorted(set(variants) - set(TABLE_1_VARIANTS))
-    if unknown or not variants:
-        raise ValueError(f"variants must be some of {', '.join(TABLE_1_VARIANTS)}; "
-                         f"got {', '.join(unknown) or 'none'}")
+    if isinstance(variants, str) or not variants or set(variants) - set(TABLE_1_VARIANTS):
+        raise ValueError(f"variants must be a list of some of {', '.join(TABLE_1_VARIANTS)}; got {variants!r}")
     device = resolve_device(device)
     amp = resolve_amp(amp, device)
-    evaluation = {"pairs": limit, "size": list(eval_size), "range": [0, 192], "motorcycle": motorcycle}
-    held_out = make_dataset("synthetic", split="val", size=limit, seed=train_options.get("seed", 0),
+    seed = train_options.get("seed", 0)
+    evaluation = {"pairs": limit, "size": list(eval_size), "range": [0, 192], "seed": seed, "motorcycle": motorcycle}
+    budget = {"steps": steps, "time_limit": time_limit}
+    held_out = make_dataset("synthetic", split="val", size=limit, seed=seed,
                             synthetic=SyntheticConfig(height=eval_size[0], width=eval_size[1], max_disp=192))
     real_pair = motorcycle_pair() if motorcycle else None
+    os.makedirs(out_dir, exist_ok=True)
     for name, (features, matching, label) in TABLE_1_VARIANTS.items():
         if name not in variants:
             continue
@@ -111,29 +165,31 @@ def run_ablation(width="compact", out_dir="runs/ablation", steps=None, time_limi
         config = TrainConfig(out_dir=folder, model=width, features=features, matching=matching,
                              steps=steps if steps is not None else 10**9, resume="auto", device=str(device), amp=amp,
                              progress=progress, **train_options)
-        seconds = _train_variant(config, time_limit)
-        checkpoint = os.path.join(folder, "checkpoint.pt")
-        state = read_checkpoint(checkpoint)
-        row = _read_json(os.path.join(folder, "row.json"))
-        if row is None or row["steps"] != state["step"] or row["eval"] != evaluation:
-            model, _ = load_checkpoint(checkpoint, device, state=state)
-            row = {"variant": label, "features": features, "matching": matching,
-                   "params": count_parameters(model), "steps": state["step"], "train_seconds": seconds,
-                   "eval": evaluation,
-                   "synthetic": evaluate(model, held_out, device, 192, amp, limit, progress=progress),
-                   "motorcycle": _motorcycle_metrics(model, real_pair, device, amp) if real_pair else None,
-                   "forward_s": _forward_seconds(model, *held_out[0][:2], device, amp),
-                   "paper": TABLE_1[(features, matching)]}
-            _write_json(os.path.join(folder, "row.json"), row)
-        rows = _finished_rows(out_dir, evaluation)
-        report = {"width": width, "device": str(device), "amp": amp,
-                  "budget": {"steps": steps, "time_limit": time_limit}, "eval": evaluation,
-                  "train": {k: v for k, v in dataclasses.asdict(config).items()
-                            if k not in ("out_dir", "features", "matching", "resume", "extra")},
-                  "rows": rows}
-        _write_json(os.path.join(out_dir, "table.json"), report)
-        _write_text(os.path.join(out_dir, "table.md"), markdown_table(report) + "\n")
-    return rows
+        setup = _setup(config, budget, evaluation, device)
+        os.makedirs(folder, exist_ok=True)
+        with _locked(os.path.join(folder, "lock"), wait=False):
+            checkpoint = os.path.join(folder, "checkpoint.pt")
+            if os.path.isfile(checkpoint):  # before --time-limit skips a spent budget, and train's own checks
+                _check_trained_as(checkpoint, read_checkpoint(checkpoint)["config"], dataclasses.asdict(config))
+            seconds = _train_variant(config, time_limit)
+            state = read_checkpoint(checkpoint)
+            row = _read_json(os.path.join(folder, "row.json"))
+            if not isinstance(row, dict) or row.get("setup") != setup or row.get("steps") != state["step"]:
+                model, _ = load_checkpoint(checkpoint, device, state=state)
+                row = {"variant": label, "features": features, "matching": matching,
+                       "params": count_parameters(model), "steps": state["step"], "train_seconds": seconds,
+                       "setup": setup,
+                       "synthetic": evaluate(model, held_out, device, 192, amp, limit, progress=progress),
+                       "motorcycle": _motorcycle_metrics(model, real_pair, device, amp) if real_pair else None,
+                       "forward_s": _forward_seconds(model, *held_out[0][:2], device, amp),
+                       "paper": TABLE_1[(features, matching)]}
+                _write_json(os.path.join(folder, "row.json"), row)
+        with _locked(os.path.join(out_dir, "table.lock"), wait=True):  # one writer at a time sees every row
+            report = {"width": width, "device": str(device), "amp": amp, "budget": budget, "eval": evaluation,
+                      "train": setup["train"], "rows": _finished_rows(out_dir, setup)}
+            _write_json(os.path.join(out_dir, "table.json"), report)
+            _write_text(os.path.join(out_dir, "table.md"), markdown_table(report) + "\n")
+    return report
 
 
 def _motorcycle_metrics(model, real_pair, device, amp):
@@ -143,10 +199,10 @@ def _motorcycle_metrics(model, real_pair, device, amp):
     return {"epe": real["epe"], "bad_2": real["bad_2"]}
 
 
-def _finished_rows(out_dir, evaluation):
-    """The rows of every variant evaluated in out_dir the given way, in Table 1's order."""
+def _finished_rows(out_dir, setup):
+    """The rows of every variant in out_dir made with the given setup, in Table 1's order."""
     rows = (_read_json(os.path.join(out_dir, name, "row.json")) for name in TABLE_1_VARIANTS)
-    return [row for row in rows if row is not None and row["eval"] == evaluation]
+    return [row for row in rows if isinstance(row, dict) and row.get("setup") == setup]
 
 
 def markdown_table(report):
@@ -164,7 +220,7 @@ def markdown_table(report):
         real = f"{real['epe']:.2f} | {real['bad_2']:.1f} %" if real else "– | –"
         lines.append(f"| {row['variant']} | ours | {s['bad_1']:.1f} % | {s['bad_3']:.1f} % | {s['bad_5']:.1f} % | "
                      f"{s['epe']:.2f} | {s['rms']:.2f} | {row['params'] / 1e6:.2f}M | {row['forward_s']:.2f} | "
-                     f"{row['steps']} | {row['train_seconds'] / 60:.0f} | {real} |")
+                     f"{row['steps']} | {row['train_seconds'] / 60:.1f} | {real} |")
         lines.append(f"| | paper | {p['bad_1']} % | {p['bad_3']} % | {p['bad_5']} % | {p['mae']} | {p['rms']} | "
                      f"{p['params'] / 1e6:.1f}M | {p['time_s']} | | | | |")
     if len(report["rows"]) > 1:
@@ -175,7 +231,7 @@ def markdown_table(report):
 def ranking(rows):
     """Whether our EPE ranks the rows as the paper's MAE does, in one sentence."""
     ours = [row["variant"] for row in sorted(rows, key=lambda row: row["synthetic"]["epe"])]
-    papers = [row["variant"] for row in sorted(rows, key=lambda row: row["paper"]["mae"])]
-    verdict = "the same order as the paper's MAE" if ours == papers else (
-        "not the paper's order, which is " + " < ".join(papers))
+    paper_order = [row["variant"] for row in sorted(rows, key=lambda row: row["paper"]["mae"])]
+    verdict = "the same order as the paper's MAE" if ours == paper_order else (
+        "not the paper's order, which is " + " < ".join(paper_order))
     return f"Ranked by EPE, best first: {' < '.join(ours)}: {verdict}."

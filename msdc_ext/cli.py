@@ -173,14 +173,13 @@ def bench(args):
 def ablation(args):
     from .ablation import markdown_table, run_ablation  # it trains: loaded only for this command
 
-    run_ablation(args.model_width, args.out_dir, steps=args.steps, time_limit=args.time_limit, limit=args.limit,
-                 eval_size=tuple(args.eval_size), device=args.device, amp=args.amp, progress=args.progress,
-                 motorcycle=args.motorcycle, variants=args.variants,
-                 crop=tuple(args.crop), max_disp=args.max_disp, batch_size=args.batch_size, workers=args.workers,
-                 seed=args.seed,
-                 val_size=0, tensorboard=False, log_every=args.log_every, checkpoint_every=args.checkpoint_every)
-    with open(os.path.join(args.out_dir, "table.json")) as f:
-        print(markdown_table(json.load(f)))
+    report = run_ablation(
+        args.model_width, args.out_dir, steps=args.steps, time_limit=args.time_limit, limit=args.limit,
+        eval_size=tuple(args.eval_size), device=args.device, amp=args.amp, progress=args.progress,
+        motorcycle=args.motorcycle, variants=args.variants, crop=tuple(args.crop), max_disp=args.max_disp,
+        batch_size=args.batch_size, workers=args.workers, seed=args.seed, val_size=0, tensorboard=False,
+        log_every=args.log_every, checkpoint_every=args.checkpoint_every)
+    print(markdown_table(report))
 
 
 def _train_config(args):
@@ -317,8 +316,9 @@ def build_parser():
                      help="size of the held-out synthetic pairs")
     sub.add_argument("--out-dir", default="runs/ablation", help="one folder per variant, and table.md / table.json")
     sub.add_argument("--variants", nargs="+", default=list(TABLE_1_VARIANTS), choices=TABLE_1_VARIANTS,
-                     metavar="VARIANT", help=f"the variants to train here (of {', '.join(TABLE_1_VARIANTS)}); "
-                                             "runs given disjoint variants and one --out-dir fill one table")
+                     metavar="VARIANT", help="the variants to train here, in Table 1's order (of "
+                                             f"{', '.join(TABLE_1_VARIANTS)}); runs given disjoint variants and "
+                                             "one --out-dir fill one table")
     defaults = TrainConfig()  # the training options the variants share, with train's defaults
     sub.add_argument("--crop", type=int, nargs=2, default=list(defaults.crop), metavar=("HEIGHT", "WIDTH"),
                      help="training crop")

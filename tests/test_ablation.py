@@ -7,7 +7,7 @@ import pytest
 
 from msdc_ext import ablation, cli, paper
 
-# the command of the CI check (--width compact --steps 20 --limit 4), at a small crop and range
+# the CI-sized command (--width compact --steps 20 --limit 4), at a small crop and range
 TINY = ["--width", "compact", "--limit", "4", "--crop", "32", "64", "--max-disp", "32", "--batch-size", "2",
         "--eval-size", "64", "128", "--workers", "0", "--no-progress", "--log-every", "10", "--checkpoint-every", "10"]
 
@@ -59,20 +59,42 @@ def test_runs_of_disjoint_variants_fill_one_table(tmp_path, monkeypatch, capsys)
     cli.main(["ablation", *out, "--variants", "multiscale2d_multiscale3d"])
     cli.main(["ablation", *out, "--variants", "single2d_single3d"])
     assert [r["variant"] for r in table(tmp_path)["rows"]] == ["Single scale 2D and 3D conv", "MSDC-Net"]
-    # a finished variant keeps its row: run again, it is neither trained nor evaluated again
-    evaluated = []
-    monkeypatch.setattr(ablation, "evaluate", lambda *args, **kwargs: evaluated.append(args))
+    # a finished variant keeps its checkpoint and its row: run again, it is neither trained nor evaluated again
+    checkpoint = tmp_path / "multiscale2d_multiscale3d" / "checkpoint.pt"
+    trained = checkpoint.read_bytes()
+
+    def no_evaluation(*args, **kwargs):
+        raise AssertionError("a finished row was evaluated again")
+
+    monkeypatch.setattr(ablation, "evaluate", no_evaluation)
     cli.main(["ablation", *out, "--variants", "multiscale2d_multiscale3d"])
-    assert evaluated == [] and len(table(tmp_path)["rows"]) == 2
+    assert checkpoint.read_bytes() == trained and len(table(tmp_path)["rows"]) == 2
     # rows evaluated another way are not mixed into the table
     monkeypatch.undo()
     cli.main(["ablation", *out, "--variants", "multiscale2d_multiscale3d", "--limit", "2"])
     rows = table(tmp_path)["rows"]
-    assert [r["variant"] for r in rows] == ["MSDC-Net"] and rows[0]["eval"]["pairs"] == 2
+    assert [r["variant"] for r in rows] == ["MSDC-Net"] and rows[0]["setup"]["eval"]["pairs"] == 2
     capsys.readouterr()
     with pytest.raises(SystemExit) as error:
         cli.main(["ablation", *out, "--variants", "msdcnet"])
     assert error.value.code == 2 and "--variants: invalid choice: 'msdcnet'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="variants must be a list"):
+        ablation.run_ablation(steps=1, variants="single2d_single3d")
+
+
+def test_a_checkpoint_trained_otherwise_or_a_folder_in_use_is_refused(tmp_path, capsys):
+    out = [*TINY, "--no-motorcycle", "--out-dir", str(tmp_path), "--variants", "multiscale2d_multiscale3d"]
+    cli.main(["ablation", "--time-limit", "0.01", *out])
+    capsys.readouterr()
+    for budget in (["--time-limit", "0.01"], ["--steps", "1"]):  # a spent time budget trains nothing: still checked
+        with pytest.raises(SystemExit) as error:
+            cli.main(["ablation", *budget, *out, "--batch-size", "1"])
+        message = capsys.readouterr().err
+        assert error.value.code == 2 and "was trained with other options (batch_size 2 -> 1)" in message
+    with ablation._locked(str(tmp_path / "multiscale2d_multiscale3d" / "lock"), wait=False):
+        with pytest.raises(SystemExit) as error:
+            cli.main(["ablation", "--steps", "1", *out])
+    assert error.value.code == 2 and "is in use by another process" in capsys.readouterr().err
 
 
 def test_the_ranking_sentence_says_whether_it_agrees_with_the_paper():
