@@ -55,7 +55,12 @@ LIMITS = [
     "the same kernels as raw ops: that path is bound by the host's autograd and launch overhead, not by the GPU.",
     "Data-parallel scaling is measured only on the 2-core CPU with gloo (2 processes at 90.4 % efficiency); "
     "there is no multi-GPU figure.",
-    "bf16 training on the CPU is neither finite nor reproducible (4 of 6 short runs finite, none bitwise equal): "
+    "Table 1 at the compact width after 60 minutes of one CPU core a variant agrees with the paper at the top: "
+    "MSDC-Net first (EPE 12.43 px), the single-scale 2D module with the multi-scale 3D one second (12.92 px). The "
+    "two single-scale 3D variants run a third as many steps in that time (500 and 542, against 1160 and 1519) and "
+    "had not yet learned (36.43 and 36.79 px), so their order says nothing, and no row is near the paper's figures "
+    "after 50 epochs of Scene Flow.",
+        "bf16 training on the CPU is neither finite nor reproducible (4 of 6 short runs finite, none bitwise equal): "
     "oneDNN's bf16 conv3d weight gradient differs in 299 of 300 identical calls and is not finite in all 300, so "
     "`--amp auto` is fp32 there (20 of 20 runs finite and bitwise equal).",
 ]
@@ -70,7 +75,9 @@ NOT_MEASURED = [
     "(`python benchmarks/bench_ddp.py --nprocs 1 2 4 8 --json ddp.json`).",
     "The synthetic generator's throughput since its last change "
     "(`python benchmarks/bench_synthetic.py --pairs 24 --workers 0 2`).",
-    "concat_volume_conv3d on a GPU (`bash benchmarks/gpu_suite.sh build test-cuda bench-concat`), the training "
+    "Table 1 at the paper width, or from a longer budget (on a GPU: `python -m msdc_ext ablation --width paper "
+    "--time-limit 3600`).",
+        "concat_volume_conv3d on a GPU (`bash benchmarks/gpu_suite.sh build test-cuda bench-concat`), the training "
     "step's profile by layer kind (`bash benchmarks/gpu_suite.sh build profile`) and B=1 inference latency "
     "(`python -m msdc_ext bench --inference`).",
 ]
