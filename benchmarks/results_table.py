@@ -27,7 +27,7 @@ python benchmarks/bench_ops.py --device cpu --json cpu_ops.json   # every op on 
 bash benchmarks/gpu_suite.sh build test bench sanitize            # on a GPU machine; bench_ops.py JSON under $OUT
 bash benchmarks/gpu_suite.sh build timing                         # gwc_volume's time split (bench_gwc_timing.py)
 python benchmarks/bench_train.py --json train.json                # the MSDC-Net training step, configs a-j
-python -m msdc_ext ablation --width compact --time-limit 3600     # Table 1's variants (the ablation source's command)
+python -m msdc_ext ablation --width compact --time-limit 3600 --crop 128 256 --batch-size 4 --workers 0  # Table 1
 python benchmarks/results_table.py                                # then rewrite this page
 ```
 
@@ -55,9 +55,10 @@ LIMITS = [
     "the same kernels as raw ops: that path is bound by the host's autograd and launch overhead, not by the GPU.",
     "Data-parallel scaling is measured only on the 2-core CPU with gloo (2 processes at 90.4 % efficiency); "
     "there is no multi-GPU figure.",
-    "Table 1 at the compact width after 60 minutes of one CPU core a variant agrees with the paper at the top: "
+    "Table 1 at the compact width, after 60 minutes of one CPU core per variant, agrees with the paper at the top: "
     "MSDC-Net first (EPE 12.43 px), the single-scale 2D module with the multi-scale 3D one second (12.92 px). The "
-    "two single-scale 3D variants run a third as many steps in that time (500 and 542, against 1160 and 1519) and "
+    "two single-scale 3D variants run a third to a half as many steps in that time (500 and 542, against 1160 and "
+    "1519) and "
     "had not yet learned (36.43 and 36.79 px), so their order says nothing, and no row is near the paper's figures "
     "after 50 epochs of Scene Flow.",
         "bf16 training on the CPU is neither finite nor reproducible (4 of 6 short runs finite, none bitwise equal): "

@@ -87,7 +87,8 @@ def _training_options(config):
 
 def _check_trained_as(path, saved_config, config):
     saved, wanted = _training_options(saved_config), _training_options(config)
-    changed = [f"{key} {saved.get(key)!r} -> {value!r}" for key, value in wanted.items() if saved.get(key) != value]
+    changed = [f"{key} {saved[key]!r} -> {value!r}" for key, value in wanted.items()
+               if key in saved and saved[key] != value]  # a field newer than the checkpoint is not a change
     if changed:
         raise ValueError(f"checkpoint {path!r} was trained with other options ({', '.join(changed)}); run with the "
                          "options it was trained with, or give another --out-dir")
@@ -117,7 +118,7 @@ def _train_variant(config, time_limit):
     start = time.perf_counter()
     try:
         train(config)
-    finally:  # a run cut short has spent its seconds too
+    finally:  # a run cut short (an exception, Ctrl-C) is charged its seconds, lost steps included
         spent += time.perf_counter() - start
         _write_json(os.path.join(config.out_dir, "budget.json"), {"seconds": spent})
     return spent
@@ -147,6 +148,10 @@ def run_ablation(width="compact", out_dir="runs/ablation", steps=None, time_limi
     setup. `motorcycle=False` leaves out the Motorcycle columns (for a quick run)."""
     if (steps is None) == (time_limit is None):
         raise ValueError("give exactly one budget per variant: steps or time_limit")
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
+        raise ValueError(f"steps must be a positive number of training steps per variant, got {steps!r}")
+    if time_limit is not None and not time_limit > 0:
+        raise ValueError(f"time_limit must be a positive number of seconds per variant, got {time_limit!r}")
     if isinstance(variants, str) or not variants or set(variants) - set(TABLE_1_VARIANTS):
         raise ValueError(f"variants must be a list of some of {', '.join(TABLE_1_VARIANTS)}; got {variants!r}")
     device = resolve_device(device)

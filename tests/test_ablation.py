@@ -80,6 +80,9 @@ def test_runs_of_disjoint_variants_fill_one_table(tmp_path, monkeypatch, capsys)
     assert error.value.code == 2 and "--variants: invalid choice: 'msdcnet'" in capsys.readouterr().err
     with pytest.raises(ValueError, match="variants must be a list"):
         ablation.run_ablation(steps=1, variants="single2d_single3d")
+    for budget in ({"steps": 0}, {"steps": True}, {"time_limit": 0}, {"time_limit": -5.0}):
+        with pytest.raises(ValueError, match="must be a positive number"):
+            ablation.run_ablation(**budget)
 
 
 def test_a_checkpoint_trained_otherwise_or_a_folder_in_use_is_refused(tmp_path, capsys):
