@@ -20,8 +20,7 @@ import os
 import statistics
 import time
 
-import torch
-
+from .benchmark import timed_runs
 from .checkpoint import read_checkpoint
 from .config import TrainConfig
 from .data.datasets import make_dataset, motorcycle_pair
@@ -126,17 +125,10 @@ def _train_variant(config, time_limit):
 
 def _forward_seconds(model, left, right, device, amp, repeats=3):
     """Median seconds of one B=1 prediction at the evaluation size, after one warm-up."""
-    predict_disparity(model, left[None].to(device), right[None].to(device), amp)
-    times = []
-    for _ in range(repeats):
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        start = time.perf_counter()
+    def predict():
         predict_disparity(model, left[None].to(device), right[None].to(device), amp)
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+
+    return statistics.median(timed_runs(predict, device, repeats, warmup=1))
 
 
 def run_ablation(width="compact", out_dir="runs/ablation", steps=None, time_limit=None, limit=64,
