@@ -61,9 +61,12 @@ LIMITS = [
     "1519) and "
     "had not yet learned (36.43 and 36.79 px), so their order says nothing, and no row is near the paper's figures "
     "after 50 epochs of Scene Flow.",
-        "bf16 training on the CPU is neither finite nor reproducible (4 of 6 short runs finite, none bitwise equal): "
+    "bf16 training on the CPU is neither finite nor reproducible (4 of 6 short runs finite, none bitwise equal): "
     "oneDNN's bf16 conv3d weight gradient differs in 299 of 300 identical calls and is not finite in all 300, so "
     "`--amp auto` is fp32 there (20 of 20 runs finite and bitwise equal).",
+    "The bundled weights (the compact preset at max_disp 192, trained on two CPU cores) are ahead of SGBM on the "
+    "held-out synthetic pairs in every band (EPE 6.14 against 21.36 px) but behind it on Motorcycle (2.02 against "
+    "1.44 px).",
 ]
 
 NOT_MEASURED = [
@@ -78,9 +81,11 @@ NOT_MEASURED = [
     "(`python benchmarks/bench_synthetic.py --pairs 24 --workers 0 2`).",
     "Table 1 at the paper width, or from a longer budget (on a GPU: `python -m msdc_ext ablation --width paper "
     "--time-limit 3600`).",
-        "concat_volume_conv3d on a GPU (`bash benchmarks/gpu_suite.sh build test-cuda bench-concat`), the training "
+    "concat_volume_conv3d on a GPU (`bash benchmarks/gpu_suite.sh build test-cuda bench-concat`), the training "
     "step's profile by layer kind (`bash benchmarks/gpu_suite.sh build profile`) and B=1 inference latency "
     "(`python -m msdc_ext bench --inference`).",
+    "The accuracy of the paper-size network, which has not been trained (on a GPU, one time-boxed leg at a time: "
+    "`STATE_IN=runs/gpu_state bash benchmarks/gpu_suite.sh build train`).",
 ]
 
 

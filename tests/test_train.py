@@ -186,7 +186,7 @@ def test_demo_runs_the_bundled_weights(tmp_path, capsys):
     cli.main(["demo", "--out", str(tmp_path)])
     printed = capsys.readouterr().out
     epe = float(printed.split("EPE ")[1].split(" px")[0])
-    assert epe < 5  # the shipped weights measured 2.01 px; far above means they no longer load correctly
+    assert epe < 5  # the shipped weights measure 2.02 px; far above means they no longer load correctly
     for name in ("disparity.png", "error.png", "disparity_kitti.png", "disparity.pfm"):
         assert (tmp_path / name).stat().st_size > 0
 
