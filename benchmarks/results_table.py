@@ -58,9 +58,8 @@ LIMITS = [
     "Table 1 at the compact width, after 60 minutes of one CPU core per variant, agrees with the paper at the top: "
     "MSDC-Net first (EPE 12.43 px), the single-scale 2D module with the multi-scale 3D one second (12.92 px). The "
     "two single-scale 3D variants run a third to a half as many steps in that time (500 and 542, against 1160 and "
-    "1519) and "
-    "had not yet learned (36.43 and 36.79 px), so their order says nothing, and no row is near the paper's figures "
-    "after 50 epochs of Scene Flow.",
+    "1519) and had not yet learned (36.43 and 36.79 px), so their order says nothing, and no row is near the "
+    "paper's figures after 50 epochs of Scene Flow.",
     "bf16 training on the CPU is neither finite nor reproducible (4 of 6 short runs finite, none bitwise equal): "
     "oneDNN's bf16 conv3d weight gradient differs in 299 of 300 identical calls and is not finite in all 300, so "
     "`--amp auto` is fp32 there (20 of 20 runs finite and bitwise equal).",

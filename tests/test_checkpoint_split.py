@@ -57,6 +57,7 @@ def test_missing_changed_or_foreign_parts_are_refused(checkpoint, tmp_path):
     last.unlink()
     with pytest.raises(FileNotFoundError, match=re.escape(f"part {last} is missing")):
         checkpoint_split.join(str(state), str(tmp_path / "out.pt"))
+    assert not (tmp_path / "out.pt").exists()  # a refused join writes nothing
     foreign = tmp_path / "notes.pt"
     foreign.write_bytes(b"not a checkpoint")
     run = subprocess.run([sys.executable, str(TOOL), "split", str(foreign), str(tmp_path / "parts")],
