@@ -1,7 +1,13 @@
-"""The paper's Table 1, reproducible: `python -m msdc_ext ablation` trains the four variants of
-MSDC-Net the same way (the same synthetic data, seed, crops, schedule and budget), evaluates them on
-the same held-out synthetic pairs and on the Middlebury Motorcycle pair (read only), and writes
-Table 1's columns, with the paper's figures beside ours, as Markdown and JSON.
+"""Ablation studies, reproducible: `python -m msdc_ext ablation` trains variants of one recipe the
+same way (the same synthetic data stream, crops, schedule and budget), evaluates them on the same
+held-out synthetic pairs and on the Middlebury Motorcycle pair (read only), and writes the table as
+Markdown and JSON. Two studies:
+- architecture: the paper's Table 1, the four variants of MSDC-Net's 2D and 3D modules, with the
+  paper's figures beside ours;
+- data: the recipe of the bundled weights with one of its realism or augmentation changes left
+  out per row (natural-image textures, untextured and repetitive surfaces, the view-dependent
+  effects, thin structures, colour jitter, eraser patches, vertical misalignment), and the full
+  recipe with another seed, whose distance from the first row is the noise of the budget.
 
 Each variant trains in <out_dir>/<variant>/ with --resume auto and keeps its evaluated row, with
 the setup that made it, in <out_dir>/<variant>/row.json. After each variant the table is rewritten
@@ -29,8 +35,9 @@ from .data.synthetic import SyntheticConfig
 from .inference import evaluate, load_checkpoint, predict_disparity
 from .metrics import disparity_metrics
 from .models import count_parameters
-from .paper import TABLE_1, TABLE_1_VARIANTS
+from .paper import TABLE_1
 from .runtime import resolve_amp, resolve_device
+from .studies import STUDIES
 from .train import train
 
 __all__ = ["run_ablation", "markdown_table", "ranking"]
@@ -93,12 +100,12 @@ def _check_trained_as(path, saved_config, config):
                          "options it was trained with, or give another --out-dir")
 
 
-def _setup(config, budget, evaluation, device):
-    """What a row of the table depends on: the training options that all variants share, the
-    budget, the evaluation and the kind of device."""
-    shared = {k: v for k, v in _training_options(dataclasses.asdict(config)).items()
+def _setup(study, base, budget, evaluation, device):
+    """What a row of the table depends on: the study, the training options of its recipe (the
+    config before a variant's changes), the budget, the evaluation and the kind of device."""
+    shared = {k: v for k, v in _training_options(dataclasses.asdict(base)).items()
               if k not in ("features", "matching")}
-    return {"train": shared, "budget": budget, "eval": evaluation, "device": device.type}
+    return {"study": study, "train": shared, "budget": budget, "eval": evaluation, "device": device.type}
 
 
 def _spent_seconds(folder):
@@ -132,37 +139,49 @@ def _forward_seconds(model, left, right, device, amp, repeats=3):
 
 
 def run_ablation(width="compact", out_dir="runs/ablation", steps=None, time_limit=None, limit=64,
-                 eval_size=(384, 768), device="", amp="auto", progress=True, motorcycle=True,
-                 variants=tuple(TABLE_1_VARIANTS), **train_options):
-    """Trains and evaluates the given variants (names from paper.TABLE_1_VARIANTS, taken in Table
-    1's order); returns the table's report, also written to <out_dir>/table.json and table.md
-    after each variant, whose rows include those that other runs finished in out_dir with the same
-    setup. `motorcycle=False` leaves out the Motorcycle columns (for a quick run)."""
+                 eval_size=(384, 768), device="", amp="auto", progress=True, motorcycle=True, study="architecture",
+                 variants=None, **train_options):
+    """Trains and evaluates the given variants of `study` (names from STUDIES[study], all of them
+    by default, taken in the table's order); returns the table's report, also written to
+    <out_dir>/table.json and table.md after each variant, whose rows include those that other runs
+    finished in out_dir with the same setup. `train_options` are the TrainConfig fields of the
+    recipe that the variants change. `motorcycle=False` leaves out the Motorcycle columns."""
+    if study not in STUDIES:
+        raise ValueError(f"study must be one of {', '.join(STUDIES)}, got {study!r}")
+    names = STUDIES[study]
+    variants = tuple(names) if variants is None else variants
     if (steps is None) == (time_limit is None):
         raise ValueError("give exactly one budget per variant: steps or time_limit")
     if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
         raise ValueError(f"steps must be a positive number of training steps per variant, got {steps!r}")
     if time_limit is not None and not time_limit > 0:
         raise ValueError(f"time_limit must be a positive number of seconds per variant, got {time_limit!r}")
-    if isinstance(variants, str) or not variants or set(variants) - set(TABLE_1_VARIANTS):
-        raise ValueError(f"variants must be a list of some of {', '.join(TABLE_1_VARIANTS)}; got {variants!r}")
+    if isinstance(variants, str) or not variants or set(variants) - set(names):
+        raise ValueError(f"variants of the {study} study must be a list of some of {', '.join(names)}; "
+                         f"got {variants!r}")
+    for other, other_names in STUDIES.items():
+        found = [name for name in other_names if other != study and os.path.isdir(os.path.join(out_dir, name))]
+        if found:
+            raise ValueError(f"{out_dir} holds variants of the {other} study ({', '.join(found)}); give the "
+                             f"{study} study another --out-dir")
     device = resolve_device(device)
     amp = resolve_amp(amp, device)
-    seed = train_options.get("seed", 0)
-    evaluation = {"pairs": limit, "size": list(eval_size), "range": [0, 192], "seed": seed, "motorcycle": motorcycle}
+    base = TrainConfig(out_dir=out_dir, model=width, steps=steps if steps is not None else 10**9, resume="auto",
+                       device=str(device), amp=amp, progress=progress, **train_options)
+    evaluation = {"pairs": limit, "size": list(eval_size), "range": [0, 192], "seed": base.seed,
+                  "motorcycle": motorcycle}
     budget = {"steps": steps, "time_limit": time_limit}
-    held_out = make_dataset("synthetic", split="val", size=limit, seed=seed,
+    setup = _setup(study, base, budget, evaluation, device)
+    held_out = make_dataset("synthetic", split="val", size=limit, seed=base.seed,
                             synthetic=SyntheticConfig(height=eval_size[0], width=eval_size[1], max_disp=192))
     real_pair = motorcycle_pair() if motorcycle else None
     os.makedirs(out_dir, exist_ok=True)
-    for name, (features, matching, label) in TABLE_1_VARIANTS.items():
+    for name, (label, changes_of) in names.items():
         if name not in variants:
             continue
         folder = os.path.join(out_dir, name)
-        config = TrainConfig(out_dir=folder, model=width, features=features, matching=matching,
-                             steps=steps if steps is not None else 10**9, resume="auto", device=str(device), amp=amp,
-                             progress=progress, **train_options)
-        setup = _setup(config, budget, evaluation, device)
+        changes = changes_of(base)
+        config = dataclasses.replace(base, out_dir=folder, **changes)
         os.makedirs(folder, exist_ok=True)
         with _locked(os.path.join(folder, "lock"), wait=False):
             checkpoint = os.path.join(folder, "checkpoint.pt")
@@ -173,17 +192,18 @@ def run_ablation(width="compact", out_dir="runs/ablation", steps=None, time_limi
             row = _read_json(os.path.join(folder, "row.json"))
             if not isinstance(row, dict) or row.get("setup") != setup or row.get("steps") != state["step"]:
                 model, _ = load_checkpoint(checkpoint, device, state=state)
-                row = {"variant": label, "features": features, "matching": matching,
-                       "params": count_parameters(model), "steps": state["step"], "train_seconds": seconds,
-                       "setup": setup,
+                row = {"variant": label, "name": name, "changes": changes, "params": count_parameters(model),
+                       "steps": state["step"], "train_seconds": seconds, "setup": setup,
                        "synthetic": evaluate(model, held_out, device, 192, amp, limit, progress=progress),
                        "motorcycle": _motorcycle_metrics(model, real_pair, device, amp) if real_pair else None,
-                       "forward_s": _forward_seconds(model, *held_out[0][:2], device, amp),
-                       "paper": TABLE_1[(features, matching)]}
+                       "forward_s": _forward_seconds(model, *held_out[0][:2], device, amp)}
+                if study == "architecture":
+                    row.update(features=config.features, matching=config.matching,
+                               paper=TABLE_1[(config.features, config.matching)])
                 _write_json(os.path.join(folder, "row.json"), row)
         with _locked(os.path.join(out_dir, "table.lock"), wait=True):  # one writer at a time sees every row
-            report = {"width": width, "device": str(device), "amp": amp, "budget": budget, "eval": evaluation,
-                      "train": setup["train"], "rows": _finished_rows(out_dir, setup)}
+            report = {"study": study, "width": width, "device": str(device), "amp": amp, "budget": budget,
+                      "eval": evaluation, "train": setup["train"], "rows": _finished_rows(out_dir, names, setup)}
             _write_json(os.path.join(out_dir, "table.json"), report)
             _write_text(os.path.join(out_dir, "table.md"), markdown_table(report) + "\n")
     return report
@@ -196,15 +216,18 @@ def _motorcycle_metrics(model, real_pair, device, amp):
     return {"epe": real["epe"], "bad_2": real["bad_2"]}
 
 
-def _finished_rows(out_dir, setup):
-    """The rows of every variant in out_dir made with the given setup, in Table 1's order."""
-    rows = (_read_json(os.path.join(out_dir, name, "row.json")) for name in TABLE_1_VARIANTS)
+def _finished_rows(out_dir, names, setup):
+    """The rows of every variant (of `names`) in out_dir made with the given setup, in the table's order."""
+    rows = (_read_json(os.path.join(out_dir, name, "row.json")) for name in names)
     return [row for row in rows if isinstance(row, dict) and row.get("setup") == setup]
 
 
 def markdown_table(report):
-    """Table 1's columns for our rows and the paper's, from a table.json report, and a sentence on
-    whether the two rank the variants alike."""
+    """The table of a table.json report: for the architecture study Table 1's columns for our rows
+    and the paper's and a sentence on whether the two rank the variants alike; for the data study
+    the figures of each row and the noise between the full recipe's two seeds."""
+    if report.get("study", "architecture") == "data":
+        return _data_table(report)
     lines = [f"Width {report['width']}, {report['device']}, amp {report['amp']}; held-out synthetic pairs: "
              f"{report['eval']['pairs']} at {report['eval']['size'][1]}x{report['eval']['size'][0]}, 0-192 px. "
              "Paper: Scene Flow test set, after 50 epochs of Scene Flow; its own times (it trained on 1080 Tis).", "",
@@ -232,3 +255,32 @@ def ranking(rows):
     verdict = "the same order as the paper's MAE" if ours == paper_order else (
         "not the paper's order, which is " + " < ".join(paper_order))
     return f"Ranked by EPE, best first: {' < '.join(ours)}: {verdict}."
+
+
+def _data_table(report):
+    train, budget = report["train"], report["budget"]
+    length = f"{budget['steps']} steps" if budget["steps"] else f"{budget['time_limit'] / 60:g} minutes"
+    start = f"from {train['init']}" if train.get("init") else "from scratch"
+    lines = [f"Width {report['width']}, {report['device']}, amp {report['amp']}: each row trains {length} {start} "
+             f"(crop {train['crop'][1]}x{train['crop'][0]}, batch {train['batch_size']}, lr {train['lr']:g}, "
+             f"max_disp {train['max_disp']}); held-out synthetic pairs: {report['eval']['pairs']} at "
+             f"{report['eval']['size'][1]}x{report['eval']['size'][0]}, 0-192 px, rendered with every change.", "",
+             "| training data | EPE | >3 px | EPE 0-48 | EPE 48-96 | EPE 96-192 | Motorcycle EPE | Motorcycle >2 px "
+             "| steps | training min |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for row in report["rows"]:
+        s, real = row["synthetic"], row["motorcycle"]
+        bands = " | ".join(f"{s[key]['epe']:.2f}" if key in s else "–"
+                           for key in ("band_0_48", "band_48_96", "band_96_192"))
+        real = f"{real['epe']:.3f} | {real['bad_2']:.2f} %" if real else "– | –"
+        lines.append(f"| {row['variant']} | {s['epe']:.3f} | {s['bad_3']:.2f} % | {bands} | {real} | {row['steps']} | "
+                     f"{row['train_seconds'] / 60:.1f} |")
+    rows = {row["name"]: row for row in report["rows"]}
+    if "all" in rows and "all_next_seed" in rows:
+        first, second = rows["all"], rows["all_next_seed"]
+        noise = f"{abs(first['synthetic']['epe'] - second['synthetic']['epe']):.3f} px on the held-out pairs"
+        if first["motorcycle"] and second["motorcycle"]:
+            noise += f" and {abs(first['motorcycle']['epe'] - second['motorcycle']['epe']):.3f} px on Motorcycle"
+        lines += ["", f"The full recipe's two seeds differ in EPE by {noise}: a row that differs from the first by "
+                      "less than that is within the noise of this budget."]
+    return "\n".join(lines)

@@ -22,8 +22,9 @@ from .data.datasets import DATASETS, make_dataset, motorcycle_pair
 from .data.synthetic import SyntheticConfig
 from .inference import BUNDLED_WEIGHTS, DISPARITY_BANDS, evaluate, load_checkpoint, predict_disparity
 from .metrics import disparity_metrics
-from .paper import INFERENCE_SECONDS, TABLE_1_VARIANTS
+from .paper import INFERENCE_SECONDS
 from .runtime import AMP_MODES, progress_bar, resolve_amp, resolve_device
+from .studies import STUDIES
 
 TRAIN_EXAMPLE = """example, a run that trains on 2 CPU cores (the compact network at the paper's range):
   python -m msdc_ext train --model compact --crop 128 256 --batch-size 4 --workers 1 \\
@@ -173,12 +174,14 @@ def bench(args):
 def ablation(args):
     from .ablation import markdown_table, run_ablation  # it trains: loaded only for this command
 
+    out_dir = args.out_dir or ("runs/ablation" if args.study == "architecture" else f"runs/ablation_{args.study}")
     report = run_ablation(
-        args.model_width, args.out_dir, steps=args.steps, time_limit=args.time_limit, limit=args.limit,
+        args.model_width, out_dir, steps=args.steps, time_limit=args.time_limit, limit=args.limit,
         eval_size=tuple(args.eval_size), device=args.device, amp=args.amp, progress=args.progress,
-        motorcycle=args.motorcycle, variants=args.variants, crop=tuple(args.crop), max_disp=args.max_disp,
-        batch_size=args.batch_size, workers=args.workers, seed=args.seed, val_size=0, tensorboard=False,
-        log_every=args.log_every, checkpoint_every=args.checkpoint_every)
+        motorcycle=args.motorcycle, study=args.study, variants=args.variants, crop=tuple(args.crop),
+        max_disp=args.max_disp, batch_size=args.batch_size, workers=args.workers, seed=args.seed, lr=args.lr,
+        init=args.init, val_size=0, tensorboard=False, log_every=args.log_every,
+        checkpoint_every=args.checkpoint_every)
     print(markdown_table(report))
 
 
@@ -202,6 +205,10 @@ def _add_train_flags(parser):
         if f.name == "extra":
             continue
         flag = "--" + f.name.replace("_", "-")
+        if f.name == "synthetic":
+            parser.add_argument(flag, dest=f.name, nargs="+", type=_key_value, action=_Mapping, default=None,
+                                metavar="KEY=VALUE", help=f"{field_help(f)} (default: none)")
+            continue
         default = f.default
         shown = (" ".join(map(str, default)) or "none") if isinstance(default, tuple) else \
             (repr(default) if default == "" else default)
@@ -218,6 +225,24 @@ def _add_train_flags(parser):
         else:
             parser.add_argument(flag, dest=f.name, type=type(default), default=None, metavar=f.name.upper(),
                                 help=help_text)
+
+
+def _key_value(text):
+    """KEY=VALUE with a JSON value (0.5, false, [2, 6]); a value that is not JSON stays a string."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
+class _Mapping(argparse.Action):
+    """Collects KEY=VALUE pairs into a dict; a flag given twice adds to it."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, {**(getattr(namespace, self.dest) or {}), **dict(values)})
 
 
 def _train_parser(commands, common=()):
@@ -304,21 +329,27 @@ def build_parser():
     sub.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="show a progress bar")
     sub.set_defaults(run=bench)
 
-    sub = add("ablation", "the paper's Table 1: train the four variants the same way, evaluate and tabulate them",
+    sub = add("ablation", "train variants of one recipe the same way, evaluate and tabulate them: the paper's "
+              "Table 1 (--study architecture), or the training data's realism and augmentation (--study data)",
               [runtime_options(checkpoint=False)])
+    sub.add_argument("--study", default="architecture", choices=STUDIES,
+                     help="architecture: the four variants of Table 1; data: the recipe with one realism or "
+                          "augmentation change left out per row, and the full recipe at the next seed")
     sub.add_argument("--width", dest="model_width", default="compact", choices=["compact", "paper"],
-                     help="the network width of all four variants")
+                     help="the network width of every variant")
     budget = sub.add_mutually_exclusive_group(required=True)
     budget.add_argument("--steps", type=int, help="training steps per variant (default: none; or --time-limit)")
     budget.add_argument("--time-limit", type=float, help="training seconds per variant (default: none; or --steps)")
     sub.add_argument("--limit", type=int, default=64, help="held-out synthetic pairs to evaluate on")
     sub.add_argument("--eval-size", type=int, nargs=2, default=[384, 768], metavar=("HEIGHT", "WIDTH"),
                      help="size of the held-out synthetic pairs")
-    sub.add_argument("--out-dir", default="runs/ablation", help="one folder per variant, and table.md / table.json")
-    sub.add_argument("--variants", nargs="+", default=list(TABLE_1_VARIANTS), choices=TABLE_1_VARIANTS,
-                     metavar="VARIANT", help="the variants to train here, in Table 1's order (of "
-                                             f"{', '.join(TABLE_1_VARIANTS)}); runs given disjoint variants and "
-                                             "one --out-dir fill one table")
+    sub.add_argument("--out-dir", default=None, help="one folder per variant, and table.md / table.json (default: "
+                     "runs/ablation, or runs/ablation_data for --study data)")
+    sub.add_argument("--variants", nargs="+", default=None,
+                     choices=[name for study in STUDIES.values() for name in study],
+                     metavar="VARIANT", help="the variants to train here (default: all of the study), in the "
+                     "table's order; architecture: " + ", ".join(STUDIES["architecture"]) + "; data: " +
+                     ", ".join(STUDIES["data"]) + ". Runs given disjoint variants and one --out-dir fill one table")
     defaults = TrainConfig()  # the training options the variants share, with train's defaults
     sub.add_argument("--crop", type=int, nargs=2, default=list(defaults.crop), metavar=("HEIGHT", "WIDTH"),
                      help="training crop")
@@ -326,6 +357,9 @@ def build_parser():
         field = TrainConfig.__dataclass_fields__[name]
         sub.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name),
                          help=field_help(field).replace("%", "%%"))
+    sub.add_argument("--lr", type=float, default=defaults.lr, help=field_help(TrainConfig.__dataclass_fields__["lr"]))
+    sub.add_argument("--init", default="", help="weights every variant starts from, e.g. the bundled ones (default: "
+                     "none, from scratch)")
     sub.add_argument("--motorcycle", action=argparse.BooleanOptionalAction, default=True,
                      help="also evaluate on the Middlebury Motorcycle pair (read only)")
     sub.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="show progress bars")

@@ -4,6 +4,7 @@ import dataclasses
 import json
 from dataclasses import dataclass, field
 
+from .data.synthetic import SyntheticConfig
 from .inference import MODEL_PRESETS
 from .models import MSDCNet
 from .runtime import AMP_MODES
@@ -70,6 +71,10 @@ class TrainConfig:
     eraser_prob: float = option(0.5, "probability of 1-2 occluding patches in the right view")
     vertical_shift: float = option(1.0, "largest vertical misalignment of the right view in px (half the pairs; "
                                    "0: off)")
+    synthetic: dict = field(default_factory=dict, metadata={
+        "help": "the synthetic generator's options as KEY=VALUE, fields of msdc_ext.data.synthetic.SyntheticConfig "
+                "(e.g. thin_prob=0 natural_texture_prob=0 photometric=false); --crop and --max-disp set its size "
+                "and range"})
     # model
     model: str = option("paper", "network: paper (4.72M parameters), compact (0.37M, trainable on a CPU) or "
                         "small (for tests)", tuple(MODEL_PRESETS))
@@ -149,6 +154,27 @@ class TrainConfig:
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
+        self.synthetic_config()  # a wrong generator option fails here, before anything runs
+
+    def synthetic_config(self):
+        """The SyntheticConfig that renders this run's training pairs: --synthetic at the crop's size
+        and max_disp's range."""
+        fields = {f.name: f for f in dataclasses.fields(SyntheticConfig)}
+        for key, value in self.synthetic.items():
+            if key in ("height", "width", "max_disp"):
+                raise ValueError(f"synthetic: {key} is set by --crop and --max-disp, not by --synthetic")
+            if key not in fields:
+                raise ValueError(f"synthetic: unknown generator option {key!r}; the options are "
+                                 f"{', '.join(sorted(set(fields) - {'height', 'width', 'max_disp'}))}")
+            try:
+                _check_type(fields[key], value)
+            except ValueError as error:
+                raise ValueError(f"synthetic: {error}") from None
+        try:
+            return SyntheticConfig(height=self.crop[0], width=self.crop[1], max_disp=self.max_disp,
+                                   **{k: tuple(v) if isinstance(v, list) else v for k, v in self.synthetic.items()})
+        except ValueError as error:
+            raise ValueError(f"synthetic: {error}") from None
 
     @classmethod
     def from_file(cls, path, **overrides):
@@ -174,5 +200,7 @@ class TrainConfig:
         unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
             raise ValueError(f"{path}: unknown TrainConfig fields {sorted(unknown)}")
+        if isinstance(values.get("synthetic"), dict) and "synthetic" in overrides:  # flags add to the file's options
+            overrides = {**overrides, "synthetic": {**values["synthetic"], **overrides["synthetic"]}}
         values.update(overrides)
         return cls(**values)

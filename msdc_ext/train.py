@@ -39,7 +39,6 @@ from .checkpoint import check_same_model, describe_model, read_checkpoint, save_
 from .config import TrainConfig
 from .data.datasets import make_dataset
 from .data.io import colorize_disparity
-from .data.synthetic import SyntheticConfig
 from .data.transforms import StereoTransform
 from .inference import build_model, evaluate, predict_disparity
 from .losses import msdc_smooth_l1
@@ -109,8 +108,7 @@ def training_datasets(config):
     transform = StereoTransform(crop=config.crop, photometric=config.photometric, eraser_prob=config.eraser_prob,
                                 vertical_shift=config.vertical_shift)
     # synthetic pairs are rendered at the crop size: the crop is then the identity and costs nothing
-    synthetic = SyntheticConfig(height=config.crop[0], width=config.crop[1], max_disp=config.max_disp)
-    common = dict(synthetic=synthetic, seed=config.seed)
+    common = dict(synthetic=config.synthetic_config(), seed=config.seed)
     train = make_dataset(config.dataset, config.data_root, "train", transform=transform, flip_prob=config.flip_prob,
                          size=config.train_size, **common)
     if config.dataset == "synthetic" and not config.val_size:
@@ -195,7 +193,7 @@ class _Logger:
 
 
 # what fixes which pairs a step sees: a resumed run must keep them to replay the same stream
-DATA_STREAM_KEYS = ("dataset", "data_root", "train_size", "crop", "batch_size", "seed")
+DATA_STREAM_KEYS = ("dataset", "data_root", "train_size", "crop", "batch_size", "seed", "synthetic")
 
 
 def _check_same_data_stream(path, saved_config, config):

@@ -78,7 +78,7 @@ def test_runs_of_disjoint_variants_fill_one_table(tmp_path, monkeypatch, capsys)
     with pytest.raises(SystemExit) as error:
         cli.main(["ablation", *out, "--variants", "msdcnet"])
     assert error.value.code == 2 and "--variants: invalid choice: 'msdcnet'" in capsys.readouterr().err
-    with pytest.raises(ValueError, match="variants must be a list"):
+    with pytest.raises(ValueError, match="variants of the architecture study must be a list of some of"):
         ablation.run_ablation(steps=1, variants="single2d_single3d")
     for budget in ({"steps": 0}, {"steps": True}, {"time_limit": 0}, {"time_limit": -5.0}):
         with pytest.raises(ValueError, match="must be a positive number"):
