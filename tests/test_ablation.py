@@ -1,11 +1,18 @@
 """python -m msdc_ext ablation in CI size: the four variants train, evaluate and tabulate; a second
-run resumes them; a run cut short keeps its finished rows."""
+run resumes them; a run cut short keeps its finished rows; the data study's variants each change
+the training pairs, and tabulate with the noise of the budget."""
+import dataclasses
 import json
 import math
 
 import pytest
+import torch
 
 from msdc_ext import ablation, cli, paper
+from msdc_ext.checkpoint import read_checkpoint
+from msdc_ext.config import TrainConfig
+from msdc_ext.studies import DATA_VARIANTS
+from msdc_ext.train import training_datasets
 
 # the CI-sized command (--width compact --steps 20 --limit 4), at a small crop and range
 TINY = ["--width", "compact", "--limit", "4", "--crop", "32", "64", "--max-disp", "32", "--batch-size", "2",
@@ -108,3 +115,58 @@ def test_the_ranking_sentence_says_whether_it_agrees_with_the_paper():
         "Ranked by EPE, best first: B < A: the same order as the paper's MAE.")
     assert ablation.ranking([row("A", 1.0, 7.34), row("B", 2.0, 3.6), row("C", 3.0, 1.6)]) == (
         "Ranked by EPE, best first: A < B < C: not the paper's order, which is C < B < A.")
+
+
+def test_every_data_variant_changes_the_training_pairs():
+    base = TrainConfig(model="small", max_disp=32, crop=(64, 128), device="cpu", synthetic={"curved_prob": 0.5})
+
+    def first_pairs(config):
+        train_set, _ = training_datasets(config)
+        pairs = []
+        for index in range(4):
+            torch.manual_seed(index)  # as the training loop seeds each item's augmentation
+            pairs.append(torch.cat([tensor.flatten().float() for tensor in train_set[index]]))
+        return pairs
+
+    reference = first_pairs(base)
+    assert all(torch.equal(a, b) for a, b in zip(reference, first_pairs(base)))
+    for name, (label, changes_of) in DATA_VARIANTS.items():
+        changes = changes_of(base)
+        assert bool(changes) == (name != "all") and label
+        if "synthetic" in changes:  # the recipe's own generator options are kept
+            assert changes["synthetic"]["curved_prob"] == 0.5
+        if changes:
+            changed = first_pairs(dataclasses.replace(base, **changes))
+            assert any(not torch.equal(a, b) for a, b in zip(reference, changed)), name
+
+
+def test_the_data_study_leaves_one_change_out_per_row(tmp_path, capsys):
+    variants = ["all", "no_thin", "no_eraser", "all_next_seed"]
+    cli.main(["ablation", "--study", "data", "--steps", "2", *TINY, "--out-dir", str(tmp_path),
+              "--variants", *variants])
+    report = table(tmp_path)
+    assert report["study"] == "data" and report["eval"]["seed"] == 0
+    assert [row["name"] for row in report["rows"]] == variants
+    assert [row["changes"] for row in report["rows"]] == [{}, {"synthetic": {"thin_prob": 0.0}}, {"eraser_prob": 0.0},
+                                                        {"seed": 1}]
+    for row in report["rows"]:
+        trained = read_checkpoint(str(tmp_path / row["name"] / "checkpoint.pt"))
+        assert trained["step"] == 2 and all(trained["config"][key] == value for key, value in row["changes"].items())
+        assert math.isfinite(row["synthetic"]["epe"]) and math.isfinite(row["motorcycle"]["epe"])
+    printed = capsys.readouterr().out
+    assert "| without thin bars and lattices |" in printed and "each row trains 2 steps from scratch" in printed
+    first, second = report["rows"][0], report["rows"][3]
+    noise = abs(first["synthetic"]["epe"] - second["synthetic"]["epe"])
+    assert f"The full recipe's two seeds differ in EPE by {noise:.3f} px on the held-out pairs" in printed
+    assert (tmp_path / "table.md").read_text().strip() == ablation.markdown_table(report)
+    # one study per folder; a variant of the other study is refused by name
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as error:
+        cli.main(["ablation", "--steps", "1", *TINY, "--out-dir", str(tmp_path)])
+    assert error.value.code == 2 and f"{tmp_path} holds variants of the data study (all, no_thin, no_eraser, " \
+        "all_next_seed); give the architecture study another --out-dir" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as error:
+        cli.main(["ablation", "--steps", "1", *TINY, "--out-dir", str(tmp_path / "other"), "--variants", "no_thin"])
+    assert "variants of the architecture study must be a list of some of single2d_single3d" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="study must be one of architecture, data, got 'augmentation'"):
+        ablation.run_ablation(steps=1, study="augmentation")

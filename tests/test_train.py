@@ -16,6 +16,7 @@ import torch
 from msdc_ext import cli
 from msdc_ext import train as training
 from msdc_ext.config import TrainConfig
+from msdc_ext.data.synthetic import SyntheticConfig
 from msdc_ext.inference import load_checkpoint
 from msdc_ext.train import ShardedShuffle, train
 
@@ -134,6 +135,41 @@ def test_config_files_and_bad_values(tmp_path):
                          (dict(dataset="kitti2015"), "data_root"), (dict(batch_size=0), "batch_size")]:
         with pytest.raises(ValueError, match=message):
             TrainConfig(**bad)
+
+
+def test_synthetic_generator_options(tmp_path, capsys):
+    # --synthetic sets the generator's fields; the size and range stay those of --crop and --max-disp
+    config = small_config(tmp_path, synthetic={"thin_prob": 0, "objects": [1, 2], "photometric": False})
+    assert config.synthetic_config() == SyntheticConfig(height=64, width=96, max_disp=32, thin_prob=0, objects=(1, 2),
+                                                        photometric=False)
+    assert training.training_datasets(config)[0].config == config.synthetic_config()
+    for bad, message in [({"thin_prob": "none"}, "synthetic: thin_prob must be a number, got 'none'"),
+                         ({"width": 128}, "synthetic: width is set by --crop and --max-disp"),
+                         ({"thin": 0.1}, "synthetic: unknown generator option 'thin'; the options are curved_prob,"),
+                         ({"natural_texture_prob": 0.9, "flat_texture_prob": 0.2},
+                          "synthetic: the *_prob fields must lie in [0, 1], and the texture ones must sum to at most"),
+                         ({"objects": [3]}, "synthetic: objects must be a list of 2 integers")]:
+        with pytest.raises(ValueError, match=re.escape(message)):
+            small_config(tmp_path, synthetic=bad)
+    # on the command line: KEY=VALUE with JSON values, kept in config.json; a resume must keep them
+    out = str(tmp_path / "cli")
+    flags = ["train", "--model", "small", "--max-disp", "32", "--crop", "64", "96", "--batch-size", "1", "--steps", "1",
+             "--workers", "0", "--val-size", "0", "--no-progress", "--no-tensorboard", "--out-dir", out]
+    cli.main([*flags, "--synthetic", "thin_prob=0", "photometric=false", "--synthetic", "objects=[1,2]"])
+    with open(os.path.join(out, "config.json")) as f:
+        assert json.load(f)["synthetic"] == {"thin_prob": 0, "photometric": False, "objects": [1, 2]}
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as error:
+        cli.main([*flags, "--steps", "2", "--resume", "auto", "--synthetic", "thin_prob=0.5"])
+    assert error.value.code == 2 and "was trained on another data stream (synthetic {'thin_prob': 0, " in \
+        capsys.readouterr().err
+    with pytest.raises(SystemExit) as error:
+        cli.main([*flags, "--synthetic", "thin_prob"])
+    assert error.value.code == 2 and "--synthetic: expected KEY=VALUE, got 'thin_prob'" in capsys.readouterr().err
+    # a config file's generator options and the flag's add up, the flag winning
+    path = tmp_path / "run.json"
+    path.write_text(json.dumps({"model": "small", "synthetic": {"thin_prob": 0.5, "curved_prob": 0}}))
+    assert TrainConfig.from_file(str(path), synthetic={"thin_prob": 0}).synthetic == {"thin_prob": 0, "curved_prob": 0}
 
 
 def test_command_line_train_then_eval_and_predict(tmp_path, capsys):
