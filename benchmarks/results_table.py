@@ -6,7 +6,8 @@
 Each JSON file holds one run: {"card", "torch", "cuda", "date", "commit", "command", "note" (optional), "kind",
 "results"}. "results" is a list of rows: bench_ops.py's for kind "ops", benchmarks/accuracy.py's for "accuracy", and
 for "gwc_timing", "train_step", "op_share", "ddp" and "training_stability" the small rows the renderers below read.
-For kind "ablation" it is the table.json that `python -m msdc_ext ablation` writes, rendered by that command's own
+For kinds "ablation" and "data_ablation" it is the table.json that `python -m msdc_ext ablation` writes (the
+architecture study and the data study), rendered by that command's own
 `msdc_ext.ablation.markdown_table` (so rendering needs the package installed). Output depends only on the files,
 read in sorted order, and on that table format.
 """
@@ -210,6 +211,7 @@ def ablation_detail(src):
 
 SECTIONS = [("accuracy", "Accuracy against classical stereo", accuracy_detail),
             ("ablation", "The paper's Table 1: the four variants trained alike", ablation_detail),
+            ("data_ablation", "Training data: each realism and augmentation change left out", ablation_detail),
             ("ops", "Every implementation", ops_detail), ("gwc_timing", "gwc_volume's time split", gwc_detail),
             ("train_step", "MSDC-Net training step", train_detail),
             ("op_share", "op_share: the two fused ops alone at the model's shapes", op_share_detail),
