@@ -281,6 +281,7 @@ def _data_table(report):
         noise = f"{abs(first['synthetic']['epe'] - second['synthetic']['epe']):.3f} px on the held-out pairs"
         if first["motorcycle"] and second["motorcycle"]:
             noise += f" and {abs(first['motorcycle']['epe'] - second['motorcycle']['epe']):.3f} px on Motorcycle"
-        lines += ["", f"The full recipe's two seeds differ in EPE by {noise}: a row that differs from the first by "
-                      "less than that is within the noise of this budget."]
+        lines += ["", f"The full recipe's two seeds differ in EPE by {noise}, one sample of the noise of this "
+                      "budget: a row closer to the first than that shows no effect, and one farther shows at most "
+                      "a hint of one."]
     return "\n".join(lines)
