@@ -7,7 +7,8 @@ Markdown and JSON. Two studies:
 - data: the recipe of the bundled weights with one of its realism or augmentation changes left
   out per row (natural-image textures, untextured and repetitive surfaces, the view-dependent
   effects, thin structures, colour jitter, eraser patches, vertical misalignment), and the full
-  recipe with another seed, whose distance from the first row is the noise of the budget.
+  recipe with another seed, whose distance from the first row is one sample of the noise of the
+  budget.
 
 Each variant trains in <out_dir>/<variant>/ with --resume auto and keeps its evaluated row, with
 the setup that made it, in <out_dir>/<variant>/row.json. After each variant the table is rewritten
@@ -276,8 +277,8 @@ def _data_table(report):
         lines.append(f"| {row['variant']} | {s['epe']:.3f} | {s['bad_3']:.2f} % | {bands} | {real} | {row['steps']} | "
                      f"{row['train_seconds'] / 60:.1f} |")
     rows = {row["name"]: row for row in report["rows"]}
-    if "all" in rows and "all_next_seed" in rows:
-        first, second = rows["all"], rows["all_next_seed"]
+    if "all" in rows and "all_other_seed" in rows:
+        first, second = rows["all"], rows["all_other_seed"]
         noise = f"{abs(first['synthetic']['epe'] - second['synthetic']['epe']):.3f} px on the held-out pairs"
         if first["motorcycle"] and second["motorcycle"]:
             noise += f" and {abs(first['motorcycle']['epe'] - second['motorcycle']['epe']):.3f} px on Motorcycle"

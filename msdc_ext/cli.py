@@ -334,7 +334,7 @@ def build_parser():
               [runtime_options(checkpoint=False)])
     sub.add_argument("--study", default="architecture", choices=STUDIES,
                      help="architecture: the four variants of Table 1; data: the recipe with one realism or "
-                          "augmentation change left out per row, and the full recipe at the next seed")
+                          "augmentation change left out per row, and the full recipe at another seed")
     sub.add_argument("--width", dest="model_width", default="compact", choices=["compact", "paper"],
                      help="the network width of every variant")
     budget = sub.add_mutually_exclusive_group(required=True)

@@ -20,7 +20,8 @@ DATA_VARIANTS = {
     "no_colour_jitter": ("without colour jitter", lambda base: {"photometric": False}),
     "no_eraser": ("without eraser patches", lambda base: {"eraser_prob": 0.0}),
     "no_vertical_shift": ("without vertical misalignment", lambda base: {"vertical_shift": 0.0}),
-    "all_next_seed": ("all changes, the next seed", lambda base: {"seed": base.seed + 1}),
+    # seed + 1 would train on the held-out pairs, which are rendered from seed + 1's first seeds
+    "all_other_seed": ("all changes, another seed", lambda base: {"seed": base.seed + 2}),
 }
 
 

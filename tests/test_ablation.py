@@ -141,14 +141,14 @@ def test_every_data_variant_changes_the_training_pairs():
 
 
 def test_the_data_study_leaves_one_change_out_per_row(tmp_path, capsys):
-    variants = ["all", "no_thin", "no_eraser", "all_next_seed"]
+    variants = ["all", "no_thin", "no_eraser", "all_other_seed"]
     cli.main(["ablation", "--study", "data", "--steps", "2", *TINY, "--out-dir", str(tmp_path),
               "--variants", *variants])
     report = table(tmp_path)
     assert report["study"] == "data" and report["eval"]["seed"] == 0
     assert [row["name"] for row in report["rows"]] == variants
     assert [row["changes"] for row in report["rows"]] == [{}, {"synthetic": {"thin_prob": 0.0}}, {"eraser_prob": 0.0},
-                                                        {"seed": 1}]
+                                                        {"seed": 2}]
     for row in report["rows"]:
         trained = read_checkpoint(str(tmp_path / row["name"] / "checkpoint.pt"))
         assert trained["step"] == 2 and all(trained["config"][key] == value for key, value in row["changes"].items())
@@ -164,7 +164,7 @@ def test_the_data_study_leaves_one_change_out_per_row(tmp_path, capsys):
     with pytest.raises(SystemExit) as error:
         cli.main(["ablation", "--steps", "1", *TINY, "--out-dir", str(tmp_path)])
     assert error.value.code == 2 and f"{tmp_path} holds variants of the data study (all, no_thin, no_eraser, " \
-        "all_next_seed); give the architecture study another --out-dir" in capsys.readouterr().err
+        "all_other_seed); give the architecture study another --out-dir" in capsys.readouterr().err
     with pytest.raises(SystemExit) as error:
         cli.main(["ablation", "--steps", "1", *TINY, "--out-dir", str(tmp_path / "other"), "--variants", "no_thin"])
     assert "variants of the architecture study must be a list of some of single2d_single3d" in capsys.readouterr().err
