@@ -4,11 +4,11 @@ held-out synthetic pairs and on the Middlebury Motorcycle pair (read only), and 
 Markdown and JSON. Two studies:
 - architecture: the paper's Table 1, the four variants of MSDC-Net's 2D and 3D modules, with the
   paper's figures beside ours;
-- data: the recipe of the bundled weights with one of its realism or augmentation changes left
-  out per row (natural-image textures, untextured and repetitive surfaces, the view-dependent
-  effects, thin structures, colour jitter, eraser patches, vertical misalignment), and the full
-  recipe with another seed, whose distance from the first row is one sample of the noise of the
-  budget.
+- data: the training recipe (the generator's realism and the augmentation all on, as by default)
+  with one of those changes left out per row (natural-image textures, untextured and repetitive
+  surfaces, the view-dependent effects, thin structures, colour jitter, eraser patches, vertical
+  misalignment), and the full recipe with another seed, whose distance from the first row is one
+  sample of the noise of the budget.
 
 Each variant trains in <out_dir>/<variant>/ with --resume auto and keeps its evaluated row, with
 the setup that made it, in <out_dir>/<variant>/row.json. After each variant the table is rewritten
@@ -160,6 +160,9 @@ def run_ablation(width="compact", out_dir="runs/ablation", steps=None, time_limi
     if isinstance(variants, str) or not variants or set(variants) - set(names):
         raise ValueError(f"variants of the {study} study must be a list of some of {', '.join(names)}; "
                          f"got {variants!r}")
+    if study == "architecture" and train_options.get("init"):
+        raise ValueError("init: the architecture study's variants are different networks, so they train from "
+                         "scratch; --init is for the data study")
     for other, other_names in STUDIES.items():
         found = [name for name in other_names if other != study and os.path.isdir(os.path.join(out_dir, name))]
         if found:

@@ -228,13 +228,18 @@ def _add_train_flags(parser):
 
 
 def _key_value(text):
-    """KEY=VALUE with a JSON value (0.5, false, [2, 6]); a value that is not JSON stays a string."""
+    """KEY=VALUE with a JSON value (0.5, false, [2, 6]) or a Python number (.5); anything else stays a
+    string, for the option's own check to name."""
     key, sep, value = text.partition("=")
     if not sep or not key:
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
     try:
         return key, json.loads(value)
     except json.JSONDecodeError:
+        pass
+    try:
+        return key, float(value)
+    except ValueError:
         return key, value
 
 
@@ -358,8 +363,8 @@ def build_parser():
         sub.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name),
                          help=field_help(field).replace("%", "%%"))
     sub.add_argument("--lr", type=float, default=defaults.lr, help=field_help(TrainConfig.__dataclass_fields__["lr"]))
-    sub.add_argument("--init", default="", help="weights every variant starts from, e.g. the bundled ones (default: "
-                     "none, from scratch)")
+    sub.add_argument("--init", default="", help="data study: weights every variant starts from, e.g. the bundled "
+                     "ones (default: none, from scratch)")
     sub.add_argument("--motorcycle", action=argparse.BooleanOptionalAction, default=True,
                      help="also evaluate on the Middlebury Motorcycle pair (read only)")
     sub.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="show progress bars")

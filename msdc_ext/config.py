@@ -2,6 +2,7 @@
 and the keys of a YAML/JSON config file. Each field carries its help text."""
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 
 from .data.synthetic import SyntheticConfig
@@ -32,15 +33,17 @@ def _check_type(f, value):
     elif isinstance(default, int):
         ok, kind = isinstance(value, int) and not isinstance(value, bool), "an integer"
     elif isinstance(default, float):
-        ok, kind = isinstance(value, (int, float)) and not isinstance(value, bool), "a number"
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        kind = "a finite number"
     elif isinstance(default, str):
         ok, kind = isinstance(value, str), "a string"
     elif isinstance(default, tuple):
         element = type(default[0]) if default else int
         ok = isinstance(value, (tuple, list)) and all(
-            isinstance(v, (int, float) if element is float else element) and not isinstance(v, bool) for v in value)
+            isinstance(v, (int, float) if element is float else element) and not isinstance(v, bool)
+            and math.isfinite(v) for v in value)
         ok = ok and (not default or f.name == "lr_milestones" or len(value) == len(default))
-        kind = f"a list of {len(default) or 'any number of'} {'numbers' if element is float else 'integers'}"
+        kind = f"a list of {len(default) or 'any number of'} {'finite numbers' if element is float else 'integers'}"
     else:
         ok, kind = isinstance(value, dict), "a mapping"
     if not ok:
@@ -73,8 +76,8 @@ class TrainConfig:
                                    "0: off)")
     synthetic: dict = field(default_factory=dict, metadata={
         "help": "the synthetic generator's options as KEY=VALUE, fields of msdc_ext.data.synthetic.SyntheticConfig "
-                "(e.g. thin_prob=0 natural_texture_prob=0 photometric=false); --crop and --max-disp set its size "
-                "and range"})
+                "(e.g. thin_prob=0 natural_texture_prob=0 photometric=false), for the training and validation pairs; "
+                "--crop and --max-disp set their size and range"})
     # model
     model: str = option("paper", "network: paper (4.72M parameters), compact (0.37M, trainable on a CPU) or "
                         "small (for tests)", tuple(MODEL_PRESETS))
@@ -122,6 +125,8 @@ class TrainConfig:
         for f in dataclasses.fields(self):
             _check_type(f, getattr(self, f.name))
         self.crop, self.betas, self.lr_milestones = tuple(self.crop), tuple(self.betas), tuple(self.lr_milestones)
+        # as JSON stores them, so that a run and its config.json name the same data stream
+        self.synthetic = {k: list(v) if isinstance(v, tuple) else v for k, v in self.synthetic.items()}
         for f in dataclasses.fields(self):
             choices = f.metadata.get("choices")
             if choices and getattr(self, f.name) not in choices:
@@ -154,6 +159,8 @@ class TrainConfig:
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
+        if self.synthetic and self.dataset != "synthetic":
+            raise ValueError(f"synthetic: the generator's options need dataset 'synthetic', got {self.dataset!r}")
         self.synthetic_config()  # a wrong generator option fails here, before anything runs
 
     def synthetic_config(self):
@@ -200,7 +207,8 @@ class TrainConfig:
         unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
             raise ValueError(f"{path}: unknown TrainConfig fields {sorted(unknown)}")
-        if isinstance(values.get("synthetic"), dict) and "synthetic" in overrides:  # flags add to the file's options
+        if isinstance(values.get("synthetic"), dict) and isinstance(overrides.get("synthetic"), dict):
+            # the flag's generator options add to the file's
             overrides = {**overrides, "synthetic": {**values["synthetic"], **overrides["synthetic"]}}
         values.update(overrides)
         return cls(**values)

@@ -197,6 +197,7 @@ DATA_STREAM_KEYS = ("dataset", "data_root", "train_size", "crop", "batch_size", 
 
 
 def _check_same_data_stream(path, saved_config, config):
+    saved_config = {"synthetic": {}, **saved_config}  # a checkpoint older than --synthetic rendered the defaults
     changed = [f"{key} {saved_config.get(key)!r} -> {config[key]!r}" for key in DATA_STREAM_KEYS
                if key in saved_config and _as_saved(saved_config[key]) != _as_saved(config[key])]
     if changed:

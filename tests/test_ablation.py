@@ -168,5 +168,7 @@ def test_the_data_study_leaves_one_change_out_per_row(tmp_path, capsys):
     with pytest.raises(SystemExit) as error:
         cli.main(["ablation", "--steps", "1", *TINY, "--out-dir", str(tmp_path / "other"), "--variants", "no_thin"])
     assert "variants of the architecture study must be a list of some of single2d_single3d" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="init: the architecture study's variants are different networks"):
+        ablation.run_ablation(steps=1, init=str(tmp_path / "all" / "checkpoint.pt"))
     with pytest.raises(ValueError, match="study must be one of architecture, data, got 'augmentation'"):
         ablation.run_ablation(steps=1, study="augmentation")

@@ -143,14 +143,20 @@ def test_synthetic_generator_options(tmp_path, capsys):
     assert config.synthetic_config() == SyntheticConfig(height=64, width=96, max_disp=32, thin_prob=0, objects=(1, 2),
                                                         photometric=False)
     assert training.training_datasets(config)[0].config == config.synthetic_config()
-    for bad, message in [({"thin_prob": "none"}, "synthetic: thin_prob must be a number, got 'none'"),
+    for bad, message in [({"thin_prob": "none"}, "synthetic: thin_prob must be a finite number, got 'none'"),
                          ({"width": 128}, "synthetic: width is set by --crop and --max-disp"),
                          ({"thin": 0.1}, "synthetic: unknown generator option 'thin'; the options are curved_prob,"),
                          ({"natural_texture_prob": 0.9, "flat_texture_prob": 0.2},
                           "synthetic: the *_prob fields must lie in [0, 1], and the texture ones must sum to at most"),
-                         ({"objects": [3]}, "synthetic: objects must be a list of 2 integers")]:
+                         ({"objects": [3]}, "synthetic: objects must be a list of 2 integers"),
+                         ({"objects": [0, 100]}, "synthetic: objects must be a (min, max) range with 0 <= min <= max "
+                                                 "<= 64"),
+                         ({"near_bias": float("nan")}, "synthetic: near_bias must be a finite number, got nan")]:
         with pytest.raises(ValueError, match=re.escape(message)):
             small_config(tmp_path, synthetic=bad)
+    assert small_config(tmp_path, synthetic={"objects": (1, 2)}).synthetic == {"objects": [1, 2]}  # as JSON keeps it
+    with pytest.raises(ValueError, match="the generator's options need dataset 'synthetic', got 'kitti2015'"):
+        small_config(tmp_path, dataset="kitti2015", data_root=str(tmp_path), synthetic={"thin_prob": 0})
     # on the command line: KEY=VALUE with JSON values, kept in config.json; a resume must keep them
     out = str(tmp_path / "cli")
     flags = ["train", "--model", "small", "--max-disp", "32", "--crop", "64", "96", "--batch-size", "1", "--steps", "1",
@@ -159,6 +165,22 @@ def test_synthetic_generator_options(tmp_path, capsys):
     with open(os.path.join(out, "config.json")) as f:
         assert json.load(f)["synthetic"] == {"thin_prob": 0, "photometric": False, "objects": [1, 2]}
     capsys.readouterr()
+    for flag, message in [("near_bias=NaN", "synthetic: near_bias must be a finite number, got nan"),
+                          ("thin_prob=.5x", "synthetic: thin_prob must be a finite number, got '.5x'")]:
+        with pytest.raises(SystemExit) as error:
+            cli.main([*flags, "--out-dir", str(tmp_path / "refused"), "--synthetic", flag])
+        assert error.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "refused").exists()
+    # a checkpoint older than --synthetic rendered the defaults: a resume with other options is refused
+    old = tmp_path / "old"
+    cli.main([*flags, "--out-dir", str(old)])
+    state = torch.load(old / "checkpoint.pt", weights_only=False)
+    del state["config"]["synthetic"]
+    torch.save(state, old / "checkpoint.pt")
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        cli.main([*flags, "--out-dir", str(old), "--steps", "2", "--resume", "auto", "--synthetic", "thin_prob=.5"])
+    assert "another data stream (synthetic {} -> {'thin_prob': 0.5})" in capsys.readouterr().err
     with pytest.raises(SystemExit) as error:
         cli.main([*flags, "--steps", "2", "--resume", "auto", "--synthetic", "thin_prob=0.5"])
     assert error.value.code == 2 and "was trained on another data stream (synthetic {'thin_prob': 0, " in \

@@ -60,8 +60,8 @@ class SyntheticConfig:
             raise ValueError(f"height and width must be at least 8, got {self.width}x{self.height} (WxH)")
         if self.max_disp < 2:
             raise ValueError(f"max_disp must be at least 2, got {self.max_disp}")
-        if not (0 <= self.objects[0] <= self.objects[1]):
-            raise ValueError(f"objects must be a (min, max) range with 0 <= min <= max, got {self.objects}")
+        if not (0 <= self.objects[0] <= self.objects[1] <= 64):
+            raise ValueError(f"objects must be a (min, max) range with 0 <= min <= max <= 64, got {self.objects}")
         textures = self.natural_texture_prob + self.flat_texture_prob + self.repetitive_texture_prob
         probabilities = (self.thin_prob, self.natural_texture_prob, self.flat_texture_prob,
                          self.repetitive_texture_prob, self.curved_prob, self.ground_plane_prob, self.specular_prob)
