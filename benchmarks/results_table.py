@@ -64,6 +64,11 @@ LIMITS = [
     "bf16 training on the CPU is neither finite nor reproducible (4 of 6 short runs finite, none bitwise equal): "
     "oneDNN's bf16 conv3d weight gradient differs in 299 of 300 identical calls and is not finite in all 300, so "
     "`--amp auto` is fp32 there (20 of 20 runs finite and bitwise equal).",
+    "The training-data study is of 200-step fine-tunes, so it shows hints, not effects. The full recipe's two seeds "
+    "give 6.44 and 6.76 px on the held-out pairs and 2.33 and 2.17 px on Motorcycle. On the held-out pairs every "
+    "row lies within 0.22 px of that span. On Motorcycle, leaving out any one change but the natural-image textures "
+    "gives 2.39-2.66 px, above both seeds; leaving out natural-image textures gives 2.12 px, just below them. Every "
+    "change stays on.",
     "The bundled weights (the compact preset at max_disp 192, trained on two CPU cores) are ahead of SGBM on the "
     "held-out synthetic pairs in every band (EPE 6.14 against 21.36 px) but behind it on Motorcycle (2.02 against "
     "1.44 px).",
