@@ -65,13 +65,16 @@ LIMITS = [
     "oneDNN's bf16 conv3d weight gradient differs in 299 of 300 identical calls and is not finite in all 300, so "
     "`--amp auto` is fp32 there (20 of 20 runs finite and bitwise equal).",
     "The training-data study is of 200-step fine-tunes, so it shows hints, not effects. The full recipe's two seeds "
-    "give 6.44 and 6.76 px on the held-out pairs and 2.33 and 2.17 px on Motorcycle. On the held-out pairs every "
+    "give 6.44 and 6.76 px on its 32 held-out pairs and 2.32 and 2.17 px on Motorcycle. On the held-out pairs every "
     "row lies within 0.22 px of that span. On Motorcycle, leaving out any one change but the natural-image textures "
-    "gives 2.39-2.66 px, above both seeds; leaving out natural-image textures gives 2.12 px, just below them. Every "
-    "change stays on.",
-    "The bundled weights (the compact preset at max_disp 192, trained on two CPU cores) are ahead of SGBM on the "
-    "held-out synthetic pairs in every band (EPE 6.14 against 21.36 px) but behind it on Motorcycle (2.02 against "
-    "1.44 px).",
+    "gives 2.39-2.66 px, above both seeds (all but the untextured-surface row by more than the seeds' 0.15 px); "
+    "leaving out natural-image textures gives 2.12 px, just below them. So every change stays on by default.",
+    "The bundled `msdcnet_synthetic.pt` (the compact preset at max_disp 192, trained on two CPU cores) is ahead of "
+    "SGBM on the held-out synthetic pairs in every band (EPE 6.14 against 21.36 px) but behind it on Motorcycle "
+    "(2.02 against 1.44 px).",
+    "The paper-size `msdcnet_paper.pt`, after 6,441 steps (16 minutes on an H100), is ahead of SGBM on the "
+    "held-out pairs in every band (EPE 5.56 against 21.36 px) and of `msdcnet_synthetic.pt` overall, but behind both "
+    "on Motorcycle (2.24 px).",
 ]
 
 NOT_MEASURED = [
@@ -89,8 +92,6 @@ NOT_MEASURED = [
     "concat_volume_conv3d on a GPU (`bash benchmarks/gpu_suite.sh build test-cuda bench-concat`), the training "
     "step's profile by layer kind (`bash benchmarks/gpu_suite.sh build profile`) and B=1 inference latency "
     "(`python -m msdc_ext bench --inference`).",
-    "The accuracy of the paper-size network, which has not been trained (on a GPU, one time-boxed leg at a time: "
-    "`STATE_IN=runs/gpu_state bash benchmarks/gpu_suite.sh build train`).",
 ]
 
 

@@ -17,7 +17,7 @@ from msdc_ext import cli
 from msdc_ext import train as training
 from msdc_ext.config import TrainConfig
 from msdc_ext.data.synthetic import SyntheticConfig
-from msdc_ext.inference import load_checkpoint
+from msdc_ext.inference import BUNDLED_WEIGHTS, load_checkpoint
 from msdc_ext.train import ShardedShuffle, train
 
 # on the CPU even where CUDA is present: the resume test compares weights bitwise
@@ -240,11 +240,13 @@ def test_torchrun_two_gloo_processes(tmp_path):
     assert [line["step"] for line in lines if line["kind"] == "val"] == [3]
 
 
-def test_demo_runs_the_bundled_weights(tmp_path, capsys):
-    cli.main(["demo", "--out", str(tmp_path)])
+@pytest.mark.parametrize("weights", [None, "msdcnet_paper.pt"], ids=["synthetic", "paper"])
+def test_demo_runs_the_bundled_weights(tmp_path, capsys, weights):
+    path = [] if weights is None else ["--checkpoint", os.path.join(os.path.dirname(BUNDLED_WEIGHTS), weights)]
+    cli.main(["demo", "--out", str(tmp_path), *path])
     printed = capsys.readouterr().out
     epe = float(printed.split("EPE ")[1].split(" px")[0])
-    assert epe < 5  # the shipped weights measure 2.02 px; far above means they no longer load correctly
+    assert epe < 5  # the shipped files measure 2.02 and 2.24 px; far above means they no longer load correctly
     for name in ("disparity.png", "error.png", "disparity_kitti.png", "disparity.pfm"):
         assert (tmp_path / name).stat().st_size > 0
 
