@@ -163,8 +163,8 @@ def run_ablation(width="compact", out_dir="runs/ablation", steps=None, time_limi
     if study == "architecture" and train_options.get("init"):
         raise ValueError("init: the architecture study's variants are different networks, so they train from "
                          "scratch; --init is for the data study")
-    for other, other_names in STUDIES.items():
-        found = [name for name in other_names if other != study and os.path.isdir(os.path.join(out_dir, name))]
+    for other in set(STUDIES) - {study}:
+        found = [name for name in STUDIES[other] if os.path.isdir(os.path.join(out_dir, name))]
         if found:
             raise ValueError(f"{out_dir} holds variants of the {other} study ({', '.join(found)}); give the "
                              f"{study} study another --out-dir")

@@ -5,18 +5,22 @@ from .paper import TABLE_1_VARIANTS
 
 __all__ = ["DATA_VARIANTS", "STUDIES"]
 
+
+def _generator(**options):
+    """A variant that sets generator options on top of the recipe's own."""
+    return lambda base: {"synthetic": {**base.synthetic, **options}}
+
+
 # the data study: a variant's name -> its label and the TrainConfig fields it changes in the
 # study's recipe (a function of the recipe's TrainConfig)
 DATA_VARIANTS = {
     "all": ("all changes", lambda base: {}),
-    "no_natural_textures": ("without natural-image textures",
-                            lambda base: {"synthetic": {**base.synthetic, "natural_texture_prob": 0.0}}),
+    "no_natural_textures": ("without natural-image textures", _generator(natural_texture_prob=0.0)),
     "no_flat_repetitive": ("without untextured and repetitive surfaces",
-                           lambda base: {"synthetic": {**base.synthetic, "flat_texture_prob": 0.0,
-                                                       "repetitive_texture_prob": 0.0}}),
+                           _generator(flat_texture_prob=0.0, repetitive_texture_prob=0.0)),
     "no_view_effects": ("without highlights, shading, gain, blur and noise that differ between the views",
-                        lambda base: {"synthetic": {**base.synthetic, "photometric": False}}),
-    "no_thin": ("without thin bars and lattices", lambda base: {"synthetic": {**base.synthetic, "thin_prob": 0.0}}),
+                        _generator(photometric=False)),
+    "no_thin": ("without thin bars and lattices", _generator(thin_prob=0.0)),
     "no_colour_jitter": ("without colour jitter", lambda base: {"photometric": False}),
     "no_eraser": ("without eraser patches", lambda base: {"eraser_prob": 0.0}),
     "no_vertical_shift": ("without vertical misalignment", lambda base: {"vertical_shift": 0.0}),
