@@ -6,7 +6,7 @@ Writes a Markdown table and JSON of EPE, bad-1/2/3/5, D1 and the per-band figure
 picture: for Motorcycle and the first synthetic pair, the left image, the ground truth, ours,
 SGBM and both error maps (turbo disparity, jet error capped at 5 px, black = no ground truth).
 
-    python benchmarks/accuracy.py --out accuracy/                       # the bundled weights
+    python benchmarks/accuracy.py --out accuracy/                       # the default bundled weights
     python benchmarks/accuracy.py --checkpoint runs/paper/checkpoint.pt --limit 16 --out accuracy/
 """
 import argparse
@@ -20,7 +20,14 @@ import numpy as np
 from msdc_ext.data import io
 from msdc_ext.data.datasets import make_dataset, motorcycle_pair
 from msdc_ext.data.synthetic import SyntheticConfig
-from msdc_ext.inference import BUNDLED_WEIGHTS, DISPARITY_BANDS, load_checkpoint, predict_disparity
+from msdc_ext.inference import (
+    BUNDLED_WEIGHTS,
+    DEFAULT_WEIGHTS,
+    DISPARITY_BANDS,
+    held_out_seed,
+    load_checkpoint,
+    predict_disparity,
+)
 from msdc_ext.metrics import PooledMetrics, fill_holes
 from msdc_ext.runtime import resolve_amp, resolve_device
 
@@ -62,7 +69,7 @@ def markdown(rows):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--checkpoint", default=BUNDLED_WEIGHTS)
+    parser.add_argument("--checkpoint", default=BUNDLED_WEIGHTS[DEFAULT_WEIGHTS])
     parser.add_argument("--device", default="")
     parser.add_argument("--amp", default="auto")
     parser.add_argument("--limit", type=int, default=64, help="held-out synthetic pairs")
@@ -78,7 +85,8 @@ def main():
     model, config = load_checkpoint(args.checkpoint, device)
     os.makedirs(args.out, exist_ok=True)
     motorcycle = motorcycle_pair()
-    synthetic = make_dataset("synthetic", split="val", size=args.limit,
+    seed = held_out_seed(config)  # the held-out pairs of the network's own training seed
+    synthetic = make_dataset("synthetic", split="val", size=args.limit, seed=seed,
                              synthetic=SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp))
     rows, pictures, seconds = [], [], {"ours": 0.0, "sgbm": 0.0}
     for data, pairs, sgbm_range, max_disp in (("Motorcycle 741x500", [motorcycle], args.motorcycle_disparities, 192),
@@ -110,7 +118,7 @@ def main():
         f.write("Columns of accuracy.png: left, ground truth, MSDC-Net, SGBM, MSDC-Net error, SGBM error.\n\n"
                 f"{table}\n")
     with open(os.path.join(args.out, "accuracy.json"), "w") as f:
-        json.dump({"checkpoint": os.path.basename(args.checkpoint), "device": str(device), "amp": amp,
+        json.dump({"checkpoint": os.path.basename(args.checkpoint), "device": str(device), "amp": amp, "seed": seed,
                    "seconds": seconds, "rows": rows}, f, indent=1)
     print(table)
 

@@ -69,12 +69,10 @@ LIMITS = [
     "row lies within 0.22 px of that span. On Motorcycle, leaving out any one change but the natural-image textures "
     "gives 2.39-2.66 px, above both seeds (all but the untextured-surface row by more than the seeds' 0.15 px); "
     "leaving out natural-image textures gives 2.12 px, just below them. So every change stays on by default.",
-    "The bundled `msdcnet_synthetic.pt` (the compact preset at max_disp 192, trained on two CPU cores) is ahead of "
-    "SGBM on the held-out synthetic pairs in every band (EPE 6.14 against 21.36 px) but behind it on Motorcycle "
-    "(2.02 against 1.44 px).",
-    "The paper-size `msdcnet_paper.pt`, after 6,441 steps (16 minutes on an H100), is ahead of SGBM on the "
-    "held-out pairs in every band (EPE 5.56 against 21.36 px) and of `msdcnet_synthetic.pt` overall, but behind both "
-    "on Motorcycle (2.24 px).",
+    "The bundled `msdcnet_paper.pt` (the paper-size network after 16,005 steps, 39 minutes on an H100 and an H200) "
+    "is ahead of SGBM on the held-out synthetic pairs in every band (EPE 2.59 against 21.36 px) but not yet at "
+    "1 px, and behind SGBM on Motorcycle (1.94 against 1.44 px); `msdcnet_compact.pt` (the compact preset, trained "
+    "on two CPU cores) is behind it on both (6.14 and 2.02 px).",
 ]
 
 NOT_MEASURED = [

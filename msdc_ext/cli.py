@@ -16,11 +16,20 @@ import typing
 import numpy as np
 import torch
 
+from .checkpoint import describe_model
 from .config import TrainConfig, field_help
 from .data import io
 from .data.datasets import DATASETS, make_dataset, motorcycle_pair
 from .data.synthetic import SyntheticConfig
-from .inference import BUNDLED_WEIGHTS, DISPARITY_BANDS, evaluate, load_checkpoint, predict_disparity
+from .inference import (
+    BUNDLED_WEIGHTS,
+    DEFAULT_WEIGHTS,
+    DISPARITY_BANDS,
+    evaluate,
+    held_out_seed,
+    load_checkpoint,
+    predict_disparity,
+)
 from .metrics import disparity_metrics
 from .paper import INFERENCE_SECONDS
 from .runtime import AMP_MODES, progress_bar, resolve_amp, resolve_device
@@ -43,8 +52,15 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
         return text
 
 
-def _load(path, device):
-    if path == BUNDLED_WEIGHTS and not os.path.isfile(path):
+def _load(args, device):
+    """The network of --checkpoint, or else the bundled one that --weights names."""
+    if args.checkpoint:
+        if args.weights:
+            raise ValueError(f"--checkpoint {args.checkpoint} and --weights {args.weights} both name a network; "
+                             "pass one of them")
+        return load_checkpoint(args.checkpoint, device)
+    path = BUNDLED_WEIGHTS[args.weights or DEFAULT_WEIGHTS]
+    if not os.path.isfile(path):
         raise FileNotFoundError(f"the bundled weights {path} are missing from this install; pass --checkpoint")
     return load_checkpoint(path, device)
 
@@ -72,7 +88,7 @@ def predict(args):
     amp = resolve_amp(args.amp, device)
     left, right = _pair(io.image_tensor(io.read_image(args.left)), io.image_tensor(io.read_image(args.right)),
                         args.left, args.right)
-    model, config = _load(args.checkpoint, device)
+    model, config = _load(args, device)
     start = time.perf_counter()
     disparity = predict_disparity(model, left.to(device), right.to(device), amp)[0].cpu().numpy()
     elapsed = time.perf_counter() - start
@@ -94,10 +110,11 @@ def _print_metrics(name, metrics):
 def evaluate_command(args):
     device = resolve_device(args.device)
     amp = resolve_amp(args.amp, device)
+    model, config = _load(args, device)
+    seed = held_out_seed(config, args.seed) if args.dataset == "synthetic" else 0
     synthetic = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp)
     dataset = make_dataset(args.dataset, args.data_root, args.split, synthetic=synthetic, size=args.limit or 64,
-                           seed=args.seed)
-    model, _ = _load(args.checkpoint, device)
+                           seed=seed)
     start = time.perf_counter()
     metrics = evaluate(model, dataset, device, args.max_disp, amp, args.limit, DISPARITY_BANDS, progress=args.progress)
     if not metrics:
@@ -113,7 +130,7 @@ def demo(args):
     device = resolve_device(args.device)
     amp = resolve_amp(args.amp, device)
     torch.set_num_threads(max(1, os.cpu_count() or 1))
-    model, config = _load(args.checkpoint, device)
+    model, config = _load(args, device)
     left, right, gt, valid = motorcycle_pair()
     start = time.perf_counter()
     disparity = predict_disparity(model, left[None].to(device), right[None].to(device), amp)[0].cpu().numpy()
@@ -123,7 +140,8 @@ def demo(args):
     paths = _write_outputs(args.out, disparity, config["max_disp"], args.legend)
     error_path = os.path.join(args.out, "error.png")
     io.write_png(error_path, io.colorize_error(disparity, gt, valid, legend=args.legend))
-    print(f"MSDC-Net on Middlebury Motorcycle ({left.shape[2]}x{left.shape[1]}), {elapsed:.1f} s on {device}")
+    print(f"MSDC-Net ({describe_model(config)}) on Middlebury Motorcycle ({left.shape[2]}x{left.shape[1]}), "
+          f"{elapsed:.1f} s on {device}")
     print(f"EPE {metrics['epe']:.3f} px  bad-1 {metrics['bad_1']:.2f} %  bad-2 {metrics['bad_2']:.2f} %  "
           f"bad-3 {metrics['bad_3']:.2f} %  ({metrics['pixels']} labelled px)")
     print("wrote " + ", ".join([*paths.values(), error_path]))
@@ -274,8 +292,11 @@ def build_parser():
                              "mixed precision of both paths (default: three rows, the PyTorch ops and ours in fp32, "
                              "ours in bf16)")
         if checkpoint:
-            options.add_argument("--checkpoint", default=BUNDLED_WEIGHTS,
-                                 help="training checkpoint or weights file (default: the bundled weights)")
+            options.add_argument("--weights", default=None, choices=sorted(BUNDLED_WEIGHTS),
+                                 help="which bundled network to load: paper (4.7M parameters) or compact (0.37M, for "
+                                 f"quick CPU use) (default: {DEFAULT_WEIGHTS})")
+            options.add_argument("--checkpoint", default="",
+                                 help="a training checkpoint or weights file to load instead of the bundled ones")
         return options
 
     def add(name, help, parents):
@@ -296,7 +317,8 @@ def build_parser():
                      help="dataset folder, not needed for synthetic (--root is a deprecated alias)")
     sub.add_argument("--split", default="val", help="KITTI split: train, val or all; Scene Flow: test")
     sub.add_argument("--limit", type=int, default=None, help="evaluate the first N items (synthetic: 64 pairs)")
-    sub.add_argument("--seed", type=int, default=0, help="synthetic: the training seed; the pairs come from seed + 1")
+    sub.add_argument("--seed", type=int, default=None, help="synthetic: the training seed whose held-out pairs to "
+                     "use, rendered from seed + 1 (default: the checkpoint's training seed)")
     sub.add_argument("--height", type=int, default=384, help="synthetic pair height")
     sub.add_argument("--width", type=int, default=768, help="synthetic pair width")
     sub.add_argument("--max-disp", type=int, default=192, help="the evaluated range, pixels with 0 < gt < this, "

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from msdc_ext import cli
+from msdc_ext import cli, inference
 from msdc_ext.config import TrainConfig
 from msdc_ext.models import msdcnet_small
 from msdc_ext.train import train
@@ -124,6 +124,41 @@ def test_corrupt_and_foreign_checkpoints_name_the_file(capsys, tmp_path):
     line = run_error(capsys, ["demo", "--checkpoint", str(misfit), "--out", str(tmp_path / "o")])
     assert line.startswith(f"python -m msdc_ext demo: checkpoint '{misfit}': its weights do not fit model "
                            "'compact', max_disp 96")
+
+
+def test_bundled_weights_by_name(capsys, tmp_path, monkeypatch):
+    left, right = write_pair(tmp_path)
+    checkpoint = small_checkpoint(tmp_path / "s.pt")
+    line = run_error(capsys, ["predict", left, right, "--out", str(tmp_path / "o"), "--checkpoint", checkpoint,
+                              "--weights", "compact"])
+    assert line == (f"python -m msdc_ext predict: --checkpoint {checkpoint} and --weights compact both name a "
+                    "network; pass one of them")
+    monkeypatch.setitem(inference.BUNDLED_WEIGHTS, "compact", str(tmp_path / "gone.pt"))
+    line = run_error(capsys, ["eval", "--weights", "compact"])
+    assert line == (f"python -m msdc_ext eval: the bundled weights {tmp_path / 'gone.pt'} are missing from this "
+                    "install; pass --checkpoint")
+    assert not os.path.exists(tmp_path / "o")
+
+
+def test_eval_takes_the_held_out_pairs_of_the_checkpoint_seed(capsys, tmp_path, monkeypatch):
+    path = tmp_path / "seed1.pt"
+    torch.save({"model": msdcnet_small().state_dict(),
+                "config": {"model": "small", "max_disp": 32, "dataset": "synthetic", "seed": 1}}, path)
+    line = run_error(capsys, ["eval", "--checkpoint", str(path), "--seed", "0"])
+    assert line == ("python -m msdc_ext eval: --seed 0: its held-out pairs are the training pairs of seed 1, which "
+                    "this checkpoint was trained on; leave --seed out to evaluate on seed 1's held-out pairs")
+    seeds = []
+    make_dataset = cli.make_dataset
+    monkeypatch.setattr(cli, "make_dataset", lambda *args, **kwargs: seeds.append(kwargs["seed"])
+                        or make_dataset(*args, **kwargs))
+    small_eval = ["--limit", "1", "--height", "64", "--width", "128", "--max-disp", "32", "--no-progress",
+                  "--device", "cpu"]
+    cli.main(["eval", "--checkpoint", str(path), *small_eval])
+    cli.main(["eval", "--checkpoint", str(path), "--seed", "4", *small_eval])
+    assert seeds == [1, 4]
+    # a checkpoint of another dataset, or without a seed, gets seed 0's pairs unless told otherwise
+    assert inference.held_out_seed({"dataset": "sceneflow", "seed": 1}, 0) == 0
+    assert inference.held_out_seed({"model": "small"}) == 0
 
 
 def test_debug_shows_the_traceback(tmp_path):
