@@ -1,6 +1,11 @@
-"""Pairs per second of the procedural stereo generator, in-process and through a DataLoader.
+"""Pairs per second of the synthetic training stream as `train` consumes it: rendered at the crop
+size, augmented, batched and prefetched by the same DataLoader, for each number of workers.
 
-    python benchmarks/bench_synthetic.py --pairs 24 --workers 0 2 --json out.json
+    python benchmarks/bench_synthetic.py --workers 0 2 --json out.json
+    python benchmarks/bench_synthetic.py --workers 14 --batches 100    # a GPU host's training workers
+
+Set beside `bench_train.py`'s samples/s of the step, it says whether the renderer or the step sets
+a run's pace. The first batch (worker start-up and the natural textures' loading) is not timed.
 """
 import argparse
 import json
@@ -8,40 +13,43 @@ import os
 import time
 
 import torch
-from torch.utils.data import DataLoader
 
-from msdc_ext.data.datasets import Synthetic
-from msdc_ext.data.synthetic import SyntheticConfig
+from msdc_ext.config import TrainConfig
+from msdc_ext.train import training_datasets, training_loader
 
 
-def pairs_per_second(workers, pairs, config):
-    dataset = Synthetic(pairs, config, seed=123)
-    loader = DataLoader(dataset, batch_size=1, num_workers=workers, persistent_workers=False)
+def pairs_per_second(config, batches):
+    train_set, _ = training_datasets(config)
+    batch_iterator = iter(training_loader(train_set, config))
+    next(batch_iterator)
     start = time.perf_counter()
-    for _ in loader:
-        pass
-    return pairs / (time.perf_counter() - start)
+    for _ in range(batches):
+        next(batch_iterator)
+    return batches * config.batch_size / (time.perf_counter() - start)
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--pairs", type=int, default=24)
-    parser.add_argument("--height", type=int, default=256)
-    parser.add_argument("--width", type=int, default=512)
+    parser.add_argument("--crop", type=int, nargs=2, default=[256, 512], metavar=("H", "W"))
     parser.add_argument("--max-disp", type=int, default=192)
-    parser.add_argument("--workers", type=int, nargs="*", default=[0, 2])
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--batches", type=int, default=6, help="timed batches for each worker count")
+    parser.add_argument("--workers", type=int, nargs="+", default=[0, 2])
     parser.add_argument("--json")
     args = parser.parse_args()
-    config = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp)
-    Synthetic(1, config)[0]  # load the natural textures once
+    if args.batches < 1 or args.batch_size < 1 or min(args.workers) < 0:
+        parser.error("--batches and --batch-size must be at least 1, --workers at least 0")
     rows = []
     for workers in args.workers:
-        torch.set_num_threads(1 if workers else torch.get_num_threads())
-        rate = pairs_per_second(workers, args.pairs, config)
-        rows.append({"workers": workers, "pairs_per_s": rate, "size": f"{args.height}x{args.width}",
-                     "cpus": os.cpu_count()})
-        print(f"{args.width}x{args.height}, max_disp {args.max_disp}, workers={workers}: {rate:.1f} pairs/s",
-              flush=True)
+        # one thread a worker, as in training; the in-process row renders on one thread too
+        torch.set_num_threads(1)
+        config = TrainConfig(crop=tuple(args.crop), max_disp=args.max_disp, batch_size=args.batch_size,
+                             workers=workers, val_size=0)
+        rate = pairs_per_second(config, args.batches)
+        rows.append({"workers": workers, "batch": args.batch_size, "size": f"{args.crop[0]}x{args.crop[1]}",
+                     "max_disp": args.max_disp, "pairs_per_s": rate, "cpus": os.cpu_count()})
+        print(f"{args.crop[1]}x{args.crop[0]}, max_disp {args.max_disp}, batch {args.batch_size}, "
+              f"workers={workers}: {rate:.1f} pairs/s", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)

@@ -2,7 +2,7 @@
 # The GPU test and benchmark suite in one command, for an NVIDIA GPU with nvcc (built for sm_90,
 # H100/H200, unless TORCH_CUDA_ARCH_LIST says otherwise). Run it from the repository root:
 #   bash benchmarks/gpu_suite.sh [build] [test|test-cuda] [sanitize] [bench] [bench-ab] [timing] [ncu]
-#                                [bench-train] [bench-concat] [profile] [train]
+#                                [bench-train] [bench-data] [bench-concat] [profile] [train]
 # Steps (default: build test bench sanitize):
 #   build        compiles the extension in place (and each A/B tree, see bench-ab)
 #   test         the whole test suite; test-cuda only the CUDA tests (TEST_SELECT: a pytest -k filter)
@@ -12,6 +12,8 @@
 #                (ab_* folders are git-ignored: `mkdir ab_base && git archive main | tar -x -C ab_base`)
 #   timing, ncu  gwc_volume's time split (bench_gwc_timing.py), plain or under Nsight Compute
 #   bench-train  benchmarks/bench_train.py: training-step throughput of each path
+#   bench-data   benchmarks/bench_synthetic.py: the synthetic training stream's pairs/s with WORKERS
+#                (default 14, as benchmarks/gpu_train.sh), to set beside the step's
 #   bench-concat benchmarks/bench_concat_conv.py: concat_volume_conv3d against cost_volume + conv3d
 #   profile      benchmarks/profile_step.py: where a training step's GPU time goes
 #   train        one time-boxed leg of benchmarks/gpu_train.sh, until 70 s before DEADLINE
@@ -106,6 +108,10 @@ for step in $steps; do
       done ;;
     bench-train)
       timeout $(budget 300) python benchmarks/bench_train.py --json "$OUT/train_cuda.json" 2>&1
+      rc=$? ;;
+    bench-data)
+      timeout $(budget 120) python benchmarks/bench_synthetic.py --workers ${WORKERS:-14} --batches 60 \
+        --json "$OUT/data_stream.json" 2>&1
       rc=$? ;;
     bench-concat)
       timeout $(budget 200) python benchmarks/bench_concat_conv.py --json "$OUT/concat_conv.json" 2>&1

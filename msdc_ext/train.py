@@ -44,7 +44,8 @@ from .inference import build_model, evaluate, predict_disparity
 from .losses import msdc_smooth_l1
 from .runtime import autocast, progress_bar, resolve_amp, resolve_device
 
-__all__ = ["TrainConfig", "train", "train_step", "learning_rate", "ShardedShuffle"]
+__all__ = ["TrainConfig", "train", "train_step", "training_datasets", "training_loader", "learning_rate",
+           "ShardedShuffle"]
 
 
 def learning_rate(config, step):
@@ -115,6 +116,16 @@ def training_datasets(config):
         return train, None
     split = {"sceneflow": "test", "synthetic": "val"}.get(config.dataset, "val")
     return train, make_dataset(config.dataset, config.data_root, split, size=config.val_size, **common)
+
+
+def training_loader(train_set, config, step=0, rank=0, world_size=1, pin_memory=False):
+    """The batches of a TrainConfig's data stream from `step` on, for one rank, endlessly: the same
+    pairs and augmentation however many worker processes render them (each on one thread)."""
+    stream = _SeededStream(ShardedShuffle(len(train_set), config.seed, rank, world_size,
+                                          start=step * config.batch_size))
+    return DataLoader(_SeededItems(train_set), batch_size=config.batch_size, sampler=stream,
+                      num_workers=config.workers, pin_memory=pin_memory, persistent_workers=config.workers > 0,
+                      prefetch_factor=4 if config.workers > 0 else None, drop_last=True)
 
 
 def train_step(forward, parameters, optimizer, scaler, left, right, gt, valid, max_disp, amp, lr=None,
@@ -281,12 +292,7 @@ def train(config):
         os.makedirs(config.out_dir, exist_ok=True)
         with open(os.path.join(config.out_dir, "config.json"), "w") as f:
             json.dump(run_config, f, indent=1)
-    stream = _SeededStream(ShardedShuffle(len(train_set), config.seed, rank, world_size,
-                                          start=step * config.batch_size))
-    loader = DataLoader(_SeededItems(train_set), batch_size=config.batch_size, sampler=stream,
-                        num_workers=config.workers, pin_memory=device.type == "cuda",
-                        persistent_workers=config.workers > 0, prefetch_factor=4 if config.workers > 0 else None,
-                        drop_last=True)
+    loader = training_loader(train_set, config, step, rank, world_size, pin_memory=device.type == "cuda")
     # under torchrun even one process goes through DDP, so a 1-GPU launch tests the multi-GPU path
     net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None) \
         if dist.is_initialized() else model

@@ -18,7 +18,7 @@ from msdc_ext import train as training
 from msdc_ext.config import TrainConfig
 from msdc_ext.data.synthetic import SyntheticConfig
 from msdc_ext.inference import DEFAULT_WEIGHTS, load_checkpoint
-from msdc_ext.train import ShardedShuffle, train
+from msdc_ext.train import ShardedShuffle, train, training_datasets, training_loader
 
 # on the CPU even where CUDA is present: the resume test compares weights bitwise
 SMALL = dict(device="cpu", model="small", max_disp=32, crop=(64, 96), batch_size=2, val_size=2, workers=0, amp="none",
@@ -73,6 +73,19 @@ def test_resume_with_a_data_worker_repeats_the_uninterrupted_run(tmp_path):
     assert all(torch.equal(straight[key], split[key]) for key in straight)
     with pytest.raises(ValueError, match=r"another data stream \(batch_size 2 -> 4\)"):
         train(small_config(tmp_path, "split", steps=6, resume="auto", batch_size=4, **common))
+
+
+def test_the_training_loader_replays_the_stream_from_any_step_with_any_worker_count(tmp_path):
+    def batches(step, count, workers):
+        config = small_config(tmp_path, "loader", workers=workers, eraser_prob=0.5, vertical_shift=1.0)
+        train_set, _ = training_datasets(config)
+        loader = iter(training_loader(train_set, config, step=step))
+        return [next(loader) for _ in range(count)]
+
+    # worker processes render on one thread each, so any number of them gives the same bits
+    straight, resumed = batches(0, 3, workers=1), batches(2, 1, workers=2)
+    assert all(torch.equal(a, b) for a, b in zip(straight[2], resumed[0]))
+    assert not torch.equal(straight[0][0], straight[1][0])
 
 
 def test_the_lr_schedule_follows_the_step_across_a_resume(tmp_path):
