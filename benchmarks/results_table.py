@@ -5,9 +5,9 @@
 
 Each JSON file holds one run: {"card", "torch", "cuda", "date", "commit", "command", "note" (optional), "kind",
 "results"}. "results" is a list of rows: bench_ops.py's for kind "ops", benchmarks/accuracy.py's for "accuracy", and
-for "gwc_timing", "train_step", "op_share", "ddp" and "training_stability" the small rows the renderers below read.
-For kinds "ablation" and "data_ablation" it is the table.json that `python -m msdc_ext ablation` writes (the
-architecture study and the data study), rendered by that command's own
+for "gwc_timing", "train_step", "op_share", "ddp", "data_stream" and "training_stability" the small rows the
+renderers below read. For kinds "ablation" and "data_ablation" it is the table.json that `python -m msdc_ext
+ablation` writes (the architecture study and the data study), rendered by that command's own
 `msdc_ext.ablation.markdown_table` (so rendering needs the package installed). Output depends only on the files,
 read in sorted order, and on that table format.
 """
@@ -28,6 +28,7 @@ python benchmarks/bench_ops.py --device cpu --json cpu_ops.json   # every op on 
 bash benchmarks/gpu_suite.sh build test bench sanitize            # on a GPU machine; bench_ops.py JSON under $OUT
 bash benchmarks/gpu_suite.sh build timing                         # gwc_volume's time split (bench_gwc_timing.py)
 python benchmarks/bench_train.py --json train.json                # the MSDC-Net training step, configs a-j
+python benchmarks/bench_synthetic.py --workers 0 2                # the synthetic training stream, pairs/s
 python -m msdc_ext ablation --width compact --time-limit 3600 --crop 128 256 --batch-size 4 --workers 0  # Table 1
 python benchmarks/results_table.py                                # then rewrite this page
 ```
@@ -69,6 +70,9 @@ LIMITS = [
     "row lies within 0.22 px of that span. On Motorcycle, leaving out any one change but the natural-image textures "
     "gives 2.39-2.66 px, above both seeds (all but the untextured-surface row by more than the seeds' 0.15 px); "
     "leaving out natural-image textures gives 2.12 px, just below them. So every change stays on by default.",
+    "One worker on the 2-core CPU renders the paper recipe's synthetic stream at 11.2 pairs/s, and two at 20.9, "
+    "so the 64-68 pairs/s that the compiled paper step took from 14 workers on the H100 and H200 hosts needs six or "
+    "seven such cores; whether those hosts' workers or the step set that rate is not measured.",
     "The bundled `msdcnet_paper.pt` (the paper-size network after 16,005 steps, 39 minutes on an H100 and an H200) "
     "is ahead of SGBM on the held-out synthetic pairs in every band (EPE 2.59 against 21.36 px) but not yet at "
     "1 px, and behind SGBM on Motorcycle (1.94 against 1.44 px); `msdcnet_compact.pt` (the compact preset, trained "
@@ -83,8 +87,8 @@ NOT_MEASURED = [
     "bfloat16 and float16 on the GPU.",
     "The training step with the current upsample_soft_argmin kernel, and data-parallel scaling on GPUs "
     "(`python benchmarks/bench_ddp.py --nprocs 1 2 4 8 --json ddp.json`).",
-    "The synthetic generator's throughput since its last change "
-    "(`python benchmarks/bench_synthetic.py --pairs 24 --workers 0 2`).",
+    "The synthetic training stream on a GPU host with the training's 14 workers, beside the step's rate in the "
+    "same run (`bash benchmarks/gpu_suite.sh build bench-data bench-train`).",
     "Table 1 at the paper width, or from a longer budget (on a GPU: `python -m msdc_ext ablation --width paper "
     "--time-limit 3600`).",
     "concat_volume_conv3d on a GPU (`bash benchmarks/gpu_suite.sh build test-cuda bench-concat`), the training "
@@ -195,6 +199,12 @@ def stability_detail(src):
                   for r in src["results"]])
 
 
+def data_stream_detail(src):
+    return table(["crop", "max_disp", "batch", "workers", "pairs/s"],
+                 [[r["size"], num(r["max_disp"]), num(r["batch"]), num(r["workers"]), f"{r['pairs_per_s']:.1f}"]
+                  for r in src["results"]])
+
+
 def accuracy_detail(src):
     def band(metrics, key):
         return f"{metrics[key]['epe']:.2f}" if key in metrics else "–"
@@ -220,6 +230,7 @@ SECTIONS = [("accuracy", "Accuracy against classical stereo", accuracy_detail),
             ("train_step", "MSDC-Net training step", train_detail),
             ("op_share", "op_share: the two fused ops alone at the model's shapes", op_share_detail),
             ("ddp", "Data-parallel smoke run", ddp_detail),
+            ("data_stream", "The synthetic training stream", data_stream_detail),
             ("training_stability", "Short CPU trainings: finite and reproducible?", stability_detail)]
 
 
