@@ -18,16 +18,9 @@ import cv2
 import numpy as np
 
 from msdc_ext.data import io
-from msdc_ext.data.datasets import make_dataset, motorcycle_pair
+from msdc_ext.data.datasets import held_out_seed, make_dataset, motorcycle_pair
 from msdc_ext.data.synthetic import SyntheticConfig
-from msdc_ext.inference import (
-    BUNDLED_WEIGHTS,
-    DEFAULT_WEIGHTS,
-    DISPARITY_BANDS,
-    held_out_seed,
-    load_checkpoint,
-    predict_disparity,
-)
+from msdc_ext.inference import BUNDLED_WEIGHTS, DEFAULT_WEIGHTS, DISPARITY_BANDS, load_checkpoint, predict_disparity
 from msdc_ext.metrics import PooledMetrics, fill_holes
 from msdc_ext.runtime import resolve_amp, resolve_device
 
@@ -73,6 +66,8 @@ def main():
     parser.add_argument("--device", default="")
     parser.add_argument("--amp", default="auto")
     parser.add_argument("--limit", type=int, default=64, help="held-out synthetic pairs")
+    parser.add_argument("--seed", type=int, default=None, help="the training seed whose held-out synthetic pairs to "
+                        "score, as eval's (default: the checkpoint's own)")
     parser.add_argument("--height", type=int, default=384)
     parser.add_argument("--width", type=int, default=768)
     parser.add_argument("--max-disp", type=int, default=192, help="the synthetic range, and SGBM's there")
@@ -85,7 +80,7 @@ def main():
     model, config = load_checkpoint(args.checkpoint, device)
     os.makedirs(args.out, exist_ok=True)
     motorcycle = motorcycle_pair()
-    seed = held_out_seed(config)  # the held-out pairs of the network's own training seed
+    seed = held_out_seed(config, args.seed)
     synthetic = make_dataset("synthetic", split="val", size=args.limit, seed=seed,
                              synthetic=SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp))
     rows, pictures, seconds = [], [], {"ours": 0.0, "sgbm": 0.0}

@@ -19,17 +19,9 @@ import torch
 from .checkpoint import describe_model
 from .config import TrainConfig, field_help
 from .data import io
-from .data.datasets import DATASETS, make_dataset, motorcycle_pair
+from .data.datasets import DATASETS, held_out_seed, make_dataset, motorcycle_pair
 from .data.synthetic import SyntheticConfig
-from .inference import (
-    BUNDLED_WEIGHTS,
-    DEFAULT_WEIGHTS,
-    DISPARITY_BANDS,
-    evaluate,
-    held_out_seed,
-    load_checkpoint,
-    predict_disparity,
-)
+from .inference import BUNDLED_WEIGHTS, DEFAULT_WEIGHTS, DISPARITY_BANDS, evaluate, load_checkpoint, predict_disparity
 from .metrics import disparity_metrics
 from .paper import INFERENCE_SECONDS
 from .runtime import AMP_MODES, progress_bar, resolve_amp, resolve_device
@@ -54,7 +46,9 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
 
 def _load(args, device):
     """The network of --checkpoint, or else the bundled one that --weights names."""
-    if args.checkpoint:
+    if args.checkpoint is not None:
+        if not args.checkpoint:
+            raise ValueError("--checkpoint: expected the path of a checkpoint or weights file, got ''")
         if args.weights:
             raise ValueError(f"--checkpoint {args.checkpoint} and --weights {args.weights} both name a network; "
                              "pass one of them")
@@ -111,7 +105,12 @@ def evaluate_command(args):
     device = resolve_device(args.device)
     amp = resolve_amp(args.amp, device)
     model, config = _load(args, device)
-    seed = held_out_seed(config, args.seed) if args.dataset == "synthetic" else 0
+    seed = 0
+    if args.dataset == "synthetic":
+        if args.split != "val":
+            raise ValueError(f"--split {args.split}: eval scores the held-out synthetic pairs, split val; the others "
+                             "are training pairs")
+        seed = held_out_seed(config, args.seed)
     synthetic = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp)
     dataset = make_dataset(args.dataset, args.data_root, args.split, synthetic=synthetic, size=args.limit or 64,
                            seed=seed)
@@ -295,7 +294,7 @@ def build_parser():
             options.add_argument("--weights", default=None, choices=sorted(BUNDLED_WEIGHTS),
                                  help="which bundled network to load: paper (4.7M parameters) or compact (0.37M, for "
                                  f"quick CPU use) (default: {DEFAULT_WEIGHTS})")
-            options.add_argument("--checkpoint", default="",
+            options.add_argument("--checkpoint", default=None,
                                  help="a training checkpoint or weights file to load instead of the bundled ones")
         return options
 
@@ -385,8 +384,8 @@ def build_parser():
         sub.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name),
                          help=field_help(field).replace("%", "%%"))
     sub.add_argument("--lr", type=float, default=defaults.lr, help=field_help(TrainConfig.__dataclass_fields__["lr"]))
-    sub.add_argument("--init", default="", help="data study: weights every variant starts from, e.g. the bundled "
-                     "ones (default: none, from scratch)")
+    sub.add_argument("--init", default="", help="data study: weights every variant starts from, of the study's width, "
+                     "e.g. msdc_ext/weights/msdcnet_compact.pt (default: none, from scratch)")
     sub.add_argument("--motorcycle", action=argparse.BooleanOptionalAction, default=True,
                      help="also evaluate on the Middlebury Motorcycle pair (read only)")
     sub.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="show progress bars")

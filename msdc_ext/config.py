@@ -5,6 +5,7 @@ import json
 import math
 from dataclasses import dataclass, field
 
+from .data.datasets import PAIRS_PER_SEED
 from .data.synthetic import SyntheticConfig
 from .inference import MODEL_PRESETS
 from .models import MSDCNet
@@ -149,9 +150,8 @@ class TrainConfig:
              f"flip_prob and eraser_prob must be in [0, 1], got {self.flip_prob} and {self.eraser_prob}"),
             (self.vertical_shift >= 0, f"vertical_shift must be >= 0, got {self.vertical_shift}"),
             (self.train_size > 0 and self.val_size >= 0, "train_size must be positive and val_size >= 0"),
-            # synthetic pair i of seed s is rendered from s * 1_000_003 + i: more would reach seed s + 1's pairs
-            (self.train_size < 1_000_003, f"train_size must be below 1,000,003 (the held-out pairs' seeds start "
-                                          f"there), got {self.train_size}"),
+            (self.train_size < PAIRS_PER_SEED, f"train_size must be below {PAIRS_PER_SEED:,} (the held-out "
+                                               f"pairs' seeds start there), got {self.train_size}"),
             (self.workers >= 0, f"workers must be >= 0, got {self.workers}"),
             (min(self.log_every, self.eval_every, self.checkpoint_every, self.image_every) > 0,
              "log_every, eval_every, checkpoint_every and image_every must be positive"),

@@ -10,7 +10,7 @@ from .models import MSDCNet, crop_to, msdcnet_compact, msdcnet_small, pad_to_mul
 from .runtime import autocast, progress_bar
 
 __all__ = ["MODEL_PRESETS", "DISPARITY_BANDS", "BUNDLED_WEIGHTS", "DEFAULT_WEIGHTS", "build_model", "load_checkpoint",
-           "held_out_seed", "predict_disparity", "evaluate"]
+           "predict_disparity", "evaluate"]
 
 # the shipped networks by name (msdc_ext/weights/WEIGHTS.md says how each was trained), and the one
 # that predict, eval and demo load unless told otherwise
@@ -48,20 +48,6 @@ def load_checkpoint(path, device="cpu", state=None):
         raise ValueError(f"checkpoint {path!r}: its weights do not fit {describe_model(config)} "
                          f"({str(error).splitlines()[0]})") from None
     return model.to(device).eval(), config
-
-
-def held_out_seed(config, requested=None):
-    """The seed whose held-out synthetic pairs (rendered from seed + 1) evaluate the network of
-    `config`: its own training seed unless one is requested. Seed s's held-out pairs are seed
-    s + 1's training pairs, so a seed whose held-out pairs the network trained on is refused."""
-    trained = config.get("seed") if config.get("dataset", "synthetic") == "synthetic" else None
-    if requested is None:
-        return trained or 0
-    if trained is not None and requested + 1 == trained:
-        raise ValueError(f"--seed {requested}: its held-out pairs are the training pairs of seed {trained}, which "
-                         f"this checkpoint was trained on; leave --seed out to evaluate on seed {trained}'s "
-                         "held-out pairs")
-    return requested
 
 
 @torch.no_grad()

@@ -11,6 +11,7 @@ import torch
 
 from msdc_ext import cli, inference
 from msdc_ext.config import TrainConfig
+from msdc_ext.data.datasets import held_out_seed
 from msdc_ext.models import msdcnet_small
 from msdc_ext.train import train
 
@@ -133,6 +134,8 @@ def test_bundled_weights_by_name(capsys, tmp_path, monkeypatch):
                               "--weights", "compact"])
     assert line == (f"python -m msdc_ext predict: --checkpoint {checkpoint} and --weights compact both name a "
                     "network; pass one of them")
+    line = run_error(capsys, ["demo", "--checkpoint", "", "--out", str(tmp_path / "o")])
+    assert line == "python -m msdc_ext demo: --checkpoint: expected the path of a checkpoint or weights file, got ''"
     monkeypatch.setitem(inference.BUNDLED_WEIGHTS, "compact", str(tmp_path / "gone.pt"))
     line = run_error(capsys, ["eval", "--weights", "compact"])
     assert line == (f"python -m msdc_ext eval: the bundled weights {tmp_path / 'gone.pt'} are missing from this "
@@ -146,7 +149,10 @@ def test_eval_takes_the_held_out_pairs_of_the_checkpoint_seed(capsys, tmp_path, 
                 "config": {"model": "small", "max_disp": 32, "dataset": "synthetic", "seed": 1}}, path)
     line = run_error(capsys, ["eval", "--checkpoint", str(path), "--seed", "0"])
     assert line == ("python -m msdc_ext eval: --seed 0: its held-out pairs are the training pairs of seed 1, which "
-                    "this checkpoint was trained on; leave --seed out to evaluate on seed 1's held-out pairs")
+                    "this checkpoint was trained on; leave --seed out to take seed 1's held-out pairs")
+    line = run_error(capsys, ["eval", "--checkpoint", str(path), "--split", "train"])
+    assert line == ("python -m msdc_ext eval: --split train: eval scores the held-out synthetic pairs, split val; "
+                    "the others are training pairs")
     seeds = []
     make_dataset = cli.make_dataset
     monkeypatch.setattr(cli, "make_dataset", lambda *args, **kwargs: seeds.append(kwargs["seed"])
@@ -157,8 +163,8 @@ def test_eval_takes_the_held_out_pairs_of_the_checkpoint_seed(capsys, tmp_path, 
     cli.main(["eval", "--checkpoint", str(path), "--seed", "4", *small_eval])
     assert seeds == [1, 4]
     # a checkpoint of another dataset, or without a seed, gets seed 0's pairs unless told otherwise
-    assert inference.held_out_seed({"dataset": "sceneflow", "seed": 1}, 0) == 0
-    assert inference.held_out_seed({"model": "small"}) == 0
+    assert held_out_seed({"dataset": "sceneflow", "seed": 1}, 0) == 0
+    assert held_out_seed({"model": "small"}) == 0
 
 
 def test_debug_shows_the_traceback(tmp_path):

@@ -238,11 +238,13 @@ def test_synthetic_dataset_cache_and_flip(tmp_path):
         assert torch.equal(again[image], first[image].half().float())
     assert torch.equal(again[2], first[2]) and torch.equal(again[3], first[3])
     flipped = datasets.Synthetic(3, SMALL, seed=1, flip_prob=1.0)[2]
-    pair = render_stereo_pair(1 * 1_000_003 + 2, SMALL)
+    pair = render_stereo_pair(1 * datasets.PAIRS_PER_SEED + 2, SMALL)
     assert torch.equal(flipped[0], pair["right"].flip(-1)) and torch.equal(flipped[2], pair["right_disparity"].flip(-1))
     assert flipped[2].min() >= 0
     with pytest.raises(IndexError):
         fresh[3]
+    with pytest.raises(ValueError, match="split must be 'train' or 'val'"):
+        datasets.make_dataset("synthetic", split="test")
 
 
 def test_random_crop_and_transform():

@@ -17,7 +17,7 @@ from msdc_ext import cli
 from msdc_ext import train as training
 from msdc_ext.config import TrainConfig
 from msdc_ext.data.synthetic import SyntheticConfig
-from msdc_ext.inference import DEFAULT_WEIGHTS, load_checkpoint
+from msdc_ext.inference import load_checkpoint
 from msdc_ext.train import ShardedShuffle, train, training_datasets, training_loader
 
 # on the CPU even where CUDA is present: the resume test compares weights bitwise
@@ -253,14 +253,14 @@ def test_torchrun_two_gloo_processes(tmp_path):
     assert [line["step"] for line in lines if line["kind"] == "val"] == [3]
 
 
-@pytest.mark.parametrize("weights", [None, "paper", "compact"])
-def test_demo_runs_the_bundled_weights(tmp_path, capsys, weights):
+@pytest.mark.parametrize("weights, model, motorcycle_epe", [(None, "paper", 1.941), ("compact", "compact", 2.016)],
+                         ids=["default", "compact"])
+def test_demo_runs_the_bundled_weights(tmp_path, capsys, weights, model, motorcycle_epe):
     cli.main(["demo", "--out", str(tmp_path), *([] if weights is None else ["--weights", weights])])
     printed = capsys.readouterr().out
-    model = weights or DEFAULT_WEIGHTS
     assert printed.startswith(f"MSDC-Net (model {model!r}, max_disp 192) on Middlebury Motorcycle")
     epe = float(printed.split("EPE ")[1].split(" px")[0])
-    assert epe < 5  # the shipped files measure 1.94 and 2.02 px; far above means they no longer load correctly
+    assert epe == pytest.approx(motorcycle_epe, abs=0.02)  # as WEIGHTS.md gives them: the right file, loaded right
     for name in ("disparity.png", "error.png", "disparity_kitti.png", "disparity.pfm"):
         assert (tmp_path / name).stat().st_size > 0
 

@@ -23,8 +23,12 @@ from . import io
 from .synthetic import SyntheticConfig, render_stereo_pair
 from .transforms import horizontal_flip_swap
 
-__all__ = ["SceneFlow", "KITTI2012", "KITTI2015", "Middlebury2014", "Synthetic", "DATASETS", "make_dataset",
-           "motorcycle_pair"]
+__all__ = ["SceneFlow", "KITTI2012", "KITTI2015", "Middlebury2014", "Synthetic", "DATASETS", "PAIRS_PER_SEED",
+           "make_dataset", "held_out_seed", "motorcycle_pair"]
+
+# synthetic pair i of seed s is rendered from s * PAIRS_PER_SEED + i, and seed s's held-out pairs are
+# seed s + 1's first ones: a training set must stay below this size
+PAIRS_PER_SEED = 1_000_003
 
 
 def _image(path):
@@ -188,7 +192,7 @@ class Middlebury2014(_StereoFiles):
 
 
 class Synthetic(Dataset):
-    """``length`` procedural pairs; item i is rendered from seed ``seed * 1_000_003 + i``, so the set
+    """``length`` procedural pairs; item i is rendered from seed ``seed * PAIRS_PER_SEED + i``, so the set
     is fixed by (seed, length, config). With ``cache_dir`` each pair is written once (fp16 images,
     atomically) and read back afterwards: the pre-generated mode for slow CPUs."""
 
@@ -204,7 +208,7 @@ class Synthetic(Dataset):
         return self.length
 
     def _render(self, index):
-        seed = self.seed * 1_000_003 + index
+        seed = self.seed * PAIRS_PER_SEED + index
         if not self.cache_dir:
             return render_stereo_pair(seed, self.config)
         c = self.config
@@ -238,13 +242,15 @@ def make_dataset(name, root="", split="train", *, transform=None, flip_prob=0.0,
     """One dataset by name.
 
     - "synthetic": `size` procedural pairs of `synthetic` (a SyntheticConfig). Split "train" renders
-      from `seed`, any other split from `seed + 1`, so the held-out pairs never appear in training.
+      from `seed`, split "val" from `seed + 1`, so the held-out pairs never appear in training.
     - "sceneflow": split "train" or "test"; "kitti2015" / "kitti2012": "train", "val", "all" or
       "test"; "middlebury": every scene under `root` (the split is ignored). These need `root`.
     """
     if name not in DATASETS:
         raise ValueError(f"dataset must be one of {', '.join(DATASETS)}, got {name!r}")
     if name == "synthetic":
+        if split not in ("train", "val"):
+            raise ValueError(f"the synthetic pairs' split must be 'train' or 'val' (held out), got {split!r}")
         return Synthetic(size, synthetic or SyntheticConfig(), seed=seed if split == "train" else seed + 1,
                          transform=transform, flip_prob=flip_prob)
     if not root:
@@ -254,6 +260,20 @@ def make_dataset(name, root="", split="train", *, transform=None, flip_prob=0.0,
     if name == "middlebury":
         return Middlebury2014(root, transform=transform)
     return (KITTI2015 if name == "kitti2015" else KITTI2012)(root, split, transform=transform)
+
+
+def held_out_seed(config, requested=None):
+    """The seed whose held-out synthetic pairs (split "val") score the network of a checkpoint's
+    `config`: its own training seed unless one is requested. A requested seed whose held-out pairs
+    are that training seed's training pairs is refused. Only the last run's seed is known: a network
+    initialised from another run's weights may have trained on other seeds too."""
+    trained = config.get("seed") if config.get("dataset", "synthetic") == "synthetic" else None
+    if requested is None:
+        return trained or 0
+    if trained is not None and requested + 1 == trained:
+        raise ValueError(f"--seed {requested}: its held-out pairs are the training pairs of seed {trained}, which "
+                         f"this checkpoint was trained on; leave --seed out to take seed {trained}'s held-out pairs")
+    return requested
 
 
 def motorcycle_pair():
