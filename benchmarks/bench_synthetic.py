@@ -5,7 +5,9 @@ size, augmented, batched and prefetched by the same DataLoader, for each number 
     python benchmarks/bench_synthetic.py --workers 14 --batches 100    # a GPU host's training workers
 
 Set beside `bench_train.py`'s samples/s of the step, it says whether the renderer or the step sets
-a run's pace. The first batch (worker start-up and the natural textures' loading) is not timed.
+a run's pace. The first 2 x workers batches (at least one) are not timed: the workers' start-up, the
+natural textures' loading and the batches they render ahead before the clock starts. Batches are
+pinned where CUDA is available, as in training.
 """
 import argparse
 import json
@@ -20,8 +22,9 @@ from msdc_ext.train import training_datasets, training_loader
 
 def pairs_per_second(config, batches):
     train_set, _ = training_datasets(config)
-    batch_iterator = iter(training_loader(train_set, config))
-    next(batch_iterator)
+    batch_iterator = iter(training_loader(train_set, config, pin_memory=torch.cuda.is_available()))
+    for _ in range(max(1, 2 * config.workers)):  # start-up, and the batches the workers render ahead
+        next(batch_iterator)
     start = time.perf_counter()
     for _ in range(batches):
         next(batch_iterator)
