@@ -70,9 +70,10 @@ LIMITS = [
     "row lies within 0.22 px of that span. On Motorcycle, leaving out any one change but the natural-image textures "
     "gives 2.39-2.66 px, above both seeds (all but the untextured-surface row by more than the seeds' 0.15 px); "
     "leaving out natural-image textures gives 2.12 px, just below them. So every change stays on by default.",
-    "One worker on the 2-core CPU renders the paper recipe's synthetic stream at 11.2 pairs/s, and two at 20.9, "
-    "so the 52-68 pairs/s of the paper run's legs (14 workers on the H100 and H200 hosts) needs five to seven such "
-    "cores; whether those hosts' workers or the step set that rate is not measured.",
+    "One worker on the 2-core CPU renders the paper recipe's synthetic stream at 10.1 pairs/s, and two at 18.5, "
+    "so the 52-68 pairs/s that the paper weights' training logged (14 workers on the H100 and H200 hosts; "
+    "msdc_ext/weights/WEIGHTS.md) needs five to seven such cores; whether those hosts' workers or the step set "
+    "that rate is not measured.",
     "The bundled `msdcnet_paper.pt` (the paper-size network after 16,005 steps, 39 minutes on an H100 and an H200) "
     "is ahead of SGBM on the held-out synthetic pairs in every band (EPE 2.59 against 21.36 px) but not yet at "
     "1 px, and behind SGBM on Motorcycle (1.94 against 1.44 px); `msdcnet_compact.pt` (the compact preset, trained "
