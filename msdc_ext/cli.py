@@ -314,7 +314,8 @@ def build_parser():
                      help="synthetic: held-out procedural pairs (never trained on); the others read --data-root")
     sub.add_argument("--data-root", "--root", dest="data_root", default="",
                      help="dataset folder, not needed for synthetic (--root is a deprecated alias)")
-    sub.add_argument("--split", default="val", help="KITTI split: train, val or all; Scene Flow: test")
+    sub.add_argument("--split", default="val", help="KITTI split: train, val or all; Scene Flow: test; synthetic: "
+                     "val, the held-out pairs")
     sub.add_argument("--limit", type=int, default=None, help="evaluate the first N items (synthetic: 64 pairs)")
     sub.add_argument("--seed", type=int, default=None, help="synthetic: the training seed whose held-out pairs to "
                      "use, rendered from seed + 1 (default: the checkpoint's training seed)")
