@@ -72,7 +72,7 @@ LIMITS = [
     "leaving out natural-image textures gives 2.12 px, just below them. So every change stays on by default.",
     "One worker on the 2-core CPU renders the paper recipe's synthetic stream at 10.1 pairs/s, and two at 18.5, "
     "so the 52-68 pairs/s that the paper weights' training logged (14 workers on the H100 and H200 hosts; "
-    "msdc_ext/weights/WEIGHTS.md) needs five to seven such cores; whether those hosts' workers or the step set "
+    "msdc_ext/weights/WEIGHTS.md) needs five to eight such cores; whether those hosts' workers or the step set "
     "that rate is not measured.",
     "The bundled `msdcnet_paper.pt` (the paper-size network after 16,005 steps, 39 minutes on an H100 and an H200) "
     "is ahead of SGBM on the held-out synthetic pairs in every band (EPE 2.59 against 21.36 px) but not yet at "

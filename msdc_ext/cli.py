@@ -104,13 +104,11 @@ def _print_metrics(name, metrics):
 def evaluate_command(args):
     device = resolve_device(args.device)
     amp = resolve_amp(args.amp, device)
+    if args.dataset == "synthetic" and args.split != "val":
+        raise ValueError(f"--split: the synthetic pairs' split must be val (held out; train is the training pairs), "
+                         f"got {args.split!r}")
     model, config = _load(args, device)
-    seed = 0
-    if args.dataset == "synthetic":
-        if args.split != "val":
-            raise ValueError(f"--split {args.split}: eval scores the held-out synthetic pairs, split val; the others "
-                             "are training pairs")
-        seed = held_out_seed(config, args.seed)
+    seed = held_out_seed(config, args.seed) if args.dataset == "synthetic" else 0
     synthetic = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp)
     dataset = make_dataset(args.dataset, args.data_root, args.split, synthetic=synthetic, size=args.limit or 64,
                            seed=seed)

@@ -82,6 +82,8 @@ class _SeededStream(Sampler):
         self.shuffle = shuffle
 
     def __iter__(self):
+        # the augmentation seeds of (seed, rank); these factors are not PAIRS_PER_SEED's layout of the
+        # rendered pairs, and changing them would change every run's augmentation
         base = (self.shuffle.seed * 1_000_003 + self.shuffle.rank) * 1_000_000_007
         for offset, index in enumerate(self.shuffle):
             yield index, (base + self.shuffle.start + offset) % 2**63

@@ -256,11 +256,11 @@ def test_torchrun_two_gloo_processes(tmp_path):
 @pytest.mark.parametrize("weights, model, motorcycle_epe", [(None, "paper", 1.941), ("compact", "compact", 2.016)],
                          ids=["default", "compact"])
 def test_demo_runs_the_bundled_weights(tmp_path, capsys, weights, model, motorcycle_epe):
-    cli.main(["demo", "--out", str(tmp_path), *([] if weights is None else ["--weights", weights])])
+    cli.main(["demo", "--out", str(tmp_path), "--device", "cpu", *([] if weights is None else ["--weights", weights])])
     printed = capsys.readouterr().out
     assert printed.startswith(f"MSDC-Net (model {model!r}, max_disp 192) on Middlebury Motorcycle")
     epe = float(printed.split("EPE ")[1].split(" px")[0])
-    assert epe == pytest.approx(motorcycle_epe, abs=0.02)  # as WEIGHTS.md gives them: the right file, loaded right
+    assert epe == pytest.approx(motorcycle_epe, abs=0.02)  # WEIGHTS.md's CPU fp32 figures: the right file, loaded right
     for name in ("disparity.png", "error.png", "disparity_kitti.png", "disparity.pfm"):
         assert (tmp_path / name).stat().st_size > 0
 
