@@ -203,6 +203,9 @@ def ablation(args):
 def _train_config(args):
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
     overrides = {k: v for k, v in vars(args).items() if k in fields and v is not None}
+    for name in ("init", "data_root", "out_dir"):  # an empty flag is an unset variable, not "none"
+        if overrides.get(name) == "":
+            raise ValueError(f"--{name.replace('_', '-')}: expected a path, got ''")
     return TrainConfig.from_file(args.config, **overrides) if args.config else TrainConfig(**overrides)
 
 

@@ -134,6 +134,9 @@ def test_bundled_weights_by_name(capsys, tmp_path, monkeypatch):
                               "--weights", "compact"])
     assert line == (f"python -m msdc_ext predict: --checkpoint {checkpoint} and --weights compact both name a "
                     "network; pass one of them")
+    for flag in ("--init", "--data-root", "--out-dir"):
+        line = run_error(capsys, ["train", *SMALL_TRAIN, "--steps", "1", flag, ""])
+        assert line == f"python -m msdc_ext train: {flag}: expected a path, got ''"
     line = run_error(capsys, ["demo", "--checkpoint", "", "--out", str(tmp_path / "o")])
     assert line == "python -m msdc_ext demo: --checkpoint: expected the path of a checkpoint or weights file, got ''"
     monkeypatch.setitem(inference.BUNDLED_WEIGHTS, "compact", str(tmp_path / "gone.pt"))
