@@ -104,6 +104,8 @@ def _print_metrics(name, metrics):
 def evaluate_command(args):
     device = resolve_device(args.device)
     amp = resolve_amp(args.amp, device)
+    if args.dataset != "synthetic" and args.seed is not None:
+        raise ValueError(f"--seed: only the synthetic pairs have a seed, not dataset {args.dataset!r}")
     if args.dataset == "synthetic" and args.split != "val":
         raise ValueError(f"--split: the synthetic pairs' split must be val (held out; train is the training pairs), "
                          f"got {args.split!r}")

@@ -245,6 +245,9 @@ def test_synthetic_dataset_cache_and_flip(tmp_path):
         fresh[3]
     with pytest.raises(ValueError, match="split must be 'train' or 'val'"):
         datasets.make_dataset("synthetic", split="test")
+    for length in (0, datasets.PAIRS_PER_SEED):  # more would reach the next seed's pairs
+        with pytest.raises(ValueError, match="length must be positive and below 1,000,003"):
+            datasets.Synthetic(length, SMALL)
 
 
 def test_random_crop_and_transform():

@@ -293,6 +293,11 @@ def test_eval_on_kitti2015_reports_d1_with_the_object_maps(tmp_path, capsys):
     checkpoint = tmp_path / "small.pt"
     torch.save({"model": msdcnet_small().state_dict(), "config": {"model": "small", "max_disp": 32,
                                                                    "recovery": "trilinear"}}, checkpoint)
+    with pytest.raises(SystemExit):  # KITTI has no seed to choose
+        cli.main(["eval", "--checkpoint", str(checkpoint), "--dataset", "kitti2015", "--root", str(tmp_path), "--seed",
+                  "1"])
+    assert capsys.readouterr().err.strip() == ("python -m msdc_ext eval: --seed: only the synthetic pairs have a "
+                                               "seed, not dataset 'kitti2015'")
     cli.main(["eval", "--checkpoint", str(checkpoint), "--dataset", "kitti2015", "--root", str(tmp_path / "kitti")])
     metrics = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert all(np.isfinite(metrics[k]) for k in ("d1_bg", "d1_fg", "d1_all", "epe"))

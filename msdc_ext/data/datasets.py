@@ -197,8 +197,9 @@ class Synthetic(Dataset):
     atomically) and read back afterwards: the pre-generated mode for slow CPUs."""
 
     def __init__(self, length, config=None, seed=0, transform=None, flip_prob=0.0, cache_dir=None):
-        if length <= 0:
-            raise ValueError(f"length must be positive, got {length}")
+        if not 0 < length < PAIRS_PER_SEED:
+            raise ValueError(f"length must be positive and below {PAIRS_PER_SEED:,} (where the next seed's pairs "
+                             f"start), got {length}")
         self.length, self.config, self.seed = length, config or SyntheticConfig(), seed
         self.transform, self.flip_prob, self.cache_dir = transform, flip_prob, cache_dir
         if cache_dir:
