@@ -42,10 +42,9 @@ def main():
     args = parser.parse_args()
     if args.batches < 1 or args.batch_size < 1 or min(args.workers) < 0:
         parser.error("--batches and --batch-size must be at least 1, --workers at least 0")
+    torch.set_num_threads(1)  # one thread a worker, as in training; the in-process row renders on one too
     rows = []
     for workers in args.workers:
-        # one thread a worker, as in training; the in-process row renders on one thread too
-        torch.set_num_threads(1)
         config = TrainConfig(crop=tuple(args.crop), max_disp=args.max_disp, batch_size=args.batch_size,
                              workers=workers, val_size=0)
         rate = pairs_per_second(config, args.batches)
