@@ -228,19 +228,32 @@ class _Layer:
 
     def disparity_and_slope(self, x, y):
         """d(x, y) and dd/dx (zero where d is clamped to [0, max_disp - 1])."""
-        dx, dy = x - self.cx, y - self.cy
-        d = self.d0 + self.gx * dx + self.gy * dy
-        slope = torch.full_like(x, self.gx)
-        if self.curve is not None and self.curve[0] == "bowl":
-            d = d + self.curve[1] * (dx.square() + dy.square()) / 2
-            slope = slope + self.curve[1] * dx
-        elif self.curve is not None:
+        return self._disparity_and_slope(x, self._row_terms(y))
+
+    def _row_terms(self, y):
+        """The terms of d(x, y) that depend on y alone: computed once for the Newton iterations of
+        source_x, whose y stays fixed."""
+        dy = y - self.cy
+        if self.curve is None:
+            return self.gy * dy, None
+        return self.gy * dy, dy.square() if self.curve[0] == "bowl" else 0.5 * dy
+
+    def _disparity_and_slope(self, x, row_terms):
+        plane_y, curve_y = row_terms
+        dx = x - self.cx
+        d = self.d0 + self.gx * dx + plane_y
+        if self.curve is None:
+            slope = torch.full_like(x, self.gx)
+        elif self.curve[0] == "bowl":
+            d = d + self.curve[1] * (dx.square() + curve_y) / 2
+            slope = self.gx + self.curve[1] * dx
+        else:
             _, amplitude, period, phase = self.curve
-            angle = 2 * math.pi * (dx + 0.5 * dy) / period + phase
+            angle = 2 * math.pi * (dx + curve_y) / period + phase
             d = d + amplitude * torch.sin(angle)
-            slope = slope + amplitude * 2 * math.pi / period * torch.cos(angle)
+            slope = self.gx + amplitude * 2 * math.pi / period * torch.cos(angle)
         inside = (d > 0.0) & (d < self.max_disp - 1.0)
-        return d.clamp(0.0, self.max_disp - 1.0), torch.where(inside, slope, torch.zeros_like(slope))
+        return d.clamp(0.0, self.max_disp - 1.0), torch.where(inside, slope, 0.0)
 
     def mask(self, x, y):
         if self.kind == "background":
@@ -290,9 +303,10 @@ class _Layer:
     def source_x(self, x_right, y, iterations=4):
         """Left-view x of the surface point that the right view sees at x_right, the root of
         f(x) = x - d(x, y) - x_right. f' = 1 - dd/dx >= 0.4, so Newton converges fast."""
-        x = x_right + self.disparity(x_right, y)
+        row_terms = self._row_terms(y)
+        x = x_right + self._disparity_and_slope(x_right, row_terms)[0]
         for _ in range(iterations):
-            d, slope = self.disparity_and_slope(x, y)
+            d, slope = self._disparity_and_slope(x, row_terms)
             x = x - (x - d - x_right) / (1 - slope)
         return x
 
@@ -357,22 +371,25 @@ def _hidden(layers, front_k, front_d, x_other, y, view_of_other):
     """Pixels whose surface point is covered by a nearer layer in the other view: x_other is
     where they land there (right: x - d, left: x' + d). Each layer is checked only in its row
     band and for pixels landing inside its columns in the other view."""
-    hidden = torch.zeros_like(front_k, dtype=torch.bool)
     H, W = y.shape
+    hidden = torch.zeros(H * W, dtype=torch.bool)
+    # Row bands of the flattened images are contiguous, and 1-D gathers are much cheaper than 2-D ones.
+    x_other, y, front_k, front_d = x_other.reshape(-1), y.reshape(-1), front_k.reshape(-1), front_d.reshape(-1)
     for k, layer in enumerate(layers):
         rows, cols = layer.left_box(H, W)
         if view_of_other == "right":
             cols = layer.right_columns(H, W)
-        band_x, band_y = x_other[rows], y[rows]
-        near = (front_k[rows] != k) & (band_x >= cols.start - 1) & (band_x < cols.stop + 1)
-        idx = near.nonzero(as_tuple=True)
-        if idx[0].numel() == 0:
+        band = slice(rows.start * W, rows.stop * W)
+        band_x = x_other[band]
+        near = (front_k[band] != k) & (band_x >= cols.start - 1) & (band_x < cols.stop + 1)
+        idx = near.nonzero()[:, 0]
+        if idx.numel() == 0:
             continue
-        xs, ys = band_x[idx], band_y[idx]
+        xs, ys = band_x[idx], y[band][idx]
         source = xs if view_of_other == "left" else layer.source_x(xs, ys)
-        band_hidden = hidden[rows]
-        band_hidden[idx] |= layer.mask(source, ys) & (layer.disparity(source, ys) > front_d[rows][idx] + 1e-3)
-    return hidden
+        covered = layer.mask(source, ys) & (layer.disparity(source, ys) > front_d[band][idx] + 1e-3)
+        hidden[band][idx[covered]] = True
+    return hidden.view(H, W)
 
 
 def _shade(layers, winner, x, y, view):
