@@ -70,13 +70,12 @@ LIMITS = [
     "row lies within 0.22 px of that span. On Motorcycle, leaving out any one change but the natural-image textures "
     "gives 2.39-2.66 px, above both seeds (all but the untextured-surface row by more than the seeds' 0.15 px); "
     "leaving out natural-image textures gives 2.12 px, just below them. So every change stays on by default.",
-    "One worker on the 2-core CPU renders the paper recipe's synthetic stream at 10.1 pairs/s, and two at 18.5, "
-    "so the 52-68 pairs/s that the paper weights' training logged (14 workers on the H100 and H200 hosts; "
-    "msdc_ext/weights/WEIGHTS.md) needs five to eight such cores; whether those hosts' workers or the step set "
-    "that rate is not measured.",
-    "The bundled `msdcnet_paper.pt` (the paper-size network after 16,005 steps, 39 minutes on an H100 and an H200) "
-    "is ahead of SGBM on the held-out synthetic pairs in every band (EPE 2.59 against 21.36 px) but not yet at "
-    "1 px, and behind SGBM on Motorcycle (1.94 against 1.44 px); `msdcnet_compact.pt` (the compact preset, trained "
+    "The renderer is at the limit of the paper run's rate on the H200 machine: its 14 workers alone render the paper recipe's "
+    "synthetic stream at 56.1 pairs/s, no faster than the 51-64 pairs/s that the training leg after it logged "
+    "with the same workers. That is 4.0 pairs/s a worker, against 13.1 for one worker on the 2-core CPU.",
+    "The bundled `msdcnet_paper.pt` (the paper-size network after 24,079 steps, 61 minutes on an H100 and an H200) "
+    "is ahead of SGBM on the held-out synthetic pairs in every band (EPE 2.13 against 21.36 px) but not yet at "
+    "1 px, and behind SGBM on Motorcycle (1.90 against 1.44 px); `msdcnet_compact.pt` (the compact preset, trained "
     "on two CPU cores) is behind it on both (6.14 and 2.02 px).",
 ]
 
@@ -88,8 +87,8 @@ NOT_MEASURED = [
     "bfloat16 and float16 on the GPU.",
     "The training step with the current upsample_soft_argmin kernel, and data-parallel scaling on GPUs "
     "(`python benchmarks/bench_ddp.py --nprocs 1 2 4 8 --json ddp.json`).",
-    "The synthetic training stream on a GPU host with the training's 14 workers, beside the step's rate in the "
-    "same run (`bash benchmarks/gpu_suite.sh build bench-data bench-train`).",
+    "The compiled bf16 training step on the H200 on tensors already on the GPU, beside the stream of its 14 "
+    "workers in the same run (`bash benchmarks/gpu_suite.sh build bench-data bench-train`).",
     "Table 1 at the paper width, or from a longer budget (on a GPU: `python -m msdc_ext ablation --width paper "
     "--time-limit 3600`).",
     "concat_volume_conv3d on a GPU (`bash benchmarks/gpu_suite.sh build test-cuda bench-concat`), the training "
