@@ -70,9 +70,9 @@ LIMITS = [
     "row lies within 0.22 px of that span. On Motorcycle, leaving out any one change but the natural-image textures "
     "gives 2.39-2.66 px, above both seeds (all but the untextured-surface row by more than the seeds' 0.15 px); "
     "leaving out natural-image textures gives 2.12 px, just below them. So every change stays on by default.",
-    "The renderer is at the limit of the paper run's rate on the H200 machine: its 14 workers alone render the paper recipe's "
-    "synthetic stream at 56.1 pairs/s, no faster than the 51-64 pairs/s that the training leg after it logged "
-    "with the same workers. That is 4.0 pairs/s a worker, against 13.1 for one worker on the 2-core CPU.",
+    "On the H200 host the 14 workers of the paper run render its synthetic stream at 56.1 pairs/s on their own, "
+    "about what the training leg after them consumed (51-64 pairs/s, 60 on average), so the renderer is near the "
+    "run's limit; whether it or the step sets the rate needs both in one run (bench-data and bench-train).",
     "The bundled `msdcnet_paper.pt` (the paper-size network after 24,079 steps, 61 minutes on an H100 and an H200) "
     "is ahead of SGBM on the held-out synthetic pairs in every band (EPE 2.13 against 21.36 px) but not yet at "
     "1 px, and behind SGBM on Motorcycle (1.90 against 1.44 px); `msdcnet_compact.pt` (the compact preset, trained "

@@ -260,7 +260,7 @@ def test_demo_runs_the_bundled_weights(tmp_path, capsys, weights, model, motorcy
     printed = capsys.readouterr().out
     assert printed.startswith(f"MSDC-Net (model {model!r}, max_disp 192) on Middlebury Motorcycle")
     epe = float(printed.split("EPE ")[1].split(" px")[0])
-    assert epe == pytest.approx(motorcycle_epe, abs=0.02)  # WEIGHTS.md's CPU fp32 figures: the right file, loaded right
+    assert epe == pytest.approx(motorcycle_epe, abs=0.01)  # WEIGHTS.md's CPU fp32 figures: the right file, loaded right
     for name in ("disparity.png", "error.png", "disparity_kitti.png", "disparity.pfm"):
         assert (tmp_path / name).stat().st_size > 0
 

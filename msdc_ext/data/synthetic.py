@@ -372,7 +372,7 @@ def _hidden(layers, front_k, front_d, x_other, y, view_of_other):
     where they land there (right: x - d, left: x' + d). Each layer is checked only in its row
     band and for pixels landing inside its columns in the other view."""
     H, W = y.shape
-    hidden = torch.zeros(H * W, dtype=torch.bool)
+    hidden = torch.zeros(H * W, dtype=torch.bool, device=front_k.device)
     # Row bands of the flattened images are contiguous, and 1-D gathers are much cheaper than 2-D ones.
     x_other, y, front_k, front_d = x_other.reshape(-1), y.reshape(-1), front_k.reshape(-1), front_d.reshape(-1)
     for k, layer in enumerate(layers):
