@@ -373,7 +373,7 @@ def _hidden(layers, front_k, front_d, x_other, y, view_of_other):
     band and for pixels landing inside its columns in the other view."""
     H, W = y.shape
     hidden = torch.zeros(H * W, dtype=torch.bool, device=front_k.device)
-    # Row bands of the flattened images are contiguous, and 1-D gathers are much cheaper than 2-D ones.
+    # Row bands of the flattened images are contiguous, and 1-D index_select is much cheaper than 2-D indexing.
     x_other, y, front_k, front_d = x_other.reshape(-1), y.reshape(-1), front_k.reshape(-1), front_d.reshape(-1)
     for k, layer in enumerate(layers):
         rows, cols = layer.left_box(H, W)
@@ -385,10 +385,10 @@ def _hidden(layers, front_k, front_d, x_other, y, view_of_other):
         idx = near.nonzero()[:, 0]
         if idx.numel() == 0:
             continue
-        xs, ys = band_x[idx], y[band][idx]
+        xs, ys = band_x.index_select(0, idx), y[band].index_select(0, idx)
         source = xs if view_of_other == "left" else layer.source_x(xs, ys)
-        covered = layer.mask(source, ys) & (layer.disparity(source, ys) > front_d[band][idx] + 1e-3)
-        hidden[band][idx[covered]] = True
+        covered = layer.mask(source, ys) & (layer.disparity(source, ys) > front_d[band].index_select(0, idx) + 1e-3)
+        hidden[band].index_fill_(0, idx[covered], True)
     return hidden.view(H, W)
 
 
@@ -398,8 +398,8 @@ def _shade(layers, winner, x, y, view):
     winner, x, y = winner.flatten(), x.flatten(), y.flatten()
     for k, layer in enumerate(layers):
         where = (winner == k).nonzero()[:, 0]
-        if where.numel():
-            image[:, where] = layer.colour(x[where], y[where], view)
+        if where.numel():  # index_select/index_copy_: far cheaper than advanced indexing here
+            image.index_copy_(1, where, layer.colour(x.index_select(0, where), y.index_select(0, where), view))
     return image
 
 
