@@ -231,8 +231,8 @@ class _Layer:
         return self._disparity_and_slope(x, self._row_terms(y))
 
     def _row_terms(self, y):
-        """The terms of d(x, y) that depend on y alone: computed once for the Newton iterations of
-        source_x, whose y stays fixed."""
+        """The y-only parts of d(x, y): gy * dy, and dy^2 (bowl), 0.5 * dy (ripple) or None (no curve).
+        source_x computes them once for its Newton iterations, whose y stays fixed."""
         dy = y - self.cy
         if self.curve is None:
             return self.gy * dy, None
@@ -398,7 +398,8 @@ def _shade(layers, winner, x, y, view):
     winner, x, y = winner.flatten(), x.flatten(), y.flatten()
     for k, layer in enumerate(layers):
         where = (winner == k).nonzero()[:, 0]
-        if where.numel():  # index_select/index_copy_: far cheaper than advanced indexing here
+        # index_select and index_copy_: far cheaper than advanced indexing here
+        if where.numel():
             image.index_copy_(1, where, layer.colour(x.index_select(0, where), y.index_select(0, where), view))
     return image
 
