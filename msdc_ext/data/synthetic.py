@@ -234,9 +234,8 @@ class _Layer:
         """The y-only parts of d(x, y): gy * dy, and dy^2 (bowl), 0.5 * dy (ripple) or None (no curve).
         source_x computes them once for its Newton iterations, whose y stays fixed."""
         dy = y - self.cy
-        if self.curve is None:
-            return self.gy * dy, None
-        return self.gy * dy, dy.square() if self.curve[0] == "bowl" else 0.5 * dy
+        curve_y = None if self.curve is None else dy.square() if self.curve[0] == "bowl" else 0.5 * dy
+        return self.gy * dy, curve_y
 
     def _disparity_and_slope(self, x, row_terms):
         plane_y, curve_y = row_terms
