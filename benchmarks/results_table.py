@@ -70,12 +70,13 @@ LIMITS = [
     "row lies within 0.22 px of that span. On Motorcycle, leaving out any one change but the natural-image textures "
     "gives 2.39-2.66 px, above both seeds (all but the untextured-surface row by more than the seeds' 0.15 px); "
     "leaving out natural-image textures gives 2.12 px, just below them. So every change stays on by default.",
-    "On the H200 host the 14 workers of the paper run render its synthetic stream at 56.1 pairs/s on their own, "
-    "about what the training leg after them consumed (51-64 pairs/s, 60 on average), so the renderer is near the "
-    "run's limit; whether it or the step sets the rate needs both in one run (bench-data and bench-train).",
-    "The bundled `msdcnet_paper.pt` (the paper-size network after 24,079 steps, 61 minutes on an H100 and an H200) "
-    "is ahead of SGBM on the held-out synthetic pairs in every band (EPE 2.13 against 21.36 px) but not yet at "
-    "1 px, and behind SGBM on Motorcycle (1.90 against 1.44 px); `msdcnet_compact.pt` (the compact preset, trained "
+    "On the H200 host the paper run's compiled bf16 step alone runs at 68.0 pairs/s and its 14 renderer workers "
+    "alone at 64.3 pairs/s; the training leg after both, in the same command, logged 67-71 pairs/s, the step's "
+    "rate. So the GPU sets the pace there, with little to spare on the renderer's side: a host with fewer free "
+    "cores would be bound by the renderer.",
+    "The bundled `msdcnet_paper.pt` (the paper-size network after 34,449 steps, 82 minutes on an H100 and an H200) "
+    "is ahead of SGBM on the held-out synthetic pairs in every band (EPE 1.77 against 21.36 px) but not yet at "
+    "1 px, and behind SGBM on Motorcycle (1.76 against 1.44 px); `msdcnet_compact.pt` (the compact preset, trained "
     "on two CPU cores) is behind it on both (6.14 and 2.02 px).",
 ]
 
@@ -85,10 +86,9 @@ NOT_MEASURED = [
     "with peak memory.",
     "torch.compile baselines for soft_argmin on either GPU and for upsample_soft_argmin on the H100.",
     "bfloat16 and float16 on the GPU.",
-    "The training step with the current upsample_soft_argmin kernel, and data-parallel scaling on GPUs "
+    "The training step's paths other than (d) with the current upsample_soft_argmin kernel (`python "
+    "benchmarks/bench_train.py`), and data-parallel scaling on GPUs "
     "(`python benchmarks/bench_ddp.py --nprocs 1 2 4 8 --json ddp.json`).",
-    "The compiled bf16 training step on the H200 on tensors already on the GPU, beside the stream of its 14 "
-    "workers in the same run (`bash benchmarks/gpu_suite.sh build bench-data bench-train`).",
     "Table 1 at the paper width, or from a longer budget (on a GPU: `python -m msdc_ext ablation --width paper "
     "--time-limit 3600`).",
     "concat_volume_conv3d on a GPU (`bash benchmarks/gpu_suite.sh build test-cuda bench-concat`), the training "
