@@ -19,7 +19,7 @@ import torch
 from .checkpoint import describe_model
 from .config import TrainConfig, field_help
 from .data import io
-from .data.datasets import DATASETS, held_out_seed, make_dataset, motorcycle_pair
+from .data.datasets import DATASETS, LABELLED_PIXELS, held_out_seed, make_dataset, motorcycle_pair
 from .data.synthetic import SyntheticConfig
 from .inference import BUNDLED_WEIGHTS, DEFAULT_WEIGHTS, DISPARITY_BANDS, evaluate, load_checkpoint, predict_disparity
 from .metrics import disparity_metrics
@@ -113,7 +113,7 @@ def evaluate_command(args):
     seed = held_out_seed(config, args.seed) if args.dataset == "synthetic" else 0
     synthetic = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp)
     dataset = make_dataset(args.dataset, args.data_root, args.split, synthetic=synthetic, size=args.limit or 64,
-                           seed=seed)
+                           seed=seed, occluded=args.occluded)
     start = time.perf_counter()
     metrics = evaluate(model, dataset, device, args.max_disp, amp, args.limit, DISPARITY_BANDS, progress=args.progress)
     if not metrics:
@@ -326,6 +326,9 @@ def build_parser():
     sub.add_argument("--width", type=int, default=768, help="synthetic pair width")
     sub.add_argument("--max-disp", type=int, default=192, help="the evaluated range, pixels with 0 < gt < this, "
                      "whatever the network's own (a network of a smaller range is charged for the rest)")
+    sub.add_argument("--occluded", default="occ", choices=LABELLED_PIXELS,
+                     help="synthetic and KITTI: occ scores every labelled pixel, occluded and out-of-frame ones "
+                     "included; noc only those visible in both views")
     sub.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="show a progress bar")
     sub.set_defaults(run=evaluate_command)
 

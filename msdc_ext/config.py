@@ -5,7 +5,7 @@ import json
 import math
 from dataclasses import dataclass, field
 
-from .data.datasets import PAIRS_PER_SEED
+from .data.datasets import LABELLED_PIXELS, PAIRS_PER_SEED
 from .data.synthetic import SyntheticConfig
 from .inference import MODEL_PRESETS
 from .models import MSDCNet
@@ -72,6 +72,9 @@ class TrainConfig:
     crop: tuple = option((256, 512), "training crop, height and width, multiples of 32")
     photometric: bool = option(True, "colour jitter: the same in both views, or (20 % of pairs) different")
     flip_prob: float = option(0.0, "probability of the view-swapping horizontal flip")
+    occluded: str = option("occ", "the pixels the loss and validation see, for synthetic and KITTI data: occ every "
+                           "labelled one, occluded and out-of-frame ones included (as in Scene Flow's ground "
+                           "truth), noc only those visible in both views", LABELLED_PIXELS)
     eraser_prob: float = option(0.5, "probability of 1-2 occluding patches in the right view")
     vertical_shift: float = option(1.0, "largest vertical misalignment of the right view in px (half the pairs; "
                                    "0: off)")

@@ -111,7 +111,7 @@ def training_datasets(config):
     transform = StereoTransform(crop=config.crop, photometric=config.photometric, eraser_prob=config.eraser_prob,
                                 vertical_shift=config.vertical_shift)
     # synthetic pairs are rendered at the crop size: the crop is then the identity and costs nothing
-    common = dict(synthetic=config.synthetic_config(), seed=config.seed)
+    common = dict(synthetic=config.synthetic_config(), seed=config.seed, occluded=config.occluded)
     train = make_dataset(config.dataset, config.data_root, "train", transform=transform, flip_prob=config.flip_prob,
                          size=config.train_size, **common)
     if config.dataset == "synthetic" and not config.val_size:

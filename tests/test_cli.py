@@ -158,13 +158,13 @@ def test_eval_takes_the_held_out_pairs_of_the_checkpoint_seed(capsys, tmp_path, 
                     "the training pairs), got 'train'")
     seeds = []
     make_dataset = cli.make_dataset
-    monkeypatch.setattr(cli, "make_dataset", lambda *args, **kwargs: seeds.append(kwargs["seed"])
+    monkeypatch.setattr(cli, "make_dataset", lambda *args, **kwargs: seeds.append((kwargs["seed"], kwargs["occluded"]))
                         or make_dataset(*args, **kwargs))
     small_eval = ["--limit", "1", "--height", "64", "--width", "128", "--max-disp", "32", "--no-progress",
                   "--device", "cpu"]
     cli.main(["eval", "--checkpoint", str(path), *small_eval])
-    cli.main(["eval", "--checkpoint", str(path), "--seed", "4", *small_eval])
-    assert seeds == [1, 4]
+    cli.main(["eval", "--checkpoint", str(path), "--seed", "4", "--occluded", "noc", *small_eval])
+    assert seeds == [(1, "occ"), (4, "noc")]  # every labelled pixel unless told noc
     # a checkpoint of another dataset, or without a seed, gets seed 0's pairs unless told otherwise
     assert held_out_seed({"dataset": "sceneflow", "seed": 1}, 0) == 0
     assert held_out_seed({"model": "small"}) == 0

@@ -156,6 +156,9 @@ def test_kitti_deterministic_split_matched_by_name(tmp_path, cls, dirs):
             assert torch.all(valid[:, :2] == 0) and torch.all(valid[:, 2:] == 1)
     left, right, disparity, valid = cls(str(tmp_path), split="test")[0]
     assert left.shape == (3, 6, 8) and torch.all(valid == 0)
+    name = "kitti2015" if cls is datasets.KITTI2015 else "kitti2012"
+    noc = datasets.make_dataset(name, str(tmp_path), "train", occluded="noc")  # --occluded noc reads disp_noc
+    assert [os.path.basename(os.path.dirname(p[2])) for p in noc.items] == [dirs[2].replace("occ", "noc")] * 8
 
 
 def test_kitti_missing_right_image_names_the_file(tmp_path):
@@ -248,6 +251,26 @@ def test_synthetic_dataset_cache_and_flip(tmp_path):
     for length in (0, datasets.PAIRS_PER_SEED):  # more would reach the next seed's pairs
         with pytest.raises(ValueError, match="length must be positive and below 1,000,003"):
             datasets.Synthetic(length, SMALL)
+
+
+def test_synthetic_labels_occluded_pixels_unless_told_noc():
+    seed = 1 * datasets.PAIRS_PER_SEED + 2
+    pair = render_stereo_pair(seed, SMALL)
+    in_range = (pair["disparity"] > 0) & (pair["disparity"] < SMALL.max_disp)
+    every = datasets.Synthetic(3, SMALL, seed=1)[2][3].bool()
+    visible = datasets.Synthetic(3, SMALL, seed=1, occluded="noc")[2][3].bool()
+    assert torch.equal(every, in_range) and torch.equal(visible, pair["valid"])
+    assert (every & pair["out_of_frame"]).any() and (every & pair["occluded"]).any()  # labelled, as in Scene Flow
+    flipped = datasets.Synthetic(3, SMALL, seed=1, flip_prob=1.0)[2]  # the right view's labels, all of them
+    right_in_range = (pair["right_disparity"] > 0) & (pair["right_disparity"] < SMALL.max_disp)
+    assert torch.equal(flipped[3].bool(), right_in_range.flip(-1))
+    flipped_visible = datasets.Synthetic(3, SMALL, seed=1, flip_prob=1.0, occluded="noc")[2]
+    assert torch.equal(flipped_visible[3].bool(), pair["right_valid"].flip(-1))
+    assert datasets.make_dataset("synthetic", split="val", synthetic=SMALL, size=2, occluded="noc").occluded == "noc"
+    with pytest.raises(ValueError, match="occluded must be one of occ, noc, got 'all'"):
+        datasets.Synthetic(3, SMALL, occluded="all")
+    with pytest.raises(ValueError, match="occluded: dataset 'sceneflow' has no ground truth of visible pixels"):
+        datasets.make_dataset("sceneflow", "/nowhere", occluded="noc")
 
 
 def test_random_crop_and_transform():

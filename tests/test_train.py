@@ -145,9 +145,18 @@ def test_config_files_and_bad_values(tmp_path):
     with pytest.raises(ValueError, match="unknown TrainConfig fields"):
         TrainConfig.from_file(str(json_path))
     for bad, message in [(dict(amp="fp8"), "amp"), (dict(crop=(60, 96)), "crop"), (dict(model="big"), "model"),
-                         (dict(dataset="kitti2015"), "data_root"), (dict(batch_size=0), "batch_size")]:
+                         (dict(dataset="kitti2015"), "data_root"), (dict(batch_size=0), "batch_size"),
+                         (dict(occluded="all"), "occluded must be one of occ, noc")]:
         with pytest.raises(ValueError, match=message):
             TrainConfig(**bad)
+
+
+def test_the_loss_sees_occluded_pixels_unless_told_noc(tmp_path):
+    # occluded and out-of-frame pixels are labelled, as in Scene Flow; noc keeps only the visible ones
+    for occluded in ("occ", "noc"):
+        train_set, val_set = training.training_datasets(small_config(tmp_path, occluded=occluded, val_size=2))
+        assert train_set.occluded == val_set.occluded == occluded
+    assert TrainConfig().occluded == "occ"
 
 
 def test_synthetic_generator_options(tmp_path, capsys):

@@ -24,7 +24,7 @@ from .synthetic import SyntheticConfig, render_stereo_pair
 from .transforms import horizontal_flip_swap
 
 __all__ = ["SceneFlow", "KITTI2012", "KITTI2015", "Middlebury2014", "Synthetic", "DATASETS", "PAIRS_PER_SEED",
-           "make_dataset", "held_out_seed", "motorcycle_pair"]
+           "LABELLED_PIXELS", "make_dataset", "held_out_seed", "motorcycle_pair"]
 
 # synthetic pair i of seed s is rendered from s * PAIRS_PER_SEED + i, and seed s's held-out pairs are
 # seed s + 1's first ones: a training set must stay below this size
@@ -191,16 +191,25 @@ class Middlebury2014(_StereoFiles):
         return _sample(_image(left), _image(right), torch.from_numpy(disp), torch.from_numpy(valid))
 
 
+LABELLED_PIXELS = ("occ", "noc")
+
+
 class Synthetic(Dataset):
     """``length`` procedural pairs; item i is rendered from seed ``seed * PAIRS_PER_SEED + i``, so the set
     is fixed by (seed, length, config). With ``cache_dir`` each pair is written once (fp16 images,
-    atomically) and read back afterwards: the pre-generated mode for slow CPUs."""
+    atomically) and read back afterwards: the pre-generated mode for slow CPUs.
 
-    def __init__(self, length, config=None, seed=0, transform=None, flip_prob=0.0, cache_dir=None):
+    ``occluded`` says which pixels are labelled, as KITTI's disp_occ / disp_noc do: "occ" every pixel
+    with 0 < d < max_disp, occluded and out-of-frame ones (x - d < 0) included, as Scene Flow's ground
+    truth is; "noc" only those visible in both views."""
+
+    def __init__(self, length, config=None, seed=0, transform=None, flip_prob=0.0, cache_dir=None, occluded="occ"):
         if not 0 < length < PAIRS_PER_SEED:
             raise ValueError(f"length must be positive and below {PAIRS_PER_SEED:,} (where the next seed's pairs "
                              f"start), got {length}")
-        self.length, self.config, self.seed = length, config or SyntheticConfig(), seed
+        if occluded not in LABELLED_PIXELS:
+            raise ValueError(f"occluded must be one of {', '.join(LABELLED_PIXELS)}, got {occluded!r}")
+        self.length, self.config, self.seed, self.occluded = length, config or SyntheticConfig(), seed, occluded
         self.transform, self.flip_prob, self.cache_dir = transform, flip_prob, cache_dir
         if cache_dir:
             os.makedirs(cache_dir, exist_ok=True)
@@ -229,38 +238,52 @@ class Synthetic(Dataset):
             raise IndexError(f"index {index} out of range for {self.length} pairs")
         pair = self._render(index)
         if self.flip_prob > 0 and torch.rand(()) < self.flip_prob:
-            sample = horizontal_flip_swap(pair["left"], pair["right"], pair["right_disparity"], pair["right_valid"])
+            sample = horizontal_flip_swap(pair["left"], pair["right"], pair["right_disparity"],
+                                          self._labelled(pair["right_disparity"], pair["right_valid"]))
         else:
-            sample = (pair["left"], pair["right"], pair["disparity"], pair["valid"])
+            sample = (pair["left"], pair["right"], pair["disparity"], self._labelled(pair["disparity"], pair["valid"]))
         sample = _sample(*sample)
         return self.transform(sample) if self.transform is not None else sample
+
+
+    def _labelled(self, disparity, visible):
+        return visible if self.occluded == "noc" else (disparity > 0) & (disparity < self.config.max_disp)
 
 
 DATASETS = ("synthetic", "sceneflow", "kitti2015", "kitti2012", "middlebury")
 
 
-def make_dataset(name, root="", split="train", *, transform=None, flip_prob=0.0, synthetic=None, size=64, seed=0):
+def make_dataset(name, root="", split="train", *, transform=None, flip_prob=0.0, synthetic=None, size=64, seed=0,
+                 occluded="occ"):
     """One dataset by name.
 
     - "synthetic": `size` procedural pairs of `synthetic` (a SyntheticConfig). Split "train" renders
       from `seed`, split "val" from `seed + 1`, so the held-out pairs never appear in training.
     - "sceneflow": split "train" or "test"; "kitti2015" / "kitti2012": "train", "val", "all" or
       "test"; "middlebury": every scene under `root` (the split is ignored). These need `root`.
+
+    `occluded` picks the labelled pixels of synthetic and KITTI: "occ" all of them (KITTI's disp_occ),
+    "noc" only those visible in both views (disp_noc). The other datasets label all pixels.
     """
     if name not in DATASETS:
         raise ValueError(f"dataset must be one of {', '.join(DATASETS)}, got {name!r}")
+    if occluded not in LABELLED_PIXELS:
+        raise ValueError(f"occluded must be one of {', '.join(LABELLED_PIXELS)}, got {occluded!r}")
+    if occluded == "noc" and name in ("sceneflow", "middlebury"):
+        raise ValueError(f"occluded: dataset {name!r} has no ground truth of visible pixels alone; only synthetic, "
+                         "kitti2015 and kitti2012 take 'noc'")
     if name == "synthetic":
         if split not in ("train", "val"):
             raise ValueError(f"the synthetic pairs' split must be 'train' or 'val' (held out), got {split!r}")
         return Synthetic(size, synthetic or SyntheticConfig(), seed=seed if split == "train" else seed + 1,
-                         transform=transform, flip_prob=flip_prob)
+                         transform=transform, flip_prob=flip_prob, occluded=occluded)
     if not root:
         raise ValueError(f"data_root is required for dataset {name!r}")
     if name == "sceneflow":
         return SceneFlow(root, split, transform=transform, flip_prob=flip_prob)
     if name == "middlebury":
         return Middlebury2014(root, transform=transform)
-    return (KITTI2015 if name == "kitti2015" else KITTI2012)(root, split, transform=transform)
+    return (KITTI2015 if name == "kitti2015" else KITTI2012)(root, split, occluded=occluded, transform=transform)
 
 
 def held_out_seed(config, requested=None):
