@@ -1,6 +1,8 @@
 """The shipped weights against classical stereo, side by side: MSDC-Net and OpenCV's SGBM (HH mode,
 block 3, its holes filled as the KITTI devkit does) on the held-out synthetic pairs (768x384,
-0-192 px, never trained on) and on the Middlebury Motorcycle pair (evaluation only).
+0-192 px, never trained on; scored on all pixels and on those visible in both views) and on the
+Middlebury Motorcycle pair (evaluation only; its ground truth covers occluded pixels too, and a row of
+its own scores the strip at the left edge whose match lies outside the right image, x < d).
 
 Writes a Markdown table and JSON of EPE, bad-1/2/3/5, D1 and the per-band figures, and one
 picture: for Motorcycle and the first synthetic pair, the left image, the ground truth, ours,
@@ -16,6 +18,7 @@ import time
 
 import cv2
 import numpy as np
+import torch
 
 from msdc_ext.data import io
 from msdc_ext.data.datasets import held_out_seed, make_dataset, motorcycle_pair
@@ -49,6 +52,17 @@ def picture_row(left, gt, valid, ours, theirs, max_disp):
     return np.concatenate([image, *colour, *errors], axis=1)
 
 
+def held_out_pairs(seed, limit, synthetic):
+    """The held-out synthetic pairs as (left, right, gt, labellings): every pixel with 0 < gt < max_disp
+    (occluded and out-of-frame ones included, as Scene Flow's ground truth), and only those visible in
+    both views."""
+    every, visible = (make_dataset("synthetic", split="val", size=limit, seed=seed, synthetic=synthetic,
+                                   occluded=occluded) for occluded in ("occ", "noc"))
+    for index in range(limit):
+        left, right, gt, valid = every[index]
+        yield left, right, gt, {"all pixels": valid, "visible pixels": visible[index][3]}
+
+
 def markdown(rows):
     lines = ["| data | method | EPE px | >1 px | >2 px | >3 px | >5 px | D1 | 0-48 EPE | 48-96 EPE | 96-192 EPE |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -79,32 +93,39 @@ def main():
     amp = resolve_amp(args.amp, device)
     model, config = load_checkpoint(args.checkpoint, device)
     os.makedirs(args.out, exist_ok=True)
-    motorcycle = motorcycle_pair()
+    left, right, gt, valid = motorcycle_pair()
+    # its ground truth covers occluded pixels too, and the strip whose match lies left of the right image
+    out_of_frame = valid * (torch.arange(gt.shape[1]) < gt)
+    motorcycle = [(left, right, gt, {"": valid, "out of frame (x < d)": out_of_frame})]
     seed = held_out_seed(config, args.seed)
-    synthetic = make_dataset("synthetic", split="val", size=args.limit, seed=seed,
-                             synthetic=SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp))
+    synthetic = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp)
+    methods = (f"MSDC-Net ({config['model']}, max_disp {config['max_disp']})",
+               "SGBM HH, block 3, {} disparities, filled")
     rows, pictures, seconds = [], [], {"ours": 0.0, "sgbm": 0.0}
-    for data, pairs, sgbm_range, max_disp in (("Motorcycle 741x500", [motorcycle], args.motorcycle_disparities, 192),
+    for data, pairs, sgbm_range, max_disp in (("Motorcycle 741x500", motorcycle, args.motorcycle_disparities, 192),
                                               (f"synthetic {args.width}x{args.height}, {args.limit} pairs",
-                                               (synthetic[i] for i in range(args.limit)), args.max_disp,
+                                               held_out_pairs(seed, args.limit, synthetic), args.max_disp,
                                                args.max_disp)):
-        ours, theirs = PooledMetrics(max_disp, DISPARITY_BANDS), PooledMetrics(max_disp, DISPARITY_BANDS)
-        for index, (left, right, gt, valid) in enumerate(pairs):
+        pooled = {}  # (labelling, 0 ours / 1 SGBM) -> PooledMetrics
+        for index, (left, right, gt, labellings) in enumerate(pairs):
             start = time.perf_counter()
             pred = predict_disparity(model, left[None].to(device), right[None].to(device), amp)[0].cpu().numpy()
             seconds["ours"] += time.perf_counter() - start
             start = time.perf_counter()
             classical = sgbm(left, right, sgbm_range)
             seconds["sgbm"] += time.perf_counter() - start
-            ours.update(pred, gt, valid)
-            theirs.update(classical, gt, valid)
+            for label, valid in labellings.items():
+                for method, disparity in enumerate((pred, classical)):
+                    pooled.setdefault((label, method), PooledMetrics(max_disp, DISPARITY_BANDS)).update(disparity, gt,
+                                                                                                         valid)
             if index == 0:
+                valid = next(iter(labellings.values()))
                 pictures.append(picture_row(left, gt.numpy(), valid.numpy() > 0, pred, classical, max_disp))
-        rows.append({"data": data, "method": f"MSDC-Net ({config['model']}, max_disp {config['max_disp']})",
-                     "metrics": ours.compute()})
-        rows.append({"data": data, "method": f"SGBM HH, block 3, {sgbm_range} disparities, filled",
-                     "metrics": theirs.compute()})
-        print(markdown(rows[-2:]).splitlines()[-2], "\n" + markdown(rows[-2:]).splitlines()[-1], flush=True)
+        for (label, method), metrics in pooled.items():
+            rows.append({"data": f"{data}, {label}" if label else data,
+                         "method": methods[method].format(sgbm_range), "metrics": metrics.compute()})
+        for line in markdown(rows[-len(pooled):]).splitlines()[2:]:
+            print(line, flush=True)
     width = max(p.shape[1] for p in pictures)
     picture = np.concatenate([np.pad(p, ((0, 4), (0, width - p.shape[1]), (0, 0))) for p in pictures], axis=0)
     io.write_png(os.path.join(args.out, "accuracy.png"), picture)

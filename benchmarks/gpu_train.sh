@@ -6,8 +6,8 @@
 #   2. trains for TRAIN_SECONDS (--resume auto: the same step, data and RNG state as an
 #      uninterrupted run);
 #   3. splits the checkpoint into parts under STATE_OUT, byte for byte, for the next leg;
-#   4. evaluates the weights on the held-out synthetic pairs and on the Middlebury Motorcycle pair
-#      (read only; nothing is tuned on it).
+#   4. evaluates the weights on the held-out synthetic pairs (all pixels, then the visible ones) and on
+#      the Middlebury Motorcycle pair (read only; nothing is tuned on it).
 #   RUN_ARGS: the network, data and schedule; they must be the same on every leg of a run.
 #   EVAL_ARGS: more eval options, e.g. "--seed 0" to score a run of another seed on seed 0's held-out pairs.
 #   usage: STATE_IN=runs/gpu_state STATE_OUT=$OUT/state bash benchmarks/gpu_train.sh
@@ -27,6 +27,9 @@ python -m msdc_ext train $RUN_ARGS --out-dir "$RUN" --resume auto --time-limit "
 rc=$?
 python tools/checkpoint_split.py split "$RUN/checkpoint.pt" "$STATE_OUT" || exit 1
 cp "$RUN/metrics.jsonl" "$OUT/metrics.jsonl"
-python -m msdc_ext eval --checkpoint "$RUN/checkpoint.pt" --no-progress --limit "${EVAL_PAIRS:-64}" ${EVAL_ARGS:-}
+for occluded in occ noc; do  # every labelled pixel, then those visible in both views
+  python -m msdc_ext eval --checkpoint "$RUN/checkpoint.pt" --no-progress --limit "${EVAL_PAIRS:-64}" \
+    --occluded $occluded ${EVAL_ARGS:-}
+done
 python -m msdc_ext demo --checkpoint "$RUN/checkpoint.pt" --out "${DEMO_OUT:-$RUN/demo}" --no-legend
 exit $rc

@@ -245,7 +245,6 @@ class Synthetic(Dataset):
         sample = _sample(*sample)
         return self.transform(sample) if self.transform is not None else sample
 
-
     def _labelled(self, disparity, visible):
         return visible if self.occluded == "noc" else (disparity > 0) & (disparity < self.config.max_disp)
 
