@@ -75,9 +75,11 @@ LIMITS = [
     "rate. So the GPU sets the pace there, with little to spare on the renderer's side: a host with fewer free "
     "cores would be bound by the renderer.",
     "The bundled `msdcnet_paper.pt` (the paper-size network after 34,449 steps, 82 minutes on an H100 and an H200) "
-    "is ahead of SGBM on the held-out synthetic pairs in every band (EPE 1.77 against 21.36 px) but not yet at "
-    "1 px, and behind SGBM on Motorcycle (1.76 against 1.44 px); `msdcnet_compact.pt` (the compact preset, trained "
-    "on two CPU cores) is behind it on both (6.14 and 2.02 px).",
+    "is ahead of SGBM on the visible pixels of the held-out synthetic pairs in every band (EPE 1.77 against 21.36 px) "
+    "but not yet at 1 px. It was trained with the loss on visible pixels alone, and it shows where the right view has "
+    "no match: on all the held-out pixels it measures 10.83 px (SGBM 28.72 px), and on Motorcycle it is behind SGBM "
+    "(1.76 against 1.44 px) because of the out-of-frame strip at the left edge (19.70 against 1.78 px). "
+    "`msdcnet_compact.pt` (the compact preset, trained on two CPU cores) is behind it on both (6.14 and 2.02 px).",
 ]
 
 NOT_MEASURED = [
