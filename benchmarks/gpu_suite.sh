@@ -16,7 +16,7 @@
 #                (default 14, as benchmarks/gpu_train.sh), to set beside the step's
 #   bench-concat benchmarks/bench_concat_conv.py: concat_volume_conv3d against cost_volume + conv3d
 #   profile      benchmarks/profile_step.py: where a training step's GPU time goes
-#   train        one time-boxed leg of benchmarks/gpu_train.sh, until 70 s before DEADLINE
+#   train        one time-boxed leg of benchmarks/gpu_train.sh, until 90 s before DEADLINE (split, two evals, demo)
 # JSON goes under $OUT (default runs/gpu_suite), logs under $LOG_DIR (default $OUT); a summary prints last.
 set -uo pipefail
 export OUT=${OUT:-runs/gpu_suite}
@@ -121,7 +121,7 @@ for step in $steps; do
         --json "$OUT/profile.json" 2>&1 | grep -v "^USDT" | tee "$LOG_DIR/profile.log"
       rc=${PIPESTATUS[0]} ;;
     train)
-      TRAIN_SECONDS=$(( $(budget 1000) - 70 )) timeout $(budget 1000) bash benchmarks/gpu_train.sh 2>&1 \
+      TRAIN_SECONDS=$(( $(budget 1000) - 90 )) timeout $(budget 1000) bash benchmarks/gpu_train.sh 2>&1 \
         | tee "$LOG_DIR/train.log" | tail -30
       rc=${PIPESTATUS[0]} ;;
     *) echo "unknown step $step"; rc=2 ;;

@@ -70,10 +70,10 @@ LIMITS = [
     "row lies within 0.22 px of that span. On Motorcycle, leaving out any one change but the natural-image textures "
     "gives 2.39-2.66 px, above both seeds (all but the untextured-surface row by more than the seeds' 0.15 px); "
     "leaving out natural-image textures gives 2.12 px, just below them. So every change stays on by default.",
-    "On the H200 host the paper run's compiled bf16 step alone runs at 68.0 pairs/s and its 14 renderer workers "
-    "alone at 64.3 pairs/s; the training leg after both, in the same command, logged 67-71 pairs/s, the step's "
-    "rate. So the GPU sets the pace there, with little to spare on the renderer's side: a host with fewer free "
-    "cores would be bound by the renderer.",
+    "On the H200 host the paper run's compiled bf16 step alone runs at 68.0 pairs/s, and the training leg after it, "
+    "in the same command, logged 67-71 pairs/s: the step sets the pace. Its 14 renderer workers alone measured 64.3 "
+    "pairs/s there, below what they then fed the leg, so the stream benchmark reads low by about a tenth and the "
+    "renderer has little to spare: a host with fewer free cores would be bound by it.",
     "The bundled `msdcnet_paper.pt` (the paper-size network after 34,449 steps, 82 minutes on an H100 and an H200) "
     "is ahead of SGBM on the visible pixels of the held-out synthetic pairs in every band (EPE 1.77 against 21.36 px) "
     "but not yet at 1 px. It was trained with the loss on visible pixels alone, and it shows where the right view has "
@@ -88,8 +88,8 @@ NOT_MEASURED = [
     "with peak memory.",
     "torch.compile baselines for soft_argmin on either GPU and for upsample_soft_argmin on the H100.",
     "bfloat16 and float16 on the GPU.",
-    "The training step's paths other than (d) with the current upsample_soft_argmin kernel (`python "
-    "benchmarks/bench_train.py`), and data-parallel scaling on GPUs "
+    "The training step's paths other than (d) with the current upsample_soft_argmin kernel, and (d) with it on the "
+    "H100 (`python benchmarks/bench_train.py`), and data-parallel scaling on GPUs "
     "(`python benchmarks/bench_ddp.py --nprocs 1 2 4 8 --json ddp.json`).",
     "Table 1 at the paper width, or from a longer budget (on a GPU: `python -m msdc_ext ablation --width paper "
     "--time-limit 3600`).",

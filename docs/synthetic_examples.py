@@ -1,8 +1,9 @@
 """Draw a few synthetic training pairs with their ground truth: docs/synthetic_examples.png.
 
     python docs/synthetic_examples.py
-Rows are seeds; columns: left view, right view, left disparity (turbo, black = no valid GT:
-occluded or out of frame), valid mask.
+Rows are seeds; columns: left view, right view, left disparity (turbo, black = not visible in both
+views: occluded or out of frame), and that visible mask (the labels of --occluded noc; the default
+labels the black pixels too).
 """
 import os
 

@@ -29,7 +29,7 @@ import time
 
 from .benchmark import timed_runs
 from .checkpoint import read_checkpoint
-from .config import TrainConfig
+from .config import FIELDS_ADDED_LATER, TrainConfig
 from .data.datasets import make_dataset, motorcycle_pair
 from .data.io import write_atomically
 from .data.synthetic import SyntheticConfig
@@ -93,7 +93,7 @@ def _training_options(config):
 
 
 def _check_trained_as(path, saved_config, config):
-    saved, wanted = _training_options(saved_config), _training_options(config)
+    saved, wanted = _training_options({**FIELDS_ADDED_LATER, **saved_config}), _training_options(config)
     changed = [f"{key} {saved[key]!r} -> {value!r}" for key, value in wanted.items()
                if key in saved and saved[key] != value]  # a field newer than the checkpoint is not a change
     if changed:
@@ -173,10 +173,10 @@ def run_ablation(width="compact", out_dir="runs/ablation", steps=None, time_limi
     base = TrainConfig(out_dir=out_dir, model=width, steps=steps if steps is not None else 10**9, resume="auto",
                        device=str(device), amp=amp, progress=progress, **train_options)
     evaluation = {"pairs": limit, "size": list(eval_size), "range": [0, 192], "seed": base.seed,
-                  "motorcycle": motorcycle}
+                  "occluded": base.occluded, "motorcycle": motorcycle}
     budget = {"steps": steps, "time_limit": time_limit}
     setup = _setup(study, base, budget, evaluation, device)
-    held_out = make_dataset("synthetic", split="val", size=limit, seed=base.seed,
+    held_out = make_dataset("synthetic", split="val", size=limit, seed=base.seed, occluded=base.occluded,
                             synthetic=SyntheticConfig(height=eval_size[0], width=eval_size[1], max_disp=192))
     real_pair = motorcycle_pair() if motorcycle else None
     os.makedirs(out_dir, exist_ok=True)

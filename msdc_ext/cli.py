@@ -119,7 +119,8 @@ def evaluate_command(args):
     if not metrics:
         raise ValueError(f"dataset {args.dataset!r} has no item to evaluate")
     metrics["seconds"] = time.perf_counter() - start
-    _print_metrics(args.dataset, metrics)
+    metrics["occluded"] = args.occluded
+    _print_metrics(f"{args.dataset}, {'all' if args.occluded == 'occ' else 'visible'} pixels", metrics)
     print(json.dumps(metrics))
 
 
@@ -197,7 +198,7 @@ def ablation(args):
         eval_size=tuple(args.eval_size), device=args.device, amp=args.amp, progress=args.progress,
         motorcycle=args.motorcycle, study=args.study, variants=args.variants, crop=tuple(args.crop),
         max_disp=args.max_disp, batch_size=args.batch_size, workers=args.workers, seed=args.seed, lr=args.lr,
-        init=args.init, val_size=0, tensorboard=False, log_every=args.log_every,
+        occluded=args.occluded, init=args.init, val_size=0, tensorboard=False, log_every=args.log_every,
         checkpoint_every=args.checkpoint_every)
     print(markdown_table(report))
 
@@ -391,6 +392,9 @@ def build_parser():
         sub.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name),
                          help=field_help(field).replace("%", "%%"))
     sub.add_argument("--lr", type=float, default=defaults.lr, help=field_help(TrainConfig.__dataclass_fields__["lr"]))
+    sub.add_argument("--occluded", default=defaults.occluded, choices=LABELLED_PIXELS,
+                     help="the labelled pixels of training and of the held-out scores: occ all of them, noc only those "
+                     "visible in both views")
     sub.add_argument("--init", default="", help="data study: weights every variant starts from, of the study's width, "
                      "e.g. msdc_ext/weights/msdcnet_compact.pt (default: none, from scratch)")
     sub.add_argument("--motorcycle", action=argparse.BooleanOptionalAction, default=True,

@@ -5,7 +5,7 @@ import json
 import math
 from dataclasses import dataclass, field
 
-from .data.datasets import LABELLED_PIXELS, PAIRS_PER_SEED
+from .data.datasets import LABELLED_PIXELS, PAIRS_PER_SEED, check_occluded
 from .data.synthetic import SyntheticConfig
 from .inference import MODEL_PRESETS
 from .models import MSDCNet
@@ -49,6 +49,10 @@ def _check_type(f, value):
         ok, kind = isinstance(value, dict), "a mapping"
     if not ok:
         raise ValueError(f"{f.name} must be {kind}, got {value!r}")
+
+
+# fields added after runs were saved without them, with the value those runs had
+FIELDS_ADDED_LATER = {"synthetic": {}, "occluded": "noc"}
 
 
 @dataclass
@@ -136,6 +140,7 @@ class TrainConfig:
             if choices and getattr(self, f.name) not in choices:
                 raise ValueError(f"{f.name} must be one of {', '.join(map(str, choices))}, "
                                  f"got {getattr(self, f.name)!r}")
+        check_occluded(self.occluded, self.dataset)
         checks = [
             (self.dataset == "synthetic" or self.data_root, f"data_root is required for dataset {self.dataset!r}"),
             (isinstance(self.max_disp, int) and self.max_disp > 0 and self.max_disp % MSDCNet.multiple == 0,

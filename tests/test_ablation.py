@@ -172,3 +172,11 @@ def test_the_data_study_leaves_one_change_out_per_row(tmp_path, capsys):
         ablation.run_ablation(steps=1, init=str(tmp_path / "all" / "checkpoint.pt"))
     with pytest.raises(ValueError, match="study must be one of architecture, data, got 'augmentation'"):
         ablation.run_ablation(steps=1, study="augmentation")
+
+
+def test_a_variant_saved_before_the_labels_option_trained_on_visible_pixels():
+    config = dataclasses.asdict(TrainConfig(model="small", max_disp=32, crop=(64, 96)))
+    saved = {key: value for key, value in config.items() if key != "occluded"}
+    with pytest.raises(ValueError, match="other options \\(occluded 'noc' -> 'occ'\\)"):
+        ablation._check_trained_as("variant.pt", saved, config)
+    ablation._check_trained_as("variant.pt", saved, {**config, "occluded": "noc"})  # the same labels: goes on

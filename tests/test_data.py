@@ -157,6 +157,8 @@ def test_kitti_deterministic_split_matched_by_name(tmp_path, cls, dirs):
     left, right, disparity, valid = cls(str(tmp_path), split="test")[0]
     assert left.shape == (3, 6, 8) and torch.all(valid == 0)
     name = "kitti2015" if cls is datasets.KITTI2015 else "kitti2012"
+    with pytest.raises(ValueError, match="occluded must be one of occ, noc, got 'all'"):
+        cls(str(tmp_path), occluded="all")
     noc = datasets.make_dataset(name, str(tmp_path), "train", occluded="noc")  # --occluded noc reads disp_noc
     assert [os.path.basename(os.path.dirname(p[2])) for p in noc.items] == [dirs[2].replace("occ", "noc")] * 8
 

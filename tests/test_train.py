@@ -146,17 +146,29 @@ def test_config_files_and_bad_values(tmp_path):
         TrainConfig.from_file(str(json_path))
     for bad, message in [(dict(amp="fp8"), "amp"), (dict(crop=(60, 96)), "crop"), (dict(model="big"), "model"),
                          (dict(dataset="kitti2015"), "data_root"), (dict(batch_size=0), "batch_size"),
-                         (dict(occluded="all"), "occluded must be one of occ, noc")]:
+                         (dict(occluded="all"), "occluded must be one of occ, noc"),
+                         (dict(dataset="sceneflow", data_root="/data", occluded="noc"),
+                          "occluded: dataset 'sceneflow' has no ground truth of visible pixels alone")]:
         with pytest.raises(ValueError, match=message):
             TrainConfig(**bad)
 
 
-def test_the_loss_sees_occluded_pixels_unless_told_noc(tmp_path):
+def test_the_loss_sees_occluded_pixels_unless_told_noc(tmp_path, capsys):
     # occluded and out-of-frame pixels are labelled, as in Scene Flow; noc keeps only the visible ones
+    labels = {}
     for occluded in ("occ", "noc"):
-        train_set, val_set = training.training_datasets(small_config(tmp_path, occluded=occluded, val_size=2))
-        assert train_set.occluded == val_set.occluded == occluded
+        train_set, val_set = training.training_datasets(small_config(tmp_path, occluded=occluded))
+        labels[occluded] = [item[3].bool() for item in (train_set[0], val_set[0])]
+        if occluded == "occ":  # every pixel in range, of the training crop and of the held-out pair
+            assert all(torch.equal(mask, (item[2] > 0) & (item[2] < 32))
+                       for mask, item in zip(labels["occ"], (train_set[0], val_set[0])))
+    for every, visible in zip(labels["occ"], labels["noc"]):
+        assert (every & ~visible).any() and not (visible & ~every).any()
     assert TrainConfig().occluded == "occ"
+    # a resume may change the labels, like the lr, and says so
+    train(small_config(tmp_path, steps=1, occluded="noc", resume="auto"))
+    train(small_config(tmp_path, steps=2, resume="auto"))
+    assert "trained with --occluded noc; it goes on with --occluded occ" in capsys.readouterr().out
 
 
 def test_synthetic_generator_options(tmp_path, capsys):

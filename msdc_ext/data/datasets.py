@@ -24,7 +24,7 @@ from .synthetic import SyntheticConfig, render_stereo_pair
 from .transforms import horizontal_flip_swap
 
 __all__ = ["SceneFlow", "KITTI2012", "KITTI2015", "Middlebury2014", "Synthetic", "DATASETS", "PAIRS_PER_SEED",
-           "LABELLED_PIXELS", "make_dataset", "held_out_seed", "motorcycle_pair"]
+           "LABELLED_PIXELS", "check_occluded", "make_dataset", "held_out_seed", "motorcycle_pair"]
 
 # synthetic pair i of seed s is rendered from s * PAIRS_PER_SEED + i, and seed s's held-out pairs are
 # seed s + 1's first ones: a training set must stay below this size
@@ -33,6 +33,19 @@ PAIRS_PER_SEED = 1_000_003
 
 def _image(path):
     return io.image_tensor(io.read_image(path))
+
+
+LABELLED_PIXELS = ("occ", "noc")  # all labelled pixels (KITTI's disp_occ), or those visible in both views
+
+
+def check_occluded(occluded, dataset=None):
+    """Refuses a labelling that is not one of LABELLED_PIXELS, or "noc" for a `dataset` (by name) that
+    has no ground truth of the visible pixels alone."""
+    if occluded not in LABELLED_PIXELS:
+        raise ValueError(f"occluded must be one of {', '.join(LABELLED_PIXELS)}, got {occluded!r}")
+    if occluded == "noc" and dataset in ("sceneflow", "middlebury"):
+        raise ValueError(f"occluded: dataset {dataset!r} has no ground truth of visible pixels alone; only synthetic, "
+                         "kitti2015 and kitti2012 take 'noc'")
 
 
 def _require_root(root, expected):
@@ -138,6 +151,7 @@ class KITTI2015(_KITTI):
     """KITTI 2015: image_2 / image_3 / disp_occ_0 (``occluded="noc"`` reads disp_noc_0)."""
 
     def __init__(self, root, split="train", occluded="occ", transform=None):
+        check_occluded(occluded)
         super().__init__(root, split, "image_2", "image_3", f"disp_{occluded}_0", transform)
 
     def foreground(self, index):
@@ -153,6 +167,7 @@ class KITTI2012(_KITTI):
     """KITTI 2012: colored_0 / colored_1 / disp_occ (``occluded="noc"`` reads disp_noc)."""
 
     def __init__(self, root, split="train", occluded="occ", transform=None):
+        check_occluded(occluded)
         super().__init__(root, split, "colored_0", "colored_1", f"disp_{occluded}", transform)
 
 
@@ -191,9 +206,6 @@ class Middlebury2014(_StereoFiles):
         return _sample(_image(left), _image(right), torch.from_numpy(disp), torch.from_numpy(valid))
 
 
-LABELLED_PIXELS = ("occ", "noc")
-
-
 class Synthetic(Dataset):
     """``length`` procedural pairs; item i is rendered from seed ``seed * PAIRS_PER_SEED + i``, so the set
     is fixed by (seed, length, config). With ``cache_dir`` each pair is written once (fp16 images,
@@ -207,8 +219,7 @@ class Synthetic(Dataset):
         if not 0 < length < PAIRS_PER_SEED:
             raise ValueError(f"length must be positive and below {PAIRS_PER_SEED:,} (where the next seed's pairs "
                              f"start), got {length}")
-        if occluded not in LABELLED_PIXELS:
-            raise ValueError(f"occluded must be one of {', '.join(LABELLED_PIXELS)}, got {occluded!r}")
+        check_occluded(occluded)
         self.length, self.config, self.seed, self.occluded = length, config or SyntheticConfig(), seed, occluded
         self.transform, self.flip_prob, self.cache_dir = transform, flip_prob, cache_dir
         if cache_dir:
@@ -266,11 +277,7 @@ def make_dataset(name, root="", split="train", *, transform=None, flip_prob=0.0,
     """
     if name not in DATASETS:
         raise ValueError(f"dataset must be one of {', '.join(DATASETS)}, got {name!r}")
-    if occluded not in LABELLED_PIXELS:
-        raise ValueError(f"occluded must be one of {', '.join(LABELLED_PIXELS)}, got {occluded!r}")
-    if occluded == "noc" and name in ("sceneflow", "middlebury"):
-        raise ValueError(f"occluded: dataset {name!r} has no ground truth of visible pixels alone; only synthetic, "
-                         "kitti2015 and kitti2012 take 'noc'")
+    check_occluded(occluded, name)
     if name == "synthetic":
         if split not in ("train", "val"):
             raise ValueError(f"the synthetic pairs' split must be 'train' or 'val' (held out), got {split!r}")
