@@ -29,7 +29,7 @@ import time
 
 from .benchmark import timed_runs
 from .checkpoint import read_checkpoint
-from .config import FIELDS_ADDED_LATER, TrainConfig
+from .config import TrainConfig, as_saved_now
 from .data.datasets import make_dataset, motorcycle_pair
 from .data.io import write_atomically
 from .data.synthetic import SyntheticConfig
@@ -93,8 +93,9 @@ def _training_options(config):
 
 
 def _check_trained_as(path, saved_config, config):
-    saved, wanted = _training_options({**FIELDS_ADDED_LATER, **saved_config}), _training_options(config)
-    changed = [f"{key} {saved[key]!r} -> {value!r}" for key, value in wanted.items()
+    saved, wanted = _training_options(as_saved_now(saved_config)), _training_options(config)
+    changed = [f"{key} {saved[key]!r} -> {value!r}" + ("" if key in saved_config else " (saved before the option)")
+               for key, value in wanted.items()
                if key in saved and saved[key] != value]  # a field newer than the checkpoint is not a change
     if changed:
         raise ValueError(f"checkpoint {path!r} was trained with other options ({', '.join(changed)}); run with the "
@@ -226,6 +227,11 @@ def _finished_rows(out_dir, names, setup):
     return [row for row in rows if isinstance(row, dict) and row.get("setup") == setup]
 
 
+def _scored_pixels(report):
+    # a report written before --occluded scored the visible pixels
+    return "all labelled pixels" if report["eval"].get("occluded", "noc") == "occ" else "visible pixels"
+
+
 def markdown_table(report):
     """The table of a table.json report: for the architecture study Table 1's columns for our rows
     and the paper's and a sentence on whether the two rank the variants alike; for the data study
@@ -233,7 +239,8 @@ def markdown_table(report):
     if report.get("study", "architecture") == "data":
         return _data_table(report)
     lines = [f"Width {report['width']}, {report['device']}, amp {report['amp']}; held-out synthetic pairs: "
-             f"{report['eval']['pairs']} at {report['eval']['size'][1]}x{report['eval']['size'][0]}, 0-192 px. "
+             f"{report['eval']['pairs']} at {report['eval']['size'][1]}x{report['eval']['size'][0]}, 0-192 px, "
+             f"{_scored_pixels(report)}. "
              "Paper: Scene Flow test set, after 50 epochs of Scene Flow; its own times (it trained on 1080 Tis).", "",
              "| variant | source | >1 px | >3 px | >5 px | MAE (EPE) | RMS | params | time (s) | steps | "
              "training min | Motorcycle EPE | Motorcycle >2 px |",
@@ -268,7 +275,8 @@ def _data_table(report):
     lines = [f"Width {report['width']}, {report['device']}, amp {report['amp']}: each row trains {length} {start} "
              f"(crop {train['crop'][1]}x{train['crop'][0]}, batch {train['batch_size']}, lr {train['lr']:g}, "
              f"max_disp {train['max_disp']}); held-out synthetic pairs: {report['eval']['pairs']} at "
-             f"{report['eval']['size'][1]}x{report['eval']['size'][0]}, 0-192 px, rendered with every change.", "",
+             f"{report['eval']['size'][1]}x{report['eval']['size'][0]}, 0-192 px, {_scored_pixels(report)}, rendered "
+             "with every change.", "",
              "| training data | EPE | >3 px | EPE 0-48 | EPE 48-96 | EPE 96-192 | Motorcycle EPE | Motorcycle >2 px "
              "| steps | training min |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]

@@ -120,7 +120,7 @@ def evaluate_command(args):
         raise ValueError(f"dataset {args.dataset!r} has no item to evaluate")
     metrics["seconds"] = time.perf_counter() - start
     metrics["occluded"] = args.occluded
-    _print_metrics(f"{args.dataset}, {'all' if args.occluded == 'occ' else 'visible'} pixels", metrics)
+    _print_metrics(f"{args.dataset}, {'all labelled' if args.occluded == 'occ' else 'visible'} pixels", metrics)
     print(json.dumps(metrics))
 
 

@@ -51,8 +51,12 @@ def _check_type(f, value):
         raise ValueError(f"{f.name} must be {kind}, got {value!r}")
 
 
-# fields added after runs were saved without them, with the value those runs had
-FIELDS_ADDED_LATER = {"synthetic": {}, "occluded": "noc"}
+def as_saved_now(saved_config):
+    """A config dict saved before fields were added, with those fields at the values its run had: no
+    generator options, and on synthetic pairs the labels of visible pixels alone (the other datasets
+    always read all their labelled pixels)."""
+    synthetic = saved_config.get("dataset", "synthetic") == "synthetic"
+    return {"synthetic": {}, "occluded": "noc" if synthetic else "occ", **saved_config}
 
 
 @dataclass

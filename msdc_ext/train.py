@@ -36,7 +36,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from .checkpoint import check_same_model, describe_model, read_checkpoint, save_checkpoint, set_rng_state
-from .config import FIELDS_ADDED_LATER, TrainConfig
+from .config import TrainConfig, as_saved_now
 from .data.datasets import make_dataset
 from .data.io import colorize_disparity
 from .data.transforms import StereoTransform
@@ -210,7 +210,7 @@ DATA_STREAM_KEYS = ("dataset", "data_root", "train_size", "crop", "batch_size", 
 
 
 def _check_same_data_stream(path, saved_config, config):
-    saved_config = {**FIELDS_ADDED_LATER, **saved_config}
+    saved_config = as_saved_now(saved_config)
     changed = [f"{key} {saved_config.get(key)!r} -> {config[key]!r}" for key in DATA_STREAM_KEYS
                if key in saved_config and _as_saved(saved_config[key]) != _as_saved(config[key])]
     if changed:
@@ -284,7 +284,7 @@ def train(config):
         step = state["step"]
         if rank == 0:
             print(f"msdc_ext train: resumed from {resume_path} at step {step}", flush=True)
-            trained_on = {**FIELDS_ADDED_LATER, **state["config"]}["occluded"]
+            trained_on = as_saved_now(state["config"])["occluded"]
             if trained_on != config.occluded:  # allowed, like a new lr, but never silent
                 print(f"msdc_ext train: {resume_path} trained with --occluded {trained_on}; it goes on with "
                       f"--occluded {config.occluded}", flush=True)

@@ -177,6 +177,6 @@ def test_the_data_study_leaves_one_change_out_per_row(tmp_path, capsys):
 def test_a_variant_saved_before_the_labels_option_trained_on_visible_pixels():
     config = dataclasses.asdict(TrainConfig(model="small", max_disp=32, crop=(64, 96)))
     saved = {key: value for key, value in config.items() if key != "occluded"}
-    with pytest.raises(ValueError, match="other options \\(occluded 'noc' -> 'occ'\\)"):
+    with pytest.raises(ValueError, match="other options \\(occluded 'noc' -> 'occ' \\(saved before the option\\)\\)"):
         ablation._check_trained_as("variant.pt", saved, config)
     ablation._check_trained_as("variant.pt", saved, {**config, "occluded": "noc"})  # the same labels: goes on

@@ -165,6 +165,10 @@ def test_eval_takes_the_held_out_pairs_of_the_checkpoint_seed(capsys, tmp_path, 
     cli.main(["eval", "--checkpoint", str(path), *small_eval])
     cli.main(["eval", "--checkpoint", str(path), "--seed", "4", "--occluded", "noc", *small_eval])
     assert seeds == [(1, "occ"), (4, "noc")]  # every labelled pixel unless told noc
+    printed = capsys.readouterr().out.splitlines()
+    assert [line.split(":")[0] for line in printed if line.startswith("synthetic")] == \
+        ["synthetic, all labelled pixels", "synthetic, visible pixels"]
+    assert [json.loads(line)["occluded"] for line in printed if line.startswith("{")] == ["occ", "noc"]
     # a checkpoint of another dataset, or without a seed, gets seed 0's pairs unless told otherwise
     assert held_out_seed({"dataset": "sceneflow", "seed": 1}, 0) == 0
     assert held_out_seed({"model": "small"}) == 0

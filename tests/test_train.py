@@ -15,7 +15,7 @@ import torch
 
 from msdc_ext import cli
 from msdc_ext import train as training
-from msdc_ext.config import TrainConfig
+from msdc_ext.config import TrainConfig, as_saved_now
 from msdc_ext.data.synthetic import SyntheticConfig
 from msdc_ext.inference import load_checkpoint
 from msdc_ext.train import ShardedShuffle, train, training_datasets, training_loader
@@ -169,6 +169,14 @@ def test_the_loss_sees_occluded_pixels_unless_told_noc(tmp_path, capsys):
     train(small_config(tmp_path, steps=1, occluded="noc", resume="auto"))
     train(small_config(tmp_path, steps=2, resume="auto"))
     assert "trained with --occluded noc; it goes on with --occluded occ" in capsys.readouterr().out
+    # a synthetic run saved before the option trained on visible pixels; KITTI always read disp_occ
+    path = tmp_path / "run" / "checkpoint.pt"
+    state = torch.load(path, weights_only=False)
+    del state["config"]["occluded"]
+    torch.save(state, path)
+    train(small_config(tmp_path, steps=3, resume="auto"))
+    assert "trained with --occluded noc; it goes on with --occluded occ" in capsys.readouterr().out
+    assert as_saved_now({"dataset": "kitti2015"})["occluded"] == "occ" and as_saved_now({})["occluded"] == "noc"
 
 
 def test_synthetic_generator_options(tmp_path, capsys):
