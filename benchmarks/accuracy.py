@@ -99,13 +99,13 @@ def main():
     motorcycle = [(left, right, gt, {"": valid, "out of frame (x < d)": out_of_frame})]
     seed = held_out_seed(config, args.seed)
     synthetic = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp)
-    methods = (f"MSDC-Net ({config['model']}, max_disp {config['max_disp']})",
-               "SGBM HH, block 3, {} disparities, filled")
     rows, pictures, seconds = [], [], {"ours": 0.0, "sgbm": 0.0}
     for data, pairs, sgbm_range, max_disp in (("Motorcycle 741x500", motorcycle, args.motorcycle_disparities, 192),
                                               (f"synthetic {args.width}x{args.height}, {args.limit} pairs",
                                                held_out_pairs(seed, args.limit, synthetic), args.max_disp,
                                                args.max_disp)):
+        methods = (f"MSDC-Net ({config['model']}, max_disp {config['max_disp']})",
+                   f"SGBM HH, block 3, {sgbm_range} disparities, filled")
         pooled = {}  # (labelling, 0 ours / 1 SGBM) -> PooledMetrics
         for index, (left, right, gt, labellings) in enumerate(pairs):
             start = time.perf_counter()
@@ -123,7 +123,7 @@ def main():
                 pictures.append(picture_row(left, gt.numpy(), valid.numpy() > 0, pred, classical, max_disp))
         for (label, method), metrics in pooled.items():
             rows.append({"data": f"{data}, {label}" if label else data,
-                         "method": methods[method].format(sgbm_range), "metrics": metrics.compute()})
+                         "method": methods[method], "metrics": metrics.compute()})
         for line in markdown(rows[-len(pooled):]).splitlines()[2:]:
             print(line, flush=True)
     width = max(p.shape[1] for p in pictures)
