@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 import torch
 
+from msdc_ext.checkpoint import read_checkpoint, synthetic_seeds
 from msdc_ext.data import io
 from msdc_ext.data.datasets import held_out_seed, make_dataset, motorcycle_pair
 from msdc_ext.data.synthetic import SyntheticConfig
@@ -81,7 +82,7 @@ def main():
     parser.add_argument("--amp", default="auto")
     parser.add_argument("--limit", type=int, default=64, help="held-out synthetic pairs")
     parser.add_argument("--seed", type=int, default=None, help="the training seed whose held-out synthetic pairs to "
-                        "score, as eval's (default: the checkpoint's own)")
+                        "score, as eval's (default: eval's)")
     parser.add_argument("--height", type=int, default=384)
     parser.add_argument("--width", type=int, default=768)
     parser.add_argument("--max-disp", type=int, default=192, help="the synthetic range, and SGBM's there")
@@ -91,13 +92,14 @@ def main():
     args = parser.parse_args()
     device = resolve_device(args.device)
     amp = resolve_amp(args.amp, device)
-    model, config = load_checkpoint(args.checkpoint, device)
+    state = read_checkpoint(args.checkpoint)
+    model, config = load_checkpoint(args.checkpoint, device, state)
     os.makedirs(args.out, exist_ok=True)
     left, right, gt, valid = motorcycle_pair()
     # its ground truth covers occluded pixels too, and the strip whose match lies left of the right image
     out_of_frame = valid * (torch.arange(gt.shape[1]) < gt)
     motorcycle = [(left, right, gt, {"": valid, "out of frame (x < d)": out_of_frame})]
-    seed = held_out_seed(config, args.seed)
+    seed = held_out_seed(synthetic_seeds(state), args.seed)
     synthetic = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp)
     rows, pictures, seconds = [], [], {"ours": 0.0, "sgbm": 0.0}
     for data, pairs, sgbm_range, max_disp in (("Motorcycle 741x500", motorcycle, args.motorcycle_disparities, 192),

@@ -9,7 +9,7 @@
 #   4. evaluates the weights on the held-out synthetic pairs (all pixels, then the visible ones) and on
 #      the Middlebury Motorcycle pair (read only; nothing is tuned on it).
 #   RUN_ARGS: the network, data and schedule; they must be the same on every leg of a run.
-#   EVAL_ARGS: more eval options, e.g. "--seed 0" to score a run of another seed on seed 0's held-out pairs.
+#   EVAL_ARGS: more eval options, e.g. "--seed 0" to score a network on seed 0's held-out pairs.
 #   usage: STATE_IN=runs/gpu_state STATE_OUT=$OUT/state bash benchmarks/gpu_train.sh
 set -uo pipefail
 OUT=${OUT:-runs/gpu_train}

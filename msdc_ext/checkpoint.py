@@ -1,9 +1,10 @@
 """Checkpoints: the training state written atomically, read back with errors that name the file,
 and the fp16 weights file that `predict`, `eval` and `demo` load.
 
-A training checkpoint holds model, optimizer, scaler, step, RNG states and the run's config; a
-weights file holds the model (fp16), the config and the step. Both are dicts with "model" and
-"config" entries, so either loads for inference.
+A training checkpoint holds model, optimizer, scaler, step, RNG states, the run's config and the
+seeds of the synthetic pairs its network trained on; a weights file holds the model (fp16), the
+config, the step and those seeds. Both are dicts with "model" and "config" entries, so either loads
+for inference.
 """
 import os
 import random
@@ -14,7 +15,7 @@ import torch
 from .data.io import write_atomically
 
 __all__ = ["save_checkpoint", "read_checkpoint", "export_weights", "rng_state", "set_rng_state",
-           "describe_model", "check_same_model"]
+           "describe_model", "check_same_model", "synthetic_seeds"]
 
 # the config entries that fix the network's shape (with their defaults, for checkpoints that
 # predate an entry): a checkpoint only loads into the same ones
@@ -42,11 +43,23 @@ def _save(state, path):
     write_atomically(path, lambda temporary: torch.save(state, temporary))
 
 
-def save_checkpoint(path, model, optimizer, scaler, step, config):
-    """The whole training state; `config` is a dict (the run's TrainConfig as a dict)."""
+def save_checkpoint(path, model, optimizer, scaler, step, config, seeds):
+    """The whole training state; `config` is a dict (the run's TrainConfig as a dict), `seeds` the
+    synthetic pairs' seeds the network trained on (see synthetic_seeds)."""
     _save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                  "scaler": scaler.state_dict() if scaler is not None else None, "step": step,
-                  "rng": rng_state(), "config": dict(config)}, path)
+           "scaler": scaler.state_dict() if scaler is not None else None, "step": step,
+           "rng": rng_state(), "config": dict(config), "synthetic_seeds": list(seeds)}, path)
+
+
+def synthetic_seeds(state):
+    """The seeds of the synthetic pairs that the network of a checkpoint or weights file trained on:
+    its own run's and those of the runs whose weights it started from (--init), in that order of
+    training. A file written before they were recorded names its own run's seed alone."""
+    if "synthetic_seeds" in state:
+        return list(state["synthetic_seeds"])
+    config = state["config"]
+    trained_on_synthetic = config.get("dataset", "synthetic") == "synthetic" and isinstance(config.get("seed"), int)
+    return [config["seed"]] if trained_on_synthetic else []
 
 
 # A checkpoint holds tensors, plain Python values and numpy's RNG state; torch.load's weights-only
@@ -100,7 +113,8 @@ def check_same_model(path, saved_config, config, keys=tuple(MODEL_KEYS)):
 
 def export_weights(checkpoint_path, weights_path):
     """The model of a training checkpoint as an fp16 weights file (about half the size of the fp32
-    weights, a sixth of the checkpoint), with its config and step."""
+    weights, a sixth of the checkpoint), with its config, step and synthetic seeds."""
     state = read_checkpoint(checkpoint_path)
     model = {k: v.half() if v.is_floating_point() else v for k, v in state["model"].items()}
-    _save({"model": model, "config": state["config"], "step": state.get("step")}, weights_path)
+    _save({"model": model, "config": state["config"], "step": state.get("step"),
+           "synthetic_seeds": synthetic_seeds(state)}, weights_path)

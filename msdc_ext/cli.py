@@ -16,7 +16,7 @@ import typing
 import numpy as np
 import torch
 
-from .checkpoint import describe_model
+from .checkpoint import describe_model, read_checkpoint, synthetic_seeds
 from .config import TrainConfig, field_help
 from .data import io
 from .data.datasets import DATASETS, LABELLED_PIXELS, held_out_seed, make_dataset, motorcycle_pair
@@ -45,18 +45,21 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
 
 
 def _load(args, device):
-    """The network of --checkpoint, or else the bundled one that --weights names."""
+    """The network of --checkpoint, or else the bundled one that --weights names: (model, config,
+    the seeds of the synthetic pairs it trained on)."""
     if args.checkpoint is not None:
         if not args.checkpoint:
             raise ValueError("--checkpoint: expected the path of a checkpoint or weights file, got ''")
         if args.weights:
             raise ValueError(f"--checkpoint {args.checkpoint} and --weights {args.weights} both name a network; "
                              "pass one of them")
-        return load_checkpoint(args.checkpoint, device)
-    path = BUNDLED_WEIGHTS[args.weights or DEFAULT_WEIGHTS]
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"the bundled weights {path} are missing from this install; pass --checkpoint")
-    return load_checkpoint(path, device)
+        path = args.checkpoint
+    else:
+        path = BUNDLED_WEIGHTS[args.weights or DEFAULT_WEIGHTS]
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"the bundled weights {path} are missing from this install; pass --checkpoint")
+    state = read_checkpoint(path)
+    return (*load_checkpoint(path, device, state), synthetic_seeds(state))
 
 
 def _write_outputs(out_dir, disparity, max_disp, legend):
@@ -82,7 +85,7 @@ def predict(args):
     amp = resolve_amp(args.amp, device)
     left, right = _pair(io.image_tensor(io.read_image(args.left)), io.image_tensor(io.read_image(args.right)),
                         args.left, args.right)
-    model, config = _load(args, device)
+    model, config, _ = _load(args, device)
     start = time.perf_counter()
     disparity = predict_disparity(model, left.to(device), right.to(device), amp)[0].cpu().numpy()
     elapsed = time.perf_counter() - start
@@ -109,8 +112,8 @@ def evaluate_command(args):
     if args.dataset == "synthetic" and args.split != "val":
         raise ValueError(f"--split: the synthetic pairs' split must be val (held out; train is the training pairs), "
                          f"got {args.split!r}")
-    model, config = _load(args, device)
-    seed = held_out_seed(config, args.seed) if args.dataset == "synthetic" else 0
+    model, config, trained_seeds = _load(args, device)
+    seed = held_out_seed(trained_seeds, args.seed) if args.dataset == "synthetic" else 0
     synthetic = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp)
     dataset = make_dataset(args.dataset, args.data_root, args.split, synthetic=synthetic, size=args.limit or 64,
                            seed=seed, occluded=args.occluded)
@@ -130,7 +133,7 @@ def demo(args):
     device = resolve_device(args.device)
     amp = resolve_amp(args.amp, device)
     torch.set_num_threads(max(1, os.cpu_count() or 1))
-    model, config = _load(args, device)
+    model, config, _ = _load(args, device)
     left, right, gt, valid = motorcycle_pair()
     start = time.perf_counter()
     disparity = predict_disparity(model, left[None].to(device), right[None].to(device), amp)[0].cpu().numpy()
@@ -322,7 +325,8 @@ def build_parser():
                      "val, the held-out pairs")
     sub.add_argument("--limit", type=int, default=None, help="evaluate the first N items (synthetic: 64 pairs)")
     sub.add_argument("--seed", type=int, default=None, help="synthetic: the training seed whose held-out pairs to "
-                     "use, rendered from seed + 1 (default: the checkpoint's training seed)")
+                     "use, rendered from seed + 1 (default: the first training seed of the network, counting the runs "
+                     "its weights started from, whose held-out pairs it never trained on)")
     sub.add_argument("--height", type=int, default=384, help="synthetic pair height")
     sub.add_argument("--width", type=int, default=768, help="synthetic pair width")
     sub.add_argument("--max-disp", type=int, default=192, help="the evaluated range, pixels with 0 < gt < this, "

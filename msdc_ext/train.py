@@ -35,7 +35,14 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from .checkpoint import check_same_model, describe_model, read_checkpoint, save_checkpoint, set_rng_state
+from .checkpoint import (
+    check_same_model,
+    describe_model,
+    read_checkpoint,
+    save_checkpoint,
+    set_rng_state,
+    synthetic_seeds,
+)
 from .config import TrainConfig, as_saved_now
 from .data.datasets import make_dataset
 from .data.io import colorize_disparity
@@ -288,6 +295,10 @@ def train(config):
             if trained_on != config.occluded:  # allowed, like a new lr, but never silent
                 print(f"msdc_ext train: {resume_path} trained with --occluded {trained_on}; it goes on with "
                       f"--occluded {config.occluded}", flush=True)
+    # the held-out pairs of eval must be new to every run this network trained in
+    seeds = synthetic_seeds(state) if state is not None else synthetic_seeds(initial) if initial is not None else []
+    if config.dataset == "synthetic" and config.seed not in seeds:
+        seeds.append(config.seed)
     if step >= config.steps:
         if rank == 0:
             print(f"msdc_ext train: {resume_path} is already at step {step} of --steps {config.steps}; "
@@ -344,7 +355,7 @@ def train(config):
             if out_of_time():
                 window_mean_loss()
                 if rank == 0:
-                    save_checkpoint(checkpoint_path, model, optimizer, scaler, step, run_config)
+                    save_checkpoint(checkpoint_path, model, optimizer, scaler, step, run_config, seeds)
                     print(f"msdc_ext train: time limit reached at step {step}; checkpoint saved", flush=True)
                 break
             left, right, gt, valid = (t.to(device, non_blocking=True) for t in next(batches))
@@ -370,7 +381,7 @@ def train(config):
                                               f"{last['samples_per_s']:.1f} samples/s")
                 window_loss, window_steps, window_start = 0.0, 0, time.perf_counter()
             if rank == 0 and (step % config.checkpoint_every == 0 or step == config.steps):
-                save_checkpoint(checkpoint_path, model, optimizer, scaler, step, run_config)
+                save_checkpoint(checkpoint_path, model, optimizer, scaler, step, run_config, seeds)
             if val_set is not None and (step % config.eval_every == 0 or step == config.steps):
                 if rank == 0:
                     validate()

@@ -27,7 +27,7 @@ def checkpoint(tmp_path):
     optimizer.step()  # Adam's moments make it a multi-MiB file
     path = tmp_path / "run" / "checkpoint.pt"
     path.parent.mkdir()
-    save_checkpoint(str(path), model, optimizer, None, 7, {"model": "compact", "max_disp": 32})
+    save_checkpoint(str(path), model, optimizer, None, 7, {"model": "compact", "max_disp": 32}, [0])
     return path
 
 

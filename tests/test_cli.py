@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from msdc_ext import cli, inference
+from msdc_ext.checkpoint import synthetic_seeds
 from msdc_ext.config import TrainConfig
 from msdc_ext.data.datasets import held_out_seed
 from msdc_ext.models import msdcnet_small
@@ -152,7 +153,7 @@ def test_eval_takes_the_held_out_pairs_of_the_checkpoint_seed(capsys, tmp_path, 
                 "config": {"model": "small", "max_disp": 32, "dataset": "synthetic", "seed": 1}}, path)
     line = run_error(capsys, ["eval", "--checkpoint", str(path), "--seed", "0"])
     assert line == ("python -m msdc_ext eval: --seed 0: its held-out pairs are the training pairs of seed 1, which "
-                    "this checkpoint was trained on; leave --seed out to take seed 1's held-out pairs")
+                    "this network was trained on; leave --seed out to take seed 1's held-out pairs")
     line = run_error(capsys, ["eval", "--checkpoint", str(path), "--split", "train"])
     assert line == ("python -m msdc_ext eval: --split: the synthetic pairs' split must be val (held out; train is "
                     "the training pairs), got 'train'")
@@ -169,9 +170,15 @@ def test_eval_takes_the_held_out_pairs_of_the_checkpoint_seed(capsys, tmp_path, 
     assert [line.split(":")[0] for line in printed if line.startswith("synthetic")] == \
         ["synthetic, all labelled pixels", "synthetic, visible pixels"]
     assert [json.loads(line)["occluded"] for line in printed if line.startswith("{")] == ["occ", "noc"]
-    # a checkpoint of another dataset, or without a seed, gets seed 0's pairs unless told otherwise
-    assert held_out_seed({"dataset": "sceneflow", "seed": 1}, 0) == 0
-    assert held_out_seed({"model": "small"}) == 0
+    # a checkpoint of another dataset, or without a seed, trained on no synthetic pairs: seed 0's unless told
+    assert synthetic_seeds({"config": {"dataset": "sceneflow", "seed": 1}}) == []
+    assert synthetic_seeds({"config": {"model": "small"}}) == []
+    assert held_out_seed([]) == 0 and held_out_seed([], 3) == 3
+    # seeds 0 then 1 (a run started from the other's weights): seed 0's held-out pairs are seed 1's training pairs
+    assert held_out_seed([0, 1]) == 1 and held_out_seed([1, 0]) == 1 and held_out_seed([0, 1], 5) == 5
+    with pytest.raises(ValueError, match="^--seed 0: its held-out pairs are the training pairs of seed 1, which this "
+                       "network was trained on; leave --seed out to take seed 1's held-out pairs$"):
+        held_out_seed([1, 0], 0)
 
 
 def test_debug_shows_the_traceback(tmp_path):

@@ -1,6 +1,7 @@
 """The training loop on small configs: trains, resumes exactly, evaluates, reads config files,
 runs under torchrun with two gloo processes; and the eval / predict command lines."""
 import argparse
+import dataclasses
 import json
 import os
 import re
@@ -15,7 +16,9 @@ import torch
 
 from msdc_ext import cli
 from msdc_ext import train as training
+from msdc_ext.checkpoint import export_weights, read_checkpoint, synthetic_seeds
 from msdc_ext.config import TrainConfig, as_saved_now
+from msdc_ext.data.datasets import held_out_seed
 from msdc_ext.data.synthetic import SyntheticConfig
 from msdc_ext.inference import load_checkpoint
 from msdc_ext.train import ShardedShuffle, train, training_datasets, training_loader
@@ -234,6 +237,23 @@ def test_synthetic_generator_options(tmp_path, capsys):
     path = tmp_path / "run.json"
     path.write_text(json.dumps({"model": "small", "synthetic": {"thin_prob": 0.5, "curved_prob": 0}}))
     assert TrainConfig.from_file(str(path), synthetic={"thin_prob": 0}).synthetic == {"thin_prob": 0, "curved_prob": 0}
+
+
+def test_a_run_started_from_weights_keeps_their_seeds_for_eval(tmp_path):
+    train(small_config(tmp_path, "first", steps=2, seed=5))
+    export_weights(str(tmp_path / "first/checkpoint.pt"), str(tmp_path / "first.pt"))
+    tuned = small_config(tmp_path, "tuned", steps=2, seed=7, init=str(tmp_path / "first.pt"))
+    train(tuned)
+    assert synthetic_seeds(read_checkpoint(str(tmp_path / "tuned/checkpoint.pt"))) == [5, 7]
+    train(dataclasses.replace(tuned, steps=3, resume="auto"))  # a resume neither loses nor repeats them
+    export_weights(str(tmp_path / "tuned/checkpoint.pt"), str(tmp_path / "tuned.pt"))
+    seeds = synthetic_seeds(read_checkpoint(str(tmp_path / "tuned.pt")))
+    assert seeds == [5, 7] and held_out_seed(seeds) == 5  # the first run's held-out pairs, new to both runs
+    for seed in (4, 6):  # seed 5's and seed 7's training pairs are their held-out pairs
+        with pytest.raises(ValueError, match=f"^--seed {seed}: its held-out pairs are the training pairs of seed "):
+            held_out_seed(seeds, seed)
+    # a run on another dataset keeps the seeds of the synthetic pairs its initial weights trained on
+    assert synthetic_seeds({"config": {"dataset": "kitti2015", "seed": 3}, "synthetic_seeds": [5, 7]}) == [5, 7]
 
 
 def test_command_line_train_then_eval_and_predict(tmp_path, capsys):

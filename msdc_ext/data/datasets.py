@@ -292,17 +292,18 @@ def make_dataset(name, root="", split="train", *, transform=None, flip_prob=0.0,
     return (KITTI2015 if name == "kitti2015" else KITTI2012)(root, split, occluded=occluded, transform=transform)
 
 
-def held_out_seed(config, requested=None):
-    """The seed whose held-out synthetic pairs (split "val") score the network of a checkpoint's
-    `config`: its own training seed unless one is requested. A requested seed whose held-out pairs
-    are that training seed's training pairs is refused. Only the last run's seed is known: a network
-    initialised from another run's weights may have trained on other seeds too."""
-    trained = config.get("seed") if config.get("dataset", "synthetic") == "synthetic" else None
+def held_out_seed(trained_seeds, requested=None):
+    """The seed whose held-out synthetic pairs (split "val", rendered from seed + 1) score a network
+    that trained on the synthetic pairs of `trained_seeds` (checkpoint.synthetic_seeds): the first
+    of them whose held-out pairs none of them rendered, unless a seed is requested. A requested seed
+    whose held-out pairs are training pairs of the network is refused."""
+    trained = list(trained_seeds)
     if requested is None:
-        return trained or 0
-    if trained is not None and requested + 1 == trained:
-        raise ValueError(f"--seed {requested}: its held-out pairs are the training pairs of seed {trained}, which "
-                         f"this checkpoint was trained on; leave --seed out to take seed {trained}'s held-out pairs")
+        return next((seed for seed in trained if seed + 1 not in trained), 0)
+    if requested + 1 in trained:
+        raise ValueError(f"--seed {requested}: its held-out pairs are the training pairs of seed {requested + 1}, "
+                         f"which this network was trained on; leave --seed out to take seed "
+                         f"{held_out_seed(trained)}'s held-out pairs")
     return requested
 
 
