@@ -28,7 +28,7 @@ import statistics
 import time
 
 from .benchmark import timed_runs
-from .checkpoint import read_checkpoint
+from .checkpoint import read_checkpoint, synthetic_seeds
 from .config import TrainConfig, as_saved_now
 from .data.datasets import make_dataset, motorcycle_pair
 from .data.io import write_atomically
@@ -173,6 +173,11 @@ def run_ablation(width="compact", out_dir="runs/ablation", steps=None, time_limi
     amp = resolve_amp(amp, device)
     base = TrainConfig(out_dir=out_dir, model=width, steps=steps if steps is not None else 10**9, resume="auto",
                        device=str(device), amp=amp, progress=progress, **train_options)
+    # the held-out pairs (split "val" of the seed, rendered from seed + 1) must be new to the network
+    # each variant starts from; the variants themselves train on the seed and seed + 2
+    if base.init and base.seed + 1 in synthetic_seeds(read_checkpoint(base.init)):
+        raise ValueError(f"--seed {base.seed}: the held-out pairs, rendered from seed {base.seed + 1}, are training "
+                         f"pairs of the --init network {base.init}; give another --seed")
     evaluation = {"pairs": limit, "size": list(eval_size), "range": [0, 192], "seed": base.seed,
                   "occluded": base.occluded, "motorcycle": motorcycle}
     budget = {"steps": steps, "time_limit": time_limit}
