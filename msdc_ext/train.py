@@ -265,6 +265,14 @@ def train(config):
     initial = read_checkpoint(config.init) if config.init and state is None else None
     if initial is not None:
         check_same_model(config.init, initial["config"], run_config, keys=("model", "recovery", "features", "matching"))
+    # the held-out pairs of eval, and the validation pairs here (split "val", rendered from seed + 1),
+    # must be new to every run this network trained in
+    seeds = synthetic_seeds(state) if state is not None else synthetic_seeds(initial) if initial is not None else []
+    if config.dataset == "synthetic" and config.val_size and config.seed + 1 in seeds:
+        raise ValueError(f"seed: the validation pairs of seed {config.seed} are the training pairs of seed "
+                         f"{config.seed + 1}, which this network trained on; give another --seed or --val-size 0")
+    if config.dataset == "synthetic" and config.seed not in seeds:
+        seeds.append(config.seed)
     rank, world_size = _distributed(device)
     if device.type == "cuda":
         torch.cuda.set_device(device)
@@ -295,10 +303,6 @@ def train(config):
             if trained_on != config.occluded:  # allowed, like a new lr, but never silent
                 print(f"msdc_ext train: {resume_path} trained with --occluded {trained_on}; it goes on with "
                       f"--occluded {config.occluded}", flush=True)
-    # the held-out pairs of eval must be new to every run this network trained in
-    seeds = synthetic_seeds(state) if state is not None else synthetic_seeds(initial) if initial is not None else []
-    if config.dataset == "synthetic" and config.seed not in seeds:
-        seeds.append(config.seed)
     if step >= config.steps:
         if rank == 0:
             print(f"msdc_ext train: {resume_path} is already at step {step} of --steps {config.steps}; "
