@@ -30,7 +30,7 @@ import time
 from .benchmark import timed_runs
 from .checkpoint import read_checkpoint, synthetic_seeds
 from .config import TrainConfig, as_saved_now
-from .data.datasets import make_dataset, motorcycle_pair
+from .data.datasets import check_held_out_is_new, make_dataset, motorcycle_pair
 from .data.io import write_atomically
 from .data.synthetic import SyntheticConfig
 from .inference import evaluate, load_checkpoint, predict_disparity
@@ -173,11 +173,16 @@ def run_ablation(width="compact", out_dir="runs/ablation", steps=None, time_limi
     amp = resolve_amp(amp, device)
     base = TrainConfig(out_dir=out_dir, model=width, steps=steps if steps is not None else 10**9, resume="auto",
                        device=str(device), amp=amp, progress=progress, **train_options)
-    # the held-out pairs (split "val" of the seed, rendered from seed + 1) must be new to the network
-    # each variant starts from; the variants themselves train on the seed and seed + 2
-    if base.init and base.seed + 1 in synthetic_seeds(read_checkpoint(base.init)):
-        raise ValueError(f"--seed {base.seed}: the held-out pairs, rendered from seed {base.seed + 1}, are training "
-                         f"pairs of the --init network {base.init}; give another --seed")
+    # the held-out pairs (split "val" of the seed, rendered from seed + 1), and each variant's own
+    # validation pairs, must be new to the network the variants start from
+    initial_seeds = synthetic_seeds(read_checkpoint(base.init)) if base.init else []
+    check_held_out_is_new(initial_seeds, base.seed, "--seed",
+                          f"give the study another --seed (the network is --init {base.init})")
+    if base.val_size:
+        for name, (_, changes_of) in names.items():
+            if name in variants:
+                check_held_out_is_new(initial_seeds, changes_of(base).get("seed", base.seed), "seed",
+                                      "give another --seed or val_size 0")
     evaluation = {"pairs": limit, "size": list(eval_size), "range": [0, 192], "seed": base.seed,
                   "occluded": base.occluded, "motorcycle": motorcycle}
     budget = {"steps": steps, "time_limit": time_limit}

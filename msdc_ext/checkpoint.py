@@ -43,12 +43,15 @@ def _save(state, path):
     write_atomically(path, lambda temporary: torch.save(state, temporary))
 
 
-def save_checkpoint(path, model, optimizer, scaler, step, config, seeds):
+def save_checkpoint(path, model, optimizer, scaler, step, config, seeds=None):
     """The whole training state; `config` is a dict (the run's TrainConfig as a dict), `seeds` the
-    synthetic pairs' seeds the network trained on (see synthetic_seeds)."""
-    _save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-           "scaler": scaler.state_dict() if scaler is not None else None, "step": step,
-           "rng": rng_state(), "config": dict(config), "synthetic_seeds": list(seeds)}, path)
+    synthetic pairs' seeds the network trained on (see synthetic_seeds; None: the config's seed)."""
+    state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+             "scaler": scaler.state_dict() if scaler is not None else None, "step": step,
+             "rng": rng_state(), "config": dict(config)}
+    if seeds is not None:
+        state["synthetic_seeds"] = list(seeds)
+    _save(state, path)
 
 
 def synthetic_seeds(state):

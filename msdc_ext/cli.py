@@ -123,7 +123,10 @@ def evaluate_command(args):
         raise ValueError(f"dataset {args.dataset!r} has no item to evaluate")
     metrics["seconds"] = time.perf_counter() - start
     metrics["occluded"] = args.occluded
-    _print_metrics(f"{args.dataset}, {'all labelled' if args.occluded == 'occ' else 'visible'} pixels", metrics)
+    if args.dataset == "synthetic":
+        metrics["seed"] = seed
+    pairs = f"synthetic (seed {seed}'s held-out pairs)" if args.dataset == "synthetic" else args.dataset
+    _print_metrics(f"{pairs}, {'all labelled' if args.occluded == 'occ' else 'visible'} pixels", metrics)
     print(json.dumps(metrics))
 
 

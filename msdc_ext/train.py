@@ -44,7 +44,7 @@ from .checkpoint import (
     synthetic_seeds,
 )
 from .config import TrainConfig, as_saved_now
-from .data.datasets import make_dataset
+from .data.datasets import check_held_out_is_new, make_dataset
 from .data.io import colorize_disparity
 from .data.transforms import StereoTransform
 from .inference import build_model, evaluate, predict_disparity
@@ -268,9 +268,8 @@ def train(config):
     # the held-out pairs of eval, and the validation pairs here (split "val", rendered from seed + 1),
     # must be new to every run this network trained in
     seeds = synthetic_seeds(state) if state is not None else synthetic_seeds(initial) if initial is not None else []
-    if config.dataset == "synthetic" and config.val_size and config.seed + 1 in seeds:
-        raise ValueError(f"seed: the validation pairs of seed {config.seed} are the training pairs of seed "
-                         f"{config.seed + 1}, which this network trained on; give another --seed or --val-size 0")
+    if config.dataset == "synthetic" and config.val_size:
+        check_held_out_is_new(seeds, config.seed, "seed", "give another --seed or --val-size 0")
     if config.dataset == "synthetic" and config.seed not in seeds:
         seeds.append(config.seed)
     rank, world_size = _distributed(device)

@@ -171,7 +171,7 @@ def test_the_data_study_leaves_one_change_out_per_row(tmp_path, capsys):
     with pytest.raises(ValueError, match="init: the architecture study's variants are different networks"):
         ablation.run_ablation(steps=1, init=str(tmp_path / "all" / "checkpoint.pt"))
     # held-out pairs of seed 1 are the training pairs of seed 2, which the --init network trained on
-    with pytest.raises(ValueError, match="--seed 1: the held-out pairs, rendered from seed 2, are training pairs"):
+    with pytest.raises(ValueError, match="--seed 1: its held-out pairs are the training pairs of seed 2, "):
         ablation.run_ablation(steps=1, study="data", seed=1, variants=["all"], out_dir=str(tmp_path / "seed_1"),
                               init=str(tmp_path / "all_other_seed" / "checkpoint.pt"))
     assert not (tmp_path / "seed_1").exists()

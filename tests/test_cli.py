@@ -153,7 +153,7 @@ def test_eval_takes_the_held_out_pairs_of_the_checkpoint_seed(capsys, tmp_path, 
                 "config": {"model": "small", "max_disp": 32, "dataset": "synthetic", "seed": 1}}, path)
     line = run_error(capsys, ["eval", "--checkpoint", str(path), "--seed", "0"])
     assert line == ("python -m msdc_ext eval: --seed 0: its held-out pairs are the training pairs of seed 1, which "
-                    "this network was trained on; leave --seed out to take seed 1's held-out pairs")
+                    "this network trained on; leave --seed out to take seed 1's held-out pairs")
     line = run_error(capsys, ["eval", "--checkpoint", str(path), "--split", "train"])
     assert line == ("python -m msdc_ext eval: --split: the synthetic pairs' split must be val (held out; train is "
                     "the training pairs), got 'train'")
@@ -168,8 +168,10 @@ def test_eval_takes_the_held_out_pairs_of_the_checkpoint_seed(capsys, tmp_path, 
     assert seeds == [(1, "occ"), (4, "noc")]  # every labelled pixel unless told noc
     printed = capsys.readouterr().out.splitlines()
     assert [line.split(":")[0] for line in printed if line.startswith("synthetic")] == \
-        ["synthetic, all labelled pixels", "synthetic, visible pixels"]
-    assert [json.loads(line)["occluded"] for line in printed if line.startswith("{")] == ["occ", "noc"]
+        ["synthetic (seed 1's held-out pairs), all labelled pixels",
+         "synthetic (seed 4's held-out pairs), visible pixels"]
+    assert [(json.loads(line)["occluded"], json.loads(line)["seed"]) for line in printed if line.startswith("{")] == \
+        [("occ", 1), ("noc", 4)]
     # a checkpoint of another dataset, or without a seed, trained on no synthetic pairs: seed 0's unless told
     assert synthetic_seeds({"config": {"dataset": "sceneflow", "seed": 1}}) == []
     assert synthetic_seeds({"config": {"model": "small"}}) == []
@@ -177,7 +179,7 @@ def test_eval_takes_the_held_out_pairs_of_the_checkpoint_seed(capsys, tmp_path, 
     # seeds 0 then 1 (a run started from the other's weights): seed 0's held-out pairs are seed 1's training pairs
     assert held_out_seed([0, 1]) == 1 and held_out_seed([1, 0]) == 1 and held_out_seed([0, 1], 5) == 5
     with pytest.raises(ValueError, match="^--seed 0: its held-out pairs are the training pairs of seed 1, which this "
-                       "network was trained on; leave --seed out to take seed 1's held-out pairs$"):
+                       "network trained on; leave --seed out to take seed 1's held-out pairs$"):
         held_out_seed([1, 0], 0)
 
 

@@ -253,7 +253,7 @@ def test_a_run_started_from_weights_keeps_their_seeds_for_eval(tmp_path):
         with pytest.raises(ValueError, match=f"^--seed {seed}: its held-out pairs are the training pairs of seed "):
             held_out_seed(seeds, seed)
     # validation pairs of seed 6 are seed 7's training pairs: refused before anything is written
-    with pytest.raises(ValueError, match="^seed: the validation pairs of seed 6 are the training pairs of seed 7, "):
+    with pytest.raises(ValueError, match="^seed 6: its held-out pairs are the training pairs of seed 7, "):
         train(small_config(tmp_path, "overlap", steps=2, seed=6, val_size=1, init=str(tmp_path / "tuned.pt")))
     assert not (tmp_path / "overlap").exists()
     # a run on another dataset keeps the seeds of the synthetic pairs its initial weights trained on

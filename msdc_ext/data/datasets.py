@@ -24,7 +24,8 @@ from .synthetic import SyntheticConfig, render_stereo_pair
 from .transforms import horizontal_flip_swap
 
 __all__ = ["SceneFlow", "KITTI2012", "KITTI2015", "Middlebury2014", "Synthetic", "DATASETS", "PAIRS_PER_SEED",
-           "LABELLED_PIXELS", "check_occluded", "make_dataset", "held_out_seed", "motorcycle_pair"]
+           "LABELLED_PIXELS", "check_occluded", "make_dataset", "held_out_seed", "check_held_out_is_new",
+           "motorcycle_pair"]
 
 # synthetic pair i of seed s is rendered from s * PAIRS_PER_SEED + i, and seed s's held-out pairs are
 # seed s + 1's first ones: a training set must stay below this size
@@ -300,11 +301,17 @@ def held_out_seed(trained_seeds, requested=None):
     trained = list(trained_seeds)
     if requested is None:
         return next((seed for seed in trained if seed + 1 not in trained), 0)
-    if requested + 1 in trained:
-        raise ValueError(f"--seed {requested}: its held-out pairs are the training pairs of seed {requested + 1}, "
-                         f"which this network was trained on; leave --seed out to take seed "
-                         f"{held_out_seed(trained)}'s held-out pairs")
+    check_held_out_is_new(trained, requested, "--seed",
+                          f"leave --seed out to take seed {held_out_seed(trained)}'s held-out pairs")
     return requested
+
+
+def check_held_out_is_new(trained_seeds, seed, option, remedy):
+    """Refuses the held-out pairs of `seed` (split "val", rendered from seed + 1) where they are training
+    pairs of a network that trained on `trained_seeds`; the error names `option` and ends with `remedy`."""
+    if seed + 1 in trained_seeds:
+        raise ValueError(f"{option} {seed}: its held-out pairs are the training pairs of seed {seed + 1}, which this "
+                         f"network trained on; {remedy}")
 
 
 def motorcycle_pair():
