@@ -44,7 +44,7 @@ from .checkpoint import (
     synthetic_seeds,
 )
 from .config import TrainConfig, as_saved_now
-from .data.datasets import check_held_out_is_new, make_dataset
+from .data.datasets import check_held_out_is_new, held_out_seed, make_dataset
 from .data.io import colorize_disparity
 from .data.transforms import StereoTransform
 from .inference import build_model, evaluate, predict_disparity
@@ -290,6 +290,11 @@ def train(config):
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in initial["model"].items()})
         if rank == 0:
             print(f"msdc_ext train: initialised from {config.init} ({describe_model(initial['config'])})", flush=True)
+            earlier = synthetic_seeds(initial)
+            if config.dataset == "synthetic" and config.seed - 1 in earlier and config.seed not in earlier:
+                print(f"msdc_ext train: seed {config.seed}'s training pairs are the held-out pairs of seed "
+                      f"{config.seed - 1}, which {config.init} trained on; eval scores this network on seed "
+                      f"{held_out_seed(seeds)}'s held-out pairs", flush=True)
     if state is not None:
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])

@@ -239,7 +239,7 @@ def test_synthetic_generator_options(tmp_path, capsys):
     assert TrainConfig.from_file(str(path), synthetic={"thin_prob": 0}).synthetic == {"thin_prob": 0, "curved_prob": 0}
 
 
-def test_a_run_started_from_weights_keeps_their_seeds_for_eval(tmp_path):
+def test_a_run_started_from_weights_keeps_their_seeds_for_eval(tmp_path, capsys):
     train(small_config(tmp_path, "first", steps=2, seed=5))
     export_weights(str(tmp_path / "first/checkpoint.pt"), str(tmp_path / "first.pt"))
     tuned = small_config(tmp_path, "tuned", steps=2, seed=7, init=str(tmp_path / "first.pt"))
@@ -256,6 +256,11 @@ def test_a_run_started_from_weights_keeps_their_seeds_for_eval(tmp_path):
     with pytest.raises(ValueError, match="^seed 6: its held-out pairs are the training pairs of seed 7, "):
         train(small_config(tmp_path, "overlap", steps=2, seed=6, val_size=1, init=str(tmp_path / "tuned.pt")))
     assert not (tmp_path / "overlap").exists()
+    # training on seed 8 takes the held-out pairs of seed 7 away from eval, which says where it goes instead
+    capsys.readouterr()
+    train(small_config(tmp_path, "next", steps=1, seed=8, val_size=0, init=str(tmp_path / "tuned.pt")))
+    assert "seed 8's training pairs are the held-out pairs of seed 7, which " in capsys.readouterr().out
+    assert held_out_seed(synthetic_seeds(read_checkpoint(str(tmp_path / "next/checkpoint.pt")))) == 5
     # a run on another dataset keeps the seeds of the synthetic pairs its initial weights trained on
     assert synthetic_seeds({"config": {"dataset": "kitti2015", "seed": 3}, "synthetic_seeds": [5, 7]}) == [5, 7]
 
