@@ -267,7 +267,9 @@ def train(config):
         check_same_model(config.init, initial["config"], run_config, keys=("model", "recovery", "features", "matching"))
     # the held-out pairs of eval, and the validation pairs here (split "val", rendered from seed + 1),
     # must be new to every run this network trained in
-    seeds = synthetic_seeds(state) if state is not None else synthetic_seeds(initial) if initial is not None else []
+    goes_on_from = state if state is not None else initial
+    earlier = synthetic_seeds(goes_on_from) if goes_on_from is not None else []
+    seeds = list(earlier)
     if config.dataset == "synthetic" and config.val_size:
         check_held_out_is_new(seeds, config.seed, "seed", "give another --seed or --val-size 0")
     if config.dataset == "synthetic" and config.seed not in seeds:
@@ -290,7 +292,6 @@ def train(config):
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in initial["model"].items()})
         if rank == 0:
             print(f"msdc_ext train: initialised from {config.init} ({describe_model(initial['config'])})", flush=True)
-            earlier = synthetic_seeds(initial)
             if config.dataset == "synthetic" and config.seed - 1 in earlier and config.seed not in earlier:
                 print(f"msdc_ext train: seed {config.seed}'s training pairs are the held-out pairs of seed "
                       f"{config.seed - 1}, which {config.init} trained on; eval scores this network on seed "
