@@ -74,9 +74,9 @@ LIMITS = [
     "in the same command, logged 67-71 pairs/s: the step sets the pace. Its 14 renderer workers alone measured 64.3 "
     "pairs/s there, below what they then fed the leg, so the stream benchmark reads low by about a tenth and the "
     "renderer has little to spare: a host with fewer free cores would be bound by it.",
-    "The bundled `msdcnet_paper.pt` (the paper-size network after 40,841 steps, 97 minutes on an H100 and an H200) "
-    "is ahead of SGBM in EPE and bad-2 on Motorcycle (1.14 against 1.44 px, 7.2 % against 9.0 %) and on the held-out "
-    "synthetic pairs in every band, but not yet at 1 px there: 4.27 px on all their pixels (SGBM 28.72 px) and 2.32 "
+    "The bundled `msdcnet_paper.pt` (the paper-size network after 42,563 steps, 102 minutes on an H100 and an H200) "
+    "is ahead of SGBM in EPE and bad-2 on Motorcycle (1.08 against 1.44 px, 7.5 % against 9.0 %) and on the held-out "
+    "synthetic pairs in every band, but not yet at 1 px there: 3.93 px on all their pixels (SGBM 28.72 px) and 2.09 "
     "px on those visible in both views (SGBM 21.36 px). "
     "`msdcnet_compact.pt` (the compact preset, trained on two CPU cores) is behind it on both (15.65 and 2.02 px).",
 ]
