@@ -20,11 +20,10 @@ import cv2
 import numpy as np
 import torch
 
-from msdc_ext.checkpoint import read_checkpoint, synthetic_seeds
 from msdc_ext.data import io
 from msdc_ext.data.datasets import held_out_seed, make_dataset, motorcycle_pair
 from msdc_ext.data.synthetic import SyntheticConfig
-from msdc_ext.inference import BUNDLED_WEIGHTS, DEFAULT_WEIGHTS, DISPARITY_BANDS, load_checkpoint, predict_disparity
+from msdc_ext.inference import BUNDLED_WEIGHTS, DEFAULT_WEIGHTS, DISPARITY_BANDS, load_network, predict_disparity
 from msdc_ext.metrics import PooledMetrics, fill_holes
 from msdc_ext.runtime import resolve_amp, resolve_device
 
@@ -92,14 +91,13 @@ def main():
     args = parser.parse_args()
     device = resolve_device(args.device)
     amp = resolve_amp(args.amp, device)
-    state = read_checkpoint(args.checkpoint)
-    model, config = load_checkpoint(args.checkpoint, device, state)
+    model, config, trained_seeds = load_network(args.checkpoint, device)
     os.makedirs(args.out, exist_ok=True)
     left, right, gt, valid = motorcycle_pair()
     # its ground truth covers occluded pixels too, and the strip whose match lies left of the right image
     out_of_frame = valid * (torch.arange(gt.shape[1]) < gt)
     motorcycle = [(left, right, gt, {"": valid, "out of frame (x < d)": out_of_frame})]
-    seed = held_out_seed(synthetic_seeds(state), args.seed)
+    seed = held_out_seed(trained_seeds, args.seed)
     synthetic = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp)
     rows, pictures, seconds = [], [], {"ours": 0.0, "sgbm": 0.0}
     for data, pairs, sgbm_range, max_disp in (("Motorcycle 741x500", motorcycle, args.motorcycle_disparities, 192),

@@ -16,12 +16,12 @@ import typing
 import numpy as np
 import torch
 
-from .checkpoint import describe_model, read_checkpoint, synthetic_seeds
+from .checkpoint import describe_model
 from .config import TrainConfig, field_help
 from .data import io
 from .data.datasets import DATASETS, LABELLED_PIXELS, held_out_seed, make_dataset, motorcycle_pair
 from .data.synthetic import SyntheticConfig
-from .inference import BUNDLED_WEIGHTS, DEFAULT_WEIGHTS, DISPARITY_BANDS, evaluate, load_checkpoint, predict_disparity
+from .inference import BUNDLED_WEIGHTS, DEFAULT_WEIGHTS, DISPARITY_BANDS, evaluate, load_network, predict_disparity
 from .metrics import disparity_metrics
 from .paper import INFERENCE_SECONDS
 from .runtime import AMP_MODES, progress_bar, resolve_amp, resolve_device
@@ -58,8 +58,7 @@ def _load(args, device):
         path = BUNDLED_WEIGHTS[args.weights or DEFAULT_WEIGHTS]
         if not os.path.isfile(path):
             raise FileNotFoundError(f"the bundled weights {path} are missing from this install; pass --checkpoint")
-    state = read_checkpoint(path)
-    return (*load_checkpoint(path, device, state), synthetic_seeds(state))
+    return load_network(path, device)
 
 
 def _write_outputs(out_dir, disparity, max_disp, legend):

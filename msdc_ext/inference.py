@@ -4,13 +4,13 @@ import os
 
 import torch
 
-from .checkpoint import describe_model, read_checkpoint
+from .checkpoint import describe_model, read_checkpoint, synthetic_seeds
 from .metrics import PooledMetrics
 from .models import MSDCNet, crop_to, msdcnet_compact, msdcnet_small, pad_to_multiple
 from .runtime import autocast, progress_bar
 
 __all__ = ["MODEL_PRESETS", "DISPARITY_BANDS", "BUNDLED_WEIGHTS", "DEFAULT_WEIGHTS", "build_model", "load_checkpoint",
-           "predict_disparity", "evaluate"]
+           "load_network", "predict_disparity", "evaluate"]
 
 # the shipped networks by name (msdc_ext/weights/WEIGHTS.md says how each was trained), and the one
 # that predict, eval and demo load unless told otherwise
@@ -48,6 +48,13 @@ def load_checkpoint(path, device="cpu", state=None):
         raise ValueError(f"checkpoint {path!r}: its weights do not fit {describe_model(config)} "
                          f"({str(error).splitlines()[0]})") from None
     return model.to(device).eval(), config
+
+
+def load_network(path, device="cpu"):
+    """A checkpoint or weights file -> (model in eval mode, config dict, the seeds of the synthetic
+    pairs it trained on, as `synthetic_seeds` reads them: their held-out pairs are the ones to score)."""
+    state = read_checkpoint(path)
+    return (*load_checkpoint(path, device, state), synthetic_seeds(state))
 
 
 @torch.no_grad()

@@ -20,7 +20,7 @@ from msdc_ext.checkpoint import export_weights, read_checkpoint, synthetic_seeds
 from msdc_ext.config import TrainConfig, as_saved_now
 from msdc_ext.data.datasets import held_out_seed
 from msdc_ext.data.synthetic import SyntheticConfig
-from msdc_ext.inference import load_checkpoint
+from msdc_ext.inference import load_checkpoint, load_network
 from msdc_ext.train import ShardedShuffle, train, training_datasets, training_loader
 
 # on the CPU even where CUDA is present: the resume test compares weights bitwise
@@ -247,7 +247,8 @@ def test_a_run_started_from_weights_keeps_their_seeds_for_eval(tmp_path, capsys)
     assert synthetic_seeds(read_checkpoint(str(tmp_path / "tuned/checkpoint.pt"))) == [5, 7]
     train(dataclasses.replace(tuned, steps=3, resume="auto"))  # a resume neither loses nor repeats them
     export_weights(str(tmp_path / "tuned/checkpoint.pt"), str(tmp_path / "tuned.pt"))
-    seeds = synthetic_seeds(read_checkpoint(str(tmp_path / "tuned.pt")))
+    model, config, seeds = load_network(str(tmp_path / "tuned.pt"))
+    assert config["seed"] == 7 and not model.training
     assert seeds == [5, 7] and held_out_seed(seeds) == 5  # the first run's held-out pairs, new to both runs
     for seed in (4, 6):  # seed 5's and seed 7's training pairs are their held-out pairs
         with pytest.raises(ValueError, match=f"^--seed {seed}: its held-out pairs are the training pairs of seed "):
