@@ -58,7 +58,11 @@ def _load(args, device):
         path = BUNDLED_WEIGHTS[args.weights or DEFAULT_WEIGHTS]
         if not os.path.isfile(path):
             raise FileNotFoundError(f"the bundled weights {path} are missing from this install; pass --checkpoint")
-    return load_network(path, device)
+    search = args.search_range
+    if search is not None and (search <= 0 or search % 32):
+        raise ValueError(f"--search-range: expected a positive multiple of 32 px (the volume's D/4 is subsampled "
+                         f"3 times), got {search}")
+    return load_network(path, device, search)
 
 
 def _write_outputs(out_dir, disparity, max_disp, legend):
@@ -305,6 +309,10 @@ def build_parser():
                                  f"quick CPU use) (default: {DEFAULT_WEIGHTS})")
             options.add_argument("--checkpoint", default=None,
                                  help="a training checkpoint or weights file to load instead of the bundled ones")
+            options.add_argument("--search-range", type=int, default=None, metavar="PX",
+                                 help="the disparities the network searches, 0 to PX, a multiple of 32 (default: "
+                                 "the max_disp it was trained with); a smaller range runs faster, about in "
+                                 "proportion on the CPU, and cannot find a larger disparity")
         return options
 
     def add(name, help, parents):

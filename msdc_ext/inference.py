@@ -33,11 +33,13 @@ def build_model(config):
         matching=config.get("matching", "multiscale"))
 
 
-def load_checkpoint(path, device="cpu", state=None):
+def load_checkpoint(path, device="cpu", state=None, max_disp=None):
     """A training checkpoint or a weights file -> (model in eval mode, config dict). `state` is
-    the file's content when the caller has read it already (with read_checkpoint)."""
+    the file's content when the caller has read it already (with read_checkpoint). `max_disp`
+    sets the range the network searches instead of its training range (its 3D convs share their
+    weights across disparities); the config says the one it runs with."""
     state = read_checkpoint(path) if state is None else state
-    config = state["config"]
+    config = state["config"] if max_disp is None else {**state["config"], "max_disp": max_disp}
     if config.get("model") not in MODEL_PRESETS:
         raise ValueError(f"checkpoint {path!r} names an unknown model {config.get('model')!r}; "
                          f"expected one of {sorted(MODEL_PRESETS)}")
@@ -50,11 +52,12 @@ def load_checkpoint(path, device="cpu", state=None):
     return model.to(device).eval(), config
 
 
-def load_network(path, device="cpu"):
+def load_network(path, device="cpu", max_disp=None):
     """A checkpoint or weights file -> (model in eval mode, config dict, the seeds of the synthetic
-    pairs it trained on, as `synthetic_seeds` reads them: their held-out pairs are the ones to score)."""
+    pairs it trained on, as `synthetic_seeds` reads them: their held-out pairs are the ones to score).
+    `max_disp` as for load_checkpoint."""
     state = read_checkpoint(path)
-    return (*load_checkpoint(path, device, state), synthetic_seeds(state))
+    return (*load_checkpoint(path, device, state, max_disp), synthetic_seeds(state))
 
 
 @torch.no_grad()

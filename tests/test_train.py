@@ -288,7 +288,21 @@ def test_command_line_train_then_eval_and_predict(tmp_path, capsys):
     from msdc_ext.data.io import read_pfm
 
     assert read_pfm(str(tmp_path / "pred/disparity.pfm")).shape == (45, 70)
+    # a search range other than the trained one: the same weights over 0-64 px
+    model, config = load_checkpoint(checkpoint, max_disp=64)
+    assert config["max_disp"] == model.max_disp == 64 and load_checkpoint(checkpoint)[1]["max_disp"] == 32
+    cli.main(["predict", str(tmp_path / "left.png"), str(tmp_path / "right.png"), "--out", str(tmp_path / "wide"),
+              "--checkpoint", checkpoint, "--search-range", "64"])
+    wide = read_pfm(str(tmp_path / "wide/disparity.pfm"))
+    assert wide.shape == (45, 70) and 0 <= wide.min() and wide.max() <= 64
+    assert not np.array_equal(wide, read_pfm(str(tmp_path / "pred/disparity.pfm")))
+    cli.main(["eval", "--checkpoint", checkpoint, "--limit", "1", "--height", "64", "--width", "96",
+              "--max-disp", "64", "--search-range", "64"])
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["pixels"] > 0
     for argv, message in ((["eval", "--checkpoint", str(tmp_path / "none.pt")], "eval: checkpoint .* does not exist"),
+                          (["predict", str(tmp_path / "left.png"), str(tmp_path / "right.png"), "--out",
+                            str(tmp_path / "bad"), "--checkpoint", checkpoint, "--search-range", "40"],
+                           r"predict: --search-range: expected a positive multiple of 32 px .*got 40"),
                           (["train", "--amp", "fp8"], "train: amp must be one of auto, bf16, fp16, none")):
         with pytest.raises(SystemExit) as exit_info:
             cli.main(argv)
