@@ -60,9 +60,14 @@ def _load(args, device):
             raise FileNotFoundError(f"the bundled weights {path} are missing from this install; pass --checkpoint")
     search = args.search_range
     if search is not None and (search <= 0 or search % 32):
-        raise ValueError(f"--search-range: expected a positive multiple of 32 px (the volume's D/4 is subsampled "
-                         f"3 times), got {search}")
+        raise ValueError(f"--search-range: expected a positive multiple of 32 px (the 3D module halves PX/4 three "
+                         f"times), got {search}")
     return load_network(path, device, search)
+
+
+def _searching(model, config):
+    """", searching 0-N px" where --search-range set the network's range, else ""."""
+    return "" if model.max_disp == config["max_disp"] else f", searching 0-{model.max_disp} px"
 
 
 def _write_outputs(out_dir, disparity, max_disp, legend):
@@ -92,8 +97,9 @@ def predict(args):
     start = time.perf_counter()
     disparity = predict_disparity(model, left.to(device), right.to(device), amp)[0].cpu().numpy()
     elapsed = time.perf_counter() - start
-    paths = _write_outputs(args.out, disparity, config["max_disp"], args.legend)
-    print(f"{left.shape[3]}x{left.shape[2]} in {elapsed:.2f} s on {device}: " + ", ".join(paths.values()))
+    paths = _write_outputs(args.out, disparity, model.max_disp, args.legend)
+    print(f"{left.shape[3]}x{left.shape[2]} in {elapsed:.2f} s on {device}{_searching(model, config)}: "
+          + ", ".join(paths.values()))
 
 
 def _print_metrics(name, metrics):
@@ -125,11 +131,12 @@ def evaluate_command(args):
     if not metrics:
         raise ValueError(f"dataset {args.dataset!r} has no item to evaluate")
     metrics["seconds"] = time.perf_counter() - start
-    metrics["occluded"] = args.occluded
+    metrics.update(occluded=args.occluded, max_disp=args.max_disp, search_range=model.max_disp)
     if args.dataset == "synthetic":
         metrics["seed"] = seed
     pairs = f"synthetic (seed {seed}'s held-out pairs)" if args.dataset == "synthetic" else args.dataset
-    _print_metrics(f"{pairs}, {'all labelled' if args.occluded == 'occ' else 'visible'} pixels", metrics)
+    _print_metrics(f"{pairs}, {'all labelled' if args.occluded == 'occ' else 'visible'} pixels"
+                   f"{_searching(model, config)}", metrics)
     print(json.dumps(metrics))
 
 
@@ -146,11 +153,11 @@ def demo(args):
     elapsed = time.perf_counter() - start
     gt, valid = gt.numpy(), valid.numpy() > 0
     metrics = disparity_metrics(disparity, gt, valid, thresholds=(1, 2, 3))
-    paths = _write_outputs(args.out, disparity, config["max_disp"], args.legend)
+    paths = _write_outputs(args.out, disparity, model.max_disp, args.legend)
     error_path = os.path.join(args.out, "error.png")
     io.write_png(error_path, io.colorize_error(disparity, gt, valid, legend=args.legend))
-    print(f"MSDC-Net ({describe_model(config)}) on Middlebury Motorcycle ({left.shape[2]}x{left.shape[1]}), "
-          f"{elapsed:.1f} s on {device}")
+    print(f"MSDC-Net ({describe_model(config)}{_searching(model, config)}) on Middlebury Motorcycle "
+          f"({left.shape[2]}x{left.shape[1]}), {elapsed:.1f} s on {device}")
     print(f"EPE {metrics['epe']:.3f} px  bad-1 {metrics['bad_1']:.2f} %  bad-2 {metrics['bad_2']:.2f} %  "
           f"bad-3 {metrics['bad_3']:.2f} %  ({metrics['pixels']} labelled px)")
     print("wrote " + ", ".join([*paths.values(), error_path]))
@@ -311,8 +318,10 @@ def build_parser():
                                  help="a training checkpoint or weights file to load instead of the bundled ones")
             options.add_argument("--search-range", type=int, default=None, metavar="PX",
                                  help="the disparities the network searches, 0 to PX, a multiple of 32 (default: "
-                                 "the max_disp it was trained with); a smaller range runs faster, about in "
-                                 "proportion on the CPU, and cannot find a larger disparity")
+                                 "the max_disp it was trained with): a smaller range shrinks the 3D part in "
+                                 "proportion (the 2D part stays) and cannot find a larger disparity; a larger one "
+                                 "runs, though the network never saw it in training. eval still scores its own "
+                                 "--max-disp range")
         return options
 
     def add(name, help, parents):

@@ -33,17 +33,18 @@ def build_model(config):
         matching=config.get("matching", "multiscale"))
 
 
-def load_checkpoint(path, device="cpu", state=None, max_disp=None):
+def load_checkpoint(path, device="cpu", state=None, search_range=None):
     """A training checkpoint or a weights file -> (model in eval mode, config dict). `state` is
-    the file's content when the caller has read it already (with read_checkpoint). `max_disp`
-    sets the range the network searches instead of its training range (its 3D convs share their
-    weights across disparities); the config says the one it runs with."""
+    the file's content when the caller has read it already (with read_checkpoint). With
+    `search_range`, the network searches 0 to that many px instead of its training range (its 3D
+    convs share their weights across disparities): `model.max_disp` is the range it searches,
+    and the config stays the one it trained with."""
     state = read_checkpoint(path) if state is None else state
-    config = state["config"] if max_disp is None else {**state["config"], "max_disp": max_disp}
+    config = state["config"]
     if config.get("model") not in MODEL_PRESETS:
         raise ValueError(f"checkpoint {path!r} names an unknown model {config.get('model')!r}; "
                          f"expected one of {sorted(MODEL_PRESETS)}")
-    model = build_model(config)
+    model = build_model(config if search_range is None else {**config, "max_disp": search_range})
     try:
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["model"].items()})
     except RuntimeError as error:
@@ -52,12 +53,12 @@ def load_checkpoint(path, device="cpu", state=None, max_disp=None):
     return model.to(device).eval(), config
 
 
-def load_network(path, device="cpu", max_disp=None):
+def load_network(path, device="cpu", search_range=None):
     """A checkpoint or weights file -> (model in eval mode, config dict, the seeds of the synthetic
     pairs it trained on, as `synthetic_seeds` reads them: their held-out pairs are the ones to score).
-    `max_disp` as for load_checkpoint."""
+    `search_range` as for load_checkpoint."""
     state = read_checkpoint(path)
-    return (*load_checkpoint(path, device, state, max_disp), synthetic_seeds(state))
+    return (*load_checkpoint(path, device, state, search_range), synthetic_seeds(state))
 
 
 @torch.no_grad()

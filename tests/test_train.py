@@ -18,9 +18,10 @@ from msdc_ext import cli
 from msdc_ext import train as training
 from msdc_ext.checkpoint import export_weights, read_checkpoint, synthetic_seeds
 from msdc_ext.config import TrainConfig, as_saved_now
+from msdc_ext.data import io
 from msdc_ext.data.datasets import held_out_seed
 from msdc_ext.data.synthetic import SyntheticConfig
-from msdc_ext.inference import load_checkpoint, load_network
+from msdc_ext.inference import load_checkpoint, load_network, predict_disparity
 from msdc_ext.train import ShardedShuffle, train, training_datasets, training_loader
 
 # on the CPU even where CUDA is present: the resume test compares weights bitwise
@@ -288,21 +289,31 @@ def test_command_line_train_then_eval_and_predict(tmp_path, capsys):
     from msdc_ext.data.io import read_pfm
 
     assert read_pfm(str(tmp_path / "pred/disparity.pfm")).shape == (45, 70)
-    # a search range other than the trained one: the same weights over 0-64 px
-    model, config = load_checkpoint(checkpoint, max_disp=64)
-    assert config["max_disp"] == model.max_disp == 64 and load_checkpoint(checkpoint)[1]["max_disp"] == 32
+    # a search range other than the trained one: the same weights over 0-64 px, the config as trained
+    state = read_checkpoint(checkpoint)
+    model, config = load_checkpoint(checkpoint, state=state, search_range=64)
+    assert model.max_disp == 64 and config["max_disp"] == state["config"]["max_disp"] == 32
+    capsys.readouterr()
     cli.main(["predict", str(tmp_path / "left.png"), str(tmp_path / "right.png"), "--out", str(tmp_path / "wide"),
               "--checkpoint", checkpoint, "--search-range", "64"])
+    assert " on cpu, searching 0-64 px: " in capsys.readouterr().out
     wide = read_pfm(str(tmp_path / "wide/disparity.pfm"))
-    assert wide.shape == (45, 70) and 0 <= wide.min() and wide.max() <= 64
+    expected = predict_disparity(model, *(io.image_tensor(io.read_image(str(tmp_path / name)))[None]
+                                          for name in ("left.png", "right.png")))[0].numpy()
+    np.testing.assert_array_equal(wide, expected)
     assert not np.array_equal(wide, read_pfm(str(tmp_path / "pred/disparity.pfm")))
     cli.main(["eval", "--checkpoint", checkpoint, "--limit", "1", "--height", "64", "--width", "96",
               "--max-disp", "64", "--search-range", "64"])
-    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["pixels"] > 0
+    printed = capsys.readouterr().out
+    metrics = json.loads(printed.strip().splitlines()[-1])
+    assert "pixels, searching 0-64 px: EPE" in printed and (metrics["search_range"], metrics["max_disp"]) == (64, 64)
+    for search in ("40", "0", "-32"):
+        with pytest.raises(SystemExit) as exit_info:
+            cli.main(["predict", str(tmp_path / "left.png"), str(tmp_path / "right.png"), "--out",
+                      str(tmp_path / "bad"), "--checkpoint", checkpoint, f"--search-range={search}"])
+        assert exit_info.value.code == 2 and re.search(
+            f"predict: --search-range: expected a positive multiple of 32 px .*got {search}$", capsys.readouterr().err)
     for argv, message in ((["eval", "--checkpoint", str(tmp_path / "none.pt")], "eval: checkpoint .* does not exist"),
-                          (["predict", str(tmp_path / "left.png"), str(tmp_path / "right.png"), "--out",
-                            str(tmp_path / "bad"), "--checkpoint", checkpoint, "--search-range", "40"],
-                           r"predict: --search-range: expected a positive multiple of 32 px .*got 40"),
                           (["train", "--amp", "fp8"], "train: amp must be one of auto, bf16, fp16, none")):
         with pytest.raises(SystemExit) as exit_info:
             cli.main(argv)

@@ -256,8 +256,8 @@ class MSDCNet(nn.Module):
         for name, value in (("features", features), ("matching", matching)):
             if value not in ("multiscale", "single"):
                 raise ValueError(f"{name} must be 'multiscale' or 'single', got {value!r}")
-        if max_disp % 32:
-            raise ValueError(f"max_disp must be a multiple of 32 (D/4 is subsampled 3 times), got {max_disp}")
+        if max_disp <= 0 or max_disp % 32:
+            raise ValueError(f"max_disp must be a positive multiple of 32 (D/4 is subsampled 3 times), got {max_disp}")
         if recovery not in ("trilinear", "deconv"):
             raise ValueError(f"recovery must be 'trilinear' or 'deconv', got {recovery!r}")
         if ops not in ("ext", "reference"):
