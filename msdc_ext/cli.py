@@ -23,6 +23,7 @@ from .data.datasets import DATASETS, LABELLED_PIXELS, held_out_seed, make_datase
 from .data.synthetic import SyntheticConfig
 from .inference import BUNDLED_WEIGHTS, DEFAULT_WEIGHTS, DISPARITY_BANDS, evaluate, load_network, predict_disparity
 from .metrics import disparity_metrics
+from .models import check_max_disp
 from .paper import INFERENCE_SECONDS
 from .runtime import AMP_MODES, progress_bar, resolve_amp, resolve_device
 from .studies import STUDIES
@@ -58,11 +59,9 @@ def _load(args, device):
         path = BUNDLED_WEIGHTS[args.weights or DEFAULT_WEIGHTS]
         if not os.path.isfile(path):
             raise FileNotFoundError(f"the bundled weights {path} are missing from this install; pass --checkpoint")
-    search = args.search_range
-    if search is not None and (search <= 0 or search % 32):
-        raise ValueError(f"--search-range: expected a positive multiple of 32 px (the 3D module halves PX/4 three "
-                         f"times), got {search}")
-    return load_network(path, device, search)
+    if args.search_range is not None:
+        check_max_disp(args.search_range, "--search-range")
+    return load_network(path, device, args.search_range)
 
 
 def _searching(model, config):

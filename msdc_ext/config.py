@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from .data.datasets import LABELLED_PIXELS, PAIRS_PER_SEED, check_occluded
 from .data.synthetic import SyntheticConfig
 from .inference import MODEL_PRESETS
-from .models import MSDCNet
+from .models import MSDCNet, check_max_disp
 from .runtime import AMP_MODES
 
 __all__ = ["TrainConfig", "field_help"]
@@ -145,10 +145,9 @@ class TrainConfig:
                 raise ValueError(f"{f.name} must be one of {', '.join(map(str, choices))}, "
                                  f"got {getattr(self, f.name)!r}")
         check_occluded(self.occluded, self.dataset)
+        check_max_disp(self.max_disp)
         checks = [
             (self.dataset == "synthetic" or self.data_root, f"data_root is required for dataset {self.dataset!r}"),
-            (isinstance(self.max_disp, int) and self.max_disp > 0 and self.max_disp % MSDCNet.multiple == 0,
-             f"max_disp must be a positive multiple of {MSDCNet.multiple}, got {self.max_disp}"),
             (len(self.crop) == 2 and all(c > 0 and c % MSDCNet.multiple == 0 for c in self.crop),
              f"crop must be (height, width), multiples of {MSDCNet.multiple}, got {self.crop}"),
             (self.batch_size > 0, f"batch_size must be positive, got {self.batch_size}"),

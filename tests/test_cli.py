@@ -213,7 +213,7 @@ def test_config_file_errors(capsys, tmp_path):
 def test_nothing_is_written_before_the_request_is_valid(capsys, tmp_path):
     out = tmp_path / "run"
     assert run_error(capsys, ["train", "--max-disp", "48", "--out-dir", str(out)]) == \
-        "python -m msdc_ext train: max_disp must be a positive multiple of 32, got 48"
+        "python -m msdc_ext train: max_disp must be a positive multiple of 32 (D/4 is subsampled 3 times), got 48"
     assert run_error(capsys, ["train", *SMALL_TRAIN, "--device", "gpu", "--out-dir", str(out)]).endswith(
         "device must be cpu, cuda or cuda:N, got 'gpu'")
     assert run_error(capsys, ["train", *SMALL_TRAIN, "--resume", str(tmp_path / "none.pt"), "--out-dir", str(out)]) \

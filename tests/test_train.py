@@ -312,7 +312,7 @@ def test_command_line_train_then_eval_and_predict(tmp_path, capsys):
             cli.main(["predict", str(tmp_path / "left.png"), str(tmp_path / "right.png"), "--out",
                       str(tmp_path / "bad"), "--checkpoint", checkpoint, f"--search-range={search}"])
         assert exit_info.value.code == 2 and re.search(
-            f"predict: --search-range: expected a positive multiple of 32 px .*got {search}$", capsys.readouterr().err)
+            f"predict: --search-range must be a positive multiple of 32 .*, got {search}$", capsys.readouterr().err)
     for argv, message in ((["eval", "--checkpoint", str(tmp_path / "none.pt")], "eval: checkpoint .* does not exist"),
                           (["train", "--amp", "fp8"], "train: amp must be one of auto, bf16, fp16, none")):
         with pytest.raises(SystemExit) as exit_info:

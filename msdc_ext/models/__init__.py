@@ -1,4 +1,5 @@
 """Stereo networks built on the msdc_ext ops."""
-from .msdcnet import MSDCNet, count_parameters, crop_to, msdcnet_compact, msdcnet_small, pad_to_multiple
+from .msdcnet import MSDCNet, check_max_disp, count_parameters, crop_to, msdcnet_compact, msdcnet_small, pad_to_multiple
 
-__all__ = ["MSDCNet", "msdcnet_small", "msdcnet_compact", "count_parameters", "pad_to_multiple", "crop_to"]
+__all__ = ["MSDCNet", "msdcnet_small", "msdcnet_compact", "count_parameters", "pad_to_multiple", "crop_to",
+           "check_max_disp"]

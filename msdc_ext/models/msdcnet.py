@@ -242,6 +242,12 @@ class DeconvRecovery(nn.Module):
         return self.body(cost[:, None])[:, 0]
 
 
+def check_max_disp(max_disp, name="max_disp"):
+    """Refuses a disparity range the network can't search, naming the argument `name`."""
+    if not isinstance(max_disp, int) or max_disp <= 0 or max_disp % 32:
+        raise ValueError(f"{name} must be a positive multiple of 32 (D/4 is subsampled 3 times), got {max_disp}")
+
+
 class MSDCNet(nn.Module):
     """MSDC-Net. forward(left, right) with images [B, 3, H, W] in [0, 1], H and W multiples of
     `self.multiple` (use `pad_to_multiple`), returns the disparity [B, H, W] in pixels."""
@@ -256,8 +262,7 @@ class MSDCNet(nn.Module):
         for name, value in (("features", features), ("matching", matching)):
             if value not in ("multiscale", "single"):
                 raise ValueError(f"{name} must be 'multiscale' or 'single', got {value!r}")
-        if max_disp <= 0 or max_disp % 32:
-            raise ValueError(f"max_disp must be a positive multiple of 32 (D/4 is subsampled 3 times), got {max_disp}")
+        check_max_disp(max_disp)
         if recovery not in ("trilinear", "deconv"):
             raise ValueError(f"recovery must be 'trilinear' or 'deconv', got {recovery!r}")
         if ops not in ("ext", "reference"):
