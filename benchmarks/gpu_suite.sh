@@ -65,13 +65,13 @@ for step in $steps; do
       rc=$?; tail -15 "$LOG_DIR/pytest.log" ;;
     sanitize)
       # gradcheck and opcheck launch thousands of tiny kernels: too slow under the sanitizer.
-      # SANITIZE_SELECT narrows the tests (pytest -k) for quick re-runs.
+      # SANITIZE_SELECT narrows the tests (pytest -k) and SANITIZE_TESTS the files, for quick re-runs.
       select=${SANITIZE_SELECT:-"not compile and not reduce_overhead and not gradcheck and not opcheck"}
+      files=${SANITIZE_TESTS:-"tests/test_cost_volume.py tests/test_soft_argmin.py tests/test_gwc_volume.py
+        tests/test_upsample_soft_argmin.py tests/test_concat_volume_conv3d.py tests/test_autocast.py"}
       for tool in memcheck racecheck; do
         timeout $(budget ${SANITIZE_SECONDS:-150}) compute-sanitizer --tool $tool --error-exitcode 3 python -m pytest -q -x -m cuda \
-          -k "$select" tests/test_cost_volume.py tests/test_soft_argmin.py tests/test_gwc_volume.py \
-          tests/test_upsample_soft_argmin.py tests/test_concat_volume_conv3d.py tests/test_autocast.py \
-          > "$LOG_DIR/sanitizer_$tool.log" 2>&1
+          -k "$select" $files > "$LOG_DIR/sanitizer_$tool.log" 2>&1
         rc=$?; tail -4 "$LOG_DIR/sanitizer_$tool.log"; note "compute-sanitizer $tool rc=$rc ($((SECONDS - start)) s)"
       done ;;
     bench)  # BENCH_DTYPES narrows the dtypes, BENCH_SECONDS caps each, BENCH_ARGS adds options (--ops ...);
@@ -106,8 +106,9 @@ for step in $steps; do
         tree_rc=$?; rc=$((rc | tree_rc))
         echo "-- $step $name rc=$tree_rc"; tail -12 "$LOG_DIR/${step}_$name.log"
       done ;;
-    bench-train)
-      timeout $(budget 300) python benchmarks/bench_train.py --json "$OUT/train_cuda.json" 2>&1
+    bench-train)  # TRAIN_CONFIGS: which of bench_train.py's configs (default all)
+      timeout $(budget 300) python benchmarks/bench_train.py --configs "${TRAIN_CONFIGS:-abcdefghij}" \
+        --json "$OUT/train_cuda.json" 2>&1
       rc=$? ;;
     bench-data)
       timeout $(budget 120) python benchmarks/bench_synthetic.py --workers ${WORKERS:-14} --batches 60 \
