@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 import torch
 
+from msdc_ext.arguments import MULTIPLE_OF_32, NON_NEGATIVE_INT, POSITIVE_INT
 from msdc_ext.data import io
 from msdc_ext.data.datasets import held_out_seed, make_dataset, motorcycle_pair
 from msdc_ext.data.synthetic import SyntheticConfig
@@ -79,13 +80,13 @@ def main():
     parser.add_argument("--checkpoint", default=BUNDLED_WEIGHTS[DEFAULT_WEIGHTS])
     parser.add_argument("--device", default="")
     parser.add_argument("--amp", default="auto")
-    parser.add_argument("--limit", type=int, default=64, help="held-out synthetic pairs")
-    parser.add_argument("--seed", type=int, default=None, help="the training seed whose held-out synthetic pairs to "
-                        "score, as eval's (default: eval's)")
-    parser.add_argument("--height", type=int, default=384)
-    parser.add_argument("--width", type=int, default=768)
-    parser.add_argument("--max-disp", type=int, default=192, help="the synthetic range, and SGBM's there")
-    parser.add_argument("--motorcycle-disparities", type=int, default=64,
+    parser.add_argument("--limit", type=POSITIVE_INT, default=64, help="held-out synthetic pairs")
+    parser.add_argument("--seed", type=NON_NEGATIVE_INT, default=None,
+                        help="the training seed whose held-out synthetic pairs to score, as eval's (default: eval's)")
+    parser.add_argument("--height", type=POSITIVE_INT, default=384)
+    parser.add_argument("--width", type=POSITIVE_INT, default=768)
+    parser.add_argument("--max-disp", type=MULTIPLE_OF_32, default=192, help="the synthetic range, and SGBM's there")
+    parser.add_argument("--motorcycle-disparities", type=POSITIVE_INT, default=64,
                         help="SGBM's range on Motorcycle: its ground truth spans 7-60 px, rounded up to 16")
     parser.add_argument("--out", default="accuracy")
     args = parser.parse_args()

@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 
 import msdc_ext
+from msdc_ext.arguments import POSITIVE_INT
 from msdc_ext.benchmark import median_call_ms
 
 # name: (B, C, H, W, F, D): features [B, C, H, W] at 1/4 resolution, F output channels, D = max_disp / 4
@@ -63,7 +64,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--dtypes", nargs="*", default=["bfloat16", "float32"])
-    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--repeats", type=POSITIVE_INT, default=20)
     parser.add_argument("--small", action="store_true", help="one small shape (a CPU check)")
     parser.add_argument("--json")
     args = parser.parse_args()

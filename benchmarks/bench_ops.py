@@ -24,6 +24,7 @@ import torch
 
 import msdc_ext
 from msdc_ext import reference
+from msdc_ext.arguments import POSITIVE_INT
 
 # (op, label, shape). cost_volume: (B, C, D, H, W); gwc_volume: (B, C, G, D, H, W); soft_argmin:
 # (B, D, H, W); upsample_soft_argmin: the low-res cost (B, D', H', W'), upsampled 4x.
@@ -200,7 +201,7 @@ def main():
     parser.add_argument("--dtype", default="float32", choices=["float32", "float64", "float16", "bfloat16"])
     parser.add_argument("--ops", nargs="*",
                         default=["cost_volume", "soft_argmin", "gwc_volume", "upsample_soft_argmin"])
-    parser.add_argument("--repeats", type=int, default=None, help="timed runs per measurement")
+    parser.add_argument("--repeats", type=POSITIVE_INT, default=None, help="timed runs per measurement")
     parser.add_argument("--no-compile", action="store_true", help="skip torch.compile(reference)")
     parser.add_argument("--ext-only", action="store_true", help="time msdc_ext alone (bench_ab.py's A/B runs)")
     parser.add_argument("--json", help="write the results here")

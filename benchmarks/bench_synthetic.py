@@ -16,6 +16,7 @@ import time
 
 import torch
 
+from msdc_ext.arguments import MULTIPLE_OF_32, NON_NEGATIVE_INT, POSITIVE_INT
 from msdc_ext.config import TrainConfig
 from msdc_ext.train import training_datasets, training_loader
 
@@ -33,11 +34,11 @@ def pairs_per_second(config, batches):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--crop", type=int, nargs=2, default=[256, 512], metavar=("H", "W"))
-    parser.add_argument("--max-disp", type=int, default=192)
-    parser.add_argument("--batch-size", type=int, default=8)
-    parser.add_argument("--batches", type=int, default=6, help="timed batches for each worker count")
-    parser.add_argument("--workers", type=int, nargs="+", default=[0, 2])
+    parser.add_argument("--crop", type=MULTIPLE_OF_32, nargs=2, default=[256, 512], metavar=("H", "W"))
+    parser.add_argument("--max-disp", type=MULTIPLE_OF_32, default=192)
+    parser.add_argument("--batch-size", type=POSITIVE_INT, default=8)
+    parser.add_argument("--batches", type=POSITIVE_INT, default=6, help="timed batches for each worker count")
+    parser.add_argument("--workers", type=NON_NEGATIVE_INT, nargs="+", default=[0, 2])
     parser.add_argument("--json")
     args = parser.parse_args()
     if args.batches < 1 or args.batch_size < 1 or min(args.workers) < 0:

@@ -24,6 +24,7 @@ import tempfile
 
 import torch
 
+from msdc_ext.arguments import POSITIVE_INT
 from msdc_ext.config import TrainConfig
 from msdc_ext.inference import build_model
 from msdc_ext.train import train, train_step, training_datasets
@@ -110,12 +111,12 @@ def repeat_conv3d_backward(calls=300, shape=(2, 16, 2, 4, 8)):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--runs", type=int, default=20)
-    parser.add_argument("--steps", type=int, default=30)
+    parser.add_argument("--runs", type=POSITIVE_INT, default=20)
+    parser.add_argument("--steps", type=POSITIVE_INT, default=30)
     parser.add_argument("--amp", default="auto", choices=["auto", "none", "bf16"])
     parser.add_argument("--locate", action="store_true", help="find the first non-finite layer instead")
     parser.add_argument("--kernel", action="store_true", help="repeat the faulty conv3d backward instead")
-    parser.add_argument("--threads", type=int, help="torch's CPU threads (default: torch's own choice)")
+    parser.add_argument("--threads", type=POSITIVE_INT, help="torch's CPU threads (default: torch's own choice)")
     parser.add_argument("--json", help="write the per-run results here")
     args = parser.parse_args()
     if args.threads:

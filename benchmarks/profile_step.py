@@ -27,6 +27,7 @@ import torch.nn.functional as F
 from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
+from msdc_ext.arguments import POSITIVE_INT
 from msdc_ext.benchmark import median_call_ms, step_arguments, synchronize, timed_runs
 from msdc_ext.models import MSDCNet, msdcnet_small
 from msdc_ext.train import train_step
@@ -171,8 +172,8 @@ def main():
     step_arguments(parser)
     parser.add_argument("--amp", default="bf16", choices=["bf16", "none"])
     parser.add_argument("--paths", nargs="*", default=["eager", "compiled"], choices=["eager", "compiled"])
-    parser.add_argument("--warmup", type=int, default=3, help="untimed steps first (at least 1: it compiles)")
-    parser.add_argument("--repeats", type=int, default=20, help="timed runs of each 3D conv and GEMM")
+    parser.add_argument("--warmup", type=POSITIVE_INT, default=3, help="untimed steps first (at least 1: it compiles)")
+    parser.add_argument("--repeats", type=POSITIVE_INT, default=20, help="timed runs of each 3D conv and GEMM")
     parser.add_argument("--small", action="store_true", help="the small test network at 64x128, D32 (CPU check)")
     parser.add_argument("--json")
     args = parser.parse_args()

@@ -31,13 +31,14 @@ from .benchmark import timed_runs
 from .checkpoint import read_checkpoint, synthetic_seeds
 from .config import TrainConfig, as_saved_now
 from .data.datasets import check_held_out_is_new, make_dataset, motorcycle_pair
-from .data.io import write_atomically
+from .data.io import writable_folder, write_atomically
 from .data.synthetic import SyntheticConfig
 from .inference import evaluate, load_checkpoint, predict_disparity
 from .metrics import disparity_metrics
 from .models import count_parameters
 from .paper import TABLE_1
 from .runtime import resolve_amp, resolve_device
+from .stopping import TrainingStopped, stop_requests
 from .studies import STUDIES
 from .train import train
 
@@ -190,38 +191,56 @@ def run_ablation(width="compact", out_dir="runs/ablation", steps=None, time_limi
     held_out = make_dataset("synthetic", split="val", size=limit, seed=base.seed, occluded=base.occluded,
                             synthetic=SyntheticConfig(height=eval_size[0], width=eval_size[1], max_disp=192))
     real_pair = motorcycle_pair() if motorcycle else None
-    os.makedirs(out_dir, exist_ok=True)
-    for name, (label, changes_of) in names.items():
-        if name not in variants:
-            continue
-        folder = os.path.join(out_dir, name)
-        changes = changes_of(base)
-        config = dataclasses.replace(base, out_dir=folder, **changes)
-        os.makedirs(folder, exist_ok=True)
-        with _locked(os.path.join(folder, "lock"), wait=False):
-            checkpoint = os.path.join(folder, "checkpoint.pt")
-            if os.path.isfile(checkpoint):  # before --time-limit skips a spent budget, and train's own checks
-                _check_trained_as(checkpoint, read_checkpoint(checkpoint)["config"], dataclasses.asdict(config))
-            seconds = _train_variant(config, time_limit)
-            state = read_checkpoint(checkpoint)
-            row = _read_json(os.path.join(folder, "row.json"))
-            if not isinstance(row, dict) or row.get("setup") != setup or row.get("steps") != state["step"]:
-                model, _ = load_checkpoint(checkpoint, device, state=state)
-                row = {"variant": label, "name": name, "changes": changes, "params": count_parameters(model),
-                       "steps": state["step"], "train_seconds": seconds, "setup": setup,
-                       "synthetic": evaluate(model, held_out, device, 192, amp, limit, progress=progress),
-                       "motorcycle": _motorcycle_metrics(model, real_pair, device, amp) if real_pair else None,
-                       "forward_s": _forward_seconds(model, *held_out[0][:2], device, amp)}
-                if study == "architecture":
-                    row.update(features=config.features, matching=config.matching,
-                               paper=TABLE_1[(config.features, config.matching)])
-                _write_json(os.path.join(folder, "row.json"), row)
-        with _locked(os.path.join(out_dir, "table.lock"), wait=True):  # one writer at a time sees every row
-            report = {"study": study, "width": width, "device": str(device), "amp": amp, "budget": budget,
-                      "eval": evaluation, "train": setup["train"], "rows": _finished_rows(out_dir, names, setup)}
-            _write_json(os.path.join(out_dir, "table.json"), report)
-            _write_text(os.path.join(out_dir, "table.md"), markdown_table(report) + "\n")
+    writable_folder(out_dir, "--out-dir")
+    with stop_requests() as stop:
+        for name, (label, changes_of) in names.items():
+            if name not in variants:
+                continue
+            folder = os.path.join(out_dir, name)
+            changes = changes_of(base)
+            config = dataclasses.replace(base, out_dir=folder, **changes)
+            os.makedirs(folder, exist_ok=True)
+            with _locked(os.path.join(folder, "lock"), wait=False):
+                checkpoint = os.path.join(folder, "checkpoint.pt")
+                if os.path.isfile(checkpoint):  # before --time-limit skips a spent budget, and train's own checks
+                    _check_trained_as(checkpoint, read_checkpoint(checkpoint)["config"], dataclasses.asdict(config))
+                try:
+                    seconds = _train_variant(config, time_limit)
+                except TrainingStopped as stopped:  # its state is saved; the rows finished so far are in the table
+                    raise _stopped(stopped.signum, stopped.step, name, out_dir) from None
+                state = read_checkpoint(checkpoint)
+                row = _read_json(os.path.join(folder, "row.json"))
+                if not isinstance(row, dict) or row.get("setup") != setup or row.get("steps") != state["step"]:
+                    scores = stop.unless_stopped(_scores, checkpoint, state, held_out, real_pair, device, amp, limit,
+                                                 progress)
+                    if scores is None:  # the next run evaluates it again
+                        raise _stopped(stop.signum, state["step"], name, out_dir)
+                    row = {"variant": label, "name": name, "changes": changes, "steps": state["step"],
+                           "train_seconds": seconds, "setup": setup, **scores}
+                    if study == "architecture":
+                        row.update(features=config.features, matching=config.matching,
+                                   paper=TABLE_1[(config.features, config.matching)])
+                    _write_json(os.path.join(folder, "row.json"), row)
+            with _locked(os.path.join(out_dir, "table.lock"), wait=True):  # one writer at a time sees every row
+                report = {"study": study, "width": width, "device": str(device), "amp": amp, "budget": budget,
+                          "eval": evaluation, "train": setup["train"], "rows": _finished_rows(out_dir, names, setup)}
+                _write_json(os.path.join(out_dir, "table.json"), report)
+                _write_text(os.path.join(out_dir, "table.md"), markdown_table(report) + "\n")
     return report
+
+
+def _stopped(signum, step, name, out_dir):
+    return TrainingStopped(signum, step, f"stopped at step {step} of variant {name}; its state and the finished rows "
+                                         f"are in {out_dir}; run the same command to go on")
+
+
+def _scores(checkpoint, state, held_out, real_pair, device, amp, limit, progress):
+    """A trained variant's parameter count, held-out and Motorcycle figures and forward time."""
+    model, _ = load_checkpoint(checkpoint, device, state=state)
+    return {"params": count_parameters(model),
+            "synthetic": evaluate(model, held_out, device, 192, amp, limit, progress=progress),
+            "motorcycle": _motorcycle_metrics(model, real_pair, device, amp) if real_pair else None,
+            "forward_s": _forward_seconds(model, *held_out[0][:2], device, amp)}
 
 
 def _motorcycle_metrics(model, real_pair, device, amp):

@@ -13,6 +13,7 @@ import time
 import torch
 
 from . import ops, reference
+from .arguments import MULTIPLE_OF_32, POSITIVE_INT
 from .models import MSDCNet, msdcnet_small, pad_to_multiple
 from .runtime import autocast
 from .train import train_step
@@ -62,10 +63,10 @@ def median_call_ms(fn, device, repeats):
 def step_arguments(parser, steps=10):
     """The options every training-step benchmark takes: device, batch, size, timed steps."""
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--batch", type=int, default=8)
-    parser.add_argument("--height", type=int, default=256)
-    parser.add_argument("--width", type=int, default=512)
-    parser.add_argument("--steps", type=int, default=steps, help="timed steps")
+    parser.add_argument("--batch", type=POSITIVE_INT, default=8)
+    parser.add_argument("--height", type=MULTIPLE_OF_32, default=256)
+    parser.add_argument("--width", type=MULTIPLE_OF_32, default=512)
+    parser.add_argument("--steps", type=POSITIVE_INT, default=steps, help="timed steps")
 
 
 def train_step_throughput(device, batch=8, height=256, width=512, max_disp=192, ops_impl="ext", amp="none",

@@ -81,8 +81,10 @@ def read_checkpoint(path):
         with torch.serialization.safe_globals(_NUMPY_ARRAY_GLOBALS):
             state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch.load raises many kinds (UnpicklingError, RuntimeError, EOFError)
-        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise ValueError(f"checkpoint {path!r} is corrupt, truncated or not an msdc_ext file ({reason})") from None
+        if "Weights only load failed" in str(error) and "Unsupported global" in str(error):
+            raise ValueError(f"checkpoint {path!r} holds Python objects besides tensors and plain values; they are "
+                             "not loaded, since loading them could run code") from None
+        raise ValueError(f"checkpoint {path!r} is corrupt, truncated or not an msdc_ext file") from None
     if not isinstance(state, dict) or "model" not in state or "config" not in state:
         raise ValueError(f"{path!r} is not an msdc_ext checkpoint (expected 'model' and 'config' entries)")
     config = state["config"]

@@ -16,6 +16,7 @@ import typing
 import numpy as np
 import torch
 
+from .arguments import MULTIPLE_OF_32, NON_NEGATIVE_INT, POSITIVE_INT, OneLineErrorParser, positive_float
 from .checkpoint import describe_model
 from .config import TrainConfig, field_help
 from .data import io
@@ -26,12 +27,20 @@ from .metrics import disparity_metrics
 from .models import check_max_disp
 from .paper import INFERENCE_SECONDS
 from .runtime import AMP_MODES, progress_bar, resolve_amp, resolve_device
+from .stopping import TrainingStopped, ignore_stop_signals
 from .studies import STUDIES
 
 TRAIN_EXAMPLE = """example, a run that trains on 2 CPU cores (the compact network at the paper's range):
   python -m msdc_ext train --model compact --crop 128 256 --batch-size 4 --workers 1 \\
       --out-dir runs/compact --time-limit 3600 --resume auto
-then the same command again to go on from runs/compact/checkpoint.pt."""
+then the same command again to go on from runs/compact/checkpoint.pt.
+
+When --steps is reached, the run writes its checkpoint and then, unless --val-size is 0, scores the
+network on the validation pairs once more (a progress bar, or a line with --no-progress, shows it);
+--time-limit ends a run with its checkpoint alone. Ctrl-C (SIGINT) or SIGTERM finishes the step in
+flight, writes the checkpoint (a validation under way is dropped) and exits with 130 (SIGINT) or
+143 (SIGTERM): --resume auto then goes on as if the run had never stopped. Under torchrun every
+process stops after the same step."""
 
 
 class _Formatter(argparse.RawDescriptionHelpFormatter):
@@ -69,9 +78,14 @@ def _searching(model, config):
     return "" if model.max_disp == config["max_disp"] else f", searching 0-{model.max_disp} px"
 
 
+def _running(args, what, device):
+    """One line on stderr before work that can take a while, so that a quiet terminal is not taken for a hang."""
+    seconds = " (seconds to a minute on a CPU)" if device.type == "cpu" else ""
+    print(f"python -m msdc_ext {args.command}: running {what} on {device}{seconds}", file=sys.stderr, flush=True)
+
+
 def _write_outputs(out_dir, disparity, max_disp, legend):
     """Colour PNG, KITTI 16-bit PNG and PFM of one [H, W] disparity map; returns the paths."""
-    os.makedirs(out_dir, exist_ok=True)
     paths = {name: os.path.join(out_dir, name) for name in ("disparity.png", "disparity_kitti.png", "disparity.pfm")}
     io.write_png(paths["disparity.png"], io.colorize_disparity(disparity, max_disp, legend=legend))
     io.write_kitti_disparity(paths["disparity_kitti.png"], np.clip(disparity, 0, None))
@@ -93,6 +107,8 @@ def predict(args):
     left, right = _pair(io.image_tensor(io.read_image(args.left)), io.image_tensor(io.read_image(args.right)),
                         args.left, args.right)
     model, config, _ = _load(args, device)
+    io.writable_folder(args.out, "--out")
+    _running(args, f"the network on {left.shape[3]}x{left.shape[2]}", device)
     start = time.perf_counter()
     disparity = predict_disparity(model, left.to(device), right.to(device), amp)[0].cpu().numpy()
     elapsed = time.perf_counter() - start
@@ -147,6 +163,8 @@ def demo(args):
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     model, config, _ = _load(args, device)
     left, right, gt, valid = motorcycle_pair()
+    io.writable_folder(args.out, "--out")
+    _running(args, f"the network on Middlebury Motorcycle ({left.shape[2]}x{left.shape[1]})", device)
     start = time.perf_counter()
     disparity = predict_disparity(model, left[None].to(device), right[None].to(device), amp)[0].cpu().numpy()
     elapsed = time.perf_counter() - start
@@ -187,7 +205,7 @@ def bench(args):
     if args.amp is None:  # the standard comparison: the PyTorch ops, ours, ours in bf16
         configs = (("reference", "none"), ("ext", "none"), ("ext", "bf16"))
     else:
-        amp = resolve_amp(args.amp, device)
+        amp = resolve_amp(args.amp, device, measure_cpu_half=True)  # a benchmark may time the slow path
         configs = (("reference", amp), ("ext", amp))
     bar = progress_bar(len(configs) * (sizes["steps"] + sizes["warmup"]), "bench") if args.progress else None
     try:
@@ -296,7 +314,7 @@ def _train_parser(commands, common=()):
 
 
 def build_parser():
-    parser = argparse.ArgumentParser(prog="python -m msdc_ext", description=__doc__, formatter_class=_Formatter)
+    parser = OneLineErrorParser(prog="python -m msdc_ext", description=__doc__, formatter_class=_Formatter)
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     debug = argparse.ArgumentParser(add_help=False)
     debug.add_argument("--debug", action="store_true", help="show the traceback of an error (default: off)")
@@ -341,14 +359,17 @@ def build_parser():
                      help="dataset folder, not needed for synthetic (--root is a deprecated alias)")
     sub.add_argument("--split", default="val", help="KITTI split: train, val or all; Scene Flow: test; synthetic: "
                      "val, the held-out pairs")
-    sub.add_argument("--limit", type=int, default=None, help="evaluate the first N items (synthetic: 64 pairs)")
-    sub.add_argument("--seed", type=int, default=None, help="synthetic: the training seed whose held-out pairs to "
-                     "use, rendered from seed + 1 (default: the first training seed of the network, counting the runs "
-                     "its weights started from, whose held-out pairs it never trained on)")
-    sub.add_argument("--height", type=int, default=384, help="synthetic pair height")
-    sub.add_argument("--width", type=int, default=768, help="synthetic pair width")
-    sub.add_argument("--max-disp", type=int, default=192, help="the evaluated range, pixels with 0 < gt < this, "
-                     "whatever the network's own (a network of a smaller range is charged for the rest)")
+    sub.add_argument("--limit", type=POSITIVE_INT, default=None,
+                     help="evaluate the first N items (synthetic: 64 pairs)")
+    sub.add_argument("--seed", type=NON_NEGATIVE_INT, default=None,
+                     help="synthetic: the training seed whose held-out pairs to use, rendered from seed + 1 "
+                     "(default: the first training seed of the network, counting the runs its weights started from, "
+                     "whose held-out pairs it never trained on)")
+    sub.add_argument("--height", type=POSITIVE_INT, default=384, help="synthetic pair height")
+    sub.add_argument("--width", type=POSITIVE_INT, default=768, help="synthetic pair width")
+    sub.add_argument("--max-disp", type=POSITIVE_INT, default=192,
+                     help="the evaluated range, pixels with 0 < gt < this, whatever the network's own (a network "
+                     "of a smaller range is charged for the rest)")
     sub.add_argument("--occluded", default="occ", choices=LABELLED_PIXELS,
                      help="synthetic and KITTI: occ scores every labelled pixel, occluded and out-of-frame ones "
                      "included; noc only those visible in both views")
@@ -375,13 +396,14 @@ def build_parser():
     sub.add_argument("--inference", action="store_true",
                      help="B=1 prediction latency of the paper network at KITTI's 1248x384 (WxH) and Scene Flow's "
                      "960x540: eager fp32 and bf16, compiled, CUDA graph (on CUDA; eager fp32 alone on the CPU)")
-    for name, help in (("batch", "pairs per step (default: 8, or 2 with --small)"),
-                       ("height", "image height (default: 256, or 64 with --small)"),
-                       ("width", "image width (default: 512, or 128 with --small)"),
-                       ("max-disp", "disparity range (default: 192, or 32 with --small)"),
-                       ("steps", "timed steps (default: 10, or 3 with --small)"),
-                       ("warmup", "untimed steps first (default: 3, or 1 with --small)")):
-        sub.add_argument(f"--{name}", type=int, default=None, help=help)
+    for name, kind, help in (
+            ("batch", POSITIVE_INT, "pairs per step (default: 8, or 2 with --small)"),
+            ("height", MULTIPLE_OF_32, "image height, a multiple of 32 (default: 256, or 64 with --small)"),
+            ("width", MULTIPLE_OF_32, "image width, a multiple of 32 (default: 512, or 128 with --small)"),
+            ("max-disp", MULTIPLE_OF_32, "disparity range, a multiple of 32 (default: 192, or 32 with --small)"),
+            ("steps", POSITIVE_INT, "timed steps (default: 10, or 3 with --small)"),
+            ("warmup", NON_NEGATIVE_INT, "untimed steps first (default: 3, or 1 with --small)")):
+        sub.add_argument(f"--{name}", type=kind, default=None, help=help)
     sub.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="show a progress bar")
     sub.set_defaults(run=bench)
 
@@ -394,10 +416,12 @@ def build_parser():
     sub.add_argument("--width", dest="model_width", default="compact", choices=["compact", "paper"],
                      help="the network width of every variant")
     budget = sub.add_mutually_exclusive_group(required=True)
-    budget.add_argument("--steps", type=int, help="training steps per variant (default: none; or --time-limit)")
-    budget.add_argument("--time-limit", type=float, help="training seconds per variant (default: none; or --steps)")
-    sub.add_argument("--limit", type=int, default=64, help="held-out synthetic pairs to evaluate on")
-    sub.add_argument("--eval-size", type=int, nargs=2, default=[384, 768], metavar=("HEIGHT", "WIDTH"),
+    budget.add_argument("--steps", type=POSITIVE_INT, help="training steps per variant (default: none; or "
+                        "--time-limit)")
+    budget.add_argument("--time-limit", type=positive_float, help="training seconds per variant (default: none; or "
+                        "--steps)")
+    sub.add_argument("--limit", type=POSITIVE_INT, default=64, help="held-out synthetic pairs to evaluate on")
+    sub.add_argument("--eval-size", type=POSITIVE_INT, nargs=2, default=[384, 768], metavar=("HEIGHT", "WIDTH"),
                      help="size of the held-out synthetic pairs")
     sub.add_argument("--out-dir", default=None, help="one folder per variant, and table.md / table.json (default: "
                      "runs/ablation, or runs/ablation_data for --study data)")
@@ -407,13 +431,15 @@ def build_parser():
                      "table's order; architecture: " + ", ".join(STUDIES["architecture"]) + "; data: " +
                      ", ".join(STUDIES["data"]) + ". Runs given disjoint variants and one --out-dir fill one table")
     defaults = TrainConfig()  # the training options the variants share, with train's defaults
-    sub.add_argument("--crop", type=int, nargs=2, default=list(defaults.crop), metavar=("HEIGHT", "WIDTH"),
-                     help="training crop")
-    for name in ("max_disp", "batch_size", "workers", "seed", "log_every", "checkpoint_every"):
+    sub.add_argument("--crop", type=MULTIPLE_OF_32, nargs=2, default=list(defaults.crop),
+                     metavar=("HEIGHT", "WIDTH"), help="training crop, multiples of 32")
+    for name, kind in (("max_disp", MULTIPLE_OF_32), ("batch_size", POSITIVE_INT), ("workers", NON_NEGATIVE_INT),
+                       ("seed", NON_NEGATIVE_INT), ("log_every", POSITIVE_INT), ("checkpoint_every", POSITIVE_INT)):
         field = TrainConfig.__dataclass_fields__[name]
-        sub.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name),
+        sub.add_argument("--" + name.replace("_", "-"), type=kind, default=getattr(defaults, name),
                          help=field_help(field).replace("%", "%%"))
-    sub.add_argument("--lr", type=float, default=defaults.lr, help=field_help(TrainConfig.__dataclass_fields__["lr"]))
+    sub.add_argument("--lr", type=positive_float, default=defaults.lr,
+                     help=field_help(TrainConfig.__dataclass_fields__["lr"]))
     sub.add_argument("--occluded", default=defaults.occluded, choices=LABELLED_PIXELS,
                      help="the labelled pixels of training and of the held-out scores: occ all of them, noc only those "
                      "visible in both views")
@@ -431,6 +457,14 @@ def main(argv=None):
     args = parser.parse_args(argv)
     try:
         args.run(args)
+    except TrainingStopped as stopped:  # its state is saved: one line says how to go on
+        ignore_stop_signals()  # a further signal would only break the data workers' shutdown
+        if int(os.environ.get("RANK", "0")) == 0:
+            print(f"msdc_ext {args.command}: {stopped}", flush=True)
+        sys.exit(stopped.exit_code)
+    except KeyboardInterrupt:  # the commands that only read: nothing to save
+        print(f"python -m msdc_ext {args.command}: interrupted", file=sys.stderr)
+        sys.exit(130)
     except (ValueError, OSError, RuntimeError) as error:
         if args.debug:
             raise

@@ -9,7 +9,8 @@ __all__ = ["AMP_MODES", "resolve_device", "resolve_amp", "autocast_dtype", "auto
 
 # "auto" is bf16 on CUDA and none (fp32) on the CPU. On the CPU, oneDNN's bf16 conv3d weight
 # gradient differs between identical calls and is often NaN, which stops a short training run
-# about one time in three (benchmarks/cpu_training_stability.py --kernel).
+# about one time in three (benchmarks/cpu_training_stability.py --kernel), and a bf16 or fp16
+# forward of the paper network takes many times fp32's: only the benchmarks may ask for them there.
 AMP_MODES = ("auto", "bf16", "fp16", "none")
 
 
@@ -31,12 +32,17 @@ def resolve_device(name=""):
     return device
 
 
-def resolve_amp(amp, device):
-    """The concrete mode for `device`: "auto" becomes "bf16" on CUDA and "none" elsewhere."""
+def resolve_amp(amp, device, measure_cpu_half=False):
+    """The concrete mode for `device`: "auto" becomes "bf16" on CUDA and "none" elsewhere. bf16 and
+    fp16 on the CPU are refused (they are there for the benchmarks alone: `measure_cpu_half`)."""
     if amp not in AMP_MODES:
         raise ValueError(f"amp must be one of {', '.join(AMP_MODES)}, got {amp!r}")
+    on_cuda = torch.device(device).type == "cuda"
     if amp == "auto":
-        return "bf16" if torch.device(device).type == "cuda" else "none"
+        return "bf16" if on_cuda else "none"
+    if amp in ("bf16", "fp16") and not on_cuda and not measure_cpu_half:
+        raise ValueError(f"--amp {amp} on the CPU: PyTorch's CPU {amp} is many times slower than fp32 here, and "
+                         "neither reproducible nor stable; use --amp none or auto (fp32 on the CPU)")
     return amp
 
 

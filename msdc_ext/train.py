@@ -45,11 +45,12 @@ from .checkpoint import (
 )
 from .config import TrainConfig, as_saved_now
 from .data.datasets import check_held_out_is_new, held_out_seed, make_dataset
-from .data.io import colorize_disparity
+from .data.io import colorize_disparity, writable_folder
 from .data.transforms import StereoTransform
 from .inference import build_model, evaluate, predict_disparity
 from .losses import msdc_smooth_l1
 from .runtime import autocast, progress_bar, resolve_amp, resolve_device
+from .stopping import TrainingStopped, ignore_stop_signals, stop_requests
 
 __all__ = ["TrainConfig", "train", "train_step", "training_datasets", "training_loader", "learning_rate",
            "ShardedShuffle"]
@@ -134,7 +135,8 @@ def training_loader(train_set, config, step=0, rank=0, world_size=1, pin_memory=
                                           start=step * config.batch_size))
     return DataLoader(_SeededItems(train_set), batch_size=config.batch_size, sampler=stream,
                       num_workers=config.workers, pin_memory=pin_memory, persistent_workers=config.workers > 0,
-                      prefetch_factor=4 if config.workers > 0 else None, drop_last=True)
+                      prefetch_factor=4 if config.workers > 0 else None, drop_last=True,
+                      worker_init_fn=ignore_stop_signals if config.workers > 0 else None)
 
 
 def train_step(forward, parameters, optimizer, scaler, left, right, gt, valid, max_disp, amp, lr=None,
@@ -196,9 +198,12 @@ class _Logger:
             rgb = colorize_disparity(disparity.cpu().numpy(), max_disp)[..., ::-1].copy()  # BGR -> RGB
             self.writer.add_image(tag, rgb, step, dataformats="HWC")
 
-    def progress(self, steps, text):
+    def step_done(self):
         if self.bar is not None:
-            self.bar.update(steps)
+            self.bar.update(1)
+
+    def progress(self, text):
+        if self.bar is not None:
             self.bar.set_postfix_str(text)
         elif self.enabled and text:
             print(text, flush=True)
@@ -250,7 +255,15 @@ def train(config):
     """Runs (or resumes) training; returns the last logged metrics with the final "step".
 
     Everything that can be wrong with the request (the config, the device, a checkpoint to resume
-    that is missing, corrupt or of another network) is found before anything is written."""
+    that is missing, corrupt or of another network) is found before anything is written. SIGINT or
+    SIGTERM stops the run after the step in flight (under torchrun every rank after the same step)
+    with its checkpoint written, as --resume auto reads it, and raises stopping.TrainingStopped; a
+    validation under way is abandoned at once."""
+    with stop_requests() as stop:
+        return _train(config, stop)
+
+
+def _train(config, stop):
     device = _device(config)
     amp = resolve_amp(config.amp, device)
     checkpoint_path = os.path.join(config.out_dir, "checkpoint.pt")
@@ -315,7 +328,7 @@ def train(config):
         return {"step": step}
     train_set, val_set = training_datasets(config)  # a missing data root fails here, before anything is written
     if rank == 0:
-        os.makedirs(config.out_dir, exist_ok=True)
+        writable_folder(config.out_dir, "--out-dir")
         with open(os.path.join(config.out_dir, "config.json"), "w") as f:
             json.dump(run_config, f, indent=1)
     loader = training_loader(train_set, config, step, rank, world_size, pin_memory=device.type == "cuda")
@@ -339,16 +352,23 @@ def train(config):
             raise FloatingPointError(f"loss is {mean} by step {step}; stopping (last checkpoint kept)")
         return mean
 
-    def out_of_time():
-        stop = config.time_limit > 0 and time.perf_counter() - started > config.time_limit
-        if config.time_limit > 0 and world_size > 1:  # rank 0 decides, so no rank waits alone
-            flag = torch.tensor([int(stop)], device=device)
-            dist.broadcast(flag, 0)
-            stop = bool(flag.item())
-        return stop
+    def stop_now():
+        """(the stop signal or 0, whether the time limit is up), the same on every rank, so that no
+        rank waits alone in a collective."""
+        flags = [stop.signum or 0, int(config.time_limit > 0 and time.perf_counter() - started > config.time_limit)]
+        if world_size > 1:
+            agreed = torch.tensor(flags, device=device)
+            dist.all_reduce(agreed, op=dist.ReduceOp.MAX)
+            flags = agreed.tolist()
+        return flags
+
+    def stopped(signum):
+        return TrainingStopped(signum, step, f"stopped at step {step}; resume with --resume auto")
 
     def validate():
-        metrics = evaluate(model, val_set, device, config.max_disp, amp)
+        if not config.progress:
+            print(f"msdc_ext train: validating on {len(val_set)} pairs at step {step}", flush=True)
+        metrics = evaluate(model, val_set, device, config.max_disp, amp, progress=config.progress)
         logger.scalars(step, {k: v for k, v in metrics.items() if not isinstance(v, dict)}, "val")
         last.update({f"val_{k}": v for k, v in metrics.items() if not isinstance(v, dict)})
         if step % config.image_every == 0 or step == config.steps:
@@ -359,12 +379,20 @@ def train(config):
             logger.image(step, "val/prediction", pred_v, config.max_disp)
             logger.image(step, "val/ground_truth", gt_v, config.max_disp)
 
+    if config.compile and rank == 0:
+        print("msdc_ext train: compiling the network; the first step takes a minute or more", flush=True)
     try:
         while step < config.steps:
-            if out_of_time():
+            signum, out_of_time = stop_now()
+            if signum or out_of_time:
                 window_mean_loss()
                 if rank == 0:
                     save_checkpoint(checkpoint_path, model, optimizer, scaler, step, run_config, seeds)
+                if world_size > 1:
+                    dist.barrier()  # no rank leaves before the checkpoint is written
+                if signum:
+                    raise stopped(signum)
+                if rank == 0:
                     print(f"msdc_ext train: time limit reached at step {step}; checkpoint saved", flush=True)
                 break
             left, right, gt, valid = (t.to(device, non_blocking=True) for t in next(batches))
@@ -373,6 +401,7 @@ def train(config):
             step += 1
             window_loss = window_loss + loss  # summed on the device: no sync per step
             window_steps += 1
+            logger.step_done()
             log_now = step % config.log_every == 0 or step == config.steps
             if log_now or step % config.checkpoint_every == 0:
                 mean_loss = window_mean_loss()
@@ -386,25 +415,29 @@ def train(config):
                 if device.type == "cuda":
                     last["peak_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
                 logger.scalars(step, last, "train")
-                logger.progress(window_steps, f"step {step} loss {last['loss']:.3f} "
-                                              f"{last['samples_per_s']:.1f} samples/s")
+                logger.progress(f"step {step} loss {last['loss']:.3f} {last['samples_per_s']:.1f} samples/s")
                 window_loss, window_steps, window_start = 0.0, 0, time.perf_counter()
             if rank == 0 and (step % config.checkpoint_every == 0 or step == config.steps):
                 save_checkpoint(checkpoint_path, model, optimizer, scaler, step, run_config, seeds)
             if val_set is not None and (step % config.eval_every == 0 or step == config.steps):
                 if rank == 0:
-                    validate()
+                    stop.unless_stopped(validate)
+                    model.train()  # where a stop cut the validation short
                 if world_size > 1:
                     dist.barrier()
     finally:
         logger.close()
+    if stop.signum:  # during the last step or the final validation: the checkpoint is written
+        raise stopped(stop.signum)
     return {**last, "step": step}
 
 
 def main(config):
     """`python -m msdc_ext train` with a TrainConfig: trains, prints the final metrics (rank 0)."""
-    result = train(config)
+    try:
+        result = train(config)
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
     if int(os.environ.get("RANK", "0")) == 0 and len(result) > 1:
         print(json.dumps({"final": result}))
-    if dist.is_initialized():
-        dist.destroy_process_group()

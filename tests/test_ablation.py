@@ -53,8 +53,9 @@ def test_a_run_cut_short_keeps_its_finished_rows(tmp_path, monkeypatch):
 
     original = ablation.train
     monkeypatch.setattr(ablation, "train", train_twice_then_stop)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(SystemExit) as exit_info:
         cli.main(["ablation", "--steps", "1", *TINY, "--no-motorcycle", "--out-dir", str(tmp_path)])
+    assert exit_info.value.code == 130
     rows = table(tmp_path)["rows"]
     assert len(rows) == 2 and rows[1]["motorcycle"] is None
     with pytest.raises(SystemExit):  # exactly one budget

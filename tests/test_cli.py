@@ -120,7 +120,13 @@ def test_corrupt_and_foreign_checkpoints_name_the_file(capsys, tmp_path):
     hostile = tmp_path / "hostile.pt"
     torch.save({"model": {}, "config": {"model": "small", "max_disp": 32}, "extra": Payload()}, hostile)
     line = run_error(capsys, ["eval", "--checkpoint", str(hostile)])
-    assert "corrupt, truncated or not an msdc_ext file" in line and "code ran" not in capsys.readouterr().out
+    assert line == (f"python -m msdc_ext eval: checkpoint '{hostile}' holds Python objects besides tensors and plain "
+                    "values; they are not loaded, since loading them could run code")
+    assert "code ran" not in capsys.readouterr().out
+    notes = tmp_path / "notes.txt"  # no internal detail of the unpickler after the message
+    notes.write_text("not a checkpoint\n")
+    assert run_error(capsys, ["eval", "--checkpoint", str(notes)]) == \
+        f"python -m msdc_ext eval: checkpoint '{notes}' is corrupt, truncated or not an msdc_ext file"
     misfit = tmp_path / "misfit.pt"  # the small network's weights, labelled compact
     torch.save({"model": msdcnet_small().state_dict(), "config": {"model": "compact", "max_disp": 96}}, misfit)
     line = run_error(capsys, ["demo", "--checkpoint", str(misfit), "--out", str(tmp_path / "o")])
@@ -303,3 +309,76 @@ def test_bench_inference_small(capsys):
     lines = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
     assert lines[0]["paper_seconds"]["MSDC-Net, KITTI 1248x384"] == 0.7
     assert [(r["path"], r["size"]) for r in lines[1:]] == [("eager fp32", [64, 128])] and lines[1]["ms"] > 0
+
+
+def test_reduced_precision_on_the_cpu_is_refused_before_any_work(capsys, tmp_path, monkeypatch):
+    monkeypatch.setattr(cli, "_load", lambda *args: pytest.fail("the network was loaded"))
+    left, right = write_pair(tmp_path)
+    for amp in ("fp16", "bf16"):
+        for argv in (["predict", left, right, "--out", str(tmp_path / "o")], ["demo", "--out", str(tmp_path / "o")],
+                     ["eval"]):
+            line = run_error(capsys, [*argv, "--device", "cpu", "--amp", amp])
+            assert line == (f"python -m msdc_ext {argv[0]}: --amp {amp} on the CPU: PyTorch's CPU {amp} is many times "
+                            "slower than fp32 here, and neither reproducible nor stable; use --amp none or auto (fp32 "
+                            "on the CPU)")
+        assert run_error(capsys, ["train", *SMALL_TRAIN, "--amp", amp, "--out-dir", str(tmp_path / "run")]).endswith(
+            "neither reproducible nor stable; use --amp none or auto (fp32 on the CPU)")
+    assert not (tmp_path / "o").exists() and not (tmp_path / "run").exists()
+
+
+def test_an_output_folder_that_cannot_be_written_is_refused_before_the_network_runs(capsys, tmp_path, monkeypatch):
+    monkeypatch.setattr(cli, "predict_disparity", lambda *args: pytest.fail("the network ran"))
+    left, right = write_pair(tmp_path)
+    checkpoint = small_checkpoint(tmp_path / "s.pt")
+    blocker = tmp_path / "file"
+    blocker.write_text("a file where a folder is asked for")
+    for argv in (["predict", left, right, "--checkpoint", checkpoint], ["demo", "--checkpoint", checkpoint]):
+        for out, reason in ((blocker, "File exists"), (blocker / "sub", "Not a directory")):
+            assert run_error(capsys, [*argv, "--out", str(out)]) == \
+                f"python -m msdc_ext {argv[0]}: --out {out}: cannot write a file there ({reason})"
+    assert run_error(capsys, ["train", *SMALL_TRAIN, "--steps", "1", "--out-dir", str(blocker / "run")]) == \
+        f"python -m msdc_ext train: --out-dir {blocker / 'run'}: cannot write a file there (Not a directory)"
+
+
+def test_a_damaged_image_is_one_line_without_the_decoders_noise(capfd, tmp_path):
+    left, right = write_pair(tmp_path, (200, 300))
+    data = open(left, "rb").read()
+    truncated = tmp_path / "truncated.png"
+    truncated.write_bytes(data[: len(data) // 2])
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["predict", str(truncated), right, "--out", str(tmp_path / "o")])
+    assert exit_info.value.code == 2
+    assert capfd.readouterr().err.splitlines() == [f"python -m msdc_ext predict: {truncated}: not a readable image"]
+
+
+@pytest.mark.parametrize("argv, flag, expected", [
+    (["bench", "--small", "--steps", "0"], "--steps", "a positive integer, got 0"),
+    (["bench", "--small", "--batch", "0"], "--batch", "a positive integer, got 0"),
+    (["bench", "--small", "--warmup", "-1"], "--warmup", "an integer >= 0, got -1"),
+    (["bench", "--small", "--height", "100"], "--height", "a positive multiple of 32, got 100"),
+    (["bench", "--small", "--steps", "two"], "--steps", "a positive integer, got 'two'"),
+    (["eval", "--limit", "0"], "--limit", "a positive integer, got 0"),
+    (["eval", "--width", "-5"], "--width", "a positive integer, got -5"),
+    (["eval", "--seed", "-1"], "--seed", "an integer >= 0, got -1"),
+    (["ablation", "--steps", "0"], "--steps", "a positive integer, got 0"),
+    (["ablation", "--time-limit", "-3"], "--time-limit", "a positive finite number, got -3"),
+    (["ablation", "--steps", "5", "--crop", "30", "64"], "--crop", "a positive multiple of 32, got 30"),
+    (["ablation", "--steps", "5", "--eval-size", "0", "64"], "--eval-size", "a positive integer, got 0"),
+    (["ablation", "--steps", "5", "--batch-size", "0"], "--batch-size", "a positive integer, got 0"),
+    (["ablation", "--steps", "5", "--lr", "nan"], "--lr", "a positive finite number, got nan"),
+])
+def test_numeric_flags_are_range_checked_when_parsed(capsys, argv, flag, expected):
+    assert run_error(capsys, argv) == f"python -m msdc_ext {argv[0]}: argument {flag}: expected {expected}"
+
+
+def test_long_work_says_what_runs(capsys, tmp_path):
+    checkpoint = small_checkpoint(tmp_path / "s.pt")
+    cli.main(["demo", "--checkpoint", checkpoint, "--device", "cpu", "--out", str(tmp_path / "demo")])
+    assert capsys.readouterr().err.startswith("python -m msdc_ext demo: running the network on Middlebury Motorcycle "
+                                              "(741x500) on cpu")
+    cli.main(["train", *SMALL_TRAIN, "--steps", "2", "--val-size", "2", "--out-dir", str(tmp_path / "run")])
+    assert "msdc_ext train: validating on 2 pairs at step 2" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        cli.main(["train", "--help"])
+    epilog = " ".join(capsys.readouterr().out.split())
+    assert "When --steps is reached" in epilog and "exits with 130 (SIGINT) or 143 (SIGTERM)" in epilog

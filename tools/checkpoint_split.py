@@ -13,6 +13,7 @@ import json
 import os
 import sys
 
+from msdc_ext.arguments import POSITIVE_INT
 from msdc_ext.checkpoint import read_checkpoint
 from msdc_ext.data.io import write_atomically
 
@@ -70,7 +71,7 @@ def main():
     cut = commands.add_parser("split", help="checkpoint -> folder of parts")
     cut.add_argument("checkpoint")
     cut.add_argument("folder")
-    cut.add_argument("--part-mib", type=int, default=15, help="largest part, MiB (default: 15)")
+    cut.add_argument("--part-mib", type=POSITIVE_INT, default=15, help="largest part, MiB (default: 15)")
     glue = commands.add_parser("join", help="folder of parts -> checkpoint")
     glue.add_argument("folder")
     glue.add_argument("checkpoint")

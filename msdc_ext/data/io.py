@@ -2,14 +2,17 @@
 
 Every reader raises an error that names the file when it is missing or corrupt.
 """
+import contextlib
 import os
 import re
+import sys
+import tempfile
 
 import numpy as np
 import torch
 
 __all__ = [
-    "write_atomically",
+    "write_atomically", "writable_folder",
     "read_pfm", "write_pfm", "read_kitti_disparity", "write_kitti_disparity", "read_middlebury_disparity",
     "read_kitti_object_map", "read_image", "image_tensor", "write_npy", "colorize_disparity", "colorize_error",
     "write_png",
@@ -27,10 +30,46 @@ def write_atomically(path, write, suffix=""):
     os.replace(temporary, path)
 
 
+def writable_folder(path, name):
+    """Creates the folder `path` if it is missing and checks that a file can be written in it, so that
+    a command fails before its work, not after; an OSError names `name` (the flag) and the folder."""
+    try:
+        os.makedirs(path, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as error:
+        raise OSError(f"{name} {path}: cannot write a file there ({error.strerror or error})") from None
+    return path
+
+
 def _cv2():
     import cv2  # imported lazily: only the image readers need OpenCV
 
     return cv2
+
+
+@contextlib.contextmanager
+def _quiet_stderr():
+    """File descriptor 2 silenced: libpng and libjpeg print their own complaint about a damaged file
+    there before OpenCV returns None, and the caller raises the error that names the file."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def _imread(path):
+    """cv2.imread(path, IMREAD_UNCHANGED) of an existing file, without the decoders' messages: None
+    when the file cannot be decoded."""
+    _require_file(path)
+    cv2 = _cv2()
+    with _quiet_stderr():
+        return cv2.imread(path, cv2.IMREAD_UNCHANGED)
 
 
 def _require_file(path):
@@ -85,8 +124,7 @@ def read_kitti_disparity(path):
 
     Returns ``(disparity float32 [H, W], valid bool [H, W])``; invalid pixels hold 0.
     """
-    _require_file(path)
-    image = _cv2().imread(path, _cv2().IMREAD_UNCHANGED)
+    image = _imread(path)
     if image is None:
         raise ValueError(f"{path}: not a readable PNG")
     if image.dtype != np.uint16 or image.ndim != 2:
@@ -122,11 +160,10 @@ def read_middlebury_disparity(path):
 
 def read_image(path):
     """Read an image as float32 RGB ``[H, W, 3]`` in [0, 1] (8- or 16-bit, grey or colour)."""
-    _require_file(path)
-    cv2 = _cv2()
-    image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    image = _imread(path)
     if image is None:
         raise ValueError(f"{path}: not a readable image")
+    cv2 = _cv2()
     scale = 65535.0 if image.dtype == np.uint16 else 255.0
     if image.ndim == 2:
         image = cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
@@ -151,8 +188,7 @@ def image_tensor(image):
 
 def read_kitti_object_map(path):
     """KITTI 2015 ``obj_map`` PNG: non-zero where a foreground object (car) is. Returns bool [H, W]."""
-    _require_file(path)
-    image = _cv2().imread(path, _cv2().IMREAD_UNCHANGED)
+    image = _imread(path)
     if image is None:
         raise ValueError(f"{path}: not a readable image")
     if image.ndim != 2:
