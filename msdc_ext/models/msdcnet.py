@@ -312,7 +312,8 @@ class MSDCNet(nn.Module):
                              "pad with msdc_ext.models.pad_to_multiple")
         # both views through the shared 2D module in one batch
         features = self.features(torch.cat([left, right], 0))
-        left_features, right_features = features.chunk(2, 0)
+        batch = left.shape[0]  # slices, not chunk(2): chunk's size guard would fix the batch in an export
+        left_features, right_features = features[:batch], features[batch:]
         cost = self.matching.forward_from_stem(self._stem(left_features, right_features))
         return self._regress(cost)
 
