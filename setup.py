@@ -78,6 +78,7 @@ setup(
         "data": ["opencv-python-headless", "scikit-image"],  # image files, the synthetic textures, the demo pair
         "train": ["pyyaml", "tqdm", "tensorboard"],  # config files, progress bars, logging (with [data])
         "test": ["pytest", "expecttest"],
+        "onnx": ["onnx", "onnxscript", "onnxruntime"],  # msdc_ext.onnx and `export`: standard-operator ONNX files
     },
     ext_modules=[extension()],
     cmdclass={"build_ext": BuildExtension},

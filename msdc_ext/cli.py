@@ -1,17 +1,20 @@
-"""Command line: `python -m msdc_ext train|eval|predict|demo|bench|ablation`.
+"""Command line: `python -m msdc_ext train|eval|predict|demo|export|bench|ablation`.
 
 Each command parses its flags and calls the library. A bad request (a flag, a file, a device, a
 checkpoint) ends with one line on stderr, `python -m msdc_ext <command>: <what is wrong>`, and
 exit code 2; `--debug` shows the traceback instead.
 """
 import argparse
+import contextlib
 import dataclasses
 import inspect
 import json
+import logging
 import os
 import sys
 import time
 import typing
+import warnings
 
 import numpy as np
 import torch
@@ -180,6 +183,39 @@ def demo(args):
     print("wrote " + ", ".join([*paths.values(), error_path]))
 
 
+@contextlib.contextmanager
+def _quiet_logger(name):
+    logger = logging.getLogger(name)
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
+def export_command(args):
+    try:
+        from . import onnx as msdc_onnx  # the [onnx] extra
+    except ImportError as error:
+        raise ValueError(str(error)) from None
+    model, config, _ = _load(args, torch.device("cpu"))
+    io.writable_folder(os.path.dirname(args.onnx) or ".", "--onnx")
+    precision = "float16" if args.fp16 else "float32"
+    print(f"python -m msdc_ext export: tracing MSDC-Net ({describe_model(config)}{_searching(model, config)}) in "
+          f"{precision} at {args.width}x{args.height} (WxH)", file=sys.stderr, flush=True)
+    start = time.perf_counter()
+    with warnings.catch_warnings(), _quiet_logger("torch.onnx"):  # the exporter's notes on its own internals
+        warnings.simplefilter("ignore")
+        proto = msdc_onnx.export_msdcnet(model, args.onnx, args.height, args.width, fp16=args.fp16)
+    print(f"wrote {args.onnx}: {len(proto.graph.node)} nodes, opset {msdc_onnx.OPSET}, {precision}, "
+          f"{os.path.getsize(args.onnx) / 2**20:.1f} MiB, in {time.perf_counter() - start:.0f} s")
+    if args.check:
+        difference = msdc_onnx.onnxruntime_difference(args.onnx, model)
+        print(f"onnxruntime on a random 256x128 pair: largest difference from PyTorch's float32 disparity "
+              f"{difference:.2g} px")
+
+
 def bench_inference(args, device):
     from .benchmark import INFERENCE_PATHS, inference_latency
 
@@ -320,13 +356,15 @@ def build_parser():
     debug.add_argument("--debug", action="store_true", help="show the traceback of an error (default: off)")
     _train_parser(commands, (debug,))
 
-    def runtime_options(checkpoint=True, amp_default="auto"):
+    def runtime_options(checkpoint=True, amp_default="auto", device=True):
         options = argparse.ArgumentParser(add_help=False)
-        options.add_argument("--device", default="", help="cpu, cuda or cuda:N (default: cuda if available, else cpu)")
-        options.add_argument("--amp", default=amp_default, choices=AMP_MODES,
-                             help="mixed precision; auto is bf16 on CUDA and none on the CPU" if amp_default else
-                             "mixed precision of both paths (default: three rows, the PyTorch ops and ours in fp32, "
-                             "ours in bf16)")
+        if device:
+            options.add_argument("--device", default="",
+                                 help="cpu, cuda or cuda:N (default: cuda if available, else cpu)")
+            options.add_argument("--amp", default=amp_default, choices=AMP_MODES,
+                                 help="mixed precision; auto is bf16 on CUDA and none on the CPU" if amp_default else
+                                 "mixed precision of both paths (default: three rows, the PyTorch ops and ours in "
+                                 "fp32, ours in bf16)")
         if checkpoint:
             options.add_argument("--weights", default=None, choices=sorted(BUNDLED_WEIGHTS),
                                  help="which bundled network to load: paper (4.7M parameters) or compact (0.37M, for "
@@ -387,6 +425,21 @@ def build_parser():
               [runtime_options(), legend(True)])
     sub.add_argument("--out", default="demo_output", help="output folder")
     sub.set_defaults(run=demo)
+
+    sub = add("export", "the network as an ONNX file of standard operators, for onnxruntime and TensorRT: inputs left "
+              "and right [B, 3, H, W] in [0, 1], output disparity [B, H, W], with B, H and W dynamic (H and W "
+              "multiples of 32)", [runtime_options(device=False)])
+    sub.add_argument("--onnx", required=True, metavar="PATH", help="the ONNX file to write (required)")
+    sub.add_argument("--height", type=MULTIPLE_OF_32, default=384,
+                     help="the image height the graph is traced at, a multiple of 32; the file takes any")
+    sub.add_argument("--width", type=MULTIPLE_OF_32, default=1248,
+                     help="the image width the graph is traced at, a multiple of 32; the file takes any")
+    sub.add_argument("--fp16", action="store_true",
+                     help="the network in float16, its inputs and disparity in float32 (default: float32)")
+    sub.add_argument("--check", action=argparse.BooleanOptionalAction, default=True,
+                     help="run the file in onnxruntime on a random 256x128 pair and print its largest difference "
+                     "from PyTorch's float32 disparity")
+    sub.set_defaults(run=export_command)
 
     sub = add("bench", "training-step throughput (the PyTorch ops against the fused ones, fp32 and bf16), or with "
               "--inference the B=1 prediction latency",

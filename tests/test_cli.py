@@ -59,7 +59,7 @@ def option_blocks(help_text):
     return blocks
 
 
-@pytest.mark.parametrize("command", ["train", "eval", "predict", "demo", "bench", "ablation"])
+@pytest.mark.parametrize("command", ["train", "eval", "predict", "demo", "export", "bench", "ablation"])
 def test_every_option_says_its_default(command, capsys):
     with pytest.raises(SystemExit):
         cli.main([command, "--help"])
