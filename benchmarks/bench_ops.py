@@ -27,7 +27,11 @@ from msdc_ext import reference
 from msdc_ext.arguments import POSITIVE_INT
 
 # (op, label, shape). cost_volume: (B, C, D, H, W); gwc_volume: (B, C, G, D, H, W); soft_argmin:
-# (B, D, H, W); upsample_soft_argmin: the low-res cost (B, D', H', W'), upsampled 4x.
+# (B, D, H, W); upsample_soft_argmin: the low-res cost (B, D', H', W'), upsampled 4x; corr_pyramid_lookup:
+# (B, H, W1, W2, levels, radius); corr_lookup_on_the_fly: (B, C, H, W1, W2, levels, radius). The lookups at
+# RAFT-Stereo's training shape (1/4 of 320x720, 256 feature channels) and a Middlebury inference (1/4 of 2880x1984);
+# CorrBlock1D is RAFT-Stereo's grid_sample formulation (reference.corr_pyramid_lookup), and the on-the-fly lookup
+# runs against the stored pyramid built and looked up by msdc_ext and by CorrBlock1D.
 SHAPES = {
     "cuda": [  # each op's main shape first, so a run cut short still has all four
         ("cost_volume", "train B8 C32 D48 64x128", (8, 32, 48, 64, 128)),
@@ -37,12 +41,18 @@ SHAPES = {
         ("cost_volume", "kitti B1 C32 D48 96x312", (1, 32, 48, 96, 312)),
         ("soft_argmin", "kitti B1 D192 384x1248", (1, 192, 384, 1248)),
         ("upsample_soft_argmin", "kitti B1 48x96x312 -> 384x1248", (1, 48, 96, 312)),
+        ("corr_pyramid_lookup", "raft train B8 80x180 L4 r4", (8, 80, 180, 180, 4, 4)),
+        ("corr_lookup_on_the_fly", "raft train B8 C256 80x180 L4 r4", (8, 256, 80, 180, 180, 4, 4)),
+        ("corr_pyramid_lookup", "middlebury B1 496x720 L4 r4", (1, 496, 720, 720, 4, 4)),
+        ("corr_lookup_on_the_fly", "middlebury B1 C256 496x720 L4 r4", (1, 256, 496, 720, 720, 4, 4)),
     ],
     "cpu": [
         ("cost_volume", "train/4 B2 C32 D48 64x128", (2, 32, 48, 64, 128)),
         ("soft_argmin", "B2 D192 128x256", (2, 192, 128, 256)),
         ("gwc_volume", "B1 C320 G40 D48 32x64", (1, 320, 40, 48, 32, 64)),
         ("upsample_soft_argmin", "B1 48x16x32 -> D192 64x128", (1, 48, 16, 32)),
+        ("corr_pyramid_lookup", "B1 40x90 L4 r4", (1, 40, 90, 90, 4, 4)),
+        ("corr_lookup_on_the_fly", "B1 C64 40x90 L4 r4", (1, 64, 40, 90, 90, 4, 4)),
     ],
 }
 
@@ -114,7 +124,42 @@ class Case:
     def __init__(self, op, shape, dtype, device, n_sets, compile_reference):
         self.op, self.shape, self.dtype, self.device = op, shape, dtype, device
         element = torch.finfo(dtype).bits // 8
-        if op == "cost_volume":
+        self.differentiable = None  # the inputs that get gradients: all of them
+        if op == "corr_pyramid_lookup":
+            B, H, W1, W2, levels, radius = shape
+            widths = [W2 // 2**l for l in range(levels)]
+            samples, pixels = B * levels * (2 * radius + 1) * H * W1 * element, B * H * W1
+            # forward: each pixel's window of 2r + 2 taps per level and its disparity in, the samples out;
+            # backward: the samples' gradient and the disparity in, every level's gradient out
+            windows = pixels * levels * (2 * radius + 2) * element
+            self.bytes = {"fwd": windows + 4 * pixels + samples,
+                          "bwd": samples + 4 * pixels + sum(pixels * w for w in widths) * element}
+            self.input_sets = [(*(torch.randn(B, H, W1, w, device=device, dtype=dtype).requires_grad_()
+                                  for w in widths), self._disparity(B, H, W1)) for _ in range(n_sets)]
+            self.differentiable = levels  # as in RAFT-Stereo and IGEV, which detach the disparity
+            self.impls = {"msdc_ext": lambda *a: msdc_ext.corr_pyramid_lookup(a[:-1], a[-1], radius),
+                          "CorrBlock1D": lambda *a: reference.corr_pyramid_lookup(a[:-1], a[-1], radius)}
+            if compile_reference:
+                compiled = torch.compile(reference.corr_pyramid_lookup, dynamic=False)
+                self.impls["compile(CorrBlock1D)"] = lambda *a: compiled(list(a[:-1]), a[-1], radius)
+        elif op == "corr_lookup_on_the_fly":
+            B, C, H, W1, W2, levels, radius = shape
+            features = B * C * H * (W1 + sum(W2 // 2**l for l in range(levels))) * element
+            samples, pixels = B * levels * (2 * radius + 1) * H * W1 * element, B * H * W1
+            # the features and the disparity in, the samples out; backward: the samples' gradient in, the
+            # features' gradients out (the correlation it builds is not counted)
+            self.bytes = {"fwd": features + 4 * pixels + samples, "bwd": samples + 4 * pixels + features}
+            self.input_sets = [(*self._features_of(B, C, H, W1, W2), self._disparity(B, H, W1)) for _ in range(n_sets)]
+            self.differentiable = 2
+            self.impls = {
+                "msdc_ext": lambda l, r, d: msdc_ext.corr_lookup_on_the_fly(
+                    l, msdc_ext.feature_pyramid_1d(r, levels), d, radius),
+                "stored (msdc_ext)": lambda l, r, d: msdc_ext.corr_pyramid_lookup(
+                    msdc_ext.corr_pyramid_1d(l, r, levels), d, radius),
+                "CorrBlock1D": lambda l, r, d: reference.corr_pyramid_lookup(
+                    msdc_ext.corr_pyramid_1d(l, r, levels), d, radius),
+            }
+        elif op == "cost_volume":
             B, C, D, H, W = shape
             feature, volume = B * C * H * W * element, B * 2 * C * D * H * W * element
             self.bytes = {"fwd": 2 * feature + volume, "bwd": volume + 2 * feature}
@@ -164,6 +209,13 @@ class Case:
         return tuple(torch.randn(B, C, H, W, device=self.device, dtype=self.dtype).requires_grad_()
                      for _ in range(2))
 
+    def _features_of(self, B, C, H, W1, W2):
+        return tuple(torch.randn(B, C, H, W, device=self.device, dtype=self.dtype).requires_grad_() for W in (W1, W2))
+
+    def _disparity(self, B, H, W1):
+        """Disparities of 0 to a third of the row, float32 as RAFT-Stereo keeps its coordinates."""
+        return torch.rand(B, 1, H, W1, device=self.device) * (W1 / 3)
+
     def runners(self, impl):
         """(mode -> run(inputs)) for one implementation. The upstream gradient is made once per
         input set, outside the timing (it is not part of the op's bytes); bwd replays a graph
@@ -182,7 +234,7 @@ class Case:
 
         def forward_backward(inputs):
             out = fn(*inputs)
-            torch.autograd.grad(out, inputs, upstream(inputs, out))
+            torch.autograd.grad(out, inputs[:self.differentiable], upstream(inputs, out))
 
         graphs = {}
 
@@ -190,7 +242,7 @@ class Case:
             if id(inputs) not in graphs:
                 graphs[id(inputs)] = fn(*inputs)
             out = graphs[id(inputs)]
-            torch.autograd.grad(out, inputs, upstream(inputs, out), retain_graph=True)
+            torch.autograd.grad(out, inputs[:self.differentiable], upstream(inputs, out), retain_graph=True)
 
         return {"fwd": forward, "bwd": backward, "fwd+bwd": forward_backward}, graphs
 
@@ -200,7 +252,8 @@ def main():
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--dtype", default="float32", choices=["float32", "float64", "float16", "bfloat16"])
     parser.add_argument("--ops", nargs="*",
-                        default=["cost_volume", "soft_argmin", "gwc_volume", "upsample_soft_argmin"])
+                        default=["cost_volume", "soft_argmin", "gwc_volume", "upsample_soft_argmin",
+                                 "corr_pyramid_lookup", "corr_lookup_on_the_fly"])
     parser.add_argument("--repeats", type=POSITIVE_INT, default=None, help="timed runs per measurement")
     parser.add_argument("--no-compile", action="store_true", help="skip torch.compile(reference)")
     parser.add_argument("--ext-only", action="store_true", help="time msdc_ext alone (bench_ab.py's A/B runs)")

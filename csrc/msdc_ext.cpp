@@ -41,4 +41,18 @@ TORCH_LIBRARY(msdc_ext, m) {
   m.def(
       "_concat_volume_conv3d_backward(Tensor grad, Tensor left, Tensor right, Tensor weight, int max_disp, "
       "int stride, bool mask_left) -> (Tensor, Tensor, Tensor)");
+  // RAFT-Stereo's correlation-pyramid lookup (csrc/corr_lookup.h): levels [B, H, W1, W_l] and disparity
+  // [B, 1, H, W1] -> [B, levels * (2 * radius + 1), H, W1].
+  m.def("corr_pyramid_lookup(Tensor[] pyramid, Tensor disparity, int radius) -> Tensor");
+  // The levels' gradients [B, H, W1, widths[l]] (a width of 0 skips a level); they need no level's values.
+  m.def("_corr_pyramid_lookup_backward(Tensor grad, Tensor disparity, int[] widths, int radius) -> Tensor[]");
+  m.def(
+      "_corr_pyramid_lookup_disparity_backward(Tensor grad, Tensor[] pyramid, Tensor disparity, int radius) -> "
+      "Tensor");
+  // The same lookup from the left features [B, C, H, W1] and the pooled right features [B, C, H, W_l], without the
+  // W1 x W_l correlation.
+  m.def("corr_lookup_on_the_fly(Tensor left, Tensor[] right_pyramid, Tensor disparity, int radius) -> Tensor");
+  m.def(
+      "_corr_lookup_on_the_fly_disparity_backward(Tensor grad, Tensor left, Tensor[] right_pyramid, "
+      "Tensor disparity, int radius) -> Tensor");
 }

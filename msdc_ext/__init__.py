@@ -15,13 +15,18 @@ from .ops import (  # noqa: E402
     SoftArgmin,
     UpsampleSoftArgmin,
     concat_volume_conv3d,
+    corr_lookup_on_the_fly,
+    corr_pyramid_1d,
+    corr_pyramid_lookup,
     correlation_volume,
     cost_volume,
+    feature_pyramid_1d,
     gwc_volume,
     soft_argmin,
     upsample_soft_argmin,
 )
 
 __all__ = ["cost_volume", "gwc_volume", "correlation_volume", "soft_argmin", "upsample_soft_argmin",
-           "concat_volume_conv3d", "CostVolume", "GwcVolume", "SoftArgmin", "UpsampleSoftArgmin"]
+           "concat_volume_conv3d", "corr_pyramid_1d", "feature_pyramid_1d", "corr_pyramid_lookup",
+           "corr_lookup_on_the_fly", "CostVolume", "GwcVolume", "SoftArgmin", "UpsampleSoftArgmin"]
 __version__ = "0.1.0"

@@ -111,11 +111,56 @@ def _concat_volume_conv3d(left, right, weight, max_disp: int, stride: int = 1, m
     return op.Conv(volume, weight, kernel_shape=[3, 3, 3], pads=[1] * 6, strides=[stride] * 3)
 
 
+def _lookup_level(level, disparity, level_index, radius):
+    """Samples [B, H, W1, 2r + 1] of one level [B, H, W1, W_l] at (x - d) / 2^l + k: the window's 2r + 2 taps by
+    one GatherElements along W_l (indices clamped into the row, the taps outside then zeroed), interpolated."""
+    width = op.Shape(level, start=3, end=4)
+    columns = op.CastLike(_range(op.Shape(disparity, start=3, end=4)), disparity)
+    center = op.Div(op.Sub(op.Reshape(columns, op.Constant(value_ints=[1, 1, 1, -1])), disparity),
+                    op.CastLike(op.Constant(value_float=float(2**level_index)), disparity))
+    center = op.Transpose(center, perm=[0, 2, 3, 1])  # [B, H, W1, 1]
+    # past these bounds every tap is outside the row: clamping keeps the int64 cast in range
+    low = op.CastLike(op.Constant(value_float=-float(radius + 2)), disparity)
+    high = op.Add(op.CastLike(width, disparity), op.CastLike(op.Constant(value_float=float(radius + 1)), disparity))
+    clamped = op.Min(op.Max(center, low), high)
+    base = op.Floor(clamped)
+    frac = op.Sub(clamped, base)
+    offsets = op.Constant(value_ints=list(range(-radius, radius + 2)))
+    taps = op.Add(op.Cast(base, to=DataType.INT64), op.Reshape(offsets, op.Constant(value_ints=[1, 1, 1, -1])))
+    inside = op.And(op.GreaterOrEqual(taps, op.Constant(value_int=0)), op.Less(taps, width))
+    last = op.Sub(width, op.Constant(value_int=1))
+    index = op.Expand(op.Min(op.Max(taps, op.Constant(value_int=0)), last), op.Shape(taps))
+    values = op.Where(inside, op.GatherElements(level, index, axis=3), _zero_like(level))
+    values = op.CastLike(values, frac)  # float16/bfloat16 levels are interpolated in float32
+    first = op.Slice(values, [0], [2 * radius + 1], [3])
+    second = op.Slice(values, [1], [2 * radius + 2], [3])
+    samples = op.Add(first, op.Mul(frac, op.Sub(second, first)))
+    nan = op.CastLike(op.Constant(value_float=float("nan")), samples)
+    return op.Where(op.IsNaN(center), nan, samples)  # a NaN disparity samples NaN, as grid_sample does
+
+
+def _corr_pyramid_lookup(pyramid, disparity, radius: int):
+    samples = [_lookup_level(level, disparity, l, radius) for l, level in enumerate(pyramid)]
+    out = op.Transpose(op.Concat(*samples, axis=3), perm=[0, 3, 1, 2])
+    return op.CastLike(out, pyramid[0])
+
+
+def _corr_lookup_on_the_fly(left, right_pyramid, disparity, radius: int):
+    # each level's correlation by a MatMul, then the stored lookup: the graph holds the W1 x W_l rows that the
+    # kernel avoids, which gathering C features per tap would exceed at RAFT-Stereo's C = 256
+    scale = op.Reciprocal(op.Sqrt(op.CastLike(op.Shape(left, start=1, end=2), left)))  # 1 / sqrt(C)
+    rows = op.Transpose(left, perm=[0, 2, 3, 1])  # [B, H, W1, C]
+    pyramid = [op.Mul(op.MatMul(rows, op.Transpose(right, perm=[0, 2, 1, 3])), scale) for right in right_pyramid]
+    return _corr_pyramid_lookup(pyramid, disparity, radius)
+
+
 _ops = torch.ops.msdc_ext
 # the custom_translation_table for torch.onnx.export(..., dynamo=True) of any network that uses the ops
 TRANSLATIONS = {_ops.cost_volume.default: _cost_volume, _ops.gwc_volume.default: _gwc_volume,
                 _ops.soft_argmin.default: _soft_argmin, _ops.upsample_soft_argmin.default: _upsample_soft_argmin,
-                _ops.concat_volume_conv3d.default: _concat_volume_conv3d}
+                _ops.concat_volume_conv3d.default: _concat_volume_conv3d,
+                _ops.corr_pyramid_lookup.default: _corr_pyramid_lookup,
+                _ops.corr_lookup_on_the_fly.default: _corr_lookup_on_the_fly}
 
 
 def _dynamic_shapes(args, multiple):

@@ -5,12 +5,15 @@ Python: typed wrappers with shapes in their docstrings, nn.Module forms, fake ke
 torch.compile, and backward formulas that call the separate backward ops.
 """
 import functools
+import math
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 __all__ = ["cost_volume", "gwc_volume", "correlation_volume", "soft_argmin", "upsample_soft_argmin",
-           "concat_volume_conv3d", "CostVolume", "GwcVolume", "SoftArgmin", "UpsampleSoftArgmin"]
+           "concat_volume_conv3d", "corr_pyramid_1d", "feature_pyramid_1d", "corr_pyramid_lookup",
+           "corr_lookup_on_the_fly", "CostVolume", "GwcVolume", "SoftArgmin", "UpsampleSoftArgmin"]
 
 _ops = torch.ops.msdc_ext
 
@@ -147,6 +150,125 @@ def concat_volume_conv3d(left: Tensor, right: Tensor, weight: Tensor, max_disp: 
     _check_tensors(left=left, right=right, weight=weight)
     _check_not_bool(max_disp=max_disp, stride=stride)
     return _ops.concat_volume_conv3d(left, right, weight, max_disp, stride=stride, mask_left=mask_left)
+
+
+def _pool_by_two_along_width(tensor: Tensor) -> Tensor:
+    """Average pooling by 2 along the last dimension (an odd last column is dropped), as RAFT-Stereo pools; a row of
+    one column pools to none."""
+    return F.avg_pool2d(tensor, (1, 2), stride=(1, 2)) if tensor.shape[-1] >= 2 else tensor[..., :0]
+
+
+def _check_levels(levels: int) -> None:
+    if isinstance(levels, bool) or not isinstance(levels, int) or levels < 1:
+        raise ValueError(f"levels must be a positive int, got {levels!r}")
+
+
+def corr_pyramid_1d(left: Tensor, right: Tensor, levels: int) -> list[Tensor]:
+    """The 1-D all-pairs correlation pyramid of RAFT-Stereo's ``CorrBlock1D``, for :func:`corr_pyramid_lookup`.
+
+    Args:
+        left, right: features ``[B, C, H, W1]`` and ``[B, C, H, W2]``.
+        levels: the number of levels L.
+
+    Returns:
+        ``levels`` tensors ``[B, H, W1, W2_l]``: level 0 is ``sum_c left[b, c, h, x] * right[b, c, h, u] / sqrt(C)``
+        (a batched matrix product), level l the average pooling by 2 along the last dimension of level l - 1
+        (``W2_l = W2_(l-1) // 2``). RAFT-Stereo divides by a float32 ``sqrt(C)``; in float64 that differs from
+        this exact one by about 2e-8 relative.
+    """
+    _check_tensors(left=left, right=right)
+    _check_levels(levels)
+    if left.dim() != 4 or right.dim() != 4 or left.shape[:3] != right.shape[:3]:
+        raise ValueError(f"left and right must be [B, C, H, W1] and [B, C, H, W2], got {tuple(left.shape)} and "
+                         f"{tuple(right.shape)}")
+    pyramid = [torch.einsum("bchx,bchu->bhxu", left, right) / math.sqrt(left.shape[1])]
+    for _ in range(levels - 1):
+        pyramid.append(_pool_by_two_along_width(pyramid[-1]))
+    return pyramid
+
+
+def feature_pyramid_1d(features: Tensor, levels: int) -> list[Tensor]:
+    """The right features of :func:`corr_lookup_on_the_fly`: ``[B, C, H, W]`` and its average poolings by 2 along W
+    (``levels`` tensors ``[B, C, H, W_l]``). Pooling is linear, so the correlation with level l of these is level l of
+    :func:`corr_pyramid_1d`."""
+    _check_tensors(features=features)
+    _check_levels(levels)
+    if features.dim() != 4:
+        raise ValueError(f"features must be [B, C, H, W], got {tuple(features.shape)}")
+    pyramid = [features]
+    for _ in range(levels - 1):
+        pyramid.append(_pool_by_two_along_width(pyramid[-1]))
+    return pyramid
+
+
+def _check_tensor_list(name, tensors):
+    if not isinstance(tensors, (list, tuple)) or not all(isinstance(t, Tensor) for t in tensors):
+        raise TypeError(f"{name} must be a list of Tensors, one per level, got {type(tensors).__name__}")
+
+
+def _disparity_for(disparity: Tensor, like: Tensor) -> Tensor:
+    """The disparity in the accumulation dtype of `like` (float32, or float64 for float64), as the kernels read it."""
+    if not disparity.is_floating_point():
+        raise TypeError(f"disparity must be a floating-point tensor, got {disparity.dtype}")
+    return disparity.to(_accumulation_dtype(like.dtype))
+
+
+def _accumulation_dtype(dtype: torch.dtype) -> torch.dtype:
+    return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
+
+
+def corr_pyramid_lookup(pyramid: list[Tensor], disparity: Tensor, radius: int) -> Tensor:
+    """The correlation-pyramid lookup of RAFT-Stereo and IGEV, all levels in one kernel.
+
+    Pixel (b, h, x) with disparity d samples level l at ``u = (x - d) / 2**l + k`` for ``k = -radius..radius``,
+    linearly between ``floor(u)`` and ``floor(u) + 1``; positions outside the row read as zero, as
+    ``F.grid_sample(..., padding_mode="zeros", align_corners=True)`` does in RAFT-Stereo's ``CorrBlock1D``, and a NaN
+    disparity gives NaN. RAFT-Stereo looks up ``coords1 = x - d`` and IGEV ``x - disp``, so they map as:
+
+    - RAFT-Stereo ``corr_fn(coords1)``: ``corr_pyramid_lookup(pyramid, coords0[:, :1] - coords1[:, :1], radius)``
+    - IGEV ``init_corr`` at ``disp``: ``corr_pyramid_lookup(pyramid, disp, radius)``
+
+    Args:
+        pyramid: the levels ``[B, H, W1, W2_l]``, as :func:`corr_pyramid_1d` builds them (1 to 8 levels).
+        disparity: ``[B, 1, H, W1]`` in pixels, any float (read in float32, or float64 for a float64 pyramid).
+        radius: r, 0 to 64.
+
+    Returns:
+        ``[B, levels * (2r + 1), H, W1]`` in the pyramid's dtype, channel ``l * (2r + 1) + k + r`` (RAFT-Stereo's
+        order); float16/bfloat16 levels are interpolated in float32. The backward is a gather: each level row is read
+        by its own pixel alone, so its gradient is written without atomics and is bitwise deterministic. The
+        disparity gets a gradient too (RAFT-Stereo and IGEV detach it).
+    """
+    _check_tensor_list("pyramid", pyramid)
+    _check_tensors(disparity=disparity)
+    _check_not_bool(radius=radius)
+    if pyramid:
+        disparity = _disparity_for(disparity, pyramid[0])
+    return _ops.corr_pyramid_lookup(list(pyramid), disparity, radius)
+
+
+def corr_lookup_on_the_fly(left: Tensor, right_pyramid: list[Tensor], disparity: Tensor, radius: int) -> Tensor:
+    """:func:`corr_pyramid_lookup` computed from the features, without the ``W1 x W2`` correlation: RAFT-Stereo's
+    "alt" blocks, for memory at high resolution.
+
+    Each sample is ``sum_c left[b, c, h, x] * right_l[b, c, h, u] / sqrt(C)`` interpolated at u as above, where
+    ``right_pyramid = feature_pyramid_1d(right, levels)``: the same values as the stored pyramid's, to rounding.
+
+    Args:
+        left: ``[B, C, H, W1]``.
+        right_pyramid: ``[B, C, H, W_l]`` per level, left's dtype and device.
+        disparity, radius: as for :func:`corr_pyramid_lookup`.
+
+    Returns:
+        ``[B, levels * (2r + 1), H, W1]`` in left's dtype, summed in float32 for float16/bfloat16 features. The
+        forward stores nothing of size ``W1 x W2``. The backward builds one level's ``[B, H, W1, W_l]`` gradient at a
+        time (the stored lookup's gather) and takes the features' gradients from two matrix products with it, so
+        it is deterministic and needs at most one level's memory.
+    """
+    _check_tensors(left=left, disparity=disparity)
+    _check_tensor_list("right_pyramid", right_pyramid)
+    _check_not_bool(radius=radius)
+    return _ops.corr_lookup_on_the_fly(left, list(right_pyramid), _disparity_for(disparity, left), radius)
 
 
 class CostVolume(nn.Module):
@@ -317,6 +439,54 @@ def _soft_argmin_backward_fake(grad_disparity, cost, disparity, logsumexp, negat
     return cost.new_empty(cost.shape)
 
 
+def _check_lookup(levels, disparity, radius, batch, height, width, name):
+    torch._check(1 <= len(levels) <= 8, lambda: f"{name} must have 1 to 8 levels, got {len(levels)}")
+    torch._check(0 <= radius <= 64, lambda: f"radius must be an integer in [0, 64], got {radius}")
+    torch._check(tuple(disparity.shape) == (batch, 1, height, width),
+                 lambda: f"disparity must be [B, 1, H, W1] = [{batch}, 1, {height}, {width}], got "
+                         f"{tuple(disparity.shape)}")
+    return (batch, len(levels) * (2 * radius + 1), height, width)
+
+
+@torch.library.register_fake("msdc_ext::corr_pyramid_lookup")
+def _corr_pyramid_lookup_fake(pyramid, disparity, radius):
+    torch._check(len(pyramid) > 0, lambda: "pyramid must have 1 to 8 levels, got 0")
+    B, H, W1, _ = pyramid[0].shape
+    for level in pyramid:
+        torch._check(level.dim() == 4 and tuple(level.shape[:3]) == (B, H, W1) and level.dtype == pyramid[0].dtype,
+                     lambda level=level: f"pyramid's levels must be [{B}, {H}, {W1}, W_l] of one dtype, got "
+                                         f"{tuple(level.shape)}")
+    return pyramid[0].new_empty(_check_lookup(pyramid, disparity, radius, B, H, W1, "pyramid"))
+
+
+@torch.library.register_fake("msdc_ext::_corr_pyramid_lookup_backward")
+def _corr_pyramid_lookup_backward_fake(grad, disparity, widths, radius):
+    B, _, H, W1 = disparity.shape
+    return [grad.new_empty((B, H, W1, width)) for width in widths]
+
+
+@torch.library.register_fake("msdc_ext::_corr_pyramid_lookup_disparity_backward")
+def _corr_pyramid_lookup_disparity_backward_fake(grad, pyramid, disparity, radius):
+    return disparity.new_empty(disparity.shape)
+
+
+@torch.library.register_fake("msdc_ext::corr_lookup_on_the_fly")
+def _corr_lookup_on_the_fly_fake(left, right_pyramid, disparity, radius):
+    torch._check(left.dim() == 4, lambda: f"left must be a 4-D tensor [B, C, H, W1], got {left.dim()}-D")
+    B, C, H, W1 = left.shape
+    torch._check(len(right_pyramid) > 0, lambda: "right_pyramid must have 1 to 8 levels, got 0")
+    for level in right_pyramid:
+        torch._check(level.dim() == 4 and tuple(level.shape[:3]) == (B, C, H) and level.dtype == left.dtype,
+                     lambda level=level: f"right_pyramid's levels must be [{B}, {C}, {H}, W_l] of left's dtype, "
+                                         f"got {tuple(level.shape)}")
+    return left.new_empty(_check_lookup(right_pyramid, disparity, radius, B, H, W1, "right_pyramid"))
+
+
+@torch.library.register_fake("msdc_ext::_corr_lookup_on_the_fly_disparity_backward")
+def _corr_lookup_on_the_fly_disparity_backward_fake(grad, left, right_pyramid, disparity, radius):
+    return disparity.new_empty(disparity.shape)
+
+
 # Autograd. Each backward calls its own op, so it is itself traceable by torch.compile.
 
 def _cost_volume_setup_context(ctx, inputs, keyword_only_inputs, output):
@@ -429,6 +599,63 @@ torch.library.register_autograd(
     setup_context=_concat_volume_conv3d_setup_context)
 
 
+def _corr_pyramid_lookup_setup_context(ctx, inputs, output):
+    pyramid, disparity, ctx.radius = inputs
+    ctx.widths = [level.shape[-1] for level in pyramid]
+    ctx.save_for_backward(disparity, *pyramid)
+
+
+def _corr_pyramid_lookup_backward(ctx, grad):
+    need_levels, need_disparity = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+    disparity, *pyramid = ctx.saved_tensors
+    grad_pyramid = [None] * len(pyramid)
+    if any(need_levels):  # a level that needs no gradient gets width 0: nothing is computed for it
+        widths = [width if need else 0 for width, need in zip(ctx.widths, need_levels)]
+        grads = _ops._corr_pyramid_lookup_backward(grad, disparity, widths, ctx.radius)
+        grad_pyramid = [g if need else None for g, need in zip(grads, need_levels)]
+    grad_disparity = _ops._corr_pyramid_lookup_disparity_backward(grad, pyramid, disparity, ctx.radius) \
+        if need_disparity else None
+    return grad_pyramid, grad_disparity, None
+
+
+torch.library.register_autograd(
+    "msdc_ext::corr_pyramid_lookup", _corr_pyramid_lookup_backward, setup_context=_corr_pyramid_lookup_setup_context)
+
+
+def _corr_lookup_on_the_fly_setup_context(ctx, inputs, output):
+    left, right_pyramid, disparity, ctx.radius = inputs
+    ctx.save_for_backward(left, disparity, *right_pyramid)
+
+
+def _corr_lookup_on_the_fly_backward(ctx, grad):
+    need_left, need_levels, need_disparity = ctx.needs_input_grad[:3]
+    left, disparity, *right_pyramid = ctx.saved_tensors
+    scale = 1 / math.sqrt(left.shape[1])
+    grad_left = None
+    grad_levels = [None] * len(right_pyramid)
+    for l, right in enumerate(right_pyramid):
+        if not (need_left or need_levels[l]):
+            continue
+        # level l's correlation gradient [B, H, W1, W_l], one level at a time
+        widths = [right.shape[-1] if i == l else 0 for i in range(len(right_pyramid))]
+        level_grad = _ops._corr_pyramid_lookup_backward(grad, disparity, widths, ctx.radius)[l]
+        if need_left:
+            term = torch.einsum("bhxu,bchu->bchx", level_grad, right) * scale
+            grad_left = term if grad_left is None else grad_left + term
+        if need_levels[l]:
+            grad_levels[l] = torch.einsum("bhxu,bchx->bchu", level_grad, left) * scale
+    if need_left and grad_left is None:
+        grad_left = torch.zeros_like(left)
+    grad_disparity = _ops._corr_lookup_on_the_fly_disparity_backward(
+        grad, left, right_pyramid, disparity, ctx.radius) if need_disparity else None
+    return grad_left, grad_levels, grad_disparity, None
+
+
+torch.library.register_autograd(
+    "msdc_ext::corr_lookup_on_the_fly", _corr_lookup_on_the_fly_backward,
+    setup_context=_corr_lookup_on_the_fly_setup_context)
+
+
 # Autocast. These ops are bandwidth-bound and accumulate in float32 whatever their input dtype, so
 # under torch.autocast they take their inputs as they come: bf16/fp16 features stay bf16/fp16.
 # Only inputs of mixed floating dtypes (say a bf16 conv output next to an fp32 tensor) are promoted
@@ -479,3 +706,35 @@ def _register_autocast_lower_precision(name):
 
 
 _register_autocast_lower_precision("concat_volume_conv3d")
+
+
+# The lookups take their correlations or features as they come, as the volumes do; mixed dtypes among them are
+# promoted to a common one, and the disparity follows in that dtype's accumulation type.
+def _register_autocast_lookup(name, disparity_index):
+    op = getattr(_ops, name).default
+
+    def make_kernel(autocast_key):
+        def kernel(_keyset, *args):
+            features = [t for i, a in enumerate(args) if i != disparity_index
+                        for t in (a if isinstance(a, (list, tuple)) else [a]) if isinstance(t, Tensor)]
+            common = functools.reduce(torch.promote_types, [t.dtype for t in features])
+
+            def cast(i, a):
+                if i == disparity_index:
+                    return a.to(_accumulation_dtype(common))
+                if isinstance(a, (list, tuple)):
+                    return [t.to(common) for t in a]
+                return a.to(common) if isinstance(a, Tensor) else a
+
+            with torch._C._ExcludeDispatchKeyGuard(torch._C.DispatchKeySet(autocast_key)):
+                return op(*(cast(i, a) for i, a in enumerate(args)))
+
+        return kernel
+
+    for key_name in ("AutocastCPU", "AutocastCUDA"):
+        _autocast_library.impl(name, make_kernel(getattr(torch._C.DispatchKey, key_name)), key_name,
+                               with_keyset=True)
+
+
+_register_autocast_lookup("corr_pyramid_lookup", 1)
+_register_autocast_lookup("corr_lookup_on_the_fly", 2)

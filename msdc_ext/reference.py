@@ -5,7 +5,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 __all__ = ["cost_volume_loop", "cost_volume", "gwc_volume_loop", "correlation_volume_loop", "soft_argmin",
-           "upsample_soft_argmin", "concat_volume_conv3d"]
+           "upsample_soft_argmin", "concat_volume_conv3d", "corr_pyramid_lookup", "corr_lookup_on_the_fly"]
 
 
 def cost_volume_loop(left: Tensor, right: Tensor, max_disp: int, *, mask_left: bool = True) -> Tensor:
@@ -70,3 +70,33 @@ def concat_volume_conv3d(left: Tensor, right: Tensor, weight: Tensor, max_disp: 
                          mask_left: bool = True) -> Tensor:
     """The volume, then the conv: what a PSMNet-style network's first 3D layer does."""
     return F.conv3d(cost_volume(left, right, max_disp, mask_left=mask_left), weight, stride=stride, padding=1)
+
+
+def corr_pyramid_lookup(pyramid: list, disparity: Tensor, radius: int) -> Tensor:
+    """RAFT-Stereo's CorrBlock1D lookup: for each level, grid_sample of the [B*H*W1, 1, 1, W_l] rows at
+    (x - d) / 2**l + dx, dx = -r..r, with zero padding and align_corners=True; the levels concatenated."""
+    B, _, H, W1 = disparity.shape
+    columns = torch.arange(W1, dtype=disparity.dtype, device=disparity.device)
+    coords = (columns - disparity).reshape(B * H * W1, 1, 1, 1)  # RAFT-Stereo's coords1 = x - d
+    dx = torch.linspace(-radius, radius, 2 * radius + 1, dtype=disparity.dtype, device=disparity.device)
+    samples = []
+    for level_index, level in enumerate(pyramid):
+        width = level.shape[-1]
+        if width == 0:  # a level pooled away: nothing to read
+            samples.append(level.new_zeros(B, H, W1, 2 * radius + 1))
+            continue
+        # one zero column more: a width of 1 can then be normalized, and zero padding reads the same
+        rows = F.pad(level.reshape(B * H * W1, 1, 1, width), (0, 1))
+        x0 = dx.view(2 * radius + 1, 1) + coords / 2**level_index
+        grid = torch.cat([2 * x0 / width - 1, torch.zeros_like(x0)], dim=-1).to(level.dtype)
+        sampled = F.grid_sample(rows, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+        samples.append(sampled.view(B, H, W1, 2 * radius + 1))
+    return torch.cat(samples, dim=-1).permute(0, 3, 1, 2)
+
+
+def corr_lookup_on_the_fly(left: Tensor, right_pyramid: list, disparity: Tensor, radius: int) -> Tensor:
+    """The lookup of the correlation pyramid that left and the pooled right features make (RAFT-Stereo's
+    CorrBlock1D.corr at each level)."""
+    scale = left.shape[1] ** -0.5
+    pyramid = [torch.einsum("bchx,bchu->bhxu", left, right) * scale for right in right_pyramid]
+    return corr_pyramid_lookup(pyramid, disparity, radius)

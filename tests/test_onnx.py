@@ -69,6 +69,36 @@ OPS = {
 }
 
 
+class Lookup(torch.nn.Module):
+    def __init__(self, on_the_fly):
+        super().__init__()
+        self.on_the_fly = on_the_fly
+
+    def forward(self, left, right, disparity):
+        if self.on_the_fly:
+            return msdc_ext.corr_lookup_on_the_fly(left, msdc_ext.feature_pyramid_1d(right, 4), disparity, 4)
+        return msdc_ext.corr_pyramid_lookup(msdc_ext.corr_pyramid_1d(left, right, 4), disparity, 4)
+
+
+@pytest.mark.parametrize("on_the_fly", [False, True], ids=["stored", "on_the_fly"])
+def test_the_lookups_export_with_their_pyramids(tmp_path, on_the_fly):
+    """RAFT-Stereo's lookup: positions past the rows read zero and a NaN disparity samples NaN, at any size."""
+    def inputs(batch, height, width):
+        disparity = torch.rand(batch, 1, height, width) * (width + 12) - 6
+        disparity[0, 0, 0, :2] = torch.tensor([float("nan"), 1e9])
+        return torch.randn(batch, 8, height, width), torch.randn(batch, 8, height, width), disparity
+
+    model = Lookup(on_the_fly)
+    example = inputs(2, 5, 40)
+    assert_standard(msdc_ext.onnx.export(model, example, tmp_path / "lookup.onnx"))
+    for args in (example, inputs(3, 4, 57)):
+        got = run_onnx(tmp_path / "lookup.onnx", args)
+        want = model(*args)
+        assert torch.equal(got.isnan(), want.isnan()) and got.isnan().any()
+        scale = want.nan_to_num().abs().max()
+        torch.testing.assert_close(got.nan_to_num(), want.nan_to_num(), rtol=0, atol=1e-4 * scale)
+
+
 @pytest.mark.parametrize("name", OPS)
 def test_each_op_exports_and_matches_at_any_size(tmp_path, name):
     model, shapes = OPS[name]

@@ -1,0 +1,229 @@
+#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+#include <ATen/OpMathType.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <cmath>
+#include <limits>
+#include <vector>
+
+#include "../corr_lookup.h"
+
+namespace msdc_ext {
+namespace {
+
+// The window taps of one (pixel, level): TapValue(tap) for each tap inside [0, width), zero outside.
+template <typename acc_t, typename TapValue>
+void window_taps(const LookupWindow<acc_t>& window, int64_t count, int64_t width, TapValue value, acc_t* taps) {
+  for (int64_t j = 0; j < count; ++j) {
+    const int64_t tap = window.start + j;
+    taps[j] = tap >= 0 && tap < width ? value(tap) : acc_t(0);
+  }
+}
+
+// One pixel per work item. Taps(pixel (b, h, x), level, window, taps) fills the 2r + 2 window taps; the forward
+// writes the 2r + 1 samples of every level, the disparity gradient sums grad * d sample / d disparity over them.
+template <typename scalar_t, typename Taps>
+void lookup_pixels(
+    const LookupShape& s, const at::opmath_type<scalar_t>* disparity, const int64_t* widths, Taps taps_of,
+    scalar_t* out, const scalar_t* grad, at::opmath_type<scalar_t>* grad_disparity) {
+  using acc_t = at::opmath_type<scalar_t>;
+  const int64_t samples = s.samples(), plane = s.H * s.W1;
+  const acc_t nan = std::numeric_limits<acc_t>::quiet_NaN();
+  at::parallel_for(0, s.B * plane, 64, [&](int64_t begin, int64_t end) {
+    std::vector<acc_t> taps(samples + 1);
+    for (int64_t pixel = begin; pixel < end; ++pixel) {
+      const int64_t x = pixel % s.W1, b = pixel / plane, in_plane = pixel % plane;
+      acc_t slope = 0;  // the disparity gradient
+      for (int64_t l = 0; l < s.levels; ++l) {
+        const auto window = lookup_window<acc_t>(x, disparity[pixel], l, s.radius, widths[l]);
+        taps_of(pixel, l, window, taps.data());
+        const int64_t channel = (b * s.levels + l) * samples;
+        acc_t sum = 0;
+        for (int64_t k = 0; k < samples; ++k) {
+          const int64_t at = (channel + k) * plane + in_plane;
+          if (out != nullptr) {
+            out[at] =
+                window.nan ? scalar_t(nan) : scalar_t((acc_t(1) - window.frac) * taps[k] + window.frac * taps[k + 1]);
+          } else {
+            sum += acc_t(grad[at]) * (taps[k + 1] - taps[k]);
+          }
+        }
+        slope = window.nan ? nan : slope - sum / acc_t(int64_t(1) << l);  // d center / d disparity = -1 / 2^l
+      }
+      if (grad_disparity != nullptr) grad_disparity[pixel] = slope;
+    }
+  });
+}
+
+// The taps of the stored pyramid: a contiguous row of each level per pixel.
+template <typename scalar_t>
+struct StoredTaps {
+  const scalar_t* const* levels;
+  const int64_t* widths;
+  int64_t radius;
+  template <typename acc_t>
+  void operator()(int64_t pixel, int64_t l, const LookupWindow<acc_t>& window, acc_t* taps) const {
+    const scalar_t* row = levels[l] + pixel * widths[l];
+    window_taps<acc_t>(window, 2 * radius + 2, widths[l], [&](int64_t tap) { return acc_t(row[tap]); }, taps);
+  }
+};
+
+// The taps computed from the features: scale * sum_c left[c, x] * right_l[c, tap].
+template <typename scalar_t>
+struct FeatureTaps {
+  const scalar_t* left;
+  const scalar_t* const* levels;
+  const int64_t* widths;
+  int64_t C, H, W1, radius;
+  at::opmath_type<scalar_t> scale;
+  template <typename acc_t>
+  void operator()(int64_t pixel, int64_t l, const LookupWindow<acc_t>& window, acc_t* taps) const {
+    const int64_t x = pixel % W1, h = (pixel / W1) % H, b = pixel / (H * W1), width = widths[l];
+    const scalar_t* left_column = left + b * C * H * W1 + h * W1 + x;
+    const scalar_t* right_row = levels[l] + b * C * H * width + h * width;
+    window_taps<acc_t>(
+        window, 2 * radius + 2, width,
+        [&](int64_t tap) {
+          acc_t dot = 0;
+          for (int64_t c = 0; c < C; ++c) dot += acc_t(left_column[c * H * W1]) * acc_t(right_row[c * H * width + tap]);
+          return scale * dot;
+        },
+        taps);
+  }
+};
+
+struct Levels {
+  std::vector<at::Tensor> tensors;  // contiguous
+  std::vector<int64_t> widths;
+};
+
+Levels contiguous_levels(const at::TensorList levels) {
+  Levels result;
+  for (const auto& level : levels) {
+    result.tensors.push_back(level.contiguous());
+    result.widths.push_back(level.size(3));
+  }
+  return result;
+}
+
+template <typename scalar_t>
+std::vector<const scalar_t*> level_pointers(const Levels& levels) {
+  std::vector<const scalar_t*> pointers;
+  for (const auto& level : levels.tensors) pointers.push_back(level.const_data_ptr<scalar_t>());
+  return pointers;
+}
+
+// Runs the stored (left undefined) or on-the-fly lookup: the samples (grad undefined) or the disparity gradient.
+at::Tensor run_lookup(
+    const LookupShape& s, const at::Tensor& left_in, const at::TensorList levels_in, const at::Tensor& disparity_in,
+    const at::Tensor& grad_in) {
+  const Levels levels = contiguous_levels(levels_in);
+  const at::Tensor disparity = disparity_in.contiguous();
+  const bool forward = !grad_in.defined();
+  const at::Tensor grad = forward ? grad_in : grad_in.contiguous();
+  const at::Tensor left = left_in.defined() ? left_in.contiguous() : left_in;
+  at::Tensor result = forward ? at::empty({s.B, s.levels * s.samples(), s.H, s.W1}, levels.tensors[0].options())
+                              : at::empty_like(disparity);
+  if (result.numel() == 0) return result;
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, levels.tensors[0].scalar_type(), "corr_lookup_cpu", [&] {
+    using acc_t = at::opmath_type<scalar_t>;
+    const auto pointers = level_pointers<scalar_t>(levels);
+    scalar_t* out = forward ? result.data_ptr<scalar_t>() : nullptr;
+    const scalar_t* g = forward ? nullptr : grad.const_data_ptr<scalar_t>();
+    acc_t* grad_disparity = forward ? nullptr : result.data_ptr<acc_t>();
+    const acc_t* d = disparity.const_data_ptr<acc_t>();
+    if (left.defined()) {
+      const int64_t C = left.size(1);
+      const FeatureTaps<scalar_t> taps{
+          left.const_data_ptr<scalar_t>(), pointers.data(), levels.widths.data(), C, s.H, s.W1, s.radius,
+          acc_t(1) / std::sqrt(acc_t(C))};
+      lookup_pixels<scalar_t>(s, d, levels.widths.data(), taps, out, g, grad_disparity);
+    } else {
+      const StoredTaps<scalar_t> taps{pointers.data(), levels.widths.data(), s.radius};
+      lookup_pixels<scalar_t>(s, d, levels.widths.data(), taps, out, g, grad_disparity);
+    }
+  });
+  return result;
+}
+
+at::Tensor corr_pyramid_lookup_forward_kernel(
+    const at::TensorList pyramid, const at::Tensor& disparity, int64_t radius) {
+  const auto s = check_corr_pyramid_lookup(pyramid, disparity, radius);
+  TORCH_CHECK(pyramid[0].is_cpu(), "pyramid must be on the CPU for the CPU kernel");
+  return run_lookup(s, at::Tensor(), pyramid, disparity, at::Tensor());
+}
+
+at::Tensor corr_pyramid_lookup_disparity_backward_kernel(
+    const at::Tensor& grad, const at::TensorList pyramid, const at::Tensor& disparity, int64_t radius) {
+  const auto s = check_corr_pyramid_lookup(pyramid, disparity, radius);
+  check_lookup_grad(grad, disparity, s);
+  TORCH_CHECK(grad.scalar_type() == pyramid[0].scalar_type(), "grad must have the pyramid's dtype");
+  return run_lookup(s, at::Tensor(), pyramid, disparity, grad);
+}
+
+at::Tensor corr_lookup_on_the_fly_forward_kernel(
+    const at::Tensor& left, const at::TensorList right_pyramid, const at::Tensor& disparity, int64_t radius) {
+  const auto s = check_corr_lookup_on_the_fly(left, right_pyramid, disparity, radius);
+  TORCH_CHECK(left.is_cpu(), "left must be on the CPU for the CPU kernel");
+  return run_lookup(s, left, right_pyramid, disparity, at::Tensor());
+}
+
+at::Tensor corr_lookup_on_the_fly_disparity_backward_kernel(
+    const at::Tensor& grad, const at::Tensor& left, const at::TensorList right_pyramid, const at::Tensor& disparity,
+    int64_t radius) {
+  const auto s = check_corr_lookup_on_the_fly(left, right_pyramid, disparity, radius);
+  check_lookup_grad(grad, disparity, s);
+  TORCH_CHECK(grad.scalar_type() == left.scalar_type(), "grad must have left's dtype");
+  return run_lookup(s, left, right_pyramid, disparity, grad);
+}
+
+// Level l's gradient, one row (b, h, x) per work item: a gather of the pixel's own 2r + 1 sample gradients (each
+// level row is read by its pixel alone), so no two items write one element.
+std::vector<at::Tensor> corr_pyramid_lookup_backward_kernel(
+    const at::Tensor& grad_in, const at::Tensor& disparity_in, at::IntArrayRef widths, int64_t radius) {
+  const auto s = check_lookup_levels_backward(grad_in, disparity_in, widths, radius);
+  TORCH_CHECK(grad_in.is_cpu(), "grad must be on the CPU for the CPU kernel");
+  auto grads = lookup_level_gradients(grad_in, s, widths);
+  const at::Tensor grad = grad_in.contiguous(), disparity = disparity_in.contiguous();
+  const int64_t samples = s.samples(), plane = s.H * s.W1;
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, grad.scalar_type(), "corr_lookup_backward_cpu", [&] {
+    using acc_t = at::opmath_type<scalar_t>;
+    const scalar_t* g = grad.const_data_ptr<scalar_t>();
+    const acc_t* d = disparity.const_data_ptr<acc_t>();
+    for (int64_t l = 0; l < s.levels; ++l) {
+      const int64_t width = widths[l];
+      if (grads[l].numel() == 0) continue;
+      scalar_t* out = grads[l].data_ptr<scalar_t>();
+      at::parallel_for(0, s.B * plane, 16, [&](int64_t begin, int64_t end) {
+        for (int64_t pixel = begin; pixel < end; ++pixel) {
+          const int64_t x = pixel % s.W1, b = pixel / plane, in_plane = pixel % plane;
+          const auto window = lookup_window<acc_t>(x, d[pixel], l, s.radius, width);
+          const scalar_t* g_pixel = g + (b * s.levels + l) * samples * plane + in_plane;
+          const auto sample_grad = [&](int64_t k) { return acc_t(g_pixel[k * plane]); };
+          scalar_t* row = out + pixel * width;
+          for (int64_t u = 0; u < width; ++u) {
+            const int64_t j = u - window.start;
+            row[u] = window.nan || j < 0 || j > samples
+                         ? scalar_t(0)
+                         : scalar_t(lookup_tap_gradient(j, samples, window.frac, sample_grad));
+          }
+        }
+      });
+    }
+  });
+  return grads;
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(msdc_ext, CPU, m) {
+  m.impl("corr_pyramid_lookup", &corr_pyramid_lookup_forward_kernel);
+  m.impl("_corr_pyramid_lookup_backward", &corr_pyramid_lookup_backward_kernel);
+  m.impl("_corr_pyramid_lookup_disparity_backward", &corr_pyramid_lookup_disparity_backward_kernel);
+  m.impl("corr_lookup_on_the_fly", &corr_lookup_on_the_fly_forward_kernel);
+  m.impl("_corr_lookup_on_the_fly_disparity_backward", &corr_lookup_on_the_fly_disparity_backward_kernel);
+}
+
+}  // namespace msdc_ext
