@@ -4,7 +4,10 @@ block 3, its holes filled as the KITTI devkit does) on the held-out synthetic pa
 Middlebury Motorcycle pair (evaluation only; its ground truth covers occluded pixels too, and a row of
 its own scores the strip at the left edge whose match lies outside the right image, x < d).
 
-Writes a Markdown table and JSON of EPE, bad-1/2/3/5, D1 and the per-band figures, and one
+Then the shift test of `eval --shift-test` (natural photographs that are no training texture, each paired with
+itself shifted by d px): the network's median and mean signed error and >1 px per d, its sub-pixel bias.
+
+Writes a Markdown table and JSON of EPE, bad-1/2/3/5, D1 and the per-band figures and the shift test, and one
 picture: for Motorcycle and the first synthetic pair, the left image, the ground truth, ours,
 SGBM and both error maps (turbo disparity, jet error capped at 5 px, black = no ground truth).
 
@@ -24,7 +27,14 @@ from msdc_ext.arguments import MULTIPLE_OF_32, NON_NEGATIVE_INT, POSITIVE_INT
 from msdc_ext.data import io
 from msdc_ext.data.datasets import held_out_seed, make_dataset, motorcycle_pair
 from msdc_ext.data.synthetic import SyntheticConfig
-from msdc_ext.inference import BUNDLED_WEIGHTS, DEFAULT_WEIGHTS, DISPARITY_BANDS, load_network, predict_disparity
+from msdc_ext.inference import (
+    BUNDLED_WEIGHTS,
+    DEFAULT_WEIGHTS,
+    DISPARITY_BANDS,
+    load_network,
+    predict_disparity,
+    shift_test,
+)
 from msdc_ext.metrics import PooledMetrics, fill_holes
 from msdc_ext.runtime import resolve_amp, resolve_device
 
@@ -72,6 +82,12 @@ def markdown(rows):
         bands = [f"{m[k]['epe']:.2f}" if k in m else "–" for k in ("band_0_48", "band_48_96", "band_96_192")]
         lines.append(f"| {row['data']} | {row['method']} | {m['epe']:.3f} | {m['bad_1']:.2f} % | {m['bad_2']:.2f} % | "
                      f"{m['bad_3']:.2f} % | {m['bad_5']:.2f} % | {m['d1_all']:.2f} % | " + " | ".join(bands) + " |")
+    return "\n".join(lines)
+
+
+def shift_markdown(rows):
+    lines = ["| shift d px | median signed error px | mean signed error px | >1 px |", "|---:|---:|---:|---:|"]
+    lines += [f"| {row['d']:g} | {row['median']:+.3f} | {row['mean']:+.3f} | {row['bad_1']:.2f} % |" for row in rows]
     return "\n".join(lines)
 
 
@@ -127,16 +143,18 @@ def main():
                          "method": methods[method], "metrics": metrics.compute()})
         for line in markdown(rows[-len(pooled):]).splitlines()[2:]:
             print(line, flush=True)
+    shifts = shift_test(model, device, amp)
+    print(shift_markdown(shifts), flush=True)
     width = max(p.shape[1] for p in pictures)
     picture = np.concatenate([np.pad(p, ((0, 4), (0, width - p.shape[1]), (0, 0))) for p in pictures], axis=0)
     io.write_png(os.path.join(args.out, "accuracy.png"), picture)
     table = markdown(rows)
     with open(os.path.join(args.out, "accuracy.md"), "w") as f:
         f.write("Columns of accuracy.png: left, ground truth, MSDC-Net, SGBM, MSDC-Net error, SGBM error.\n\n"
-                f"{table}\n")
+                f"{table}\n\nMSDC-Net on shifted photographs (eval --shift-test):\n\n{shift_markdown(shifts)}\n")
     with open(os.path.join(args.out, "accuracy.json"), "w") as f:
         json.dump({"checkpoint": os.path.basename(args.checkpoint), "device": str(device), "amp": amp, "seed": seed,
-                   "seconds": seconds, "rows": rows}, f, indent=1)
+                   "seconds": seconds, "rows": rows, "shift_test": shifts}, f, indent=1)
     print(table)
 
 

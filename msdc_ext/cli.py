@@ -23,9 +23,24 @@ from .arguments import MULTIPLE_OF_32, NON_NEGATIVE_INT, POSITIVE_INT, OneLineEr
 from .checkpoint import describe_model
 from .config import TrainConfig, field_help
 from .data import io
-from .data.datasets import DATASETS, LABELLED_PIXELS, held_out_seed, make_dataset, motorcycle_pair
+from .data.datasets import (
+    DATASETS,
+    LABELLED_PIXELS,
+    SHIFT_TEST_DISPARITIES,
+    held_out_seed,
+    make_dataset,
+    motorcycle_pair,
+)
 from .data.synthetic import SyntheticConfig
-from .inference import BUNDLED_WEIGHTS, DEFAULT_WEIGHTS, DISPARITY_BANDS, evaluate, load_network, predict_disparity
+from .inference import (
+    BUNDLED_WEIGHTS,
+    DEFAULT_WEIGHTS,
+    DISPARITY_BANDS,
+    evaluate,
+    load_network,
+    predict_disparity,
+    shift_test,
+)
 from .metrics import disparity_metrics
 from .models import check_max_disp
 from .paper import INFERENCE_SECONDS
@@ -139,6 +154,10 @@ def evaluate_command(args):
     if args.dataset == "synthetic" and args.split != "val":
         raise ValueError(f"--split: the synthetic pairs' split must be val (held out; train is the training pairs), "
                          f"got {args.split!r}")
+    if args.shift_test:
+        return _shift_test(args, device, amp)
+    if args.shifts is not None:
+        raise ValueError("--shifts: the disparities of --shift-test, which was not given")
     model, config, trained_seeds = _load(args, device)
     seed = held_out_seed(trained_seeds, args.seed) if args.dataset == "synthetic" else 0
     synthetic = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp)
@@ -156,6 +175,22 @@ def evaluate_command(args):
     _print_metrics(f"{pairs}, {'all labelled' if args.occluded == 'occ' else 'visible'} pixels"
                    f"{_searching(model, config)}", metrics)
     print(json.dumps(metrics))
+
+
+def _shift_test(args, device, amp):
+    if args.dataset != "synthetic" or args.data_root:
+        raise ValueError(f"--shift-test scores shifted photographs, not --dataset {args.dataset} or a --data-root")
+    shifts = args.shifts or SHIFT_TEST_DISPARITIES
+    if any(not (0 < d < 400) for d in shifts):
+        raise ValueError(f"--shifts: expected disparities between 0 and 400 px, got {shifts}")
+    model, config, _ = _load(args, device)
+    metrics = shift_test(model, device, amp, shifts, progress=args.progress)
+    print(f"shift test: {', '.join(metrics[0]['photographs'])} shifted by d px{_searching(model, config)}; signed "
+          "error (pred - d) over their interiors")
+    for row in metrics:
+        print(f"  d {row['d']:g} px: median {row['median']:+.3f} px  mean {row['mean']:+.3f} px  "
+              f">1px {row['bad_1']:.2f} %  ({row['pixels']} px)")
+    print(json.dumps({"shift_test": metrics, "search_range": model.max_disp}))
 
 
 def demo(args):
@@ -411,6 +446,12 @@ def build_parser():
     sub.add_argument("--occluded", default="occ", choices=LABELLED_PIXELS,
                      help="synthetic and KITTI: occ scores every labelled pixel, occluded and out-of-frame ones "
                      "included; noc only those visible in both views")
+    sub.add_argument("--shift-test", action="store_true",
+                     help="instead of a dataset, natural photographs that are not training textures (the Motorcycle "
+                     "left view, scikit-image's retina), each paired with itself shifted by d px (bicubic): the median "
+                     "and mean signed error and >1 px over their interiors, per d (default: off)")
+    sub.add_argument("--shifts", type=positive_float, nargs="+", default=None, metavar="D",
+                     help="the shift test's disparities (default: " + " ".join(map(str, SHIFT_TEST_DISPARITIES)) + ")")
     sub.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="show a progress bar")
     sub.set_defaults(run=evaluate_command)
 

@@ -1,16 +1,18 @@
 """Inference: building MSDC-Net from a config, loading checkpoints, predicting disparity for
 images of any size, and evaluating on a dataset (Table 1 metrics, D1 and per-band figures)."""
+import math
 import os
 
 import torch
 
 from .checkpoint import describe_model, read_checkpoint, synthetic_seeds
+from .data.datasets import SHIFT_TEST_DISPARITIES, shift_test_photographs, shifted_pair
 from .metrics import PooledMetrics
 from .models import MSDCNet, crop_to, msdcnet_compact, msdcnet_small, pad_to_multiple
 from .runtime import autocast, progress_bar
 
 __all__ = ["MODEL_PRESETS", "DISPARITY_BANDS", "BUNDLED_WEIGHTS", "DEFAULT_WEIGHTS", "build_model", "load_checkpoint",
-           "load_network", "predict_disparity", "evaluate"]
+           "load_network", "predict_disparity", "evaluate", "shift_test"]
 
 # the shipped networks by name (msdc_ext/weights/WEIGHTS.md says how each was trained), and the one
 # that predict, eval and demo load unless told otherwise
@@ -92,3 +94,37 @@ def evaluate(model, dataset, device, max_disp, amp="none", limit=None, bands=DIS
         bar.close()
     model.train(was_training)
     return pooled.compute()
+
+
+def shift_test(model, device, amp="none", disparities=SHIFT_TEST_DISPARITIES, margin=32, progress=False):
+    """The network on pure horizontal shifts of natural photographs (data.datasets.shift_test_photographs):
+    for each disparity d, the signed error pred - d over the interior of every photograph (the left pixels
+    at least `margin` px inside the image and d + margin px from its left edge, whose match is in the right
+    view). A median that follows d is the sub-pixel locking of a coarse disparity grid. Returns one dict per d:
+    "d", "median" and "mean" signed error (px), "bad_1" (% of |error| > 1 px), "pixels", and "photographs"
+    (the same figures per photograph)."""
+    photographs = shift_test_photographs()
+    bar = progress_bar(len(disparities) * len(photographs), "shift test") if progress else None
+    rows = []
+    for d in disparities:
+        errors = {}
+        for name, image in photographs.items():
+            left, right = shifted_pair(image, d)
+            pred = predict_disparity(model, left[None].to(device), right[None].to(device), amp)[0].cpu()
+            _, width = pred.shape
+            first = int(math.ceil(d)) + margin
+            if first >= width - margin:
+                raise ValueError(f"disparities: {d} px leaves no interior in a {width} px wide photograph")
+            errors[name] = (pred[margin:-margin, first:width - margin] - d).flatten().double()
+            if bar is not None:
+                bar.update()
+        rows.append({"d": d, **_signed_error(torch.cat(list(errors.values()))),
+                     "photographs": {name: _signed_error(error) for name, error in errors.items()}})
+    if bar is not None:
+        bar.close()
+    return rows
+
+
+def _signed_error(error):
+    return {"median": error.median().item(), "mean": error.mean().item(),
+            "bad_1": 100 * (error.abs() > 1).double().mean().item(), "pixels": error.numel()}

@@ -382,3 +382,35 @@ def test_long_work_says_what_runs(capsys, tmp_path):
         cli.main(["train", "--help"])
     epilog = " ".join(capsys.readouterr().out.split())
     assert "When --steps is reached" in epilog and "exits with 130 (SIGINT) or 143 (SIGTERM)" in epilog
+
+
+def test_the_shift_test_reports_the_signed_error_per_disparity(capsys, tmp_path):
+    checkpoint = small_checkpoint(tmp_path / "s.pt")
+    cli.main(["eval", "--shift-test", "--checkpoint", checkpoint, "--shifts", "2", "7.5", "--no-progress",
+              "--device", "cpu"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith("shift test: motorcycle_left, retina shifted by d px")
+    assert re.fullmatch(r"  d 2 px: median [+-]\d+\.\d{3} px  mean [+-]\d+\.\d{3} px  >1px \d+\.\d\d %  "
+                        r"\(\d+ px\)", lines[1])
+    rows = json.loads(lines[-1])["shift_test"]
+    assert [row["d"] for row in rows] == [2.0, 7.5]
+    # 384x640 crops less a 32 px margin, and d + 32 px on the left
+    assert rows[0]["photographs"]["retina"]["pixels"] == (384 - 64) * (640 - 32 - 34)
+    assert rows[1]["pixels"] == 2 * (384 - 64) * (640 - 32 - 40)
+    for argv, message in ((["--shifts", "2"], "--shifts: the disparities of --shift-test, which was not given"),
+                          (["--shift-test", "--dataset", "kitti2015"], "--shift-test scores shifted photographs"),
+                          (["--shift-test", "--shifts", "500"], "--shifts: expected disparities between 0 and 400")):
+        assert message in run_error(capsys, ["eval", "--checkpoint", checkpoint, *argv])
+
+
+def test_the_shifted_pairs_are_exact_for_whole_disparities_and_cubic_between():
+    from msdc_ext.data.datasets import shift_test_photographs, shifted_pair
+
+    photographs = shift_test_photographs(64, 96)
+    assert list(photographs) == ["motorcycle_left", "retina"]
+    image = photographs["retina"]
+    left, right = shifted_pair(image, 7)
+    assert torch.equal(left, image) and torch.equal(right[..., :-7], image[..., 7:])
+    ramp = torch.linspace(0, 0.9, 96).expand(3, 64, 96).contiguous()  # cubic convolution keeps a linear ramp
+    _, shifted = shifted_pair(ramp, 7.5)
+    torch.testing.assert_close(shifted[..., :-9], ramp[..., :-9] + 7.5 * 0.9 / 95, rtol=0, atol=1e-6)

@@ -25,7 +25,7 @@ from .transforms import horizontal_flip_swap
 
 __all__ = ["SceneFlow", "KITTI2012", "KITTI2015", "Middlebury2014", "Synthetic", "DATASETS", "PAIRS_PER_SEED",
            "LABELLED_PIXELS", "check_occluded", "make_dataset", "held_out_seed", "check_held_out_is_new",
-           "motorcycle_pair"]
+           "motorcycle_pair", "SHIFT_TEST_DISPARITIES", "shift_test_photographs", "shifted_pair"]
 
 # synthetic pair i of seed s is rendered from s * PAIRS_PER_SEED + i, and seed s's held-out pairs are
 # seed s + 1's first ones: a training set must stay below this size
@@ -323,3 +323,38 @@ def motorcycle_pair():
     left, right, disparity = skimage.data.stereo_motorcycle()
     valid = np.isfinite(disparity) & (disparity > 0)
     return _sample(io.image_tensor(left), io.image_tensor(right), np.where(valid, disparity, 0), valid)
+
+
+# The shift test: pure horizontal shifts of natural photographs that are not training textures, at whole and
+# fractional disparities over the trained range, where a network's sub-pixel bias shows as a median error.
+SHIFT_TEST_DISPARITIES = (2, 7, 7.5, 20, 48.25, 90, 150)
+
+
+def shift_test_photographs(height=384, width=640):
+    """{name: [3, height, width]} centre crops of the photographs of the shift test: the Middlebury Motorcycle left
+    view and scikit-image's retina photograph, neither among the synthetic pairs' textures (evaluation only)."""
+    import skimage.data
+
+    photographs = {"motorcycle_left": skimage.data.stereo_motorcycle()[0], "retina": skimage.data.retina()}
+    crops = {}
+    for name, image in photographs.items():
+        full_height, full_width = image.shape[:2]
+        if full_height < height or full_width < width:
+            raise ValueError(f"the shift test's photograph {name} is {full_width}x{full_height}, smaller than the "
+                             f"asked {width}x{height} (WxH)")
+        top, left = (full_height - height) // 2, (full_width - width) // 2
+        crops[name] = io.image_tensor(np.ascontiguousarray(image[top:top + height, left:left + width, :3]))
+    return crops
+
+
+def shifted_pair(image, disparity):
+    """(left, right) for a disparity of `disparity` px everywhere: left is `image` [3, H, W] and right(x) =
+    left(x + d), bicubic between pixels (exact for a whole d; the right view's last d columns repeat the border),
+    so that every left pixel x >= d matches x - d."""
+    _, height, width = image.shape
+    x = (torch.arange(width, dtype=torch.float64) + disparity) / (width - 1) * 2 - 1
+    y = torch.arange(height, dtype=torch.float64) / (height - 1) * 2 - 1
+    grid = torch.stack([x[None, :].expand(height, width), y[:, None].expand(height, width)], dim=-1)
+    right = torch.nn.functional.grid_sample(image[None].double(), grid[None], mode="bicubic", padding_mode="border",
+                                            align_corners=True)[0]
+    return image, right.float().clamp(0, 1)
