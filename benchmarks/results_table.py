@@ -4,7 +4,8 @@
     python benchmarks/results_table.py --check   # exit 1 if RESULTS.md differs from what this would write
 
 Each JSON file holds one run: {"card", "torch", "cuda", "date", "commit", "command", "note" (optional), "kind",
-"results"}. "results" is a list of rows: bench_ops.py's for kind "ops", benchmarks/accuracy.py's for "accuracy", and
+"results"}. "results" is a list of rows: bench_ops.py's for kind "ops", benchmarks/accuracy.py's for "accuracy", `eval
+--shift-test`'s for "shift_test", and
 for "gwc_timing", "train_step", "op_share", "ddp", "data_stream" and "training_stability" the small rows the
 renderers below read. For kinds "ablation" and "data_ablation" it is the table.json that `python -m msdc_ext
 ablation` writes (the architecture study and the data study), rendered by that command's own
@@ -29,6 +30,7 @@ bash benchmarks/gpu_suite.sh build test bench sanitize            # on a GPU mac
 bash benchmarks/gpu_suite.sh build timing                         # gwc_volume's time split (bench_gwc_timing.py)
 python benchmarks/bench_train.py --json train.json                # the MSDC-Net training step, configs a-j
 python benchmarks/bench_synthetic.py --workers 0 2                # the synthetic training stream, pairs/s
+python -m msdc_ext eval --shift-test                              # the weights' sub-pixel bias
 python -m msdc_ext ablation --width compact --time-limit 3600 --crop 128 256 --batch-size 4 --workers 0  # Table 1
 python benchmarks/results_table.py                                # then rewrite this page
 ```
@@ -218,6 +220,14 @@ def accuracy_detail(src):
                    band(r["metrics"], "band_96_192")] for r in src["results"]])
 
 
+def shift_test_detail(src):
+    names = list(src["results"][0]["photographs"])
+    return table(["shift d px", "median signed error px", "mean signed error px", ">1 px",
+                  *(f"median, {name}" for name in names)],
+                 [[f"{r['d']:g}", f"{r['median']:+.3f}", f"{r['mean']:+.3f}", f"{r['bad_1']:.2f} %",
+                   *(f"{r['photographs'][name]['median']:+.3f}" for name in names)] for r in src["results"]])
+
+
 def ablation_detail(src):
     from msdc_ext.ablation import markdown_table  # the table `python -m msdc_ext ablation` prints
 
@@ -225,6 +235,7 @@ def ablation_detail(src):
 
 
 SECTIONS = [("accuracy", "Accuracy against classical stereo", accuracy_detail),
+            ("shift_test", "Sub-pixel bias: photographs shifted by d px (eval --shift-test)", shift_test_detail),
             ("ablation", "The paper's Table 1: the four variants trained alike", ablation_detail),
             ("data_ablation", "Training data: each realism and augmentation change left out", ablation_detail),
             ("ops", "Every implementation", ops_detail), ("gwc_timing", "gwc_volume's time split", gwc_detail),
