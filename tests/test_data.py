@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from msdc_ext.data import datasets, io, transforms
-from msdc_ext.data.synthetic import SyntheticConfig, render_stereo_pair
+from msdc_ext.data import datasets, io, synthetic, transforms
+from msdc_ext.data.synthetic import SyntheticConfig, render_stereo_pair, render_stereo_pairs
 
 
 def test_pfm_round_trip_grey_and_colour(tmp_path):
@@ -382,3 +382,87 @@ def test_synthetic_disparities_cover_the_range():
     disparities = torch.cat([render_stereo_pair(seed, config)["disparity"][render_stereo_pair(seed, config)["valid"]]
                              for seed in range(4)])
     assert (disparities >= 48).float().mean() > 0.15 and (disparities < 48).float().mean() > 0.15
+
+
+GEOMETRY = ("disparity", "right_disparity")
+MASKS = ("occluded", "out_of_frame", "valid", "right_valid")
+
+
+def assert_same_scenes(batch, seeds, config, mask_slack=0):
+    """Each pair of the batch has the disparities of render_stereo_pair(seed) to 1e-4 px and its masks, but for
+    at most `mask_slack` of the pixels (those that float rounding moves across a mask's edge)."""
+    for i, seed in enumerate(seeds):
+        single = render_stereo_pair(seed, config)
+        for key in GEOMETRY:
+            torch.testing.assert_close(batch[key][i].cpu(), single[key], rtol=0, atol=1e-4)
+        for key in MASKS:
+            assert (batch[key][i].cpu() != single[key]).float().mean() <= mask_slack, (seed, key)
+
+
+@pytest.mark.parametrize("config", [SyntheticConfig(height=64, width=128, max_disp=64),
+                                    SyntheticConfig(height=96, width=160, max_disp=96, objects=(6, 9), thin_prob=0.5,
+                                                    curved_prob=0.9)], ids=["small", "crowded"])
+def test_batched_rendering_draws_the_scenes_of_render_stereo_pair(config):
+    """On the CPU the batched renderer's geometry is render_stereo_pair's bit for bit, and so are its images but
+    for the sensor noise, which it draws on the device."""
+    seeds = list(range(24))
+    batch = render_stereo_pairs(seeds, config)
+    assert batch["left"].shape == (24, 3, config.height, config.width) and batch["valid"].dtype == torch.bool
+    for i, seed in enumerate(seeds):
+        single = render_stereo_pair(seed, config)
+        assert all(torch.equal(batch[key][i], single[key]) for key in GEOMETRY + MASKS), seed
+    assert_same_scenes(batch, seeds, config)
+    kinds = {layer.kind for seed in seeds for layer in synthetic._make_layers(torch.Generator().manual_seed(seed),
+                                                                              config, paint=False)}
+    assert kinds == {"background", "ground", "ellipse", "rectangle", "bar", "lattice", "polygon", "blob"}
+
+
+def test_batched_images_differ_from_render_stereo_pair_only_by_the_sensor_noise(monkeypatch):
+    original = synthetic._draw_camera
+
+    def without_noise(g):  # the same draws, the noise scaled to nothing
+        gain, gamma, blur, read, shot = original(g)
+        return gain, gamma, blur, 0.0, 0.0
+
+    monkeypatch.setattr(synthetic, "_draw_camera", without_noise)
+    config = SyntheticConfig(height=64, width=128, max_disp=64)
+    batch = render_stereo_pairs(range(16), config)
+    for seed in range(16):
+        single = render_stereo_pair(seed, config)
+        for view in ("left", "right"):
+            torch.testing.assert_close(batch[view][seed], single[view], rtol=0, atol=1e-5)
+
+
+def image_statistics(images):
+    """Per-channel mean, standard deviation and mean gradient magnitude of images [N, 3, H, W]."""
+    rows, columns = images[..., 1:, 1:] - images[..., :-1, 1:], images[..., 1:, 1:] - images[..., 1:, :-1]
+    gradient = rows.square() + columns.square()
+    return torch.stack([images.mean((0, 2, 3)), images.std((0, 2, 3)), gradient.sqrt().mean((0, 2, 3))])
+
+
+def test_batched_images_match_render_stereo_pair_in_distribution():
+    """256 pairs with the sensor noise on: per-channel mean, standard deviation and mean gradient magnitude within
+    2 % of render_stereo_pair's."""
+    config = SyntheticConfig(height=48, width=96, max_disp=48)
+    seeds = list(range(256))
+    batch = torch.cat([render_stereo_pairs(seeds[i:i + 64], config)["left"] for i in range(0, 256, 64)])
+    single = torch.stack([render_stereo_pair(seed, config)["left"] for seed in seeds])
+    ours, theirs = image_statistics(batch), image_statistics(single)
+    assert ((ours - theirs).abs() / theirs).max() < 0.02, (ours, theirs)
+    assert not torch.equal(batch, single)  # the noise is the device's own
+
+
+def test_a_batched_pair_is_fixed_by_its_seed_alone():
+    config = SyntheticConfig(height=48, width=96, max_disp=48)
+    alone, among = render_stereo_pairs([11], config), render_stereo_pairs([3, 11, 5], config)
+    assert all(torch.equal(alone[key][0], among[key][1]) for key in alone)
+    with pytest.raises(ValueError, match="seeds must name at least one pair"):
+        render_stereo_pairs([], config)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_batched_rendering_on_cuda_matches_the_cpu_scenes():
+    config = SyntheticConfig(height=256, width=512, max_disp=192)
+    seeds = list(range(32))
+    assert_same_scenes(render_stereo_pairs(seeds, config, device="cuda"), seeds, config, mask_slack=1e-4)

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-__all__ = ["SyntheticConfig", "render_stereo_pair", "NATURAL_TEXTURES"]
+__all__ = ["SyntheticConfig", "render_stereo_pair", "render_stereo_pairs", "NATURAL_TEXTURES"]
 
 # scikit-image's bundled photographs used as textures. The stereo_motorcycle pair is excluded: it
 # is the evaluation set.
@@ -75,56 +75,95 @@ def _uniform(g, lo, hi):
     return lo + (hi - lo) * torch.rand((), generator=g).item()
 
 
-def _natural_texture(name):
-    if name not in _natural_cache:
+def _natural_texture(name, device="cpu"):
+    key = (name, str(device))
+    if key not in _natural_cache:
         import skimage.data
 
         image = torch.from_numpy(getattr(skimage.data, name)()).float() / 255.0
         image = image[..., None].expand(*image.shape, 3) if image.ndim == 2 else image[..., :3]
-        _natural_cache[name] = image.permute(2, 0, 1).contiguous()
-    return _natural_cache[name]
+        _natural_cache[key] = image.permute(2, 0, 1).contiguous().to(device)
+    return _natural_cache[key]
 
 
-def _noise_texture(g, height, width):
+# A texture is drawn and painted apart: the draws take the per-seed generator's numbers in a fixed order (on the
+# CPU, cheap), the painting turns them into the [3, h, w] image on any device. render_stereo_pair paints at once.
+_TEXTURE_SIZE = (144, 288)
+
+
+class _TextureRecipe:
+    """A texture's kind and random draws; `shape` is its [3, h, w] before it is painted."""
+
+    def __init__(self, kind, draws, shape):
+        self.kind, self.draws, self.shape = kind, draws, shape
+
+    def paint(self, device="cpu"):
+        if self.kind == "natural":
+            return _natural_texture(self.draws, device)
+        return _PAINTERS[self.kind](self.draws, *self.shape[1:], device)
+
+
+def _draw_noise(g, height, width):
     """Multi-octave value noise, coloured by a random 3x3 mix; sometimes with stripes."""
-    octaves = torch.zeros(3, height, width)
+    grids, amplitudes = [], []
     amplitude, cells = 1.0, _uniform(g, 2, 8)
     for _ in range(5):
-        grid = torch.rand(1, 3, max(2, int(cells * height / width)), max(2, int(cells)), generator=g)
-        octaves += amplitude * F.interpolate(grid, size=(height, width), mode="bilinear", align_corners=False)[0]
+        grids.append(torch.rand(1, 3, max(2, int(cells * height / width)), max(2, int(cells)), generator=g))
+        amplitudes.append(amplitude)
         amplitude *= _uniform(g, 0.45, 0.75)
         cells *= 2
-    if torch.rand((), generator=g).item() < 0.25:
-        period, angle = _uniform(g, 4, 40), _uniform(g, 0, math.pi)
-        y, x = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
-        octaves += torch.sin((x * math.cos(angle) + y * math.sin(angle)) * 2 * math.pi / period)
+    stripes = (_uniform(g, 4, 40), _uniform(g, 0, math.pi)) if torch.rand((), generator=g).item() < 0.25 else None
     mix = torch.rand(3, 3, generator=g) + torch.eye(3) * _uniform(g, 0, 2)
-    texture = torch.einsum("ij,jhw->ihw", mix, octaves)
+    return grids, amplitudes, stripes, mix
+
+
+def _paint_noise(draws, height, width, device):
+    grids, amplitudes, stripes, mix = draws
+    octaves = torch.zeros(3, height, width, device=device)
+    for grid, amplitude in zip(grids, amplitudes):
+        octaves += amplitude * F.interpolate(grid.to(device), size=(height, width), mode="bilinear",
+                                             align_corners=False)[0]
+    if stripes is not None:
+        period, angle = stripes
+        y, x = torch.meshgrid(torch.arange(height, device=device), torch.arange(width, device=device), indexing="ij")
+        octaves += torch.sin((x * math.cos(angle) + y * math.sin(angle)) * 2 * math.pi / period)
+    texture = torch.einsum("ij,jhw->ihw", mix.to(device), octaves)
     low, high = texture.amin(), texture.amax()
     return (texture - low) / (high - low + 1e-6)
 
 
-def _flat_texture(g, height, width):
+def _draw_flat(g, height, width):
     """A nearly uniform colour with a faint large-scale gradient: the untextured walls and sky
     where only the context can tell the disparity."""
     colour = torch.rand(3, 1, 1, generator=g) * 0.8 + 0.1
-    y, x = torch.meshgrid(torch.linspace(-1, 1, height), torch.linspace(-1, 1, width), indexing="ij")
     slope = (torch.rand(2, generator=g) * 2 - 1) * 0.05
-    faint = 0.01 * F.interpolate(torch.rand(1, 1, 4, 8, generator=g), size=(height, width), mode="bilinear",
-                                 align_corners=False)[0]
+    return colour, slope, torch.rand(1, 1, 4, 8, generator=g)
+
+
+def _paint_flat(draws, height, width, device):
+    colour, slope, grid = (t.to(device) for t in draws)
+    y, x = torch.meshgrid(torch.linspace(-1, 1, height, device=device), torch.linspace(-1, 1, width, device=device),
+                          indexing="ij")
+    faint = 0.01 * F.interpolate(grid, size=(height, width), mode="bilinear", align_corners=False)[0]
     return (colour + slope[0] * x + slope[1] * y + faint).clamp(0, 1)
 
 
-def _repetitive_texture(g, height, width):
+def _draw_repetitive(g, height, width):
     """A periodic pattern (stripes, checks or dots, 6-24 texels a period, with soft edges so that
     it stays band-limited) in two random colours: repeated structures whose matching cost has
     many minima."""
-    y, x = torch.meshgrid(torch.arange(height, dtype=torch.float32), torch.arange(width, dtype=torch.float32),
-                          indexing="ij")
     angle, period, sharpness = _uniform(g, 0, math.pi), _uniform(g, 6, 24), _uniform(g, 2, 6)
+    kind = int(torch.randint(3, (), generator=g))
+    return angle, period, sharpness, kind, torch.rand(3, 1, 1, generator=g), torch.rand(3, 1, 1, generator=g)
+
+
+def _paint_repetitive(draws, height, width, device):
+    angle, period, sharpness, kind, a, b = draws
+    a, b = a.to(device), b.to(device)
+    y, x = torch.meshgrid(torch.arange(height, dtype=torch.float32, device=device),
+                          torch.arange(width, dtype=torch.float32, device=device), indexing="ij")
     u = 2 * math.pi * (x * math.cos(angle) + y * math.sin(angle)) / period
     v = 2 * math.pi * (-x * math.sin(angle) + y * math.cos(angle)) / period
-    kind = int(torch.randint(3, (), generator=g))
     if kind == 0:
         wave = torch.sin(u)
     elif kind == 1:
@@ -132,8 +171,23 @@ def _repetitive_texture(g, height, width):
     else:
         wave = torch.cos(u) + torch.cos(v) - 1
     pattern = torch.sigmoid(sharpness * wave)
-    a, b = torch.rand(3, 1, 1, generator=g), torch.rand(3, 1, 1, generator=g)
     return a + (b - a) * pattern
+
+
+_PAINTERS = {"noise": _paint_noise, "flat": _paint_flat, "repetitive": _paint_repetitive}
+_DRAWS = {"noise": _draw_noise, "flat": _draw_flat, "repetitive": _draw_repetitive}
+
+
+def _noise_texture(g, height, width):
+    return _paint_noise(_draw_noise(g, height, width), height, width, "cpu")
+
+
+def _flat_texture(g, height, width):
+    return _paint_flat(_draw_flat(g, height, width), height, width, "cpu")
+
+
+def _repetitive_texture(g, height, width):
+    return _paint_repetitive(_draw_repetitive(g, height, width), height, width, "cpu")
 
 
 class _Layer:
@@ -310,20 +364,23 @@ class _Layer:
         return x
 
 
-def _make_layers(g, config):
+def _make_layers(g, config, paint=True):
+    """The layers of a scene, drawn from g. With `paint` their textures are painted on the CPU; without, each
+    layer's texture is its _TextureRecipe, for the batched renderer to paint on its device."""
     max_disp = config.max_disp
     layers = []
 
     def texture():
         pick = torch.rand((), generator=g).item()
         if pick < config.natural_texture_prob:
-            return _natural_texture(NATURAL_TEXTURES[int(torch.randint(len(NATURAL_TEXTURES), (), generator=g))])
-        pick -= config.natural_texture_prob
-        if pick < config.flat_texture_prob:
-            return _flat_texture(g, 144, 288)
-        if pick - config.flat_texture_prob < config.repetitive_texture_prob:
-            return _repetitive_texture(g, 144, 288)
-        return _noise_texture(g, 144, 288)
+            name = NATURAL_TEXTURES[int(torch.randint(len(NATURAL_TEXTURES), (), generator=g))]
+            recipe = _TextureRecipe("natural", name, tuple(_natural_texture(name).shape))
+        else:
+            pick -= config.natural_texture_prob
+            kind = "flat" if pick < config.flat_texture_prob else \
+                "repetitive" if pick - config.flat_texture_prob < config.repetitive_texture_prob else "noise"
+            recipe = _TextureRecipe(kind, _DRAWS[kind](g, *_TEXTURE_SIZE), (3, *_TEXTURE_SIZE))
+        return recipe.paint() if paint else recipe
 
     # the background stays above 0.5 px: disparity 0 (infinitely far) counts as unlabelled
     far = max(1.0, _uniform(g, 0, 0.5) * max_disp)
@@ -403,19 +460,29 @@ def _shade(layers, winner, x, y, view):
     return image
 
 
-def _photometric(g, image):
+def _draw_camera(g):
+    """One view's camera: gain, gamma, the blur's sigma (None: no blur, 70 % of views), read and shot noise."""
     gain = _uniform(g, 0.8, 1.2)
     gamma = _uniform(g, 0.8, 1.25)
+    blur = _uniform(g, 0.3, 1.2) if torch.rand((), generator=g).item() < 0.3 else None
+    read, shot = _uniform(g, 0, 0.02), _uniform(g, 0, 0.03)
+    return gain, gamma, blur, read, shot
+
+
+def _blur_kernel(sigma):
+    taps = torch.arange(-2, 3, dtype=torch.float32)
+    kernel = torch.exp(-taps.square() / (2 * sigma**2))
+    return kernel / kernel.sum()
+
+
+def _photometric(g, image):
+    gain, gamma, blur, read, shot = _draw_camera(g)
     image = (image.clamp(0, 1) * gain).clamp(0, 1) ** gamma
-    if torch.rand((), generator=g).item() < 0.3:
-        sigma = _uniform(g, 0.3, 1.2)
-        taps = torch.arange(-2, 3, dtype=torch.float32)
-        kernel = torch.exp(-taps.square() / (2 * sigma**2))
-        kernel = kernel / kernel.sum()
+    if blur is not None:
+        kernel = _blur_kernel(blur)
         image = F.conv2d(F.pad(image[:, None], (2, 2, 0, 0), mode="replicate"), kernel.view(1, 1, 1, 5))
         image = F.conv2d(F.pad(image, (0, 0, 2, 2), mode="replicate"), kernel.view(1, 1, 5, 1))[:, 0]
     # sensor noise: a read-noise floor and a shot-noise part that grows with the signal
-    read, shot = _uniform(g, 0, 0.02), _uniform(g, 0, 0.03)
     sigma = read + shot * image.clamp(min=0).sqrt()
     return (image + sigma * torch.randn(image.shape, generator=g)).clamp(0, 1)
 
@@ -450,6 +517,316 @@ def render_stereo_pair(seed, config=None):
 
     if config.photometric:
         left, right = _photometric(g, left), _photometric(g, right)
+    return {"left": left.contiguous(), "right": right.contiguous(), "disparity": disparity,
+            "occluded": occluded, "out_of_frame": out_of_frame, "valid": valid,
+            "right_disparity": right_disparity, "right_valid": right_valid}
+
+
+# Batched rendering: render_stereo_pairs draws each scene on the CPU from its seed exactly as render_stereo_pair
+# does (the layers, the textures' random numbers, the cameras), then renders every scene's k-th layer at once on
+# the device, op for op the arithmetic of _Layer, over whole frames instead of each layer's box (the boxes still
+# bound where a layer may win, as they do in render_stereo_pair). Only the sensor noise is drawn on the device.
+_KIND_CODES = {"background": 0, "ground": 1, "ellipse": 2, "rectangle": 3, "bar": 3, "lattice": 4, "polygon": 5,
+               "blob": 6}
+_CURVE_CODES = {None: 0, "bowl": 1, "ripple": 2}
+_MAX_SIDES = 7  # polygons have 3 to 7 sides
+_FLOAT_FIELDS = ("cx", "cy", "rx", "ry", "cos", "sin", "d0", "gx", "gy", "horizon", "bowl", "amplitude", "period",
+                 "phase", "ripple_slope", "lattice_period", "bar_width", "tex_scale", "tex_x", "tex_y", "gain_left",
+                 "gain_right", "highlight_x", "highlight_x_right", "highlight_y", "highlight_spread",
+                 "highlight_strength")
+_SHADING_FIELDS = ("tex_scale", "tex_x", "tex_y", "gain_left", "gain_right", "highlight_x", "highlight_x_right",
+                   "highlight_y", "highlight_spread", "highlight_strength")
+_INT_FIELDS = ("exists", "kind", "curve", "crossed", "specular", "texture", "row0", "row1", "col0", "col1",
+               "right_col0", "right_col1")
+
+
+def _layer_fields(layer, height, width):
+    """A layer's parameters as the numbers its methods compute with (Python floats, cast to float32 where they
+    meet a tensor, as there)."""
+    period = amplitude = phase = bowl = 0.0
+    if layer.curve is not None and layer.curve[0] == "bowl":
+        bowl = layer.curve[1]
+    elif layer.curve is not None:
+        _, amplitude, period, phase = layer.curve
+    rows, cols = layer.left_box(height, width)
+    right_cols = layer.right_columns(height, width)
+    hx, hy, radius, strength, shift = layer.highlight
+    return {"cx": layer.cx, "cy": layer.cy, "rx": layer.rx, "ry": layer.ry, "cos": math.cos(layer.angle),
+            "sin": math.sin(layer.angle), "d0": layer.d0, "gx": layer.gx, "gy": layer.gy,
+            "horizon": getattr(layer, "horizon", 0.0), "bowl": bowl, "amplitude": amplitude,
+            "period": period or 1.0, "phase": phase,
+            "ripple_slope": amplitude * 2 * math.pi / period if period else 0.0,
+            "lattice_period": getattr(layer, "period", 1.0), "bar_width": getattr(layer, "bar_width", 0.0),
+            "tex_scale": layer.tex_scale, "tex_x": layer.tex_offset[0], "tex_y": layer.tex_offset[1],
+            "gain_left": layer.gains[0], "gain_right": layer.gains[1], "highlight_x": hx,
+            "highlight_x_right": hx + shift, "highlight_y": hy, "highlight_spread": 2 * radius**2,
+            "highlight_strength": strength, "exists": 1, "kind": _KIND_CODES[layer.kind],
+            "curve": _CURVE_CODES[layer.curve[0] if layer.curve else None],
+            "crossed": int(getattr(layer, "crossed", False)), "specular": int(layer.specular), "row0": rows.start,
+            "row1": rows.stop, "col0": cols.start, "col1": cols.stop, "right_col0": right_cols.start,
+            "right_col1": right_cols.stop}
+
+
+class _Slot:
+    """The k-th layer of every scene of a batch: each parameter a tensor [N, 1, 1] on the device."""
+
+    def __init__(self, floats, ints, polygons, blobs, kinds):
+        self.__dict__.update({name: floats[:, i].view(-1, 1, 1) for i, name in enumerate(_FLOAT_FIELDS)})
+        self.__dict__.update({name: ints[:, i].view(-1, 1, 1) for i, name in enumerate(_INT_FIELDS)})
+        self.polygons, self.blobs, self.kinds = polygons, blobs, kinds  # [N, 3, sides], [N, 1, 6, 6], codes present
+
+    def row_terms(self, y):
+        dy = y - self.cy
+        return self.gy * dy, dy.square(), 0.5 * dy
+
+    def disparity_and_slope(self, x, row_terms, max_disp):
+        plane_y, bowl_y, ripple_y = row_terms
+        dx = x - self.cx
+        d = self.d0 + self.gx * dx + plane_y
+        slope = self.gx.expand_as(x)
+        if 1 in self.curves:
+            d = torch.where(self.curve == 1, d + self.bowl * (dx.square() + bowl_y) / 2, d)
+            slope = torch.where(self.curve == 1, self.gx + self.bowl * dx, slope)
+        if 2 in self.curves:
+            angle = 2 * math.pi * (dx + ripple_y) / self.period + self.phase
+            d = torch.where(self.curve == 2, d + self.amplitude * torch.sin(angle), d)
+            slope = torch.where(self.curve == 2, self.gx + self.ripple_slope * torch.cos(angle), slope)
+        inside = (d > 0.0) & (d < max_disp - 1.0)
+        return d.clamp(0.0, max_disp - 1.0), torch.where(inside, slope, 0.0)
+
+    def source_x(self, x_right, y, max_disp, iterations=4):
+        row_terms = self.row_terms(y)
+        x = x_right + self.disparity_and_slope(x_right, row_terms, max_disp)[0]
+        for _ in range(iterations):
+            d, slope = self.disparity_and_slope(x, row_terms, max_disp)
+            x = x - (x - d - x_right) / (1 - slope)
+        return x
+
+    def mask(self, x, y):
+        dx, dy = x - self.cx, y - self.cy
+        u = dx * self.cos + dy * self.sin
+        v = -dx * self.sin + dy * self.cos
+        mask = (self.kind == 0) | ((self.kind == 1) & (y >= self.horizon))
+        if 2 in self.kinds:
+            mask |= (self.kind == 2) & ((u / self.rx).square() + (v / self.ry).square() <= 1)
+        if self.kinds & {3, 4}:
+            box = (u.abs() <= self.rx) & (v.abs() <= self.ry)
+            mask |= (self.kind == 3) & box
+            if 4 in self.kinds:
+                bars = torch.remainder(u, self.lattice_period) < self.bar_width
+                bars |= (self.crossed == 1) & (torch.remainder(v, self.lattice_period) < self.bar_width)
+                mask |= (self.kind == 4) & box & bars
+        if 5 in self.kinds:
+            un, vn = u / self.rx, v / self.ry
+            inside = (self.kind == 5) & (un.abs() <= 1.2) & (vn.abs() <= 1.2)
+            cos, sin, offsets = self.polygons.unbind(1)
+            for side in range(_MAX_SIDES):  # missing sides have an infinite offset
+                view = (-1, 1, 1)
+                inside &= un * cos[:, side].view(view) + vn * sin[:, side].view(view) <= offsets[:, side].view(view)
+            mask |= inside
+        if 6 in self.kinds:
+            grid = torch.stack([(u / self.rx).clamp(-1, 1), (v / self.ry).clamp(-1, 1)], dim=-1)
+            field = F.grid_sample(self.blobs, grid, mode="bicubic", align_corners=True)[:, 0]
+            mask |= (self.kind == 6) & (field > 0.5) & ((u / self.rx).square() + (v / self.ry).square() <= 1)
+        return mask & (self.exists == 1)
+
+
+class _Textures:
+    """The textures of a batch packed in one [3, texels] tensor, sampled as grid_sample(mode="bilinear",
+    padding_mode="reflection", align_corners=True) samples one."""
+
+    def __init__(self, recipes, device):
+        painted, self.index = [], {}
+        for recipe in recipes:
+            key = ("natural", recipe.draws) if recipe.kind == "natural" else id(recipe)
+            if key not in self.index:
+                self.index[key] = len(painted)
+                painted.append(recipe.paint(device))
+        self.storage = torch.cat([t.reshape(3, -1) for t in painted], dim=1)
+        sizes = [t.shape[1] * t.shape[2] for t in painted]
+        self.offsets = torch.tensor([0, *sizes[:-1]], device=device).cumsum(0)
+        self.heights = torch.tensor([t.shape[1] for t in painted], device=device)
+        self.widths = torch.tensor([t.shape[2] for t in painted], device=device)
+
+    def key(self, recipe):
+        return self.index[("natural", recipe.draws) if recipe.kind == "natural" else id(recipe)]
+
+    @staticmethod
+    def _reflect(coordinate, size):
+        span = (size - 1).to(coordinate.dtype)
+        folded = coordinate.abs()
+        extra = torch.fmod(folded, span)
+        flips = torch.floor(folded / span)
+        reflected = torch.where(torch.remainder(flips, 2) == 0, extra, span - extra)
+        return torch.where(size > 1, reflected, 0.0).clamp(min=0).minimum(span)
+
+    def sample(self, texture, x, y):
+        """Colours [N, 3, H, W] of texture ids [N, 1, 1] at texel coordinates x, y [N, H, W]."""
+        height, width = self.heights[texture], self.widths[texture]
+        # grid_sample's unnormalization of the normalized coordinates the layer computes
+        u = ((x / (width - 1) * 2 - 1) + 1) / 2 * (width - 1)
+        v = ((y / (height - 1) * 2 - 1) + 1) / 2 * (height - 1)
+        u, v = self._reflect(u, width), self._reflect(v, height)
+        u0, v0 = torch.floor(u), torch.floor(v)
+        colour = 0
+        for du, dv, weight in ((0, 0, (u0 + 1 - u) * (v0 + 1 - v)), (1, 0, (u - u0) * (v0 + 1 - v)),
+                               (0, 1, (u0 + 1 - u) * (v - v0)), (1, 1, (u - u0) * (v - v0))):
+            column, row = u0.long() + du, v0.long() + dv
+            inside = (column < width) & (row < height)
+            at = self.offsets[texture] + row.clamp(max=height - 1) * width + column.clamp(max=width - 1)
+            values = self.storage[:, at.flatten()].view(3, *at.shape).transpose(0, 1)
+            colour = colour + torch.where(inside[:, None], values, 0.0) * weight[:, None]
+        return colour
+
+
+class _Scenes:
+    """A batch of scenes drawn on the CPU (layers, texture recipes, cameras), as slots of tensors on `device`."""
+
+    def __init__(self, seeds, config, device):
+        H, W, n = config.height, config.width, len(seeds)
+        self.config, self.device = config, device
+        self.layers, self.cameras = [], []
+        pixels = 3 * H * W
+        for seed in seeds:
+            g = torch.Generator().manual_seed(int(seed))
+            self.layers.append(_make_layers(g, config, paint=False))
+            left = _draw_camera(g)
+            # past the left view's sensor noise, which render_stereo_pair draws here: the same numbers for 32 k
+            # of them (two per float64), without making them normal
+            if pixels % 32 == 0:
+                torch.empty(pixels // 2, dtype=torch.float64).uniform_(generator=g)
+            else:
+                torch.randn(pixels, generator=g)
+            self.cameras.append((left, _draw_camera(g)))
+        self.textures = _Textures([layer.texture for layers in self.layers for layer in layers], device)
+        self.slots, floats_of_slots, ints_of_slots = [], [], []
+        for k in range(max(len(layers) for layers in self.layers)):
+            rows = [_layer_fields(layers[k], H, W) if k < len(layers) else None for layers in self.layers]
+            blank = {**{name: 1.0 for name in _FLOAT_FIELDS}, **{name: 0 for name in _INT_FIELDS}}
+            rows = [row or blank for row in rows]
+            for row, layers in zip(rows, self.layers):
+                if k < len(layers):
+                    row["texture"] = self.textures.key(layers[k].texture)
+            floats = torch.tensor([[row[name] for name in _FLOAT_FIELDS] for row in rows], dtype=torch.float32)
+            ints = torch.tensor([[row[name] for name in _INT_FIELDS] for row in rows])
+            polygons = torch.zeros(n, 3, _MAX_SIDES)
+            polygons[:, 2] = math.inf
+            blobs = torch.zeros(n, 1, 6, 6)
+            for i, layers in enumerate(self.layers):
+                layer = layers[k] if k < len(layers) else None
+                if layer is not None and layer.kind == "polygon":
+                    for side, (normal, offset) in enumerate(zip(layer.normals.tolist(), layer.offsets.tolist())):
+                        polygons[i, :, side] = torch.tensor([math.cos(normal), math.sin(normal), offset])
+                if layer is not None and layer.kind == "blob":
+                    blobs[i] = layer.blob[0]
+            floats_of_slots.append(floats)
+            ints_of_slots.append(ints)
+            slot = _Slot(floats.to(device), ints.to(device), polygons.to(device), blobs.to(device),
+                         {row["kind"] for row in rows if row["exists"]})
+            slot.curves = {row["curve"] for row in rows if row["exists"]}
+            self.slots.append(slot)
+        # [K, N, fields] of what shading reads, to gather each pixel's from its winning slot
+        shading = [_FLOAT_FIELDS.index(name) for name in _SHADING_FIELDS]
+        self.shading_floats = torch.stack(floats_of_slots)[:, :, shading].to(device)
+        self.shading_ints = torch.stack(ints_of_slots)[:, :, [_INT_FIELDS.index("texture"),
+                                                              _INT_FIELDS.index("specular")]].to(device)
+
+    def front(self, x, y, view):
+        """_front over every scene: the winning slot, its disparity and the left-view x seen."""
+        max_disp = self.config.max_disp
+        rows = torch.arange(self.config.height, device=self.device).view(1, -1, 1)
+        cols = torch.arange(self.config.width, device=self.device).view(1, 1, -1)
+        best_d = torch.full_like(x, -1.0)
+        best_k = torch.zeros_like(x, dtype=torch.long)
+        best_x = torch.zeros_like(x)
+        for k, slot in enumerate(self.slots):
+            col0, col1 = (slot.col0, slot.col1) if view == "left" else (slot.right_col0, slot.right_col1)
+            in_box = (rows >= slot.row0) & (rows < slot.row1) & (cols >= col0) & (cols < col1)
+            source = x if view == "left" else slot.source_x(x, y, max_disp)
+            d = slot.disparity_and_slope(source, slot.row_terms(y), max_disp)[0]
+            wins = in_box & slot.mask(source, y) & (d > best_d)
+            best_d = torch.where(wins, d, best_d)
+            best_k = torch.where(wins, k, best_k)
+            best_x = torch.where(wins, source, best_x)
+        return best_k, best_d, best_x
+
+    def hidden(self, front_k, front_d, x_other, y, view_of_other):
+        """_hidden over every scene."""
+        max_disp = self.config.max_disp
+        rows = torch.arange(self.config.height, device=self.device).view(1, -1, 1)
+        hidden = torch.zeros_like(front_k, dtype=torch.bool)
+        for k, slot in enumerate(self.slots):
+            col0, col1 = (slot.right_col0, slot.right_col1) if view_of_other == "right" else (slot.col0, slot.col1)
+            near = (rows >= slot.row0) & (rows < slot.row1) & (front_k != k) & (x_other >= col0 - 1) & \
+                (x_other < col1 + 1)
+            source = x_other if view_of_other == "left" else slot.source_x(x_other, y, max_disp)
+            d = slot.disparity_and_slope(source, slot.row_terms(y), max_disp)[0]
+            hidden |= near & slot.mask(source, y) & (d > front_d + 1e-3)
+        return hidden
+
+    def shade(self, winner, x, y, view):
+        """_shade over every scene: [N, 3, H, W], each pixel in the colour of its winning slot's surface."""
+        scene = torch.arange(x.shape[0], device=self.device).view(-1, 1, 1)
+        floats = self.shading_floats[winner, scene].unbind(-1)
+        texture, specular = self.shading_ints[winner, scene].unbind(-1)
+        scale, tex_x, tex_y, gain_left, gain_right, hx_left, hx_right, hy, spread, strength = floats
+        colour = self.textures.sample(texture, x * scale + tex_x, y * scale + tex_y)
+        if not self.config.photometric:
+            return colour
+        colour = colour * (gain_right if view == "right" else gain_left)[:, None]
+        hx = hx_right if view == "right" else hx_left
+        glint = strength * torch.exp(-((x - hx).square() + (y - hy).square()) / spread)
+        return torch.where((specular == 1)[:, None], colour + glint[:, None], colour).clamp(0, 1)
+
+    def photometric(self, images, view, seeds):
+        """_photometric over every scene, the sensor noise drawn on the device from each pair's seed."""
+        cameras = [cameras[0 if view == "left" else 1] for cameras in self.cameras]
+        gain, gamma, read, shot = (torch.tensor([c[i] for c in cameras], dtype=torch.float32,
+                                                device=self.device).view(-1, 1, 1, 1) for i in (0, 1, 3, 4))
+        images = (images.clamp(0, 1) * gain).clamp(0, 1) ** gamma
+        identity = torch.tensor([0.0, 0.0, 1.0, 0.0, 0.0])
+        kernels = torch.stack([identity if c[2] is None else _blur_kernel(c[2]) for c in cameras]).to(self.device)
+        n, _, H, W = images.shape
+        weight = kernels.repeat_interleave(3, dim=0)
+        blurred = F.conv2d(F.pad(images.reshape(1, 3 * n, H, W), (2, 2, 0, 0), mode="replicate"),
+                           weight.view(3 * n, 1, 1, 5), groups=3 * n)
+        blurred = F.conv2d(F.pad(blurred, (0, 0, 2, 2), mode="replicate"), weight.view(3 * n, 1, 5, 1), groups=3 * n)
+        images = blurred.view(n, 3, H, W)
+        sigma = read + shot * images.clamp(min=0).sqrt()
+        offset = 0 if view == "left" else 1
+        noise = torch.stack([torch.randn(3, H, W, device=self.device,
+                                         generator=torch.Generator(self.device).manual_seed(2 * int(seed) + offset))
+                             for seed in seeds])
+        return (images + sigma * noise).clamp(0, 1)
+
+
+def render_stereo_pairs(seeds, config=None, device="cpu"):
+    """Render the pairs of `seeds` at once on `device`: the dict of render_stereo_pair, each entry with a leading
+    batch dimension. The scenes (layers, textures and cameras) are those of render_stereo_pair(seed): the
+    disparities and masks agree with it to float rounding on any device, and the images up to the sensor noise,
+    which is drawn on the device (and the rounding of its functions)."""
+    config = config or SyntheticConfig()
+    seeds = [int(seed) for seed in seeds]
+    if not seeds:
+        raise ValueError("seeds must name at least one pair")
+    device = torch.device(device)
+    scenes = _Scenes(seeds, config, device)
+    n, H, W = len(seeds), config.height, config.width
+    y, x = torch.meshgrid(torch.arange(H, dtype=torch.float32, device=device),
+                          torch.arange(W, dtype=torch.float32, device=device), indexing="ij")
+    x, y = x.expand(n, H, W), y.expand(n, H, W)
+    left_k, disparity, left_x = scenes.front(x, y, "left")
+    left = scenes.shade(left_k, left_x, y, "left")
+    right_k, right_disparity, right_x = scenes.front(x, y, "right")
+    right = scenes.shade(right_k, right_x, y, "right")
+    out_of_frame = x - disparity < 0
+    occluded = scenes.hidden(left_k, disparity, x - disparity, y, "right") & ~out_of_frame
+    valid = ~occluded & ~out_of_frame & (disparity > 0) & (disparity < config.max_disp)
+    right_out = x + right_disparity > W - 1
+    right_valid = ~scenes.hidden(right_k, right_disparity, x + right_disparity, y, "left") & ~right_out
+    right_valid &= (right_disparity > 0) & (right_disparity < config.max_disp)
+    if config.photometric:
+        left, right = scenes.photometric(left, "left", seeds), scenes.photometric(right, "right", seeds)
     return {"left": left.contiguous(), "right": right.contiguous(), "disparity": disparity,
             "occluded": occluded, "out_of_frame": out_of_frame, "valid": valid,
             "right_disparity": right_disparity, "right_valid": right_valid}
