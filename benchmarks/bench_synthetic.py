@@ -1,8 +1,11 @@
 """Pairs per second of the synthetic training stream as `train` consumes it: rendered at the crop
-size, augmented, batched and prefetched by the same DataLoader, for each number of workers.
+size, augmented, batched and prefetched by the same DataLoader, for each number of workers; and, with
+--render-batches, the stream rendered and augmented on a GPU in the training process (train's
+--data-device cuda) for each batch size.
 
     python benchmarks/bench_synthetic.py --workers 0 2 --json out.json
     python benchmarks/bench_synthetic.py --workers 14 --batches 100    # a GPU host's training workers
+    python benchmarks/bench_synthetic.py --workers --render-batches 8 32 128 --json gpu.json   # the GPU renderer
 
 Set beside `bench_train.py`'s samples/s of the step, it says whether the renderer or the step sets
 a run's pace. The first 2 x workers batches (at least one) are not timed: the workers' start-up, the
@@ -18,7 +21,21 @@ import torch
 
 from msdc_ext.arguments import MULTIPLE_OF_32, NON_NEGATIVE_INT, POSITIVE_INT
 from msdc_ext.config import TrainConfig
-from msdc_ext.train import training_datasets, training_loader
+from msdc_ext.train import device_batches, training_datasets, training_loader
+
+
+def device_pairs_per_second(config, batches, device):
+    """The GPU stream: render_stereo_pairs and the batched augmentation, a batch at a time in this process."""
+    train_set, _ = training_datasets(config)
+    stream = device_batches(train_set, config, 0, device)
+    for _ in range(2):  # the natural textures' loading, the kernels' first launches
+        next(stream)
+    torch.cuda.synchronize(device)
+    start = time.perf_counter()
+    for _ in range(batches):
+        next(stream)
+    torch.cuda.synchronize(device)
+    return batches * config.batch_size / (time.perf_counter() - start)
 
 
 def pairs_per_second(config, batches):
@@ -38,11 +55,13 @@ def main():
     parser.add_argument("--max-disp", type=MULTIPLE_OF_32, default=192)
     parser.add_argument("--batch-size", type=POSITIVE_INT, default=8)
     parser.add_argument("--batches", type=POSITIVE_INT, default=6, help="timed batches for each worker count")
-    parser.add_argument("--workers", type=NON_NEGATIVE_INT, nargs="+", default=[0, 2])
+    parser.add_argument("--workers", type=NON_NEGATIVE_INT, nargs="*", default=[0, 2])
+    parser.add_argument("--render-batches", type=POSITIVE_INT, nargs="*", default=[],
+                        help="batch sizes of the GPU stream to time (needs CUDA)")
     parser.add_argument("--json")
     args = parser.parse_args()
-    if args.batches < 1 or args.batch_size < 1 or min(args.workers) < 0:
-        parser.error("--batches and --batch-size must be at least 1, --workers at least 0")
+    if args.render_batches and not torch.cuda.is_available():
+        parser.error("--render-batches: the GPU stream needs CUDA")
     torch.set_num_threads(1)  # one thread a worker, as in training; the in-process row renders on one too
     rows = []
     for workers in args.workers:
@@ -53,6 +72,13 @@ def main():
                      "max_disp": args.max_disp, "pairs_per_s": rate, "cpus": os.cpu_count()})
         print(f"{args.crop[1]}x{args.crop[0]}, max_disp {args.max_disp}, batch {args.batch_size}, "
               f"workers={workers}: {rate:.1f} pairs/s", flush=True)
+    for batch in args.render_batches:
+        config = TrainConfig(crop=tuple(args.crop), max_disp=args.max_disp, batch_size=batch, val_size=0)
+        rate = device_pairs_per_second(config, args.batches, torch.device("cuda"))
+        rows.append({"device": torch.cuda.get_device_name(), "batch": batch, "size": f"{args.crop[0]}x{args.crop[1]}",
+                     "max_disp": args.max_disp, "pairs_per_s": rate})
+        print(f"{args.crop[1]}x{args.crop[0]}, max_disp {args.max_disp}, batch {batch} on "
+              f"{torch.cuda.get_device_name()}: {rate:.1f} pairs/s", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)

@@ -119,7 +119,12 @@ class TrainConfig:
     # bookkeeping
     seed: int = option(0, "seed of the model's initialisation, the data order, the augmentation and the "
                        "synthetic pairs")
-    workers: int = option(4, "DataLoader worker processes (0: load in the training process)")
+    workers: int = option(4, "DataLoader worker processes (0: load in the training process); not used when the pairs "
+                          "are rendered on the GPU")
+    data_device: str = option("", "where the synthetic training pairs are rendered and augmented: cuda, a batch at a "
+                              "time in the training process (the pairs and augmentation of cpu, the sensor noise "
+                              "drawn on the GPU), or cpu, in the DataLoader workers (bitwise reproducible); empty: "
+                              "cuda when training on CUDA, else cpu", ("", "cpu", "cuda"))
     device: str = option("", "cpu, cuda or cuda:N (empty: cuda if available)")
     log_every: int = option(20, "steps between log lines")
     eval_every: int = option(1000, "steps between validations")
@@ -170,6 +175,9 @@ class TrainConfig:
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
+        if self.data_device == "cuda" and self.dataset != "synthetic":
+            raise ValueError(f"data_device: only the synthetic pairs are rendered on the GPU, not dataset "
+                             f"{self.dataset!r}")
         if self.synthetic and self.dataset != "synthetic":
             raise ValueError(f"synthetic: the generator's options need dataset 'synthetic', got {self.dataset!r}")
         self.synthetic_config()  # a wrong generator option fails here, before anything runs

@@ -52,8 +52,8 @@ from .losses import msdc_smooth_l1
 from .runtime import autocast, progress_bar, resolve_amp, resolve_device
 from .stopping import TrainingStopped, ignore_stop_signals, stop_requests
 
-__all__ = ["TrainConfig", "train", "train_step", "training_datasets", "training_loader", "learning_rate",
-           "ShardedShuffle"]
+__all__ = ["TrainConfig", "train", "train_step", "training_datasets", "training_loader", "device_batches",
+           "data_device", "learning_rate", "ShardedShuffle"]
 
 
 def learning_rate(config, step):
@@ -137,6 +137,27 @@ def training_loader(train_set, config, step=0, rank=0, world_size=1, pin_memory=
                       num_workers=config.workers, pin_memory=pin_memory, persistent_workers=config.workers > 0,
                       prefetch_factor=4 if config.workers > 0 else None, drop_last=True,
                       worker_init_fn=ignore_stop_signals if config.workers > 0 else None)
+
+
+def device_batches(train_set, config, step, device, rank=0, world_size=1):
+    """The batches of training_loader's stream from `step` on, rendered and augmented on `device` in this process,
+    a batch at a time (synthetic pairs only): the same pairs, flips and augmentation, but for the sensor noise,
+    which is drawn on the device."""
+    stream = iter(_SeededStream(ShardedShuffle(len(train_set), config.seed, rank, world_size,
+                                               start=step * config.batch_size)))
+    while True:
+        yield train_set.render_batch([next(stream) for _ in range(config.batch_size)], device)
+
+
+def data_device(config, device):
+    """Where a run's training pairs are rendered: config.data_device, or by default the GPU when training on one
+    (synthetic pairs only), else the CPU's DataLoader workers."""
+    if config.data_device == "cuda" and device.type != "cuda":
+        raise ValueError(f"data_device: the pairs can be rendered on the GPU only when training on one, not on "
+                         f"{device}")
+    if config.data_device:
+        return torch.device(device if config.data_device == "cuda" else "cpu")
+    return device if device.type == "cuda" and config.dataset == "synthetic" else torch.device("cpu")
 
 
 def train_step(forward, parameters, optimizer, scaler, left, right, gt, valid, max_disp, amp, lr=None,
@@ -266,6 +287,7 @@ def train(config):
 def _train(config, stop):
     device = _device(config)
     amp = resolve_amp(config.amp, device)
+    render_on = data_device(config, device)
     checkpoint_path = os.path.join(config.out_dir, "checkpoint.pt")
     resume_path = checkpoint_path if config.resume == "auto" else config.resume
     if config.resume and config.resume != "auto" and not os.path.isfile(resume_path):
@@ -331,14 +353,16 @@ def _train(config, stop):
         writable_folder(config.out_dir, "--out-dir")
         with open(os.path.join(config.out_dir, "config.json"), "w") as f:
             json.dump(run_config, f, indent=1)
-    loader = training_loader(train_set, config, step, rank, world_size, pin_memory=device.type == "cuda")
+    if render_on.type == "cuda":
+        batches = device_batches(train_set, config, step, render_on, rank, world_size)
+    else:
+        batches = iter(training_loader(train_set, config, step, rank, world_size, pin_memory=device.type == "cuda"))
     # under torchrun even one process goes through DDP, so a 1-GPU launch tests the multi-GPU path
     net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None) \
         if dist.is_initialized() else model
     forward = torch.compile(net) if config.compile else net
     logger = _Logger(config, step, enabled=rank == 0)
     model.train()
-    batches = iter(loader)
     if state is not None:
         set_rng_state(state["rng"])
     window_loss, window_steps, window_start, last = 0.0, 0, time.perf_counter(), {}

@@ -385,3 +385,45 @@ def test_eval_on_kitti2015_reports_d1_with_the_object_maps(tmp_path, capsys):
     cli.main(["eval", "--checkpoint", str(checkpoint), "--dataset", "kitti2015", "--root", str(tmp_path / "kitti")])
     metrics = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert all(np.isfinite(metrics[k]) for k in ("d1_bg", "d1_fg", "d1_all", "epe"))
+
+
+def test_the_batched_stream_gives_the_training_loaders_pairs(tmp_path, monkeypatch):
+    """device_batches (the GPU stream, here on the CPU) renders and augments a batch at a time: the same pairs,
+    flips, crops, jitter, patches and shifts as the DataLoader's, from any step; only the sensor noise differs."""
+    from msdc_ext.data import synthetic
+
+    original = synthetic._draw_camera
+    monkeypatch.setattr(synthetic, "_draw_camera", lambda g: (*original(g)[:3], 0.0, 0.0))  # same draws, no noise
+    config = small_config(tmp_path, flip_prob=0.5, batch_size=4)
+    assert config.photometric and config.eraser_prob > 0 and config.vertical_shift > 0
+    train_set, _ = training_datasets(config)
+    loader = iter(training_loader(train_set, config, step=3))
+    stream = training.device_batches(train_set, config, 3, torch.device("cpu"))
+    for _ in range(4):
+        ours, theirs = next(stream), next(loader)
+        for got, want in zip(ours, theirs):
+            assert got.shape == want.shape and got.dtype == want.dtype
+            torch.testing.assert_close(got, want, rtol=0, atol=1e-5)
+    items = [(index, 1000 + index) for index in range(8)]
+    flips = []
+    for _, seed in items:
+        torch.manual_seed(seed)
+        flips.append(bool(torch.rand(()) < 0.5))
+    assert any(flips) and not all(flips)  # both kinds of pair in one batch
+    batch = train_set.render_batch(items, "cpu")
+    for i, item in enumerate(items):
+        for got, want in zip(batch, training._SeededItems(train_set)[item]):
+            torch.testing.assert_close(got[i], want, rtol=0, atol=1e-5)
+
+
+def test_the_data_device_follows_the_training_device():
+    cpu = torch.device("cpu")
+    assert training.data_device(TrainConfig(), cpu) == cpu
+    with pytest.raises(ValueError, match="data_device: the pairs can be rendered on the GPU only when training on one"):
+        training.data_device(TrainConfig(data_device="cuda"), cpu)
+    with pytest.raises(ValueError, match="data_device: only the synthetic pairs are rendered on the GPU"):
+        TrainConfig(data_device="cuda", dataset="kitti2015", data_root="/data")
+    if torch.cuda.is_available():
+        gpu = torch.device("cuda", 0)
+        assert training.data_device(TrainConfig(), gpu) == gpu
+        assert training.data_device(TrainConfig(data_device="cpu"), gpu) == cpu

@@ -20,7 +20,7 @@ import torch
 from torch.utils.data import Dataset
 
 from . import io
-from .synthetic import SyntheticConfig, render_stereo_pair
+from .synthetic import SyntheticConfig, render_stereo_pair, render_stereo_pairs
 from .transforms import horizontal_flip_swap
 
 __all__ = ["SceneFlow", "KITTI2012", "KITTI2015", "Middlebury2014", "Synthetic", "DATASETS", "PAIRS_PER_SEED",
@@ -259,6 +259,29 @@ class Synthetic(Dataset):
 
     def _labelled(self, disparity, visible):
         return visible if self.occluded == "noc" else (disparity > 0) & (disparity < self.config.max_disp)
+
+    def render_batch(self, items, device):
+        """The items (index, augmentation seed) of a training stream as one batch (left, right, disparity, valid)
+        rendered and augmented on `device`: what the DataLoader gives for them (render_stereo_pairs' pairs, the
+        same flips and augmentation draws, from the same seeds), but for the sensor noise, drawn on the device."""
+        flips, draws = [], []
+        for _, seed in items:
+            with torch.random.fork_rng(devices=[]):  # as _SeededItems draws them for __getitem__
+                torch.manual_seed(seed)
+                flips.append(self.flip_prob > 0 and bool(torch.rand(()) < self.flip_prob))
+                if self.transform is not None:
+                    draws.append(self.transform.draw((self.config.height, self.config.width)))
+        pairs = render_stereo_pairs([self.seed * PAIRS_PER_SEED + index for index, _ in items], self.config, device)
+        flip = torch.tensor(flips, device=device)
+        left_view = (pairs["left"], pairs["right"], pairs["disparity"], self._labelled(pairs["disparity"],
+                                                                                      pairs["valid"]))
+        if flip.any():  # horizontal_flip_swap, pair by pair
+            swapped = horizontal_flip_swap(pairs["left"], pairs["right"], pairs["right_disparity"],
+                                           self._labelled(pairs["right_disparity"], pairs["right_valid"]))
+            left_view = tuple(torch.where(flip.view(-1, *[1] * (a.dim() - 1)), b, a)
+                              for a, b in zip(left_view, swapped))
+        batch = _sample(*left_view)
+        return self.transform.apply(batch, draws) if self.transform is not None else batch
 
 
 DATASETS = ("synthetic", "sceneflow", "kitti2015", "kitti2012", "middlebury")

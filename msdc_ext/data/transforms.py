@@ -1,10 +1,14 @@
-"""Training transforms on (left, right, disparity, valid) samples: tensors [3, H, W], [H, W].
+"""Training transforms on (left, right, disparity, valid) samples: tensors [3, H, W], [H, W], or batches of them.
 
 The augmentations follow the stereo training recipes that transfer from synthetic data to real
 pairs (RAFT-Stereo, CREStereo): colour jitter that is the same in both views most of the time
 and different in each view otherwise, occlusion "eraser" patches in the right view, and a small
 vertical misalignment of the right view. The ground truth is never changed by them: the network
 must learn to see through the mismatch.
+
+Each augmentation draws its random numbers first (``draw_*``, on the CPU, from a generator or torch's global
+RNG) and then applies them to a batch on the batch's device, so that a sample's augmentation is fixed by its
+draws wherever it runs: the DataLoader workers augment one sample at a time, a GPU data stream a batch at once.
 """
 import math
 
@@ -18,74 +22,127 @@ def _uniform(generator, lo, hi):
     return lo + (hi - lo) * torch.rand((), generator=generator).item()
 
 
-def random_crop(sample, height, width, generator=None):
-    """The same random crop of all four tensors (the paper's 256x512 by default in StereoTransform)."""
-    left = sample[0]
-    H, W = left.shape[-2:]
+def _draw_crop(generator, size, crop):
+    (H, W), (height, width) = size, crop
     if H < height or W < width:
         raise ValueError(f"random_crop: image {W}x{H} is smaller than the crop {width}x{height}")
-    top = int(torch.randint(H - height + 1, (), generator=generator))
-    col = int(torch.randint(W - width + 1, (), generator=generator))
+    return int(torch.randint(H - height + 1, (), generator=generator)), int(torch.randint(W - width + 1, (),
+                                                                                          generator=generator))
+
+
+def random_crop(sample, height, width, generator=None):
+    """The same random crop of all four tensors (the paper's 256x512 by default in StereoTransform)."""
+    top, col = _draw_crop(generator, sample[0].shape[-2:], (height, width))
     return tuple(t[..., top: top + height, col: col + width] for t in sample)
 
 
 _RGB_TO_YIQ = torch.tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]])
 
 
+def _colour_mix(saturation, hue):
+    """The RGB matrix of a saturation factor and a hue rotation (radians) of the YIQ chroma plane."""
+    c, s = math.cos(hue), math.sin(hue)
+    chroma = torch.tensor([[1.0, 0, 0], [0, c * saturation, -s * saturation], [0, s * saturation, c * saturation]])
+    return torch.linalg.inv(_RGB_TO_YIQ) @ chroma @ _RGB_TO_YIQ
+
+
+def _jitter_images(images, jitters):
+    """images [N, 3, H, W], each with its (brightness, contrast, saturation, hue, gamma)."""
+    mixes = torch.stack([_colour_mix(saturation, hue) for _, _, saturation, hue, _ in jitters])
+    images = torch.einsum("nij,njhw->nihw", mixes.to(images.device, images.dtype), images)
+    brightness, contrast, gamma = (torch.tensor([jitter[i] for jitter in jitters], dtype=images.dtype,
+                                                device=images.device).view(-1, 1, 1, 1) for i in (0, 1, 4))
+    mean = images.mean((1, 2, 3), keepdim=True)
+    images = ((images - mean) * contrast + mean) * brightness
+    return images.clamp(0, 1) ** gamma
+
+
 def colour_jitter(image, brightness, contrast, saturation, hue, gamma):
     """One view's jitter: factors around 1 for brightness, contrast and saturation, `hue` as a
     rotation (radians) of the YIQ chroma plane, then gamma."""
-    c, s = math.cos(hue), math.sin(hue)
-    chroma = torch.tensor([[1.0, 0, 0], [0, c * saturation, -s * saturation], [0, s * saturation, c * saturation]])
-    mix = torch.linalg.inv(_RGB_TO_YIQ) @ chroma @ _RGB_TO_YIQ
-    image = torch.einsum("ij,jhw->ihw", mix.to(image.dtype), image)
-    mean = image.mean()
-    image = ((image - mean) * contrast + mean) * brightness
-    return image.clamp(0, 1) ** gamma
+    return _jitter_images(image[None], [(brightness, contrast, saturation, hue, gamma)])[0]
 
 
-def photometric_augment(left, right, generator=None, strength=0.4, asymmetric_prob=0.2):
-    """Brightness, contrast (each ±strength), saturation (0-1.4), hue (±0.16 rad) and gamma
-    (0.8-1.2): drawn once for both views, or independently for each with `asymmetric_prob`."""
+def _draw_jitter(generator, strength=0.4, asymmetric_prob=0.2):
     def draw():
         return (_uniform(generator, 1 - strength, 1 + strength), _uniform(generator, 1 - strength, 1 + strength),
                 _uniform(generator, 0, 1.4), _uniform(generator, -0.16, 0.16), _uniform(generator, 0.8, 1.2))
 
     shared = draw()
     asymmetric = torch.rand((), generator=generator).item() < asymmetric_prob
-    return colour_jitter(left, *shared), colour_jitter(right, *(draw() if asymmetric else shared))
+    return shared, draw() if asymmetric else shared
+
+
+def photometric_augment(left, right, generator=None, strength=0.4, asymmetric_prob=0.2):
+    """Brightness, contrast (each ±strength), saturation (0-1.4), hue (±0.16 rad) and gamma
+    (0.8-1.2): drawn once for both views, or independently for each with `asymmetric_prob`."""
+    for_left, for_right = _draw_jitter(generator, strength, asymmetric_prob)
+    return colour_jitter(left, *for_left), colour_jitter(right, *for_right)
+
+
+def _draw_patches(generator, size, prob=0.5, max_patches=2, sides=(50, 100)):
+    """(top, left, height, width) of 0 to max_patches boxes: none with 1 - prob."""
+    if torch.rand((), generator=generator).item() >= prob:
+        return []
+    H, W = size
+    scale = min(1.0, W / 512)
+    patches = []
+    for _ in range(int(torch.randint(1, max_patches + 1, (), generator=generator))):
+        w = max(1, int(_uniform(generator, *sides) * scale))
+        h = max(1, int(_uniform(generator, *sides) * scale))
+        x0 = int(torch.randint(max(1, W - w + 1), (), generator=generator))
+        y0 = int(torch.randint(max(1, H - h + 1), (), generator=generator))
+        patches.append((y0, x0, h, w))
+    return patches
+
+
+def _erase(images, patches_of_images):
+    """images [N, 3, H, W], each with its boxes filled with its mean colour."""
+    if not any(patches_of_images):
+        return images
+    images = images.clone()
+    for image, patches in zip(images, patches_of_images):
+        mean = image.mean((1, 2), keepdim=True)
+        for y0, x0, h, w in patches:
+            image[:, y0: y0 + h, x0: x0 + w] = mean
+    return images
 
 
 def erase_patches(right, generator=None, prob=0.5, max_patches=2, size=(50, 100)):
     """With `prob`, 1 to `max_patches` boxes of the right view (sides in `size` px, scaled down for
     crops narrower than 512) filled with its mean colour: left pixels whose match is hidden."""
-    if torch.rand((), generator=generator).item() >= prob:
-        return right
-    right = right.clone()
-    H, W = right.shape[-2:]
-    scale = min(1.0, W / 512)
-    mean = right.mean((1, 2), keepdim=True)
-    for _ in range(int(torch.randint(1, max_patches + 1, (), generator=generator))):
-        w = max(1, int(_uniform(generator, *size) * scale))
-        h = max(1, int(_uniform(generator, *size) * scale))
-        x0 = int(torch.randint(max(1, W - w + 1), (), generator=generator))
-        y0 = int(torch.randint(max(1, H - h + 1), (), generator=generator))
-        right[:, y0: y0 + h, x0: x0 + w] = mean
-    return right
+    return _erase(right[None], [_draw_patches(generator, right.shape[-2:], prob, max_patches, size)])[0]
+
+
+def _draw_shift(generator, prob=0.5, max_shift=1.0):
+    """A vertical shift in (-max_shift, max_shift) px, or None (with 1 - prob, or no shift at all)."""
+    if max_shift <= 0 or torch.rand((), generator=generator).item() >= prob:
+        return None
+    return _uniform(generator, -max_shift, max_shift)
+
+
+def _shift_rows(images, shifts):
+    """images [N, 3, H, W], each moved by its vertical shift in px (None: kept), linearly between rows."""
+    if all(shift is None for shift in shifts):
+        return images
+    H = images.shape[-2]
+    moved = []
+    for image, shift in zip(images, shifts):
+        if shift is None:
+            moved.append(image)
+            continue
+        whole, fraction = math.floor(shift), shift - math.floor(shift)
+        rows = torch.arange(H, device=images.device) + whole
+        upper = image[:, rows.clamp(0, H - 1)]
+        lower = image[:, (rows + 1).clamp(0, H - 1)]
+        moved.append(upper * (1 - fraction) + lower * fraction)
+    return torch.stack(moved)
 
 
 def vertical_jitter(right, generator=None, prob=0.5, max_shift=1.0):
     """With `prob`, the right view moved up or down by a sub-pixel amount of at most `max_shift`
     px (linear interpolation between rows, edge rows repeated): imperfect rectification."""
-    if max_shift <= 0 or torch.rand((), generator=generator).item() >= prob:
-        return right
-    shift = _uniform(generator, -max_shift, max_shift)
-    whole, fraction = math.floor(shift), shift - math.floor(shift)
-    H = right.shape[-2]
-    rows = torch.arange(H) + whole
-    upper = right[:, rows.clamp(0, H - 1)]
-    lower = right[:, (rows + 1).clamp(0, H - 1)]
-    return upper * (1 - fraction) + lower * fraction
+    return _shift_rows(right[None], [_draw_shift(generator, prob, max_shift)])[0]
 
 
 def horizontal_flip_swap(left, right, right_disparity, right_valid):
@@ -98,7 +155,10 @@ def horizontal_flip_swap(left, right, right_disparity, right_valid):
 class StereoTransform:
     """Random crop (256x512 by default), then optionally colour jitter, eraser patches and vertical
     jitter. Images are expected in [0, 1] already (the readers and the generator produce that
-    range). Randomness comes from `seed`'s generator if given, else from torch's global RNG."""
+    range). Randomness comes from `seed`'s generator if given, else from torch's global RNG.
+
+    ``transform(sample)`` augments one sample; ``transform.apply(batch, [transform.draw(size) ...])`` a batch
+    [N, ...] on its own device, each sample as its draws say."""
 
     def __init__(self, crop=(256, 512), photometric=False, seed=None, eraser_prob=0.0, vertical_shift=0.0):
         self.crop = crop
@@ -106,14 +166,29 @@ class StereoTransform:
         self.eraser_prob, self.vertical_shift = eraser_prob, vertical_shift
         self.generator = torch.Generator().manual_seed(seed) if seed is not None else None
 
-    def __call__(self, sample):
-        if self.crop is not None:
-            sample = random_crop(sample, *self.crop, generator=self.generator)
-        left, right, disparity, valid = sample
+    def draw(self, size):
+        """One sample's random numbers, for images of `size` (H, W), in the order __call__ takes them."""
+        g = self.generator
+        crop = _draw_crop(g, size, self.crop) if self.crop is not None else None
+        size = self.crop if self.crop is not None else size
+        return {"crop": crop, "jitter": _draw_jitter(g) if self.photometric else None,
+                "patches": _draw_patches(g, size, prob=self.eraser_prob) if self.eraser_prob > 0 else [],
+                "shift": _draw_shift(g, max_shift=self.vertical_shift) if self.vertical_shift > 0 else None}
+
+    def apply(self, batch, draws):
+        """A batch (left, right, disparity, valid) of [N, 3, H, W] and [N, H, W], augmented as `draws` say."""
+        if self.crop is not None and tuple(batch[0].shape[-2:]) != tuple(self.crop):  # else the crop is the frame
+            height, width = self.crop
+            batch = tuple(torch.stack([t[i, ..., top: top + height, col: col + width]
+                                       for i, (top, col) in enumerate(d["crop"] for d in draws)]) for t in batch)
+        left, right, disparity, valid = batch
         if self.photometric:
-            left, right = photometric_augment(left, right, generator=self.generator)
-        if self.eraser_prob > 0:
-            right = erase_patches(right, generator=self.generator, prob=self.eraser_prob)
-        if self.vertical_shift > 0:
-            right = vertical_jitter(right, generator=self.generator, max_shift=self.vertical_shift)
+            left = _jitter_images(left, [d["jitter"][0] for d in draws])
+            right = _jitter_images(right, [d["jitter"][1] for d in draws])
+        right = _erase(right, [d["patches"] for d in draws])
+        right = _shift_rows(right, [d["shift"] for d in draws])
         return left.contiguous(), right.contiguous(), disparity.contiguous(), valid.contiguous()
+
+    def __call__(self, sample):
+        draws = self.draw(sample[0].shape[-2:])
+        return tuple(t[0] for t in self.apply(tuple(t[None] for t in sample), [draws]))
