@@ -152,6 +152,39 @@ inline LookupShape check_lookup_levels_backward(
   return shape;
 }
 
+// The entry points of both lookups, forward and disparity gradient, around a backend's
+// Run(shape, left or undefined (stored), levels, disparity, grad or undefined (forward)).
+using RunLookup =
+    at::Tensor (*)(const LookupShape&, const at::Tensor&, const at::TensorList, const at::Tensor&, const at::Tensor&);
+
+template <RunLookup Run>
+struct LookupKernels {
+  static at::Tensor stored(const at::TensorList pyramid, const at::Tensor& disparity, int64_t radius) {
+    return Run(check_corr_pyramid_lookup(pyramid, disparity, radius), at::Tensor(), pyramid, disparity, at::Tensor());
+  }
+  static at::Tensor stored_disparity_grad(
+      const at::Tensor& grad, const at::TensorList pyramid, const at::Tensor& disparity, int64_t radius) {
+    const auto s = check_corr_pyramid_lookup(pyramid, disparity, radius);
+    check_lookup_grad(grad, disparity, s);
+    TORCH_CHECK(grad.scalar_type() == pyramid[0].scalar_type(), "grad must have the pyramid's dtype");
+    return Run(s, at::Tensor(), pyramid, disparity, grad);
+  }
+  static at::Tensor on_the_fly(
+      const at::Tensor& left, const at::TensorList right_pyramid, const at::Tensor& disparity, int64_t radius) {
+    return Run(
+        check_corr_lookup_on_the_fly(left, right_pyramid, disparity, radius), left, right_pyramid, disparity,
+        at::Tensor());
+  }
+  static at::Tensor on_the_fly_disparity_grad(
+      const at::Tensor& grad, const at::Tensor& left, const at::TensorList right_pyramid, const at::Tensor& disparity,
+      int64_t radius) {
+    const auto s = check_corr_lookup_on_the_fly(left, right_pyramid, disparity, radius);
+    check_lookup_grad(grad, disparity, s);
+    TORCH_CHECK(grad.scalar_type() == left.scalar_type(), "grad must have left's dtype");
+    return Run(s, left, right_pyramid, disparity, grad);
+  }
+};
+
 inline std::vector<at::Tensor> lookup_level_gradients(
     const at::Tensor& grad, const LookupShape& s, at::IntArrayRef widths) {
   std::vector<at::Tensor> grads;

@@ -190,35 +190,6 @@ at::Tensor run_lookup(
   return result;
 }
 
-at::Tensor corr_pyramid_lookup_forward_kernel(
-    const at::TensorList pyramid, const at::Tensor& disparity, int64_t radius) {
-  const auto s = check_corr_pyramid_lookup(pyramid, disparity, radius);
-  return run_lookup(s, at::Tensor(), pyramid, disparity, at::Tensor());
-}
-
-at::Tensor corr_pyramid_lookup_disparity_backward_kernel(
-    const at::Tensor& grad, const at::TensorList pyramid, const at::Tensor& disparity, int64_t radius) {
-  const auto s = check_corr_pyramid_lookup(pyramid, disparity, radius);
-  check_lookup_grad(grad, disparity, s);
-  TORCH_CHECK(grad.scalar_type() == pyramid[0].scalar_type(), "grad must have the pyramid's dtype");
-  return run_lookup(s, at::Tensor(), pyramid, disparity, grad);
-}
-
-at::Tensor corr_lookup_on_the_fly_forward_kernel(
-    const at::Tensor& left, const at::TensorList right_pyramid, const at::Tensor& disparity, int64_t radius) {
-  const auto s = check_corr_lookup_on_the_fly(left, right_pyramid, disparity, radius);
-  return run_lookup(s, left, right_pyramid, disparity, at::Tensor());
-}
-
-at::Tensor corr_lookup_on_the_fly_disparity_backward_kernel(
-    const at::Tensor& grad, const at::Tensor& left, const at::TensorList right_pyramid, const at::Tensor& disparity,
-    int64_t radius) {
-  const auto s = check_corr_lookup_on_the_fly(left, right_pyramid, disparity, radius);
-  check_lookup_grad(grad, disparity, s);
-  TORCH_CHECK(grad.scalar_type() == left.scalar_type(), "grad must have left's dtype");
-  return run_lookup(s, left, right_pyramid, disparity, grad);
-}
-
 std::vector<at::Tensor> corr_pyramid_lookup_backward_kernel(
     const at::Tensor& grad_in, const at::Tensor& disparity_in, at::IntArrayRef widths, int64_t radius) {
   const auto s = check_lookup_levels_backward(grad_in, disparity_in, widths, radius);
@@ -243,11 +214,12 @@ std::vector<at::Tensor> corr_pyramid_lookup_backward_kernel(
 }  // namespace
 
 TORCH_LIBRARY_IMPL(msdc_ext, CUDA, m) {
-  m.impl("corr_pyramid_lookup", &corr_pyramid_lookup_forward_kernel);
+  using Kernels = LookupKernels<run_lookup>;
+  m.impl("corr_pyramid_lookup", &Kernels::stored);
   m.impl("_corr_pyramid_lookup_backward", &corr_pyramid_lookup_backward_kernel);
-  m.impl("_corr_pyramid_lookup_disparity_backward", &corr_pyramid_lookup_disparity_backward_kernel);
-  m.impl("corr_lookup_on_the_fly", &corr_lookup_on_the_fly_forward_kernel);
-  m.impl("_corr_lookup_on_the_fly_disparity_backward", &corr_lookup_on_the_fly_disparity_backward_kernel);
+  m.impl("_corr_pyramid_lookup_disparity_backward", &Kernels::stored_disparity_grad);
+  m.impl("corr_lookup_on_the_fly", &Kernels::on_the_fly);
+  m.impl("_corr_lookup_on_the_fly_disparity_backward", &Kernels::on_the_fly_disparity_grad);
 }
 
 }  // namespace msdc_ext
