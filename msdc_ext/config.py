@@ -109,6 +109,10 @@ class TrainConfig:
     lr_milestones: tuple[int, ...] = option((), "steps after which the lr is multiplied by --lr-decay (the paper "
                                             "keeps it constant)")
     lr_decay: float = option(0.1, "lr factor at each milestone")
+    lr_schedule: str = option("step", "step: --lr times --lr-decay at each of --lr-milestones; cosine: from --lr at "
+                              "step 0 down to --lr-min at --steps, half a cosine (set --steps to the run's length)",
+                              ("step", "cosine"))
+    lr_min: float = option(1e-5, "the cosine schedule's lr at --steps")
     betas: tuple = option((0.9, 0.999), "Adam betas")
     steps: int = option(100_000, "total training steps")
     amp: str = option("auto", "mixed precision: auto is bf16 on CUDA and none on the CPU; fp16 adds a GradScaler",
@@ -162,6 +166,9 @@ class TrainConfig:
              and list(self.lr_milestones) == sorted(set(self.lr_milestones)),
              f"lr_milestones must be increasing positive step numbers, got {self.lr_milestones}"),
             (0 < self.lr_decay <= 1, f"lr_decay must be in (0, 1], got {self.lr_decay}"),
+            (self.lr_schedule == "step" or not self.lr_milestones,
+             f"lr_milestones go with the step schedule, not lr_schedule {self.lr_schedule!r}"),
+            (0 <= self.lr_min <= self.lr, f"lr_min must be in [0, lr], got {self.lr_min} for lr {self.lr}"),
             (0 <= self.flip_prob <= 1 and 0 <= self.eraser_prob <= 1,
              f"flip_prob and eraser_prob must be in [0, 1], got {self.flip_prob} and {self.eraser_prob}"),
             (self.vertical_shift >= 0, f"vertical_shift must be >= 0, got {self.vertical_shift}"),

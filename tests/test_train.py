@@ -3,6 +3,7 @@ runs under torchrun with two gloo processes; and the eval / predict command line
 import argparse
 import dataclasses
 import json
+import math
 import os
 import re
 import subprocess
@@ -104,8 +105,15 @@ def test_the_lr_schedule_follows_the_step_across_a_resume(tmp_path):
     train(small_config(tmp_path, "changed", steps=2))
     train(small_config(tmp_path, "changed", steps=4, resume="auto", lr=1e-4))
     assert logged_lrs("changed") == pytest.approx([1e-3, 1e-3, 1e-4, 1e-4])
-    for bad in (dict(lr_milestones=(3, 2)), dict(lr_milestones=(0,)), dict(lr_decay=0.0)):
-        with pytest.raises(ValueError, match="lr_milestones|lr_decay"):
+    cosine = dict(lr=1e-3, lr_schedule="cosine", lr_min=1e-4)
+    train(small_config(tmp_path, "cosine", steps=2, **cosine))
+    train(small_config(tmp_path, "cosine", steps=4, resume="auto", **cosine))  # --steps sets the cosine's length
+    assert logged_lrs("cosine")[2:] == pytest.approx([1e-4 + 9e-4 * (1 + math.cos(math.pi * s / 4)) / 2
+                                                      for s in (2, 3)])
+    assert training.learning_rate(TrainConfig(steps=4, **cosine), 4) == pytest.approx(1e-4)
+    for bad in (dict(lr_milestones=(3, 2)), dict(lr_milestones=(0,)), dict(lr_decay=0.0),
+                dict(lr_schedule="cosine", lr_milestones=(2,)), dict(lr_min=1.0)):
+        with pytest.raises(ValueError, match="lr_milestones|lr_decay|lr_min"):
             TrainConfig(**bad)
     parser = argparse.ArgumentParser()  # the command line takes any number of milestones
     cli._train_parser(parser.add_subparsers())
