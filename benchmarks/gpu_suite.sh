@@ -69,7 +69,8 @@ for step in $steps; do
       # SANITIZE_SELECT narrows the tests (pytest -k) and SANITIZE_TESTS the files, for quick re-runs.
       select=${SANITIZE_SELECT:-"not compile and not reduce_overhead and not gradcheck and not opcheck"}
       files=${SANITIZE_TESTS:-"tests/test_cost_volume.py tests/test_soft_argmin.py tests/test_gwc_volume.py
-        tests/test_upsample_soft_argmin.py tests/test_concat_volume_conv3d.py tests/test_autocast.py"}
+        tests/test_upsample_soft_argmin.py tests/test_concat_volume_conv3d.py tests/test_corr_lookup.py
+        tests/test_autocast.py"}
       for tool in memcheck racecheck; do
         timeout $(budget ${SANITIZE_SECONDS:-150}) compute-sanitizer --tool $tool --error-exitcode 3 python -m pytest -q -x -m cuda \
           -k "$select" $files > "$LOG_DIR/sanitizer_$tool.log" 2>&1

@@ -185,6 +185,12 @@ struct LookupKernels {
   }
 };
 
+inline std::vector<at::Tensor> contiguous_levels(const at::TensorList levels) {
+  std::vector<at::Tensor> result;
+  for (const auto& level : levels) result.push_back(level.contiguous());
+  return result;
+}
+
 inline std::vector<at::Tensor> lookup_level_gradients(
     const at::Tensor& grad, const LookupShape& s, at::IntArrayRef widths) {
   std::vector<at::Tensor> grads;

@@ -180,10 +180,14 @@ def evaluate_command(args):
 def _shift_test(args, device, amp):
     if args.dataset != "synthetic" or args.data_root:
         raise ValueError(f"--shift-test scores shifted photographs, not --dataset {args.dataset} or a --data-root")
+    if args.limit is not None:
+        raise ValueError("--limit: the shift test scores its two photographs at every shift")
     shifts = args.shifts or SHIFT_TEST_DISPARITIES
     if any(not (0 < d < 400) for d in shifts):
         raise ValueError(f"--shifts: expected disparities between 0 and 400 px, got {shifts}")
     model, config, _ = _load(args, device)
+    if max(shifts) >= model.max_disp:
+        raise ValueError(f"--shifts: {max(shifts):g} px is beyond the 0-{model.max_disp} px the network searches")
     metrics = shift_test(model, device, amp, shifts, progress=args.progress)
     print(f"shift test: {', '.join(metrics[0]['photographs'])} shifted by d px{_searching(model, config)}; signed "
           "error (pred - d) over their interiors")
@@ -449,7 +453,8 @@ def build_parser():
     sub.add_argument("--shift-test", action="store_true",
                      help="instead of a dataset, natural photographs that are not training textures (the Motorcycle "
                      "left view, scikit-image's retina), each paired with itself shifted by d px (bicubic): the median "
-                     "and mean signed error and >1 px over their interiors, per d (default: off)")
+                     "and mean signed error and >1 px over their interiors, per d; the photographs are 640x384 crops, "
+                     "whatever --height, --width and --limit say (default: off)")
     sub.add_argument("--shifts", type=positive_float, nargs="+", default=None, metavar="D",
                      help="the shift test's disparities (default: " + " ".join(map(str, SHIFT_TEST_DISPARITIES)) + ")")
     sub.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="show a progress bar")

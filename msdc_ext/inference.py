@@ -100,7 +100,7 @@ def shift_test(model, device, amp="none", disparities=SHIFT_TEST_DISPARITIES, ma
     """The network on pure horizontal shifts of natural photographs (data.datasets.shift_test_photographs):
     for each disparity d, the signed error pred - d over the interior of every photograph (the left pixels
     at least `margin` px inside the image and d + margin px from its left edge, whose match is in the right
-    view). A median that follows d is the sub-pixel locking of a coarse disparity grid. Returns one dict per d:
+    view). A median away from zero is a sub-pixel bias at that d. Returns one dict per d:
     "d", "median" and "mean" signed error (px), "bad_1" (% of |error| > 1 px), "pixels", and "photographs"
     (the same figures per photograph)."""
     photographs = shift_test_photographs()

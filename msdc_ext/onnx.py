@@ -26,8 +26,11 @@ import warnings
 import torch
 from torch import nn
 
+from .data.io import write_atomically
+
 try:
     import onnx
+    import onnxruntime
     from onnx_ir import DataType
     from onnxscript import opset18 as op
 except ImportError as error:  # raised when msdc_ext.onnx is imported, not when msdc_ext is
@@ -113,7 +116,8 @@ def _concat_volume_conv3d(left, right, weight, max_disp: int, stride: int = 1, m
 
 def _lookup_level(level, disparity, level_index, radius):
     """Samples [B, H, W1, 2r + 1] of one level [B, H, W1, W_l] at (x - d) / 2^l + k: the window's 2r + 2 taps by
-    one GatherElements along W_l (indices clamped into the row, the taps outside then zeroed), interpolated."""
+    one GatherElements along W_l of the level padded with a zero column, which every tap outside the row reads
+    (so a level of width 0 works too), then interpolated."""
     width = op.Shape(level, start=3, end=4)
     columns = op.CastLike(_range(op.Shape(disparity, start=3, end=4)), disparity)
     center = op.Div(op.Sub(op.Reshape(columns, op.Constant(value_ints=[1, 1, 1, -1])), disparity),
@@ -128,9 +132,8 @@ def _lookup_level(level, disparity, level_index, radius):
     offsets = op.Constant(value_ints=list(range(-radius, radius + 2)))
     taps = op.Add(op.Cast(base, to=DataType.INT64), op.Reshape(offsets, op.Constant(value_ints=[1, 1, 1, -1])))
     inside = op.And(op.GreaterOrEqual(taps, op.Constant(value_int=0)), op.Less(taps, width))
-    last = op.Sub(width, op.Constant(value_int=1))
-    index = op.Expand(op.Min(op.Max(taps, op.Constant(value_int=0)), last), op.Shape(taps))
-    values = op.Where(inside, op.GatherElements(level, index, axis=3), _zero_like(level))
+    padded = op.Pad(level, op.Constant(value_ints=[0, 0, 0, 0, 0, 0, 0, 1]))
+    values = op.GatherElements(padded, op.Where(inside, taps, width), axis=3)
     values = op.CastLike(values, frac)  # float16/bfloat16 levels are interpolated in float32
     first = op.Slice(values, [0], [2 * radius + 1], [3])
     second = op.Slice(values, [1], [2 * radius + 2], [3])
@@ -203,10 +206,12 @@ def export(model, args, path, dynamic=True, multiple=None, **options):
         warnings.filterwarnings("ignore", message="# The axis name")
         program = torch.onnx.export(model, args, dynamo=True, custom_translation_table=TRANSLATIONS,
                                     opset_version=OPSET, dynamic_shapes=dynamic_shapes, verbose=False, **options)
-    program.save(str(path))
-    proto = onnx.load(str(path))
-    onnx.checker.check_model(proto, full_check=True)
-    return proto
+    def save_and_check(temporary):  # a file that fails the checker never takes path's place
+        program.save(temporary)
+        onnx.checker.check_model(onnx.load(temporary), full_check=True)
+
+    write_atomically(str(path), save_and_check, suffix=".onnx")
+    return onnx.load(str(path))
 
 
 class _Float16(nn.Module):
@@ -235,8 +240,6 @@ def export_msdcnet(model, path, height=384, width=1248, fp16=False):
 def onnxruntime_difference(path, model, height=128, width=256, seed=0):
     """The largest |onnxruntime - PyTorch| disparity, in px, of the MSDC-Net file at `path` and
     `model` (float32, on the CPU) on one random pair of height x width."""
-    import onnxruntime
-
     generator = torch.Generator().manual_seed(seed)
     left, right = (torch.rand(1, 3, height, width, generator=generator) for _ in range(2))
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])

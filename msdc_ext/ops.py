@@ -8,7 +8,6 @@ import functools
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 __all__ = ["cost_volume", "gwc_volume", "correlation_volume", "soft_argmin", "upsample_soft_argmin",
@@ -153,9 +152,11 @@ def concat_volume_conv3d(left: Tensor, right: Tensor, weight: Tensor, max_disp: 
 
 
 def _pool_by_two_along_width(tensor: Tensor) -> Tensor:
-    """Average pooling by 2 along the last dimension (an odd last column is dropped), as RAFT-Stereo pools; a row of
-    one column pools to none."""
-    return F.avg_pool2d(tensor, (1, 2), stride=(1, 2)) if tensor.shape[-1] >= 2 else tensor[..., :0]
+    """Average pooling by 2 along the last dimension (an odd last column is dropped), as RAFT-Stereo's
+    avg_pool2d([1, 2]) pools; a row of one column pools to none. Written as a reshape, so that an exported graph
+    pools any width alike."""
+    pairs = tensor.shape[-1] // 2
+    return tensor[..., : 2 * pairs].unflatten(-1, (pairs, 2)).mean(-1)
 
 
 def _check_levels(levels: int) -> None:
@@ -263,7 +264,8 @@ def corr_lookup_on_the_fly(left: Tensor, right_pyramid: list[Tensor], disparity:
         ``[B, levels * (2r + 1), H, W1]`` in left's dtype, summed in float32 for float16/bfloat16 features. The
         forward stores nothing of size ``W1 x W2``. The backward builds one level's ``[B, H, W1, W_l]`` gradient at a
         time (the stored lookup's gather) and takes the features' gradients from two matrix products with it, so
-        it is deterministic and needs at most one level's memory.
+        it needs at most one level's memory and is as deterministic as those products are (cuBLAS's are, for a
+        given GPU and setting).
     """
     _check_tensors(left=left, disparity=disparity)
     _check_tensor_list("right_pyramid", right_pyramid)
@@ -717,6 +719,9 @@ def _register_autocast_lookup(name, disparity_index):
         def kernel(_keyset, *args):
             features = [t for i, a in enumerate(args) if i != disparity_index
                         for t in (a if isinstance(a, (list, tuple)) else [a]) if isinstance(t, Tensor)]
+            if not features:  # an empty pyramid: the op says what it expects
+                with torch._C._ExcludeDispatchKeyGuard(torch._C.DispatchKeySet(autocast_key)):
+                    return op(*args)
             common = functools.reduce(torch.promote_types, [t.dtype for t in features])
 
             def cast(i, a):

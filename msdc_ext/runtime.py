@@ -5,7 +5,7 @@ import re
 
 import torch
 
-__all__ = ["AMP_MODES", "resolve_device", "resolve_amp", "autocast_dtype", "autocast", "progress_bar"]
+__all__ = ["AMP_MODES", "resolve_device", "resolve_amp", "autocast_dtype", "autocast", "progress_bar", "upload"]
 
 # "auto" is bf16 on CUDA and none (fp32) on the CPU. On the CPU, oneDNN's bf16 conv3d weight
 # gradient differs between identical calls and is often NaN, which stops a short training run
@@ -57,6 +57,15 @@ def autocast(device, amp):
     if dtype is None:
         return contextlib.nullcontext()
     return torch.autocast(torch.device(device).type, dtype=dtype)
+
+
+def upload(tensor, device):
+    """A CPU tensor on `device`. On a GPU the copy goes from pinned memory without blocking, so that it waits for
+    none of the work queued there and the CPU can prepare the next batch while the GPU trains on this one."""
+    device = torch.device(device)
+    if device.type != "cuda":
+        return tensor.to(device)
+    return tensor.pin_memory().to(device, non_blocking=True)
 
 
 def progress_bar(total, desc, initial=0):

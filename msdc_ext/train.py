@@ -379,17 +379,23 @@ def _train(config, stop):
             raise FloatingPointError(f"loss is {mean} by step {step}; stopping (last checkpoint kept)")
         return mean
 
+    # the ranks agree on stopping over the CPU (gloo), so that the check waits for no GPU work
+    flag_group = dist.new_group(backend="gloo") if world_size > 1 and dist.get_backend() != "gloo" else None
+
     def stop_now():
         """(the stop signal or 0, whether the time limit is up), the same on every rank, so that no
         rank waits alone in a collective."""
         flags = [stop.signum or 0, int(config.time_limit > 0 and time.perf_counter() - started > config.time_limit)]
         if world_size > 1:
-            agreed = torch.tensor(flags, device=device)
-            dist.all_reduce(agreed, op=dist.ReduceOp.MAX)
+            agreed = torch.tensor(flags)
+            dist.all_reduce(agreed, op=dist.ReduceOp.MAX, group=flag_group)
             flags = agreed.tolist()
         return flags
 
     def stopped(signum):
+        if step >= config.steps:  # the last checkpoint is written; only the final validation was cut short
+            return TrainingStopped(signum, step, f"stopped at step {step}, the last, during the final validation; "
+                                                 "the checkpoint is written")
         return TrainingStopped(signum, step, f"stopped at step {step}; resume with --resume auto")
 
     def validate():

@@ -387,7 +387,7 @@ def test_long_work_says_what_runs(capsys, tmp_path):
 def test_the_shift_test_reports_the_signed_error_per_disparity(capsys, tmp_path):
     checkpoint = small_checkpoint(tmp_path / "s.pt")
     cli.main(["eval", "--shift-test", "--checkpoint", checkpoint, "--shifts", "2", "7.5", "--no-progress",
-              "--device", "cpu"])
+              "--device", "cpu"])  # the small network searches 0-32 px
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[0].startswith("shift test: motorcycle_left, retina shifted by d px")
     assert re.fullmatch(r"  d 2 px: median [+-]\d+\.\d{3} px  mean [+-]\d+\.\d{3} px  >1px \d+\.\d\d %  "
@@ -399,7 +399,9 @@ def test_the_shift_test_reports_the_signed_error_per_disparity(capsys, tmp_path)
     assert rows[1]["pixels"] == 2 * (384 - 64) * (640 - 32 - 40)
     for argv, message in ((["--shifts", "2"], "--shifts: the disparities of --shift-test, which was not given"),
                           (["--shift-test", "--dataset", "kitti2015"], "--shift-test scores shifted photographs"),
-                          (["--shift-test", "--shifts", "500"], "--shifts: expected disparities between 0 and 400")):
+                          (["--shift-test", "--shifts", "500"], "--shifts: expected disparities between 0 and 400"),
+                          (["--shift-test", "--shifts", "40"], "--shifts: 40 px is beyond the 0-32 px the network"),
+                          (["--shift-test", "--limit", "2"], "--limit: the shift test scores its two photographs")):
         assert message in run_error(capsys, ["eval", "--checkpoint", checkpoint, *argv])
 
 

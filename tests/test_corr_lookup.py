@@ -115,12 +115,29 @@ def test_gradcheck(device, on_the_fly):
                                         (*stored(shape, device), disparity))
 
 
+class RecordedOps(torch.utils._python_dispatch.TorchDispatchMode):
+    """The msdc_ext ops that run inside, with their arguments."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func.namespace == "msdc_ext":
+            self.calls.append((func.__name__.split(".")[0], args))
+        return func(*args, **(kwargs or {}))
+
+
 def test_only_requested_gradients_are_computed(device):
     shape = (1, 3, 2, 6, 8, 3, 1)
     pyramid = [level.detach() for level in stored(shape, device)]
     pyramid[1].requires_grad_(True)
     disparity = disparities(shape, device)
-    (grad,) = torch.autograd.grad(msdc_ext.corr_pyramid_lookup(pyramid, disparity, 1).sum(), [pyramid[1]])
+    out = msdc_ext.corr_pyramid_lookup(pyramid, disparity, 1)
+    with RecordedOps() as recorded:
+        (grad,) = torch.autograd.grad(out.sum(), [pyramid[1]])
+    # level 1's gradient alone (the others get width 0), and no disparity gradient
+    assert [(name, args[2]) for name, args in recorded.calls] == [("_corr_pyramid_lookup_backward", [0, 4, 0])]
     exact = [level.detach().clone().requires_grad_(True) for level in pyramid]
     (want,) = torch.autograd.grad(reference.corr_pyramid_lookup(exact, disparity, 1).sum(), [exact[1]])
     torch.testing.assert_close(grad, want, rtol=0, atol=1e-12)
@@ -137,12 +154,13 @@ def test_only_requested_gradients_are_computed(device):
 def test_float32_and_non_contiguous_inputs(device):
     shape = (2, 4, 3, 12, 12, 3, 4)
     pyramid = [level.detach().float().transpose(1, 2).contiguous().transpose(1, 2) for level in stored(shape, device)]
-    pyramid = [level[:, :, :, :] for level in pyramid]
-    disparity = disparities(shape, device).float().expand(-1, 1, -1, -1)
+    disparity = disparities(shape, device).float().transpose(2, 3).contiguous().transpose(2, 3)
+    assert not disparity.is_contiguous() and not any(level.is_contiguous() for level in pyramid)
     torch.testing.assert_close(msdc_ext.corr_pyramid_lookup(pyramid, disparity, 4),
                                reference.corr_pyramid_lookup(pyramid, disparity, 4), rtol=1e-5, atol=1e-5)
     left, right = (t.float() for t in features(shape, device))
     left_strided = left.transpose(2, 3).contiguous().transpose(2, 3)
+    assert not left_strided.is_contiguous()
     right_pyramid = msdc_ext.feature_pyramid_1d(right, 3)
     torch.testing.assert_close(msdc_ext.corr_lookup_on_the_fly(left_strided, right_pyramid, disparity, 4),
                                reference.corr_lookup_on_the_fly(left, right_pyramid, disparity, 4), rtol=1e-5,
@@ -270,30 +288,40 @@ def test_bad_inputs(device):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
 @pytest.mark.parametrize("shape", [(2, 16, 8, 45, 45, 4, 4), (1, 32, 5, 100, 130, 2, 3), (2, 8, 3, 33, 17, 3, 0)])
 def test_cuda_error_within_twice_pytorchs(dtype, shape):
-    """As flash-attention tests: against float64, our error in `dtype` is at most twice PyTorch's (the grid_sample
-    formulation in `dtype`), forward and backward, for both lookups."""
-    radius, levels = shape[-1], shape[-2]
-    left64, right64 = features(shape, "cuda")
+    """As flash-attention tests: against float64 on the same `dtype` inputs, our error is at most twice PyTorch's,
+    forward and backward (the correlations or features and the disparity), for both lookups. PyTorch's path is
+    the grid_sample formulation in float32 on the `dtype` inputs, its output and gradients rounded to `dtype`, as
+    RAFT-Stereo samples its pyramid in float32."""
+    B, C, H, W1, W2, levels, radius = shape
+    left, right = features(shape, "cuda", dtype)
+    pyramid = [level.to(dtype) for level in msdc_ext.corr_pyramid_1d(left.double(), right.double(), levels)]
     disparity = disparities(shape, "cuda", torch.float32)
+
+    def leaves(*tensors):
+        return [t.detach().clone().requires_grad_(True) for t in tensors]
 
     def error(a, b):
         return (a.double() - b).abs().max().item()
 
-    left, right = (t.to(dtype).requires_grad_(True) for t in (left64, right64))
-    exact_left, exact_right = (t.detach().double().requires_grad_(True) for t in (left, right))
-    pyramid = [level.detach().requires_grad_(True) for level in msdc_ext.corr_pyramid_1d(left, right, levels)]
-    exact_pyramid = [level.detach().double().requires_grad_(True) for level in pyramid]
-    cases = [(msdc_ext.corr_pyramid_lookup(pyramid, disparity, radius), pyramid,
-              reference.corr_pyramid_lookup(pyramid, disparity, radius), pyramid,
-              reference.corr_pyramid_lookup(exact_pyramid, disparity.double(), radius), exact_pyramid)]
-    theirs_left, theirs_right = (t.detach().requires_grad_(True) for t in (left, right))
-    cases.append((msdc_ext.corr_lookup_on_the_fly(left, msdc_ext.feature_pyramid_1d(right, levels), disparity, radius),
-                  [left, right],
-                  reference.corr_lookup_on_the_fly(theirs_left, msdc_ext.feature_pyramid_1d(theirs_right, levels),
-                                                   disparity, radius), [theirs_left, theirs_right],
-                  reference.corr_lookup_on_the_fly(exact_left, msdc_ext.feature_pyramid_1d(exact_right, levels),
-                                                   disparity.double(), radius), [exact_left, exact_right]))
-    for ours, ours_inputs, pytorch, pytorch_inputs, exact, exact_inputs in cases:
+    def stored_lookup(inputs, precision):
+        *levels_of_inputs, d = inputs
+        if precision is None:
+            return msdc_ext.corr_pyramid_lookup(levels_of_inputs, d, radius)
+        return reference.corr_pyramid_lookup([level.to(precision) for level in levels_of_inputs], d.to(precision),
+                                             radius)
+
+    def on_the_fly_lookup(inputs, precision):
+        l, r, d = inputs
+        if precision is None:
+            return msdc_ext.corr_lookup_on_the_fly(l, msdc_ext.feature_pyramid_1d(r, levels), d, radius)
+        return reference.corr_lookup_on_the_fly(l.to(precision), msdc_ext.feature_pyramid_1d(r.to(precision), levels),
+                                                d.to(precision), radius)
+
+    for lookup, data in ((stored_lookup, [*pyramid, disparity]), (on_the_fly_lookup, [left, right, disparity])):
+        ours_inputs, pytorch_inputs, exact_inputs = leaves(*data), leaves(*data), leaves(*data)
+        ours = lookup(ours_inputs, None)
+        pytorch = lookup(pytorch_inputs, torch.float32).to(dtype)
+        exact = lookup(exact_inputs, torch.float64)
         assert ours.dtype == dtype
         assert error(ours, exact) <= 2 * error(pytorch, exact) + 1e-6
         grad = torch.randn_like(exact)

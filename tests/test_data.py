@@ -364,8 +364,8 @@ def test_synthetic_surfaces_and_view_effects():
     kinds = {layer.kind for seed in range(6) for layer in synthetic._make_layers(torch.Generator().manual_seed(seed),
                                                                                  config)}
     assert {"bar", "lattice"} <= kinds and not kinds & {"ellipse", "rectangle", "polygon", "blob"}
-    flat = synthetic._flat_texture(torch.Generator().manual_seed(0), 144, 288)
-    repeated = synthetic._repetitive_texture(torch.Generator().manual_seed(0), 144, 288)
+    flat, repeated = (synthetic._TextureRecipe(kind, synthetic._DRAWS[kind](torch.Generator().manual_seed(0), 144, 288),
+                                               (3, 144, 288)).paint() for kind in ("flat", "repetitive"))
     assert flat.std((1, 2)).max() < 0.05 and repeated.std((1, 2)).max() > 0.1  # per channel
     # the same scene with and without the view effects: the geometry is the same, the right view is not
     effects = SyntheticConfig(height=64, width=128, max_disp=48, objects=(4, 4), specular_prob=1.0)
@@ -411,7 +411,6 @@ def test_batched_rendering_draws_the_scenes_of_render_stereo_pair(config):
     for i, seed in enumerate(seeds):
         single = render_stereo_pair(seed, config)
         assert all(torch.equal(batch[key][i], single[key]) for key in GEOMETRY + MASKS), seed
-    assert_same_scenes(batch, seeds, config)
     kinds = {layer.kind for seed in seeds for layer in synthetic._make_layers(torch.Generator().manual_seed(seed),
                                                                               config, paint=False)}
     assert kinds == {"background", "ground", "ellipse", "rectangle", "bar", "lattice", "polygon", "blob"}

@@ -91,7 +91,7 @@ def test_the_lookups_export_with_their_pyramids(tmp_path, on_the_fly):
     model = Lookup(on_the_fly)
     example = inputs(2, 5, 40)
     assert_standard(msdc_ext.onnx.export(model, example, tmp_path / "lookup.onnx"))
-    for args in (example, inputs(3, 4, 57)):
+    for args in (example, inputs(3, 4, 57), inputs(1, 2, 4)):  # at W = 4 the last level has width 0
         got = run_onnx(tmp_path / "lookup.onnx", args)
         want = model(*args)
         assert torch.equal(got.isnan(), want.isnan()) and got.isnan().any()

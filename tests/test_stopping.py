@@ -100,11 +100,14 @@ def test_a_signal_saves_the_step_and_the_run_resumes_bitwise(tmp_path, signums):
     assert logged_losses(tmp_path / "cut") == logged_losses(tmp_path / "straight")
 
 
-def test_a_signal_during_the_validation_ends_it_with_the_checkpoint_written(tmp_path):
-    command = train_command(tmp_path / "run", 4, "--workers", "0", "--val-size", "2000", "--eval-every", "2")
+@pytest.mark.parametrize("steps, rest", [(4, "; resume with --resume auto"),
+                                         (2, ", the last, during the final validation; the checkpoint is written")],
+                         ids=["periodic", "final"])
+def test_a_signal_during_a_validation_ends_it_with_the_checkpoint_written(tmp_path, steps, rest):
+    command = train_command(tmp_path / "run", steps, "--workers", "0", "--val-size", "2000", "--eval-every", "2")
     code, out, err = signal_when(start(command), r"validating on 2000 pairs at step 2", [signal.SIGTERM])
     assert code == 143, err[-3000:]
-    assert stopped_line(out)[0] == 2 and state(tmp_path / "run")["step"] == 2
+    assert stopped_line(out) == (2, rest) and state(tmp_path / "run")["step"] == 2
     assert [line["step"] for line in map(json.loads, open(tmp_path / "run/metrics.jsonl"))
             if line["kind"] == "val"] == []
 

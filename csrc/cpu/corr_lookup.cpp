@@ -94,24 +94,10 @@ struct FeatureTaps {
   }
 };
 
-struct Levels {
-  std::vector<at::Tensor> tensors;  // contiguous
-  std::vector<int64_t> widths;
-};
-
-Levels contiguous_levels(const at::TensorList levels) {
-  Levels result;
-  for (const auto& level : levels) {
-    result.tensors.push_back(level.contiguous());
-    result.widths.push_back(level.size(3));
-  }
-  return result;
-}
-
 template <typename scalar_t>
-std::vector<const scalar_t*> level_pointers(const Levels& levels) {
+std::vector<const scalar_t*> level_pointers(const std::vector<at::Tensor>& levels) {
   std::vector<const scalar_t*> pointers;
-  for (const auto& level : levels.tensors) pointers.push_back(level.const_data_ptr<scalar_t>());
+  for (const auto& level : levels) pointers.push_back(level.const_data_ptr<scalar_t>());
   return pointers;
 }
 
@@ -120,15 +106,17 @@ at::Tensor run_lookup(
     const LookupShape& s, const at::Tensor& left_in, const at::TensorList levels_in, const at::Tensor& disparity_in,
     const at::Tensor& grad_in) {
   TORCH_CHECK(levels_in[0].is_cpu(), "the correlations or features must be CPU tensors for the CPU kernel");
-  const Levels levels = contiguous_levels(levels_in);
+  const auto levels = contiguous_levels(levels_in);
+  std::vector<int64_t> widths;
+  for (const auto& level : levels) widths.push_back(level.size(3));
   const at::Tensor disparity = disparity_in.contiguous();
   const bool forward = !grad_in.defined();
   const at::Tensor grad = forward ? grad_in : grad_in.contiguous();
   const at::Tensor left = left_in.defined() ? left_in.contiguous() : left_in;
-  at::Tensor result = forward ? at::empty({s.B, s.levels * s.samples(), s.H, s.W1}, levels.tensors[0].options())
-                              : at::empty_like(disparity);
+  at::Tensor result =
+      forward ? at::empty({s.B, s.levels * s.samples(), s.H, s.W1}, levels[0].options()) : at::empty_like(disparity);
   if (result.numel() == 0) return result;
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, levels.tensors[0].scalar_type(), "corr_lookup_cpu", [&] {
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, levels[0].scalar_type(), "corr_lookup_cpu", [&] {
     using acc_t = at::opmath_type<scalar_t>;
     const auto pointers = level_pointers<scalar_t>(levels);
     scalar_t* out = forward ? result.data_ptr<scalar_t>() : nullptr;
@@ -138,12 +126,12 @@ at::Tensor run_lookup(
     if (left.defined()) {
       const int64_t C = left.size(1);
       const FeatureTaps<scalar_t> taps{
-          left.const_data_ptr<scalar_t>(), pointers.data(), levels.widths.data(), C, s.H, s.W1, s.radius,
+          left.const_data_ptr<scalar_t>(), pointers.data(), widths.data(), C, s.H, s.W1, s.radius,
           acc_t(1) / std::sqrt(acc_t(C))};
-      lookup_pixels<scalar_t>(s, d, levels.widths.data(), taps, out, g, grad_disparity);
+      lookup_pixels<scalar_t>(s, d, widths.data(), taps, out, g, grad_disparity);
     } else {
-      const StoredTaps<scalar_t> taps{pointers.data(), levels.widths.data(), s.radius};
-      lookup_pixels<scalar_t>(s, d, levels.widths.data(), taps, out, g, grad_disparity);
+      const StoredTaps<scalar_t> taps{pointers.data(), widths.data(), s.radius};
+      lookup_pixels<scalar_t>(s, d, widths.data(), taps, out, g, grad_disparity);
     }
   });
   return result;

@@ -37,7 +37,7 @@ __global__ void __launch_bounds__(kThreads) lookup_kernel(
     int64_t W1, int level_count, int radius, at::opmath_type<scalar_t> scale, int64_t tiles_per_row) {
   using acc_t = at::opmath_type<scalar_t>;
   extern __shared__ __align__(sizeof(double)) unsigned char shared_bytes[];
-  acc_t* taps = reinterpret_cast<acc_t*>(shared_bytes);  // [kTile][2r + 2]
+  acc_t* taps = reinterpret_cast<acc_t*>(shared_bytes);  // [kTile][stride], the first 2r + 2 of each row used
   __shared__ int64_t window_start[kTile];
   __shared__ acc_t window_frac[kTile];
   __shared__ bool window_nan[kTile];
@@ -46,6 +46,7 @@ __global__ void __launch_bounds__(kThreads) lookup_kernel(
   const int64_t b = row / H, h = row % H, plane = H * W1;
   const int pixels = int(min(int64_t(kTile), W1 - x0));
   const int window = 2 * radius + 2, samples = 2 * radius + 1;
+  const int stride = window | 1;  // an odd row stride: the pixels of a warp read taps in different banks
   const acc_t nan = std::numeric_limits<acc_t>::quiet_NaN();
   acc_t slope = 0;  // thread p < pixels: the disparity gradient of pixel x0 + p
   for (int l = 0; l < level_count; ++l) {
@@ -73,14 +74,14 @@ __global__ void __launch_bounds__(kThreads) lookup_kernel(
           value = acc_t(levels.data[l][(row * W1 + x0 + p) * width + tap]);
         }
       }
-      taps[p * window + j] = value;
+      taps[p * stride + j] = value;
     }
     __syncthreads();
     const int64_t channel = (b * level_count + l) * samples;
     if constexpr (kDisparityGrad) {
       if (threadIdx.x < pixels) {
         const int p = threadIdx.x;
-        const acc_t* t = taps + p * window;
+        const acc_t* t = taps + p * stride;
         const scalar_t* g = grad + channel * plane + h * W1 + x0 + p;
         acc_t sum = 0;
         for (int k = 0; k < samples; ++k) sum += acc_t(g[k * plane]) * (t[k + 1] - t[k]);
@@ -89,7 +90,7 @@ __global__ void __launch_bounds__(kThreads) lookup_kernel(
     } else {
       for (int item = threadIdx.x; item < pixels * samples; item += blockDim.x) {
         const int p = item % pixels, k = item / pixels;
-        const acc_t* t = taps + p * window;
+        const acc_t* t = taps + p * stride;
         const acc_t f = window_frac[p];
         const acc_t value = window_nan[p] ? nan : (acc_t(1) - f) * t[k] + f * t[k + 1];
         out[(channel + k) * plane + h * W1 + x0 + p] = static_cast<scalar_t>(value);
@@ -139,19 +140,13 @@ LevelPointers<T> level_pointers(std::vector<at::Tensor>& levels) {
   return pointers;
 }
 
-std::vector<at::Tensor> contiguous(const at::TensorList tensors) {
-  std::vector<at::Tensor> result;
-  for (const auto& t : tensors) result.push_back(t.contiguous());
-  return result;
-}
-
 // The stored (left undefined) or on-the-fly lookup: the samples (grad undefined) or the disparity gradient.
 at::Tensor run_lookup(
     const LookupShape& s, const at::Tensor& left_in, const at::TensorList levels_in, const at::Tensor& disparity_in,
     const at::Tensor& grad_in) {
   TORCH_CHECK(levels_in[0].is_cuda(), "the correlations or features must be CUDA tensors for the CUDA kernel");
   const c10::cuda::CUDAGuard device_guard(levels_in[0].device());
-  auto levels = contiguous(levels_in);
+  auto levels = contiguous_levels(levels_in);
   const at::Tensor disparity = disparity_in.contiguous();
   const bool forward = !grad_in.defined();
   const at::Tensor grad = forward ? grad_in : grad_in.contiguous();
@@ -166,7 +161,7 @@ at::Tensor run_lookup(
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, levels[0].scalar_type(), "corr_lookup_cuda", [&] {
     using acc_t = at::opmath_type<scalar_t>;
     const auto pointers = level_pointers<const scalar_t>(levels);
-    const size_t shared = size_t(kTile) * (2 * s.radius + 2) * sizeof(acc_t);
+    const size_t shared = size_t(kTile) * ((2 * s.radius + 2) | 1) * sizeof(acc_t);
     const acc_t scale = acc_t(1) / std::sqrt(acc_t(C));
     const scalar_t* left_data = left.defined() ? left.const_data_ptr<scalar_t>() : nullptr;
     const acc_t* d = disparity.const_data_ptr<acc_t>();

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from ..runtime import upload
 from . import io
 from .synthetic import SyntheticConfig, render_stereo_pair, render_stereo_pairs
 from .transforms import horizontal_flip_swap
@@ -264,6 +265,8 @@ class Synthetic(Dataset):
         """The items (index, augmentation seed) of a training stream as one batch (left, right, disparity, valid)
         rendered and augmented on `device`: what the DataLoader gives for them (render_stereo_pairs' pairs, the
         same flips and augmentation draws, from the same seeds), but for the sensor noise, drawn on the device."""
+        if self.cache_dir:
+            raise ValueError("render_batch renders on the device; cache_dir holds the CPU renderer's pairs")
         flips, draws = [], []
         for _, seed in items:
             with torch.random.fork_rng(devices=[]):  # as _SeededItems draws them for __getitem__
@@ -272,10 +275,10 @@ class Synthetic(Dataset):
                 if self.transform is not None:
                     draws.append(self.transform.draw((self.config.height, self.config.width)))
         pairs = render_stereo_pairs([self.seed * PAIRS_PER_SEED + index for index, _ in items], self.config, device)
-        flip = torch.tensor(flips, device=device)
         left_view = (pairs["left"], pairs["right"], pairs["disparity"], self._labelled(pairs["disparity"],
                                                                                       pairs["valid"]))
-        if flip.any():  # horizontal_flip_swap, pair by pair
+        if any(flips):  # horizontal_flip_swap, pair by pair
+            flip = upload(torch.tensor(flips), device)
             swapped = horizontal_flip_swap(pairs["left"], pairs["right"], pairs["right_disparity"],
                                            self._labelled(pairs["right_disparity"], pairs["right_valid"]))
             left_view = tuple(torch.where(flip.view(-1, *[1] * (a.dim() - 1)), b, a)

@@ -7,6 +7,7 @@ import os
 import re
 import sys
 import tempfile
+import threading
 
 import numpy as np
 import torch
@@ -48,19 +49,23 @@ def _cv2():
     return cv2
 
 
+_stderr_lock = threading.Lock()  # fd 2 is the process's: one thread at a time swaps it
+
+
 @contextlib.contextmanager
 def _quiet_stderr():
     """File descriptor 2 silenced: libpng and libjpeg print their own complaint about a damaged file
     there before OpenCV returns None, and the caller raises the error that names the file."""
-    sys.stderr.flush()
-    saved = os.dup(2)
-    try:
-        with open(os.devnull, "w") as devnull:
-            os.dup2(devnull.fileno(), 2)
-        yield
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
+    with _stderr_lock:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        try:
+            with open(os.devnull, "w") as devnull:
+                os.dup2(devnull.fileno(), 2)
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
 
 
 def _imread(path):

@@ -27,6 +27,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from ..runtime import upload
+
 __all__ = ["SyntheticConfig", "render_stereo_pair", "render_stereo_pairs", "NATURAL_TEXTURES"]
 
 # scikit-image's bundled photographs used as textures. The stereo_motorcycle pair is excluded: it
@@ -121,13 +123,13 @@ def _paint_noise(draws, height, width, device):
     grids, amplitudes, stripes, mix = draws
     octaves = torch.zeros(3, height, width, device=device)
     for grid, amplitude in zip(grids, amplitudes):
-        octaves += amplitude * F.interpolate(grid.to(device), size=(height, width), mode="bilinear",
+        octaves += amplitude * F.interpolate(upload(grid, device), size=(height, width), mode="bilinear",
                                              align_corners=False)[0]
     if stripes is not None:
         period, angle = stripes
         y, x = torch.meshgrid(torch.arange(height, device=device), torch.arange(width, device=device), indexing="ij")
         octaves += torch.sin((x * math.cos(angle) + y * math.sin(angle)) * 2 * math.pi / period)
-    texture = torch.einsum("ij,jhw->ihw", mix.to(device), octaves)
+    texture = torch.einsum("ij,jhw->ihw", upload(mix, device), octaves)
     low, high = texture.amin(), texture.amax()
     return (texture - low) / (high - low + 1e-6)
 
@@ -141,7 +143,7 @@ def _draw_flat(g, height, width):
 
 
 def _paint_flat(draws, height, width, device):
-    colour, slope, grid = (t.to(device) for t in draws)
+    colour, slope, grid = (upload(t, device) for t in draws)
     y, x = torch.meshgrid(torch.linspace(-1, 1, height, device=device), torch.linspace(-1, 1, width, device=device),
                           indexing="ij")
     faint = 0.01 * F.interpolate(grid, size=(height, width), mode="bilinear", align_corners=False)[0]
@@ -159,7 +161,7 @@ def _draw_repetitive(g, height, width):
 
 def _paint_repetitive(draws, height, width, device):
     angle, period, sharpness, kind, a, b = draws
-    a, b = a.to(device), b.to(device)
+    a, b = upload(a, device), upload(b, device)
     y, x = torch.meshgrid(torch.arange(height, dtype=torch.float32, device=device),
                           torch.arange(width, dtype=torch.float32, device=device), indexing="ij")
     u = 2 * math.pi * (x * math.cos(angle) + y * math.sin(angle)) / period
@@ -176,18 +178,6 @@ def _paint_repetitive(draws, height, width, device):
 
 _PAINTERS = {"noise": _paint_noise, "flat": _paint_flat, "repetitive": _paint_repetitive}
 _DRAWS = {"noise": _draw_noise, "flat": _draw_flat, "repetitive": _draw_repetitive}
-
-
-def _noise_texture(g, height, width):
-    return _paint_noise(_draw_noise(g, height, width), height, width, "cpu")
-
-
-def _flat_texture(g, height, width):
-    return _paint_flat(_draw_flat(g, height, width), height, width, "cpu")
-
-
-def _repetitive_texture(g, height, width):
-    return _paint_repetitive(_draw_repetitive(g, height, width), height, width, "cpu")
 
 
 class _Layer:
@@ -644,9 +634,9 @@ class _Textures:
                 painted.append(recipe.paint(device))
         self.storage = torch.cat([t.reshape(3, -1) for t in painted], dim=1)
         sizes = [t.shape[1] * t.shape[2] for t in painted]
-        self.offsets = torch.tensor([0, *sizes[:-1]], device=device).cumsum(0)
-        self.heights = torch.tensor([t.shape[1] for t in painted], device=device)
-        self.widths = torch.tensor([t.shape[2] for t in painted], device=device)
+        self.offsets = upload(torch.tensor([0, *sizes[:-1]]).cumsum(0), device)
+        self.heights = upload(torch.tensor([t.shape[1] for t in painted]), device)
+        self.widths = upload(torch.tensor([t.shape[2] for t in painted]), device)
 
     def key(self, recipe):
         return self.index[("natural", recipe.draws) if recipe.kind == "natural" else id(recipe)]
@@ -721,15 +711,15 @@ class _Scenes:
                     blobs[i] = layer.blob[0]
             floats_of_slots.append(floats)
             ints_of_slots.append(ints)
-            slot = _Slot(floats.to(device), ints.to(device), polygons.to(device), blobs.to(device),
+            slot = _Slot(upload(floats, device), upload(ints, device), upload(polygons, device), upload(blobs, device),
                          {row["kind"] for row in rows if row["exists"]})
             slot.curves = {row["curve"] for row in rows if row["exists"]}
             self.slots.append(slot)
         # [K, N, fields] of what shading reads, to gather each pixel's from its winning slot
         shading = [_FLOAT_FIELDS.index(name) for name in _SHADING_FIELDS]
-        self.shading_floats = torch.stack(floats_of_slots)[:, :, shading].to(device)
-        self.shading_ints = torch.stack(ints_of_slots)[:, :, [_INT_FIELDS.index("texture"),
-                                                              _INT_FIELDS.index("specular")]].to(device)
+        self.shading_floats = upload(torch.stack(floats_of_slots)[:, :, shading], device)
+        self.shading_ints = upload(torch.stack(ints_of_slots)[:, :, [_INT_FIELDS.index("texture"),
+                                                                     _INT_FIELDS.index("specular")]], device)
 
     def front(self, x, y, view):
         """_front over every scene: the winning slot, its disparity and the left-view x seen."""
@@ -781,11 +771,11 @@ class _Scenes:
     def photometric(self, images, view, seeds):
         """_photometric over every scene, the sensor noise drawn on the device from each pair's seed."""
         cameras = [cameras[0 if view == "left" else 1] for cameras in self.cameras]
-        gain, gamma, read, shot = (torch.tensor([c[i] for c in cameras], dtype=torch.float32,
-                                                device=self.device).view(-1, 1, 1, 1) for i in (0, 1, 3, 4))
+        gain, gamma, read, shot = (upload(torch.tensor([c[i] for c in cameras], dtype=torch.float32),
+                                          self.device).view(-1, 1, 1, 1) for i in (0, 1, 3, 4))
         images = (images.clamp(0, 1) * gain).clamp(0, 1) ** gamma
         identity = torch.tensor([0.0, 0.0, 1.0, 0.0, 0.0])
-        kernels = torch.stack([identity if c[2] is None else _blur_kernel(c[2]) for c in cameras]).to(self.device)
+        kernels = upload(torch.stack([identity if c[2] is None else _blur_kernel(c[2]) for c in cameras]), self.device)
         n, _, H, W = images.shape
         weight = kernels.repeat_interleave(3, dim=0)
         blurred = F.conv2d(F.pad(images.reshape(1, 3 * n, H, W), (2, 2, 0, 0), mode="replicate"),

@@ -14,6 +14,8 @@ import math
 
 import torch
 
+from ..runtime import upload
+
 __all__ = ["random_crop", "colour_jitter", "photometric_augment", "erase_patches", "vertical_jitter",
            "horizontal_flip_swap", "StereoTransform"]
 
@@ -49,9 +51,9 @@ def _colour_mix(saturation, hue):
 def _jitter_images(images, jitters):
     """images [N, 3, H, W], each with its (brightness, contrast, saturation, hue, gamma)."""
     mixes = torch.stack([_colour_mix(saturation, hue) for _, _, saturation, hue, _ in jitters])
-    images = torch.einsum("nij,njhw->nihw", mixes.to(images.device, images.dtype), images)
-    brightness, contrast, gamma = (torch.tensor([jitter[i] for jitter in jitters], dtype=images.dtype,
-                                                device=images.device).view(-1, 1, 1, 1) for i in (0, 1, 4))
+    images = torch.einsum("nij,njhw->nihw", upload(mixes.to(images.dtype), images.device), images)
+    brightness, contrast, gamma = (upload(torch.tensor([jitter[i] for jitter in jitters], dtype=images.dtype),
+                                          images.device).view(-1, 1, 1, 1) for i in (0, 1, 4))
     mean = images.mean((1, 2, 3), keepdim=True)
     images = ((images - mean) * contrast + mean) * brightness
     return images.clamp(0, 1) ** gamma
