@@ -97,6 +97,13 @@ NOT_MEASURED = [
     "concat_volume_conv3d on a GPU (`bash benchmarks/gpu_suite.sh build test-cuda bench-concat`), the training "
     "step's profile by layer kind (`bash benchmarks/gpu_suite.sh build profile`) and B=1 inference latency "
     "(`python -m msdc_ext bench --inference`).",
+    "corr_pyramid_lookup and corr_lookup_on_the_fly on a GPU (`BENCH_ARGS=\"--ops corr_pyramid_lookup "
+    "corr_lookup_on_the_fly\" bash benchmarks/gpu_suite.sh build test-cuda bench sanitize`), and on the CPU against "
+    "CorrBlock1D (`python benchmarks/bench_ops.py --device cpu --ops corr_pyramid_lookup corr_lookup_on_the_fly`).",
+    "The synthetic pairs rendered on the GPU (`bash benchmarks/gpu_suite.sh build bench-data`), and a training leg "
+    "with them against one with the DataLoader workers (`DATA_DEVICE=cpu`).",
+    "A TensorRT engine of the exported network (`python -m msdc_ext export --onnx msdcnet.onnx --fp16`, then "
+    "TensorRT's ONNX parser) against `bench --inference`.",
 ]
 
 
