@@ -20,7 +20,8 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 RESULTS_DIR, OUTPUT = HERE / "results", HERE / "RESULTS.md"
 PYTORCH_PATH = {"cost_volume": "loop (PSMNet)", "gwc_volume": "loop (GwcNet)", "soft_argmin": "softmax+sum (PSMNet)",
-                "upsample_soft_argmin": "interpolate+softmax"}
+                "upsample_soft_argmin": "interpolate+softmax", "corr_pyramid_lookup": "CorrBlock1D",
+                "corr_lookup_on_the_fly": "CorrBlock1D"}
 NONE = "–"
 
 HOW_TO = """\
@@ -98,8 +99,7 @@ NOT_MEASURED = [
     "step's profile by layer kind (`bash benchmarks/gpu_suite.sh build profile`) and B=1 inference latency "
     "(`python -m msdc_ext bench --inference`).",
     "corr_pyramid_lookup and corr_lookup_on_the_fly on a GPU (`BENCH_ARGS=\"--ops corr_pyramid_lookup "
-    "corr_lookup_on_the_fly\" bash benchmarks/gpu_suite.sh build test-cuda bench sanitize`), and on the CPU against "
-    "CorrBlock1D (`python benchmarks/bench_ops.py --device cpu --ops corr_pyramid_lookup corr_lookup_on_the_fly`).",
+    "corr_lookup_on_the_fly\" bash benchmarks/gpu_suite.sh build test-cuda bench sanitize`).",
     "The synthetic pairs rendered on the GPU (`bash benchmarks/gpu_suite.sh build bench-data`), and a training leg "
     "with them against one with the DataLoader workers (`DATA_DEVICE=cpu`).",
     "A TensorRT engine of the exported network (`python -m msdc_ext export --onnx msdcnet.onnx --fp16`, then "
@@ -266,7 +266,8 @@ def render(sources):
                  [cells for *_, cells in main])
     out += ["", "Speed-ups are forward + backward: the other path's time over msdc_ext's. The PyTorch path is the "
             "PSMNet loop (cost_volume), the GwcNet loop (gwc_volume; correlation_volume is its G = 1 case), softmax "
-            "+ sum (soft_argmin) and interpolate + softmax (upsample_soft_argmin). % copy is the op's bytes (inputs "
+            "+ sum (soft_argmin), interpolate + softmax (upsample_soft_argmin) and RAFT-Stereo's CorrBlock1D, "
+            "grid_sample per level (the lookups). % copy is the op's bytes (inputs "
             "read once, outputs written once) over their time, against a copy of the forward's bytes timed the "
             "same way in the same run. Peak extra memory is above the inputs, forward + backward. Each source's "
             "note says how it was timed.", "", "## Sources", ""]
