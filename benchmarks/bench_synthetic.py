@@ -6,6 +6,7 @@ size, augmented, batched and prefetched by the same DataLoader, for each number 
     python benchmarks/bench_synthetic.py --workers 0 2 --json out.json
     python benchmarks/bench_synthetic.py --workers 14 --batches 100    # a GPU host's training workers
     python benchmarks/bench_synthetic.py --workers --render-batches 8 32 128 --json gpu.json   # the GPU renderer
+    python benchmarks/bench_synthetic.py --workers --render-batches 64 --profile   # where its time goes
 
 Set beside `bench_train.py`'s samples/s of the step, it says whether the renderer or the step sets
 a run's pace. The first 2 x workers batches (at least one) are not timed: the workers' start-up, the
@@ -13,8 +14,10 @@ natural textures' loading and the batches they render ahead before the clock sta
 pinned where CUDA is available, as in training.
 """
 import argparse
+import cProfile
 import json
 import os
+import pstats
 import time
 
 import torch
@@ -38,6 +41,23 @@ def device_pairs_per_second(config, batches, device):
     return batches * config.batch_size / (time.perf_counter() - start)
 
 
+def profile_device_stream(config, batches, device):
+    """Where the GPU stream's time goes: the Python functions by their own CPU time, then the ops by GPU time."""
+    train_set, _ = training_datasets(config)
+    stream = device_batches(train_set, config, 0, device)
+    next(stream)
+    python = cProfile.Profile()
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU,
+                                            torch.profiler.ProfilerActivity.CUDA]) as ops:
+        python.enable()
+        for _ in range(batches):
+            next(stream)
+        torch.cuda.synchronize(device)
+        python.disable()
+    pstats.Stats(python).sort_stats("tottime").print_stats(15)
+    print(ops.key_averages().table(sort_by="self_cuda_time_total", row_limit=15), flush=True)
+
+
 def pairs_per_second(config, batches):
     train_set, _ = training_datasets(config)
     batch_iterator = iter(training_loader(train_set, config, pin_memory=torch.cuda.is_available()))
@@ -58,6 +78,8 @@ def main():
     parser.add_argument("--workers", type=NON_NEGATIVE_INT, nargs="*", default=[0, 2])
     parser.add_argument("--render-batches", type=POSITIVE_INT, nargs="*", default=[],
                         help="batch sizes of the GPU stream to time (needs CUDA)")
+    parser.add_argument("--profile", action="store_true",
+                        help="then profile 2 batches of the GPU stream at the last of --render-batches")
     parser.add_argument("--json")
     args = parser.parse_args()
     if args.render_batches and not torch.cuda.is_available():
@@ -82,6 +104,10 @@ def main():
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)
+    if args.profile and args.render_batches:
+        config = TrainConfig(crop=tuple(args.crop), max_disp=args.max_disp, batch_size=args.render_batches[-1],
+                             val_size=0)
+        profile_device_stream(config, 2, torch.device("cuda"))
 
 
 if __name__ == "__main__":

@@ -11,11 +11,15 @@
 //     + taps_right[b, kd, kx, f, yo, x' - d']  where x' >= d'.
 // The backward gathers the output gradient back onto the taps (a sum over do per tap element, no atomics)
 // and hands them to the 3x1 conv's own backward for the gradients of left, right and weight.
+// Both run over the output channels in passes (concat_conv_channels_per_pass), so that the taps of all F
+// channels never exist at once.
 // The taps are computed and gathered in float32 for float16/bfloat16 inputs (float64 for float64).
 #pragma once
 #include <ATen/ATen.h>
 
+#include <algorithm>
 #include <tuple>
+#include <vector>
 
 #include "checks.h"
 
@@ -74,8 +78,24 @@ inline at::Tensor features_taps(const at::Tensor& features, const at::Tensor& we
   return at::conv2d(features, weight_taps, {}, {stride, 1}, {1, 0});
 }
 
-// Forward: GatherForward(taps_left, taps_right, out, shape, mask_left) fills out [B, F, D_out, H_out, W_out]
-// from the two taps tensors [B, 9F, H_out, W] of the compute type.
+// Output channels [f0, f0 + count): the taps of one pass.
+struct ConcatConvChunk {
+  int64_t f0, count;
+};
+
+// Output channels per pass: both views' taps of one pass take at most a quarter of the output's bytes (and hold
+// at least one channel), so that they add little to the output's own memory. Passes are near equal in size.
+inline int64_t concat_conv_channels_per_pass(
+    const ConcatConvShape& s, int64_t out_element_size, int64_t tap_element_size) {
+  const int64_t taps_per_channel = 2 * s.B * 9 * s.H_out * s.W * tap_element_size;
+  const int64_t out_bytes = s.B * s.F * s.D_out * s.H_out * s.W_out * out_element_size;
+  const int64_t fit = std::max<int64_t>(1, out_bytes / 4 / std::max<int64_t>(1, taps_per_channel));
+  const int64_t passes = (s.F + fit - 1) / fit;
+  return (s.F + passes - 1) / passes;
+}
+
+// Forward: GatherForward(taps_left, taps_right, out, shape, chunk, mask_left) fills the chunk's channels of out
+// [B, F, D_out, H_out, W_out] from the two taps tensors [B, 9 * chunk.count, H_out, W] of the compute type.
 template <typename GatherForward>
 at::Tensor concat_volume_conv3d_forward(
     const at::Tensor& left, const at::Tensor& right, const at::Tensor& weight, int64_t max_disp, int64_t stride,
@@ -84,15 +104,21 @@ at::Tensor concat_volume_conv3d_forward(
   auto out = at::empty({shape.B, shape.F, shape.D_out, shape.H_out, shape.W_out}, left.options());
   if (out.numel() == 0) return out;
   const auto compute = concat_conv_compute_type(left.scalar_type());
-  const auto weight_c = weight.to(compute);
-  const auto taps_left = features_taps(left.to(compute), taps_weight(weight_c, 0, shape.C), stride).contiguous();
-  const auto taps_right = features_taps(right.to(compute), taps_weight(weight_c, 1, shape.C), stride).contiguous();
-  gather(taps_left, taps_right, out, shape, mask_left);
+  const auto left_c = left.to(compute), right_c = right.to(compute), weight_c = weight.to(compute);
+  const int64_t per_pass = concat_conv_channels_per_pass(shape, out.element_size(), int64_t(c10::elementSize(compute)));
+  for (int64_t f0 = 0; f0 < shape.F; f0 += per_pass) {
+    const ConcatConvChunk chunk{f0, std::min(per_pass, shape.F - f0)};
+    const auto weight_chunk = weight_c.narrow(0, chunk.f0, chunk.count);
+    const auto taps_left = features_taps(left_c, taps_weight(weight_chunk, 0, shape.C), stride).contiguous();
+    const auto taps_right = features_taps(right_c, taps_weight(weight_chunk, 1, shape.C), stride).contiguous();
+    gather(taps_left, taps_right, out, shape, chunk, mask_left);
+  }
   return out;
 }
 
-// Backward: GatherBackward(grad, grad_taps_left, grad_taps_right, shape, mask_left) fills the two
-// [B, 9F, H_out, W] tensors of the compute type from grad [B, F, D_out, H_out, W_out] (contiguous).
+// Backward: GatherBackward(grad, grad_taps_left, grad_taps_right, shape, chunk, mask_left) fills the two
+// [B, 9 * chunk.count, H_out, W] tensors of the compute type from the chunk's channels of grad
+// [B, F, D_out, H_out, W_out] (contiguous). The passes' feature gradients are summed in a fixed order.
 template <typename GatherBackward>
 std::tuple<at::Tensor, at::Tensor, at::Tensor> concat_volume_conv3d_backward(
     const at::Tensor& grad_in, const at::Tensor& left, const at::Tensor& right, const at::Tensor& weight,
@@ -110,22 +136,32 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> concat_volume_conv3d_backward(
   const auto compute = concat_conv_compute_type(left.scalar_type());
   const auto grad = grad_in.contiguous();
   const auto options = left.options().dtype(compute);
-  auto grad_taps_left = at::empty({shape.B, 9 * shape.F, shape.H_out, shape.W}, options);
-  auto grad_taps_right = at::empty({shape.B, 9 * shape.F, shape.H_out, shape.W}, options);
-  gather(grad, grad_taps_left, grad_taps_right, shape, mask_left);
   const auto weight_c = weight.to(compute);
+  const at::Tensor features[2] = {left.to(compute), right.to(compute)};
   at::Tensor grads[2];
-  at::Tensor weight_grads[2];
-  const at::Tensor* features[2] = {&left, &right};
-  const at::Tensor* grad_taps[2] = {&grad_taps_left, &grad_taps_right};
-  for (int64_t half = 0; half < 2; ++half) {
-    auto [grad_features, grad_weight_taps, grad_bias] = at::convolution_backward(
-        *grad_taps[half], features[half]->to(compute), taps_weight(weight_c, half, shape.C), c10::nullopt, {stride, 1},
-        {1, 0}, {1, 1}, false, {0, 0}, 1, {true, true, false});
-    grads[half] = grad_features.to(left.scalar_type());
-    weight_grads[half] = conv3d_weight_half(grad_weight_taps, shape.F, shape.C);
+  std::vector<at::Tensor> weight_grads;
+  const int64_t per_pass =
+      concat_conv_channels_per_pass(shape, grad.element_size(), int64_t(c10::elementSize(compute)));
+  for (int64_t f0 = 0; f0 < shape.F; f0 += per_pass) {
+    const ConcatConvChunk chunk{f0, std::min(per_pass, shape.F - f0)};
+    const auto weight_chunk = weight_c.narrow(0, chunk.f0, chunk.count);
+    at::Tensor grad_taps[2] = {
+        at::empty({shape.B, 9 * chunk.count, shape.H_out, shape.W}, options),
+        at::empty({shape.B, 9 * chunk.count, shape.H_out, shape.W}, options)};
+    gather(grad, grad_taps[0], grad_taps[1], shape, chunk, mask_left);
+    at::Tensor weight_halves[2];
+    for (int64_t half = 0; half < 2; ++half) {
+      auto [grad_features, grad_weight_taps, grad_bias] = at::convolution_backward(
+          grad_taps[half], features[half], taps_weight(weight_chunk, half, shape.C), c10::nullopt, {stride, 1}, {1, 0},
+          {1, 1}, false, {0, 0}, 1, {true, true, false});
+      grads[half] = grads[half].defined() ? grads[half].add_(grad_features) : grad_features;
+      weight_halves[half] = conv3d_weight_half(grad_weight_taps, chunk.count, shape.C);
+    }
+    weight_grads.push_back(at::cat({weight_halves[0], weight_halves[1]}, 1));
   }
-  return {grads[0], grads[1], at::cat({weight_grads[0], weight_grads[1]}, 1).to(weight.scalar_type()).contiguous()};
+  return {
+      grads[0].to(left.scalar_type()), grads[1].to(right.scalar_type()),
+      at::cat(weight_grads, 0).to(weight.scalar_type()).contiguous()};
 }
 
 }  // namespace msdc_ext

@@ -176,15 +176,16 @@ def test_autocast_runs_in_the_lower_precision_like_conv3d():
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
 @pytest.mark.parametrize("shape", [(2, 16, 16, 64, 16, 24, 1), (1, 8, 9, 37, 8, 40, 1), (2, 8, 12, 48, 16, 24, 2)])
-def test_cuda_error_within_twice_pytorchs(dtype, shape):
+@pytest.mark.parametrize("mask_left", [True, False])
+def test_cuda_error_within_twice_pytorchs(dtype, shape, mask_left):
     """As flash-attention tests: against a float64 reference, our error in `dtype` is at most twice
     PyTorch's own (cost_volume + conv3d in `dtype`), forward and backward."""
     tensors64 = inputs(shape, "cuda", torch.float64, requires_grad=True)
     tensors = [t.detach().to(dtype).requires_grad_(True) for t in tensors64]
     exact_inputs = [t.detach().double().requires_grad_(True) for t in tensors]
     with torch.backends.cudnn.flags(allow_tf32=False):
-        ours, theirs = both(shape, True, *tensors)
-        exact = reference.concat_volume_conv3d(*exact_inputs, shape[-2], stride=shape[-1])
+        ours, theirs = both(shape, mask_left, *tensors)
+        exact = reference.concat_volume_conv3d(*exact_inputs, shape[-2], stride=shape[-1], mask_left=mask_left)
         grad = torch.randn_like(exact)
         ours_grads = torch.autograd.grad(ours, tensors, grad.to(dtype))
         theirs_grads = torch.autograd.grad(theirs, tensors, grad.to(dtype))
@@ -193,9 +194,12 @@ def test_cuda_error_within_twice_pytorchs(dtype, shape):
     def error(a, b):
         return (a.double() - b).abs().max().item()
 
-    assert error(ours, exact) <= 2 * error(theirs, exact) + 1e-6
+    def slack(want):  # in float32 both errors are a few ulps of summation order: allow 8 of the largest value's
+        return 8 * 2**-24 * want.abs().max().item() if dtype == torch.float32 else 1e-6
+
+    assert error(ours, exact) <= 2 * error(theirs, exact) + slack(exact)
     for got, pytorch, want in zip(ours_grads, theirs_grads, exact_grads):
-        assert error(got, want) <= 2 * error(pytorch, want) + 1e-6
+        assert error(got, want) <= 2 * error(pytorch, want) + slack(want)
 
 
 @pytest.mark.cuda

@@ -8,19 +8,20 @@
 namespace msdc_ext {
 namespace {
 
-// One output row out[b, f, do, yo, :] per work item: 18 tap planes summed per element.
+// One output row out[b, f, do, yo, :] of the chunk's channels per work item: 18 tap planes summed per element.
 template <typename scalar_t, typename acc_t>
 void gather_taps_rows(
-    const acc_t* taps_left, const acc_t* taps_right, scalar_t* out, const ConcatConvShape& s, bool mask_left) {
-  const int64_t rows = s.B * s.F * s.D_out * s.H_out;
+    const acc_t* taps_left, const acc_t* taps_right, scalar_t* out, const ConcatConvShape& s,
+    const ConcatConvChunk& chunk, bool mask_left) {
+  const int64_t rows = s.B * chunk.count * s.D_out * s.H_out;
   const int64_t tap_plane = s.H_out * s.W;
   at::parallel_for(0, rows, 1, [&](int64_t begin, int64_t end) {
     for (int64_t row = begin; row < end; ++row) {
       const int64_t yo = row % s.H_out;
       const int64_t dout = (row / s.H_out) % s.D_out;
-      const int64_t f = (row / (s.H_out * s.D_out)) % s.F;
-      const int64_t b = row / (s.H_out * s.D_out * s.F);
-      scalar_t* out_row = out + row * s.W_out;
+      const int64_t f = (row / (s.H_out * s.D_out)) % chunk.count;
+      const int64_t b = row / (s.H_out * s.D_out * chunk.count);
+      scalar_t* out_row = out + (((b * s.F + chunk.f0 + f) * s.D_out + dout) * s.H_out + yo) * s.W_out;
       for (int64_t xo = 0; xo < s.W_out; ++xo) {
         acc_t acc = 0;
         for (int64_t kd = 0; kd < 3; ++kd) {
@@ -29,7 +30,7 @@ void gather_taps_rows(
           for (int64_t kx = 0; kx < 3; ++kx) {
             const int64_t x = s.stride * xo + kx - 1;
             if (x < 0 || x >= s.W) continue;
-            const int64_t offset = (((b * 3 + kd) * 3 + kx) * s.F + f) * tap_plane + yo * s.W;
+            const int64_t offset = (((b * 3 + kd) * 3 + kx) * chunk.count + f) * tap_plane + yo * s.W;
             if (x >= d) {
               acc += taps_left[offset + x] + taps_right[offset + x - d];
             } else if (!mask_left) {
@@ -43,20 +44,22 @@ void gather_taps_rows(
   });
 }
 
-// The adjoint: each tap element gathers the output gradient of every do that read it.
+// The adjoint: each tap element of the chunk gathers the output gradient of every do that read it.
 template <typename scalar_t, typename acc_t>
 void gather_grad_rows(
-    const scalar_t* grad, acc_t* grad_left, acc_t* grad_right, const ConcatConvShape& s, bool mask_left) {
-  const int64_t rows = s.B * 9 * s.F * s.H_out;
+    const scalar_t* grad, acc_t* grad_left, acc_t* grad_right, const ConcatConvShape& s, const ConcatConvChunk& chunk,
+    bool mask_left) {
+  const int64_t rows = s.B * 9 * chunk.count * s.H_out;
   const int64_t out_plane = s.H_out * s.W_out;
   at::parallel_for(0, rows, 1, [&](int64_t begin, int64_t end) {
-    for (int64_t row = begin; row < end; ++row) {  // row = ((b * 9 + tap) * F + f) * H_out + yo
+    for (int64_t row = begin; row < end; ++row) {  // row = ((b * 9 + tap) * count + f) * H_out + yo
       const int64_t yo = row % s.H_out;
-      const int64_t f = (row / s.H_out) % s.F;
-      const int64_t tap = (row / (s.H_out * s.F)) % 9;
-      const int64_t b = row / (s.H_out * s.F * 9);
+      const int64_t f = (row / s.H_out) % chunk.count;
+      const int64_t tap = (row / (s.H_out * chunk.count)) % 9;
+      const int64_t b = row / (s.H_out * chunk.count * 9);
       const int64_t kd = tap / 3, kx = tap % 3;
-      const scalar_t* g = grad + (b * s.F + f) * s.D_out * out_plane + yo * s.W_out;  // + dout * out_plane + xo
+      // + dout * out_plane + xo
+      const scalar_t* g = grad + (b * s.F + chunk.f0 + f) * s.D_out * out_plane + yo * s.W_out;
       // the output column that reads tap column x: s * xo + kx - 1 = x, or -1
       const auto column = [&](int64_t x) {
         const int64_t shifted = x - kx + 1;
@@ -101,11 +104,12 @@ at::Tensor concat_volume_conv3d_forward_kernel(
   return concat_volume_conv3d_forward(
       left, right, weight, max_disp, stride, mask_left,
       [](const at::Tensor& taps_left, const at::Tensor& taps_right, at::Tensor& out, const ConcatConvShape& s,
-         bool mask) {
+         const ConcatConvChunk& chunk, bool mask) {
         AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, out.scalar_type(), "concat_volume_conv3d_cpu", [&] {
           using acc_t = at::opmath_type<scalar_t>;
           gather_taps_rows<scalar_t, acc_t>(
-              taps_left.const_data_ptr<acc_t>(), taps_right.const_data_ptr<acc_t>(), out.data_ptr<scalar_t>(), s, mask);
+              taps_left.const_data_ptr<acc_t>(), taps_right.const_data_ptr<acc_t>(), out.data_ptr<scalar_t>(), s, chunk,
+              mask);
         });
       });
 }
@@ -116,12 +120,14 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> concat_volume_conv3d_backward_ker
   TORCH_CHECK(grad.is_cpu(), "grad must be a CPU tensor for the CPU kernel");
   return concat_volume_conv3d_backward(
       grad, left, right, weight, max_disp, stride, mask_left,
-      [](const at::Tensor& g, at::Tensor& grad_left, at::Tensor& grad_right, const ConcatConvShape& s, bool mask) {
+      [](const at::Tensor& g, at::Tensor& grad_left, at::Tensor& grad_right, const ConcatConvShape& s,
+         const ConcatConvChunk& chunk, bool mask) {
         AT_DISPATCH_FLOATING_TYPES_AND2(
             at::kHalf, at::kBFloat16, g.scalar_type(), "concat_volume_conv3d_backward_cpu", [&] {
               using acc_t = at::opmath_type<scalar_t>;
               gather_grad_rows<scalar_t, acc_t>(
-                  g.const_data_ptr<scalar_t>(), grad_left.data_ptr<acc_t>(), grad_right.data_ptr<acc_t>(), s, mask);
+                  g.const_data_ptr<scalar_t>(), grad_left.data_ptr<acc_t>(), grad_right.data_ptr<acc_t>(), s, chunk,
+                  mask);
             });
       });
 }

@@ -13,27 +13,39 @@
 namespace msdc_ext {
 namespace {
 
-constexpr int kThreads = 256;
+constexpr int kThreads = 128;
 
-struct Dims {  // ConcatConvShape in int: every dimension is checked to fit
-  int F, D, stride, D_out, H_out, W_out, W;
+struct Dims {  // ConcatConvShape and a pass's ConcatConvChunk in int: every dimension is checked to fit
+  int F, D, stride, D_out, H_out, W_out, W, f0, count, column_tiles;
 };
 
-Dims device_dims(const ConcatConvShape& s) {
+// A block per (b, f of the pass, yo) row and kThreads columns of it: columns_of_row is W_out (forward) or W.
+Dims device_dims(const ConcatConvShape& s, const ConcatConvChunk& chunk, int64_t columns_of_row) {
   const int64_t int_max = std::numeric_limits<int>::max();
+  const int64_t column_tiles = (columns_of_row + kThreads - 1) / kThreads;
   TORCH_CHECK(
-      s.F <= int_max && s.D <= int_max && s.H_out * s.W <= int_max && s.D_out * s.H_out * s.W_out <= int_max,
-      "concat_volume_conv3d on CUDA supports planes and volumes of up to 2^31 - 1 elements");
-  return {int(s.F), int(s.D), int(s.stride), int(s.D_out), int(s.H_out), int(s.W_out), int(s.W)};
+      s.F <= int_max && s.D <= int_max && s.W <= int_max && s.B * chunk.count * s.H_out * column_tiles <= int_max,
+      "concat_volume_conv3d on CUDA supports up to 2^31 - 1 rows of ", kThreads, " columns");
+  return {int(s.F),     int(s.D), int(s.stride), int(s.D_out),     int(s.H_out),
+          int(s.W_out), int(s.W), int(chunk.f0), int(chunk.count), int(column_tiles)};
 }
 
-int blocks_for(int64_t threads) {
-  return int((threads + kThreads - 1) / kThreads);
+// The block's row (b, f of the pass, yo) and the thread's column.
+struct RowColumn {
+  int64_t b;
+  int f, yo, column;
+};
+
+__device__ __forceinline__ RowColumn row_column(const Dims& s) {
+  const int row = blockIdx.x / s.column_tiles;
+  const int column = (blockIdx.x - row * s.column_tiles) * kThreads + threadIdx.x;
+  const int bf = row / s.H_out;
+  return {bf / s.count, bf % s.count, row - bf * s.H_out, column};
 }
 
-// The offset of row yo of tap (kd, kx)'s plane for (b, f) in a taps tensor [B, 3, 3, F, H_out, W].
-__device__ __forceinline__ int64_t tap_row(int64_t b, int kd, int kx, int64_t f, int yo, const Dims& s) {
-  return (((b * 3 + kd) * 3 + kx) * s.F + f) * (int64_t(s.H_out) * s.W) + int64_t(yo) * s.W;
+// The offset of row yo of tap (kd, kx)'s plane for (b, f) in a pass's taps [B, 3, 3, count, H_out, W].
+__device__ __forceinline__ int64_t tap_row(int64_t b, int kd, int kx, int f, int yo, const Dims& s) {
+  return (((b * 3 + kd) * 3 + kx) * s.count + f) * (int64_t(s.H_out) * s.W) + int64_t(yo) * s.W;
 }
 
 // The volume's disparity that output plane dout reads through kd, or -1 where it reads the zero padding.
@@ -42,79 +54,91 @@ __device__ __forceinline__ int tap_disparity(int dout, int kd, const Dims& s) {
   return d >= 0 && d < s.D ? d : -1;
 }
 
-// The next (fastest-varying) coordinate of size n off a linear index.
-__device__ __forceinline__ int next_coordinate(int64_t& rest, int n) {
-  const int coordinate = int(rest % n);
-  rest /= n;
-  return coordinate;
-}
-
-// One thread per output element, x fastest, so that neighbouring threads read neighbouring tap columns.
-// Each tap plane of a (b, f) slab is read by every do, from L2.
+// One thread per output column xo of a (b, f, yo) row, every do in turn: its nine left taps do not depend on do,
+// so they are read once; the right taps move by one column per disparity and are read from L1 by neighbouring
+// threads at neighbouring columns, and every store of a do plane coalesces.
 template <typename scalar_t, typename acc_t>
-__global__ void gather_taps_kernel(
+__global__ void __launch_bounds__(kThreads) gather_taps_kernel(
     const acc_t* __restrict__ taps_left, const acc_t* __restrict__ taps_right, scalar_t* __restrict__ out, Dims s,
-    int64_t total, bool mask_left) {
-  const int64_t index = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
-  if (index >= total) return;
-  int64_t bf = index;  // -> b * F + f
-  const int xo = next_coordinate(bf, s.W_out), yo = next_coordinate(bf, s.H_out), dout = next_coordinate(bf, s.D_out);
-  const int64_t b = bf / s.F, f = bf % s.F;
-  acc_t acc = 0;
+    bool mask_left) {
+  const RowColumn at = row_column(s);
+  const int xo = at.column;
+  if (xo >= s.W_out) return;
+  int columns[3];
+  acc_t left[3][3];
+  const acc_t* right[3][3];
 #pragma unroll
-  for (int kd = 0; kd < 3; ++kd) {
-    const int d = tap_disparity(dout, kd, s);
-    if (d < 0) continue;
+  for (int kx = 0; kx < 3; ++kx) {
+    const int x = s.stride * xo + kx - 1;
+    columns[kx] = x >= 0 && x < s.W ? x : -1;
 #pragma unroll
-    for (int kx = 0; kx < 3; ++kx) {
-      const int x = s.stride * xo + kx - 1;
-      if (x < 0 || x >= s.W) continue;
-      const int64_t offset = tap_row(b, kd, kx, f, yo, s);
-      if (x >= d) {
-        acc += taps_left[offset + x] + taps_right[offset + x - d];
-      } else if (!mask_left) {
-        acc += taps_left[offset + x];
-      }
+    for (int kd = 0; kd < 3; ++kd) {
+      const int64_t offset = tap_row(at.b, kd, kx, at.f, at.yo, s);
+      left[kd][kx] = columns[kx] >= 0 ? taps_left[offset + x] : acc_t(0);
+      right[kd][kx] = taps_right + offset;
     }
   }
-  out[index] = static_cast<scalar_t>(acc);
-}
-
-// The output column that reads tap column x through kx: s * xo + kx - 1 = x, or -1.
-__device__ __forceinline__ int reading_column(int x, int kx, const Dims& s) {
-  const int shifted = x - kx + 1;
-  if (shifted < 0 || shifted % s.stride) return -1;
-  const int xo = shifted / s.stride;
-  return xo < s.W_out ? xo : -1;
-}
-
-// One thread per (b, f, yo, x): the nine tap gradients at column x, each a sum over do of the output
-// gradient elements that read it (a gather, no atomics). The left taps are read at x, the right taps
-// at u = x - d, so one launch fills both for the same (b, f, yo) and column.
-template <typename scalar_t, typename acc_t>
-__global__ void gather_grad_kernel(
-    const scalar_t* __restrict__ grad, acc_t* __restrict__ grad_left, acc_t* __restrict__ grad_right, Dims s,
-    int64_t total, bool mask_left) {
-  const int64_t index = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
-  if (index >= total) return;
-  int64_t bf = index;  // -> b * F + f
-  const int x = next_coordinate(bf, s.W), yo = next_coordinate(bf, s.H_out);
-  const int64_t b = bf / s.F, f = bf % s.F;
   const int64_t out_plane = int64_t(s.H_out) * s.W_out;
-  const scalar_t* g = grad + bf * s.D_out * out_plane + int64_t(yo) * s.W_out;
-  int left_column[3];
+  scalar_t* out_column = out + (at.b * s.F + s.f0 + at.f) * s.D_out * out_plane + int64_t(at.yo) * s.W_out + xo;
+  for (int dout = 0; dout < s.D_out; ++dout) {
+    acc_t acc = 0;
 #pragma unroll
-  for (int kx = 0; kx < 3; ++kx) left_column[kx] = reading_column(x, kx, s);
-  acc_t left[3][3] = {}, right[3][3] = {};
-  for (int dout = 0; dout < s.D_out; ++dout) {  // nvcc unrolls the 3 x 3 taps by itself
-    const scalar_t* g_plane = g + dout * out_plane;
     for (int kd = 0; kd < 3; ++kd) {
       const int d = tap_disparity(dout, kd, s);
       if (d < 0) continue;
+#pragma unroll
+      for (int kx = 0; kx < 3; ++kx) {
+        const int x = columns[kx];
+        if (x < 0) continue;
+        if (x >= d) {
+          acc += left[kd][kx] + right[kd][kx][x - d];
+        } else if (!mask_left) {
+          acc += left[kd][kx];
+        }
+      }
+    }
+    out_column[dout * out_plane] = static_cast<scalar_t>(acc);
+  }
+}
+
+// The output column that reads tap column x through kx: stride * xo + kx - 1 = x, or -1. kStride is the stride
+// when it is known at compile time (1, MSDC-Net's), else 0.
+template <int kStride>
+__device__ __forceinline__ int reading_column(int x, int kx, const Dims& s) {
+  const int stride = kStride ? kStride : s.stride;
+  const int shifted = x - kx + 1;
+  if (shifted < 0 || shifted % stride) return -1;
+  const int xo = shifted / stride;
+  return xo < s.W_out ? xo : -1;
+}
+
+// One thread per tap column x of a (b, f, yo) row: the nine left and nine right tap gradients at x, each a sum over
+// do of the output gradient elements that read it (a gather, no atomics). The left taps are read at x, the right
+// taps at u = x - d, so one pass over do fills both.
+template <typename scalar_t, typename acc_t, int kStride>
+__global__ void __launch_bounds__(kThreads) gather_grad_kernel(
+    const scalar_t* __restrict__ grad, acc_t* __restrict__ grad_left, acc_t* __restrict__ grad_right, Dims s,
+    bool mask_left) {
+  const RowColumn at = row_column(s);
+  const int x = at.column;
+  if (x >= s.W) return;
+  const int64_t out_plane = int64_t(s.H_out) * s.W_out;
+  const scalar_t* g = grad + (at.b * s.F + s.f0 + at.f) * s.D_out * out_plane + int64_t(at.yo) * s.W_out;
+  int left_column[3];
+#pragma unroll
+  for (int kx = 0; kx < 3; ++kx) left_column[kx] = reading_column<kStride>(x, kx, s);
+  acc_t left[3][3] = {}, right[3][3] = {};
+  for (int dout = 0; dout < s.D_out; ++dout) {
+    const scalar_t* g_plane = g + dout * out_plane;
+#pragma unroll
+    for (int kd = 0; kd < 3; ++kd) {
+      const int d = tap_disparity(dout, kd, s);
+      if (d < 0) continue;
+#pragma unroll
       for (int kx = 0; kx < 3; ++kx) {
         if ((!mask_left || x >= d) && left_column[kx] >= 0) left[kd][kx] += acc_t(g_plane[left_column[kx]]);
         if (x + d < s.W) {  // right column x is read at x + d
-          const int xo = reading_column(x + d, kx, s);
+          const int xo = reading_column<kStride>(x + d, kx, s);
           if (xo >= 0) right[kd][kx] += acc_t(g_plane[xo]);
         }
       }
@@ -124,9 +148,9 @@ __global__ void gather_grad_kernel(
   for (int kd = 0; kd < 3; ++kd) {
 #pragma unroll
     for (int kx = 0; kx < 3; ++kx) {
-      const int64_t at = tap_row(b, kd, kx, f, yo, s) + x;
-      grad_left[at] = left[kd][kx];
-      grad_right[at] = right[kd][kx];
+      const int64_t offset = tap_row(at.b, kd, kx, at.f, at.yo, s) + x;
+      grad_left[offset] = left[kd][kx];
+      grad_right[offset] = right[kd][kx];
     }
   }
 }
@@ -139,15 +163,14 @@ at::Tensor concat_volume_conv3d_forward_kernel(
   return concat_volume_conv3d_forward(
       left, right, weight, max_disp, stride, mask_left,
       [](const at::Tensor& taps_left, const at::Tensor& taps_right, at::Tensor& out, const ConcatConvShape& shape,
-         bool mask) {
-        const Dims s = device_dims(shape);
-        const int64_t total = out.numel();
+         const ConcatConvChunk& chunk, bool mask) {
+        const Dims s = device_dims(shape, chunk, shape.W_out);
+        const int blocks = int(shape.B * chunk.count * shape.H_out * s.column_tiles);
         const auto stream = c10::cuda::getCurrentCUDAStream();
         AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, out.scalar_type(), "concat_volume_conv3d_cuda", [&] {
           using acc_t = at::opmath_type<scalar_t>;
-          gather_taps_kernel<scalar_t, acc_t><<<blocks_for(total), kThreads, 0, stream>>>(
-              taps_left.const_data_ptr<acc_t>(), taps_right.const_data_ptr<acc_t>(), out.data_ptr<scalar_t>(), s, total,
-              mask);
+          gather_taps_kernel<scalar_t, acc_t><<<blocks, kThreads, 0, stream>>>(
+              taps_left.const_data_ptr<acc_t>(), taps_right.const_data_ptr<acc_t>(), out.data_ptr<scalar_t>(), s, mask);
           C10_CUDA_KERNEL_LAUNCH_CHECK();
         });
       });
@@ -160,16 +183,18 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> concat_volume_conv3d_backward_ker
   const c10::cuda::CUDAGuard device_guard(grad.device());
   return concat_volume_conv3d_backward(
       grad, left, right, weight, max_disp, stride, mask_left,
-      [](const at::Tensor& g, at::Tensor& grad_left, at::Tensor& grad_right, const ConcatConvShape& shape, bool mask) {
-        const Dims s = device_dims(shape);
-        const int64_t total = shape.B * shape.F * shape.H_out * shape.W;
+      [](const at::Tensor& g, at::Tensor& grad_left, at::Tensor& grad_right, const ConcatConvShape& shape,
+         const ConcatConvChunk& chunk, bool mask) {
+        const Dims s = device_dims(shape, chunk, shape.W);
+        const int blocks = int(shape.B * chunk.count * shape.H_out * s.column_tiles);
         const auto stream = c10::cuda::getCurrentCUDAStream();
         AT_DISPATCH_FLOATING_TYPES_AND2(
             at::kHalf, at::kBFloat16, g.scalar_type(), "concat_volume_conv3d_backward_cuda", [&] {
               using acc_t = at::opmath_type<scalar_t>;
-              gather_grad_kernel<scalar_t, acc_t><<<blocks_for(total), kThreads, 0, stream>>>(
-                  g.const_data_ptr<scalar_t>(), grad_left.data_ptr<acc_t>(), grad_right.data_ptr<acc_t>(), s, total,
-                  mask);
+              const auto kernel =
+                  s.stride == 1 ? gather_grad_kernel<scalar_t, acc_t, 1> : gather_grad_kernel<scalar_t, acc_t, 0>;
+              kernel<<<blocks, kThreads, 0, stream>>>(
+                  g.const_data_ptr<scalar_t>(), grad_left.data_ptr<acc_t>(), grad_right.data_ptr<acc_t>(), s, mask);
               C10_CUDA_KERNEL_LAUNCH_CHECK();
             });
       });

@@ -16,7 +16,6 @@ namespace msdc_ext {
 namespace {
 
 constexpr int kThreads = 256;
-constexpr int kTile = 32;  // pixels of one image row per block
 
 template <typename T>
 struct LevelPointers {  // passed by value: one launch serves every level
@@ -24,109 +23,95 @@ struct LevelPointers {  // passed by value: one launch serves every level
   int64_t width[kMaxLookupLevels];
 };
 
-// One block per tile of kTile pixels of one row (b, h), every level in turn:
-//   1. the window taps of each (pixel, level), tap fastest, so that neighbouring threads read neighbouring
-//      elements of a correlation row (or of a right-feature row, on the fly) into shared memory;
-//   2. the samples, pixel fastest, so that the stores of each output channel coalesce; or, for the disparity
-//      gradient, each pixel's sum of grad * d sample / d disparity over its samples.
+// One thread per pixel, x fastest, every level in turn. A pixel's window of 2r + 2 taps is a short run of its own
+// correlation row (or, on the fly, of the right features' rows), which the thread reads as it slides along it,
+// keeping one tap in a register; the reads of the disparity, of the output gradient and of the left features and
+// the stores of each output channel coalesce across the warp.
 template <typename scalar_t, bool kOnTheFly, bool kDisparityGrad>
 __global__ void __launch_bounds__(kThreads) lookup_kernel(
     LevelPointers<const scalar_t> levels, const scalar_t* __restrict__ left,
     const at::opmath_type<scalar_t>* __restrict__ disparity, const scalar_t* __restrict__ grad,
     scalar_t* __restrict__ out, at::opmath_type<scalar_t>* __restrict__ grad_disparity, int64_t C, int64_t H,
-    int64_t W1, int level_count, int radius, at::opmath_type<scalar_t> scale, int64_t tiles_per_row) {
+    int64_t W1, int level_count, int radius, at::opmath_type<scalar_t> scale, int64_t pixels) {
   using acc_t = at::opmath_type<scalar_t>;
-  extern __shared__ __align__(sizeof(double)) unsigned char shared_bytes[];
-  acc_t* taps = reinterpret_cast<acc_t*>(shared_bytes);  // [kTile][stride], the first 2r + 2 of each row used
-  __shared__ int64_t window_start[kTile];
-  __shared__ acc_t window_frac[kTile];
-  __shared__ bool window_nan[kTile];
-  const int64_t row = blockIdx.x / tiles_per_row;  // b * H + h
-  const int64_t x0 = (blockIdx.x % tiles_per_row) * kTile;
-  const int64_t b = row / H, h = row % H, plane = H * W1;
-  const int pixels = int(min(int64_t(kTile), W1 - x0));
-  const int window = 2 * radius + 2, samples = 2 * radius + 1;
-  const int stride = window | 1;  // an odd row stride: the pixels of a warp read taps in different banks
+  const int64_t pixel = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
+  if (pixel >= pixels) return;
+  const int64_t plane = H * W1, b = pixel / plane, in_plane = pixel - b * plane, h = in_plane / W1;
+  const int64_t x = in_plane - h * W1;
+  const int samples = 2 * radius + 1;
+  const acc_t d = disparity[pixel];
   const acc_t nan = std::numeric_limits<acc_t>::quiet_NaN();
-  acc_t slope = 0;  // thread p < pixels: the disparity gradient of pixel x0 + p
+  acc_t slope = 0;
+  bool any_nan = false;
   for (int l = 0; l < level_count; ++l) {
     const int64_t width = levels.width[l];
-    if (threadIdx.x < pixels) {
-      const int64_t x = x0 + threadIdx.x;
-      const auto w = lookup_window<acc_t>(x, disparity[row * W1 + x], l, radius, width);
-      window_start[threadIdx.x] = w.start;
-      window_frac[threadIdx.x] = w.frac;
-      window_nan[threadIdx.x] = w.nan;
-    }
-    __syncthreads();
-    for (int item = threadIdx.x; item < pixels * window; item += blockDim.x) {
-      const int p = item / window, j = item % window;
-      const int64_t tap = window_start[p] + j;
-      acc_t value = 0;
-      if (tap >= 0 && tap < width) {
-        if constexpr (kOnTheFly) {
-          const scalar_t* left_column = left + b * C * plane + h * W1 + x0 + p;
-          const scalar_t* right_column = levels.data[l] + (b * C * H + h) * width + tap;
-          acc_t dot = 0;
-          for (int64_t c = 0; c < C; ++c) dot += acc_t(left_column[c * plane]) * acc_t(right_column[c * H * width]);
-          value = scale * dot;
-        } else {
-          value = acc_t(levels.data[l][(row * W1 + x0 + p) * width + tap]);
-        }
+    const auto w = lookup_window<acc_t>(x, d, l, radius, width);
+    any_nan |= w.nan;
+    const auto tap = [&](int64_t j) -> acc_t {
+      const int64_t u = w.start + j;
+      if (u < 0 || u >= width) return acc_t(0);
+      if constexpr (kOnTheFly) {
+        const scalar_t* left_column = left + b * C * plane + in_plane;
+        const scalar_t* right_column = levels.data[l] + (b * C * H + h) * width + u;
+        acc_t dot = 0;
+        for (int64_t c = 0; c < C; ++c) dot += acc_t(left_column[c * plane]) * acc_t(right_column[c * H * width]);
+        return scale * dot;
+      } else {
+        return acc_t(levels.data[l][pixel * width + u]);
       }
-      taps[p * stride + j] = value;
-    }
-    __syncthreads();
+    };
     const int64_t channel = (b * level_count + l) * samples;
+    acc_t previous = tap(0);
     if constexpr (kDisparityGrad) {
-      if (threadIdx.x < pixels) {
-        const int p = threadIdx.x;
-        const acc_t* t = taps + p * stride;
-        const scalar_t* g = grad + channel * plane + h * W1 + x0 + p;
-        acc_t sum = 0;
-        for (int k = 0; k < samples; ++k) sum += acc_t(g[k * plane]) * (t[k + 1] - t[k]);
-        slope = window_nan[p] ? nan : slope - sum / acc_t(int64_t(1) << l);  // d center / d disparity = -1 / 2^l
+      const scalar_t* g = grad + channel * plane + in_plane;
+      acc_t sum = 0;
+      for (int k = 0; k < samples; ++k) {
+        const acc_t next = tap(k + 1);
+        sum += acc_t(g[k * plane]) * (next - previous);
+        previous = next;
       }
+      slope -= sum / acc_t(int64_t(1) << l);  // d center / d disparity = -1 / 2^l
     } else {
-      for (int item = threadIdx.x; item < pixels * samples; item += blockDim.x) {
-        const int p = item % pixels, k = item / pixels;
-        const acc_t* t = taps + p * stride;
-        const acc_t f = window_frac[p];
-        const acc_t value = window_nan[p] ? nan : (acc_t(1) - f) * t[k] + f * t[k + 1];
-        out[(channel + k) * plane + h * W1 + x0 + p] = static_cast<scalar_t>(value);
+      scalar_t* o = out + channel * plane + in_plane;
+      for (int k = 0; k < samples; ++k) {
+        const acc_t next = tap(k + 1);
+        o[k * plane] = static_cast<scalar_t>(w.nan ? nan : (acc_t(1) - w.frac) * previous + w.frac * next);
+        previous = next;
       }
     }
-    __syncthreads();
   }
-  if constexpr (kDisparityGrad) {
-    if (threadIdx.x < pixels) grad_disparity[row * W1 + x0 + threadIdx.x] = slope;
-  }
+  if constexpr (kDisparityGrad) grad_disparity[pixel] = any_nan ? nan : slope;
 }
 
-// Level l's gradient [B, H, W1, W_l], one thread per element, u fastest: element u of a pixel's row gathers the
-// gradients of the pixel's own samples that read it (each row is read by its pixel alone), so no atomics; the
-// threads of a row read the same few gradients.
+// Level l's gradient [B, H, W1, W_l]: one warp per (pixel, level) row, lanes along u, so that each warp's stores
+// are one coalesced row. Element u gathers the gradients of the pixel's own samples that read it (each row is
+// read by its pixel alone), so no atomics; the window is found once per row, not per element.
 template <typename scalar_t>
 __global__ void __launch_bounds__(kThreads) level_gradient_kernel(
     LevelPointers<scalar_t> grads, const scalar_t* __restrict__ grad,
     const at::opmath_type<scalar_t>* __restrict__ disparity, int64_t H, int64_t W1, int64_t pixels, int level_count,
     int radius) {
   using acc_t = at::opmath_type<scalar_t>;
-  const int l = blockIdx.y;
-  const int64_t width = grads.width[l], total = pixels * width, plane = H * W1;
+  constexpr int kWarp = 32;
+  const int l = blockIdx.y, lane = threadIdx.x % kWarp;
+  const int64_t width = grads.width[l], plane = H * W1;
+  if (width == 0) return;
   const int samples = 2 * radius + 1;
-  for (int64_t index = int64_t(blockIdx.x) * blockDim.x + threadIdx.x; index < total;
-       index += int64_t(gridDim.x) * blockDim.x) {
-    const int64_t pixel = index / width, u = index % width;
-    const int64_t x = pixel % W1, b = pixel / plane, in_plane = pixel % plane;
+  const int64_t warps = int64_t(gridDim.x) * (blockDim.x / kWarp);
+  for (int64_t pixel = int64_t(blockIdx.x) * (blockDim.x / kWarp) + threadIdx.x / kWarp; pixel < pixels;
+       pixel += warps) {
+    const int64_t b = pixel / plane, in_plane = pixel - b * plane, x = in_plane % W1;
     const auto w = lookup_window<acc_t>(x, disparity[pixel], l, radius, width);
-    const int64_t j = u - w.start;
-    acc_t value = 0;
-    if (!w.nan && j >= 0 && j <= samples) {
-      const scalar_t* g = grad + (b * level_count + l) * samples * plane + in_plane;
-      value = lookup_tap_gradient<acc_t>(j, samples, w.frac, [&](int64_t k) { return acc_t(g[k * plane]); });
+    const scalar_t* g = grad + (b * level_count + l) * samples * plane + in_plane;
+    scalar_t* row = grads.data[l] + pixel * width;
+    for (int64_t u = lane; u < width; u += kWarp) {
+      const int64_t j = u - w.start;
+      acc_t value = 0;
+      if (!w.nan && j >= 0 && j <= samples) {
+        value = lookup_tap_gradient<acc_t>(j, samples, w.frac, [&](int64_t k) { return acc_t(g[k * plane]); });
+      }
+      row[u] = static_cast<scalar_t>(value);
     }
-    grads.data[l][index] = static_cast<scalar_t>(value);
   }
 }
 
@@ -154,22 +139,21 @@ at::Tensor run_lookup(
   at::Tensor result =
       forward ? at::empty({s.B, s.levels * s.samples(), s.H, s.W1}, levels[0].options()) : at::empty_like(disparity);
   if (result.numel() == 0) return result;
-  const int64_t tiles_per_row = (s.W1 + kTile - 1) / kTile, blocks = s.B * s.H * tiles_per_row;
-  TORCH_CHECK(blocks <= std::numeric_limits<int>::max(), "the lookup supports up to 2^31 - 1 tiles of 32 pixels");
+  const int64_t pixels = s.B * s.H * s.W1, blocks = (pixels + kThreads - 1) / kThreads;
+  TORCH_CHECK(blocks <= std::numeric_limits<int>::max(), "the lookup supports up to 2^31 - 1 blocks of pixels");
   const int64_t C = left.defined() ? left.size(1) : 1;
   const auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, levels[0].scalar_type(), "corr_lookup_cuda", [&] {
     using acc_t = at::opmath_type<scalar_t>;
     const auto pointers = level_pointers<const scalar_t>(levels);
-    const size_t shared = size_t(kTile) * ((2 * s.radius + 2) | 1) * sizeof(acc_t);
     const acc_t scale = acc_t(1) / std::sqrt(acc_t(C));
     const scalar_t* left_data = left.defined() ? left.const_data_ptr<scalar_t>() : nullptr;
     const acc_t* d = disparity.const_data_ptr<acc_t>();
     const auto launch = [&](auto kernel) {
-      kernel<<<int(blocks), kThreads, shared, stream>>>(
+      kernel<<<int(blocks), kThreads, 0, stream>>>(
           pointers, left_data, d, forward ? nullptr : grad.const_data_ptr<scalar_t>(),
           forward ? result.data_ptr<scalar_t>() : nullptr, forward ? nullptr : result.data_ptr<acc_t>(), C, s.H, s.W1,
-          int(s.levels), int(s.radius), scale, tiles_per_row);
+          int(s.levels), int(s.radius), scale, pixels);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
     if (left.defined() && forward) {
@@ -194,7 +178,8 @@ std::vector<at::Tensor> corr_pyramid_lookup_backward_kernel(
   const int64_t widest = *std::max_element(widths.begin(), widths.end()), pixels = s.B * s.H * s.W1;
   if (widest == 0 || pixels == 0) return grads;
   const at::Tensor grad = grad_in.contiguous(), disparity = disparity_in.contiguous();
-  const int64_t blocks = std::min<int64_t>((pixels * widest + kThreads - 1) / kThreads, int64_t(1) << 20);
+  const int64_t warps_per_block = kThreads / 32;
+  const int64_t blocks = std::min<int64_t>((pixels + warps_per_block - 1) / warps_per_block, int64_t(1) << 20);
   const auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, grad.scalar_type(), "corr_lookup_backward_cuda", [&] {
     using acc_t = at::opmath_type<scalar_t>;
