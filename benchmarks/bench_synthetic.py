@@ -1,7 +1,7 @@
 """Pairs per second of the synthetic training stream as `train` consumes it: rendered at the crop
 size, augmented, batched and prefetched by the same DataLoader, for each number of workers; and, with
 --render-batches, the stream rendered and augmented on a GPU in the training process (train's
---data-device cuda) for each batch size.
+--data-device cuda) for each batch size, its scenes drawn by --draw-workers DataLoader workers.
 
     python benchmarks/bench_synthetic.py --workers 0 2 --json out.json
     python benchmarks/bench_synthetic.py --workers 14 --batches 100    # a GPU host's training workers
@@ -78,6 +78,8 @@ def main():
     parser.add_argument("--workers", type=NON_NEGATIVE_INT, nargs="*", default=[0, 2])
     parser.add_argument("--render-batches", type=POSITIVE_INT, nargs="*", default=[],
                         help="batch sizes of the GPU stream to time (needs CUDA)")
+    parser.add_argument("--draw-workers", type=NON_NEGATIVE_INT, default=14,
+                        help="DataLoader workers that draw the GPU stream's scenes (as benchmarks/gpu_train.sh)")
     parser.add_argument("--profile", action="store_true",
                         help="then profile 2 batches of the GPU stream at the last of --render-batches")
     parser.add_argument("--json")
@@ -95,10 +97,11 @@ def main():
         print(f"{args.crop[1]}x{args.crop[0]}, max_disp {args.max_disp}, batch {args.batch_size}, "
               f"workers={workers}: {rate:.1f} pairs/s", flush=True)
     for batch in args.render_batches:
-        config = TrainConfig(crop=tuple(args.crop), max_disp=args.max_disp, batch_size=batch, val_size=0)
+        config = TrainConfig(crop=tuple(args.crop), max_disp=args.max_disp, batch_size=batch, val_size=0,
+                             workers=args.draw_workers)
         rate = device_pairs_per_second(config, args.batches, torch.device("cuda"))
         rows.append({"device": torch.cuda.get_device_name(), "batch": batch, "size": f"{args.crop[0]}x{args.crop[1]}",
-                     "max_disp": args.max_disp, "pairs_per_s": rate})
+                     "max_disp": args.max_disp, "pairs_per_s": rate, "draw_workers": args.draw_workers})
         print(f"{args.crop[1]}x{args.crop[0]}, max_disp {args.max_disp}, batch {batch} on "
               f"{torch.cuda.get_device_name()}: {rate:.1f} pairs/s", flush=True)
     if args.json:
@@ -106,7 +109,7 @@ def main():
             json.dump(rows, f, indent=1)
     if args.profile and args.render_batches:
         config = TrainConfig(crop=tuple(args.crop), max_disp=args.max_disp, batch_size=args.render_batches[-1],
-                             val_size=0)
+                             val_size=0, workers=args.draw_workers)
         profile_device_stream(config, 2, torch.device("cuda"))
 
 

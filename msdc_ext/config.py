@@ -123,8 +123,8 @@ class TrainConfig:
     # bookkeeping
     seed: int = option(0, "seed of the model's initialisation, the data order, the augmentation and the "
                        "synthetic pairs")
-    workers: int = option(4, "DataLoader worker processes (0: load in the training process); not used when the pairs "
-                          "are rendered on the GPU")
+    workers: int = option(4, "DataLoader worker processes (0: load in the training process); when the pairs are "
+                          "rendered on the GPU, they draw the scenes")
     data_device: str = option("", "where the synthetic training pairs are rendered and augmented: cuda, a batch at a "
                               "time in the training process (the pairs and augmentation of cpu, the sensor noise "
                               "drawn on the GPU), or cpu, in the DataLoader workers (bitwise reproducible); empty: "

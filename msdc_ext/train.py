@@ -142,14 +142,36 @@ def training_loader(train_set, config, step=0, rank=0, world_size=1, pin_memory=
                       worker_init_fn=ignore_stop_signals if config.workers > 0 else None)
 
 
+class _DrawnItems(Dataset):
+    """Item (index, seed) of a synthetic stream as Synthetic.draw_item draws it: a DataLoader worker's share of
+    device_batches."""
+
+    def __init__(self, dataset):
+        self.dataset = dataset
+
+    def __len__(self):
+        return len(self.dataset)
+
+    def __getitem__(self, item):
+        return self.dataset.draw_item(item)
+
+
 def device_batches(train_set, config, step, device, rank=0, world_size=1):
     """The batches of training_loader's stream from `step` on, rendered and augmented on `device` in this process,
     a batch at a time (synthetic pairs only): the same pairs, flips and augmentation, but for the sensor noise,
-    which is drawn on the device."""
-    stream = iter(_SeededStream(ShardedShuffle(len(train_set), config.seed, rank, world_size,
-                                               start=step * config.batch_size)))
-    while True:
-        yield train_set.render_batch([next(stream) for _ in range(config.batch_size)], device)
+    which is drawn on the device. config.workers DataLoader workers draw the scenes (on the CPU) meanwhile."""
+    stream = _SeededStream(ShardedShuffle(len(train_set), config.seed, rank, world_size,
+                                          start=step * config.batch_size))
+    if config.workers == 0:
+        items = iter(stream)
+        while True:
+            yield train_set.render_items([train_set.draw_item(next(items)) for _ in range(config.batch_size)],
+                                         device)
+    drawn = DataLoader(_DrawnItems(train_set), batch_size=config.batch_size, sampler=stream, collate_fn=list,
+                       num_workers=config.workers, persistent_workers=True, prefetch_factor=4, drop_last=True,
+                       worker_init_fn=ignore_stop_signals)
+    for items in drawn:
+        yield train_set.render_items(items, device)
 
 
 def data_device(config, device):

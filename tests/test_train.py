@@ -425,6 +425,17 @@ def test_the_batched_stream_gives_the_training_loaders_pairs(tmp_path, monkeypat
             torch.testing.assert_close(got[i], want, rtol=0, atol=1e-5)
 
 
+def test_the_batched_stream_draws_the_same_scenes_in_workers(tmp_path):
+    """With workers, the scenes of device_batches are drawn in DataLoader workers: the same batches, in order."""
+    config = small_config(tmp_path, flip_prob=0.5, batch_size=3)
+    train_set, _ = training_datasets(config)
+    alone = training.device_batches(train_set, dataclasses.replace(config, workers=0), 2, torch.device("cpu"))
+    drawn = training.device_batches(train_set, dataclasses.replace(config, workers=2), 2, torch.device("cpu"))
+    for _ in range(3):
+        for got, want in zip(next(drawn), next(alone)):
+            assert torch.equal(got, want)
+
+
 def test_the_data_device_follows_the_training_device():
     cpu = torch.device("cpu")
     assert training.data_device(TrainConfig(), cpu) == cpu

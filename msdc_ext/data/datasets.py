@@ -21,7 +21,7 @@ from torch.utils.data import Dataset
 
 from ..runtime import upload
 from . import io
-from .synthetic import SyntheticConfig, render_stereo_pair, render_stereo_pairs
+from .synthetic import SyntheticConfig, draw_scene, render_scenes, render_stereo_pair
 from .transforms import horizontal_flip_swap
 
 __all__ = ["SceneFlow", "KITTI2012", "KITTI2015", "Middlebury2014", "Synthetic", "DATASETS", "PAIRS_PER_SEED",
@@ -261,20 +261,25 @@ class Synthetic(Dataset):
     def _labelled(self, disparity, visible):
         return visible if self.occluded == "noc" else (disparity > 0) & (disparity < self.config.max_disp)
 
-    def render_batch(self, items, device):
-        """The items (index, augmentation seed) of a training stream as one batch (left, right, disparity, valid)
-        rendered and augmented on `device`: what the DataLoader gives for them (render_stereo_pairs' pairs, the
-        same flips and augmentation draws, from the same seeds), but for the sensor noise, drawn on the device."""
+    def draw_item(self, item):
+        """The CPU part of render_batch for one item (index, augmentation seed): the pair's drawn scene, its flip
+        and its augmentation draws, the numbers that __getitem__ takes for them. Cheap to pickle, so DataLoader
+        workers can draw while the GPU renders."""
         if self.cache_dir:
             raise ValueError("render_batch renders on the device; cache_dir holds the CPU renderer's pairs")
-        flips, draws = [], []
-        for _, seed in items:
-            with torch.random.fork_rng(devices=[]):  # as _SeededItems draws them for __getitem__
-                torch.manual_seed(seed)
-                flips.append(self.flip_prob > 0 and bool(torch.rand(()) < self.flip_prob))
-                if self.transform is not None:
-                    draws.append(self.transform.draw((self.config.height, self.config.width)))
-        pairs = render_stereo_pairs([self.seed * PAIRS_PER_SEED + index for index, _ in items], self.config, device)
+        index, seed = item
+        if not 0 <= index < self.length:
+            raise IndexError(f"index {index} out of range for {self.length} pairs")
+        with torch.random.fork_rng(devices=[]):  # as _SeededItems draws them for __getitem__
+            torch.manual_seed(seed)
+            flip = self.flip_prob > 0 and bool(torch.rand(()) < self.flip_prob)
+            draws = self.transform.draw((self.config.height, self.config.width)) if self.transform is not None else None
+        return draw_scene(self.seed * PAIRS_PER_SEED + index, self.config), flip, draws
+
+    def render_items(self, drawn, device):
+        """One batch (left, right, disparity, valid) rendered and augmented on `device` from draw_item's items."""
+        scenes, flips, draws = zip(*drawn)
+        pairs = render_scenes(scenes, self.config, device)
         left_view = (pairs["left"], pairs["right"], pairs["disparity"], self._labelled(pairs["disparity"],
                                                                                       pairs["valid"]))
         if any(flips):  # horizontal_flip_swap, pair by pair
@@ -284,7 +289,13 @@ class Synthetic(Dataset):
             left_view = tuple(torch.where(flip.view(-1, *[1] * (a.dim() - 1)), b, a)
                               for a, b in zip(left_view, swapped))
         batch = _sample(*left_view)
-        return self.transform.apply(batch, draws) if self.transform is not None else batch
+        return self.transform.apply(batch, list(draws)) if self.transform is not None else batch
+
+    def render_batch(self, items, device):
+        """The items (index, augmentation seed) of a training stream as one batch (left, right, disparity, valid)
+        rendered and augmented on `device`: what the DataLoader gives for them (render_stereo_pairs' pairs, the
+        same flips and augmentation draws, from the same seeds), but for the sensor noise, drawn on the device."""
+        return self.render_items([self.draw_item(item) for item in items], device)
 
 
 DATASETS = ("synthetic", "sceneflow", "kitti2015", "kitti2012", "middlebury")

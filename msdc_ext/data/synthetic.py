@@ -29,7 +29,8 @@ import torch.nn.functional as F
 
 from ..runtime import upload
 
-__all__ = ["SyntheticConfig", "render_stereo_pair", "render_stereo_pairs", "NATURAL_TEXTURES"]
+__all__ = ["SyntheticConfig", "render_stereo_pair", "render_stereo_pairs", "draw_scene", "render_scenes", "DrawnScene",
+           "NATURAL_TEXTURES"]
 
 # scikit-image's bundled photographs used as textures. The stereo_motorcycle pair is excluded: it
 # is the evaluation set.
@@ -102,7 +103,7 @@ class _TextureRecipe:
     def paint(self, device="cpu"):
         if self.kind == "natural":
             return _natural_texture(self.draws, device)
-        return _PAINTERS[self.kind](self.draws, *self.shape[1:], device)
+        return _PAINTERS[self.kind]([self.draws], *self.shape[1:], device)[0]
 
 
 def _draw_noise(g, height, width):
@@ -119,18 +120,64 @@ def _draw_noise(g, height, width):
     return grids, amplitudes, stripes, mix
 
 
+# The painters paint T textures of one kind at once, [T, 3, h, w], from T draws (tensors or numpy arrays).
+def _stack(arrays, device):
+    return upload(torch.stack([torch.as_tensor(array) for array in arrays]), device)
+
+
+def _per_texture(values, device):
+    """Python numbers, one a texture, as float32 [T, 1, 1, 1]."""
+    return upload(torch.tensor(values, dtype=torch.float32), device).view(-1, 1, 1, 1)
+
+
+def _upsample_bilinear(grids, sizes, height, width):
+    """F.interpolate(grid, size=(height, width), mode="bilinear", align_corners=False) of every grid at once,
+    in its arithmetic: grids [T, C, GH, GW], each of its own size [T, 2] (h_t <= GH, w_t <= GW) at the top left."""
+    def axis(size_in, size_out):  # the source indices and weights of each output position, as upsample_bilinear2d
+        scale = size_in.float()[:, None] / size_out
+        source = ((torch.arange(size_out, dtype=torch.float32, device=grids.device) + 0.5) * scale - 0.5).clamp(min=0)
+        first = torch.minimum(source.long(), size_in[:, None] - 1)
+        weight = (source - first).clamp(0, 1)
+        return first, first + (first < size_in[:, None] - 1).long(), 1 - weight, weight
+
+    T, C, GH, _ = grids.shape
+    (y0, y1, wy0, wy1), (x0, x1, wx0, wx1) = axis(sizes[:, 0], height), axis(sizes[:, 1], width)
+
+    def columns(index):
+        return grids.gather(3, index.view(T, 1, 1, width).expand(T, C, GH, width))
+
+    rows = columns(x0) * wx0.view(T, 1, 1, width) + columns(x1) * wx1.view(T, 1, 1, width)
+
+    def lines(index):
+        return rows.gather(2, index.view(T, 1, height, 1).expand(T, C, height, width))
+
+    return lines(y0) * wy0.view(T, 1, height, 1) + lines(y1) * wy1.view(T, 1, height, 1)
+
+
 def _paint_noise(draws, height, width, device):
-    grids, amplitudes, stripes, mix = draws
-    octaves = torch.zeros(3, height, width, device=device)
-    for grid, amplitude in zip(grids, amplitudes):
-        octaves += amplitude * F.interpolate(upload(grid, device), size=(height, width), mode="bilinear",
-                                             align_corners=False)[0]
-    if stripes is not None:
-        period, angle = stripes
-        y, x = torch.meshgrid(torch.arange(height, device=device), torch.arange(width, device=device), indexing="ij")
-        octaves += torch.sin((x * math.cos(angle) + y * math.sin(angle)) * 2 * math.pi / period)
-    texture = torch.einsum("ij,jhw->ihw", upload(mix, device), octaves)
-    low, high = texture.amin(), texture.amax()
+    T = len(draws)
+    octaves = torch.zeros(T, 3, height, width, device=device)
+    for octave in range(len(draws[0][0])):
+        grids = [torch.as_tensor(d[0][octave])[0] for d in draws]
+        sizes = torch.tensor([grid.shape[1:] for grid in grids])
+        packed = torch.zeros(T, 3, *sizes.amax(0).tolist())
+        for packed_grid, grid in zip(packed, grids):
+            packed_grid[:, : grid.shape[1], : grid.shape[2]] = grid
+        octaves += _per_texture([d[1][octave] for d in draws], device) * _upsample_bilinear(
+            upload(packed, device), upload(sizes, device), height, width)
+    stripes = [d[2] for d in draws]
+    if any(stripe is not None for stripe in stripes):
+        period = _per_texture([stripe[0] if stripe else 1.0 for stripe in stripes], device)
+        cos, sin = (_per_texture([f(stripe[1]) if stripe else 0.0 for stripe in stripes], device)
+                    for f in (math.cos, math.sin))
+        y, x = torch.meshgrid(torch.arange(height, dtype=torch.float32, device=device),
+                              torch.arange(width, dtype=torch.float32, device=device), indexing="ij")
+        striped = _per_texture([stripe is not None for stripe in stripes], device) > 0
+        octaves += torch.where(striped, torch.sin((x * cos + y * sin) * 2 * math.pi / period), 0.0)
+    mix = _stack([d[3] for d in draws], device).view(T, 3, 3, 1, 1)
+    texture = mix[:, :, 0] * octaves[:, None, 0] + mix[:, :, 1] * octaves[:, None, 1] + \
+        mix[:, :, 2] * octaves[:, None, 2]
+    low, high = texture.amin((1, 2, 3), keepdim=True), texture.amax((1, 2, 3), keepdim=True)
     return (texture - low) / (high - low + 1e-6)
 
 
@@ -143,11 +190,12 @@ def _draw_flat(g, height, width):
 
 
 def _paint_flat(draws, height, width, device):
-    colour, slope, grid = (upload(t, device) for t in draws)
+    colour, slope = _stack([d[0] for d in draws], device), _stack([d[1] for d in draws], device).view(-1, 2, 1, 1, 1)
+    grids = _stack([d[2] for d in draws], device)[:, 0]
     y, x = torch.meshgrid(torch.linspace(-1, 1, height, device=device), torch.linspace(-1, 1, width, device=device),
                           indexing="ij")
-    faint = 0.01 * F.interpolate(grid, size=(height, width), mode="bilinear", align_corners=False)[0]
-    return (colour + slope[0] * x + slope[1] * y + faint).clamp(0, 1)
+    faint = 0.01 * F.interpolate(grids, size=(height, width), mode="bilinear", align_corners=False)
+    return (colour + slope[:, 0] * x + slope[:, 1] * y + faint).clamp(0, 1)
 
 
 def _draw_repetitive(g, height, width):
@@ -160,18 +208,15 @@ def _draw_repetitive(g, height, width):
 
 
 def _paint_repetitive(draws, height, width, device):
-    angle, period, sharpness, kind, a, b = draws
-    a, b = upload(a, device), upload(b, device)
+    cos, sin = (_per_texture([f(d[0]) for d in draws], device) for f in (math.cos, math.sin))
+    period, sharpness, kind = (_per_texture([d[i] for d in draws], device) for i in (1, 2, 3))
+    a, b = _stack([d[4] for d in draws], device), _stack([d[5] for d in draws], device)
     y, x = torch.meshgrid(torch.arange(height, dtype=torch.float32, device=device),
                           torch.arange(width, dtype=torch.float32, device=device), indexing="ij")
-    u = 2 * math.pi * (x * math.cos(angle) + y * math.sin(angle)) / period
-    v = 2 * math.pi * (-x * math.sin(angle) + y * math.cos(angle)) / period
-    if kind == 0:
-        wave = torch.sin(u)
-    elif kind == 1:
-        wave = torch.sin(u) * torch.sin(v)
-    else:
-        wave = torch.cos(u) + torch.cos(v) - 1
+    u = 2 * math.pi * (x * cos + y * sin) / period
+    v = 2 * math.pi * (-x * sin + y * cos) / period
+    wave = torch.where(kind == 0, torch.sin(u), torch.where(kind == 1, torch.sin(u) * torch.sin(v),
+                                                            torch.cos(u) + torch.cos(v) - 1))
     pattern = torch.sigmoid(sharpness * wave)
     return a + (b - a) * pattern
 
@@ -621,25 +666,42 @@ class _Slot:
         return mask & (self.exists == 1)
 
 
+def _natural_atlas(device):
+    """Every natural texture packed in one [3, texels] tensor on `device`, with each one's (offset, height, width)."""
+    key = ("atlas", str(device))
+    if key not in _natural_cache:
+        images = [_natural_texture(name, device) for name in NATURAL_TEXTURES]
+        offsets = torch.tensor([0] + [image[0].numel() for image in images[:-1]]).cumsum(0).tolist()
+        _natural_cache[key] = (torch.cat([image.reshape(3, -1) for image in images], dim=1),
+                               [(offset, image.shape[1], image.shape[2]) for offset, image in zip(offsets, images)])
+    return _natural_cache[key]
+
+
 class _Textures:
     """The textures of a batch packed in one [3, texels] tensor, sampled as grid_sample(mode="bilinear",
-    padding_mode="reflection", align_corners=True) samples one."""
+    padding_mode="reflection", align_corners=True) samples one: the natural ones once, the procedural ones painted
+    together by kind. `ids[i]` is recipe i's texture."""
 
     def __init__(self, recipes, device):
-        painted, self.index = [], {}
-        for recipe in recipes:
-            key = ("natural", recipe.draws) if recipe.kind == "natural" else id(recipe)
-            if key not in self.index:
-                self.index[key] = len(painted)
-                painted.append(recipe.paint(device))
-        self.storage = torch.cat([t.reshape(3, -1) for t in painted], dim=1)
-        sizes = [t.shape[1] * t.shape[2] for t in painted]
-        self.offsets = upload(torch.tensor([0, *sizes[:-1]]).cumsum(0), device)
-        self.heights = upload(torch.tensor([t.shape[1] for t in painted]), device)
-        self.widths = upload(torch.tensor([t.shape[2] for t in painted]), device)
-
-    def key(self, recipe):
-        return self.index[("natural", recipe.draws) if recipe.kind == "natural" else id(recipe)]
+        natural, places = _natural_atlas(device)
+        blocks, self.ids = [natural], [None] * len(recipes)
+        kinds = {}
+        for i, recipe in enumerate(recipes):
+            if recipe.kind == "natural":
+                self.ids[i] = NATURAL_TEXTURES.index(recipe.draws)
+            else:
+                kinds.setdefault(recipe.kind, []).append(i)
+        places, end = list(places), natural.shape[1]
+        for kind, indices in kinds.items():
+            _, height, width = recipes[indices[0]].shape
+            painted = _PAINTERS[kind]([recipes[i].draws for i in indices], height, width, device)
+            blocks.append(painted.transpose(0, 1).reshape(3, -1))
+            for j, i in enumerate(indices):
+                self.ids[i] = len(places)
+                places.append((end + j * height * width, height, width))
+            end += len(indices) * height * width
+        self.storage = torch.cat(blocks, dim=1)
+        self.offsets, self.heights, self.widths = (upload(torch.tensor(column), device) for column in zip(*places))
 
     @staticmethod
     def _reflect(coordinate, size):
@@ -669,46 +731,73 @@ class _Textures:
         return colour
 
 
-class _Scenes:
-    """A batch of scenes drawn on the CPU (layers, texture recipes, cameras), as slots of tensors on `device`."""
+def _as_numpy(draws):
+    """Draws with their tensors as numpy arrays, which pickle as bytes (a tensor from a DataLoader worker takes
+    a shared-memory segment of its own)."""
+    if isinstance(draws, torch.Tensor):
+        return draws.numpy()
+    if isinstance(draws, (tuple, list)):
+        return type(draws)(_as_numpy(d) for d in draws)
+    return draws
 
-    def __init__(self, seeds, config, device):
-        H, W, n = config.height, config.width, len(seeds)
+
+class DrawnScene:
+    """One seed's scene as render_scenes takes it, drawn on the CPU exactly as render_stereo_pair draws it: its
+    layers' parameters (the numbers of _layer_fields, polygon sides, blob grids), their texture recipes and both
+    views' cameras. Cheap to pickle: draw_scene runs in DataLoader workers while the GPU renders."""
+
+    def __init__(self, seed, config):
+        H, W = config.height, config.width
+        g = torch.Generator().manual_seed(int(seed))
+        layers = _make_layers(g, config, paint=False)
+        left = _draw_camera(g)
+        # past the left view's sensor noise, which render_stereo_pair draws here: the same numbers for 32 k
+        # of them (two per float64), without making them normal
+        if (3 * H * W) % 32 == 0:
+            torch.empty(3 * H * W // 2, dtype=torch.float64).uniform_(generator=g)
+        else:
+            torch.randn(3 * H * W, generator=g)
+        self.seed, self.size, self.cameras = int(seed), (H, W), (left, _draw_camera(g))
+        self.fields = [_layer_fields(layer, H, W) for layer in layers]
+        self.polygons = [[(math.cos(normal), math.sin(normal), offset)
+                          for normal, offset in zip(layer.normals.tolist(), layer.offsets.tolist())]
+                         if layer.kind == "polygon" else None for layer in layers]
+        self.blobs = [layer.blob[0].numpy() if layer.kind == "blob" else None for layer in layers]
+        self.recipes = [_TextureRecipe(layer.texture.kind, _as_numpy(layer.texture.draws), layer.texture.shape)
+                        for layer in layers]
+
+
+def draw_scene(seed, config=None):
+    """The scene of render_stereo_pair(seed, config), drawn on the CPU, for render_scenes."""
+    return DrawnScene(seed, config or SyntheticConfig())
+
+
+class _Scenes:
+    """A batch of drawn scenes as slots of tensors on `device`: slot k holds every scene's k-th layer."""
+
+    def __init__(self, scenes, config, device):
+        n = len(scenes)
         self.config, self.device = config, device
-        self.layers, self.cameras = [], []
-        pixels = 3 * H * W
-        for seed in seeds:
-            g = torch.Generator().manual_seed(int(seed))
-            self.layers.append(_make_layers(g, config, paint=False))
-            left = _draw_camera(g)
-            # past the left view's sensor noise, which render_stereo_pair draws here: the same numbers for 32 k
-            # of them (two per float64), without making them normal
-            if pixels % 32 == 0:
-                torch.empty(pixels // 2, dtype=torch.float64).uniform_(generator=g)
-            else:
-                torch.randn(pixels, generator=g)
-            self.cameras.append((left, _draw_camera(g)))
-        self.textures = _Textures([layer.texture for layers in self.layers for layer in layers], device)
+        self.cameras = [scene.cameras for scene in scenes]
+        recipes = [recipe for scene in scenes for recipe in scene.recipes]
+        self.textures = _Textures(recipes, device)
+        first_texture = torch.tensor([0] + [len(scene.recipes) for scene in scenes[:-1]]).cumsum(0).tolist()
         self.slots, floats_of_slots, ints_of_slots = [], [], []
-        for k in range(max(len(layers) for layers in self.layers)):
-            rows = [_layer_fields(layers[k], H, W) if k < len(layers) else None for layers in self.layers]
-            blank = {**{name: 1.0 for name in _FLOAT_FIELDS}, **{name: 0 for name in _INT_FIELDS}}
-            rows = [row or blank for row in rows]
-            for row, layers in zip(rows, self.layers):
-                if k < len(layers):
-                    row["texture"] = self.textures.key(layers[k].texture)
+        blank = {**{name: 1.0 for name in _FLOAT_FIELDS}, **{name: 0 for name in _INT_FIELDS}}
+        for k in range(max(len(scene.fields) for scene in scenes)):
+            rows = [dict(scene.fields[k], texture=self.textures.ids[first + k]) if k < len(scene.fields) else blank
+                    for scene, first in zip(scenes, first_texture)]
             floats = torch.tensor([[row[name] for name in _FLOAT_FIELDS] for row in rows], dtype=torch.float32)
             ints = torch.tensor([[row[name] for name in _INT_FIELDS] for row in rows])
             polygons = torch.zeros(n, 3, _MAX_SIDES)
             polygons[:, 2] = math.inf
             blobs = torch.zeros(n, 1, 6, 6)
-            for i, layers in enumerate(self.layers):
-                layer = layers[k] if k < len(layers) else None
-                if layer is not None and layer.kind == "polygon":
-                    for side, (normal, offset) in enumerate(zip(layer.normals.tolist(), layer.offsets.tolist())):
-                        polygons[i, :, side] = torch.tensor([math.cos(normal), math.sin(normal), offset])
-                if layer is not None and layer.kind == "blob":
-                    blobs[i] = layer.blob[0]
+            for i, scene in enumerate(scenes):
+                if k < len(scene.fields) and scene.polygons[k] is not None:
+                    sides = torch.tensor(scene.polygons[k])
+                    polygons[i, :, : len(sides)] = sides.T
+                if k < len(scene.fields) and scene.blobs[k] is not None:
+                    blobs[i] = torch.from_numpy(scene.blobs[k])
             floats_of_slots.append(floats)
             ints_of_slots.append(ints)
             slot = _Slot(upload(floats, device), upload(ints, device), upload(polygons, device), upload(blobs, device),
@@ -799,8 +888,21 @@ def render_stereo_pairs(seeds, config=None, device="cpu"):
     seeds = [int(seed) for seed in seeds]
     if not seeds:
         raise ValueError("seeds must name at least one pair")
+    return render_scenes([DrawnScene(seed, config) for seed in seeds], config, device)
+
+
+def render_scenes(scenes, config=None, device="cpu"):
+    """render_stereo_pairs of scenes already drawn (draw_scene, with the same config)."""
+    config = config or SyntheticConfig()
+    if not scenes:
+        raise ValueError("scenes must hold at least one scene")
+    sizes = {scene.size for scene in scenes}
+    if sizes != {(config.height, config.width)}:
+        raise ValueError(f"the scenes were drawn at {sorted(sizes)} (H, W), not at the config's "
+                         f"{(config.height, config.width)}")
     device = torch.device(device)
-    scenes = _Scenes(seeds, config, device)
+    seeds = [scene.seed for scene in scenes]
+    scenes = _Scenes(scenes, config, device)
     n, H, W = len(seeds), config.height, config.width
     y, x = torch.meshgrid(torch.arange(H, dtype=torch.float32, device=device),
                           torch.arange(W, dtype=torch.float32, device=device), indexing="ij")
