@@ -1,7 +1,8 @@
 """Pairs per second of the synthetic training stream as `train` consumes it: rendered at the crop
 size, augmented, batched and prefetched by the same DataLoader, for each number of workers; and, with
 --render-batches, the stream rendered and augmented on a GPU in the training process (train's
---data-device cuda) for each batch size, its scenes drawn by --draw-workers DataLoader workers.
+--data-device cuda) for each batch size, its scenes drawn by --draw-workers DataLoader workers, with the layers'
+passes eager and fused (compiled, train's default on CUDA).
 
     python benchmarks/bench_synthetic.py --workers 0 2 --json out.json
     python benchmarks/bench_synthetic.py --workers 14 --batches 100    # a GPU host's training workers
@@ -27,11 +28,11 @@ from msdc_ext.config import TrainConfig
 from msdc_ext.train import device_batches, training_datasets, training_loader
 
 
-def device_pairs_per_second(config, batches, device):
-    """The GPU stream: render_stereo_pairs and the batched augmentation, a batch at a time in this process."""
+def device_pairs_per_second(config, batches, device, fused):
+    """The GPU stream: render_scenes and the batched augmentation, a batch at a time in this process."""
     train_set, _ = training_datasets(config)
-    stream = device_batches(train_set, config, 0, device)
-    for _ in range(2):  # the natural textures' loading, the kernels' first launches
+    stream = device_batches(train_set, config, 0, device, fused=fused)
+    for _ in range(2):  # the natural textures' loading, the compilation, the kernels' first launches
         next(stream)
     torch.cuda.synchronize(device)
     start = time.perf_counter()
@@ -99,11 +100,13 @@ def main():
     for batch in args.render_batches:
         config = TrainConfig(crop=tuple(args.crop), max_disp=args.max_disp, batch_size=batch, val_size=0,
                              workers=args.draw_workers)
-        rate = device_pairs_per_second(config, args.batches, torch.device("cuda"))
-        rows.append({"device": torch.cuda.get_device_name(), "batch": batch, "size": f"{args.crop[0]}x{args.crop[1]}",
-                     "max_disp": args.max_disp, "pairs_per_s": rate, "draw_workers": args.draw_workers})
-        print(f"{args.crop[1]}x{args.crop[0]}, max_disp {args.max_disp}, batch {batch} on "
-              f"{torch.cuda.get_device_name()}: {rate:.1f} pairs/s", flush=True)
+        for fused in (False, True):
+            rate = device_pairs_per_second(config, args.batches, torch.device("cuda"), fused)
+            rows.append({"device": torch.cuda.get_device_name(), "batch": batch,
+                         "size": f"{args.crop[0]}x{args.crop[1]}", "max_disp": args.max_disp, "pairs_per_s": rate,
+                         "draw_workers": args.draw_workers, "fused": fused})
+            print(f"{args.crop[1]}x{args.crop[0]}, max_disp {args.max_disp}, batch {batch} on "
+                  f"{torch.cuda.get_device_name()}{', fused' if fused else ''}: {rate:.1f} pairs/s", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)

@@ -156,22 +156,23 @@ class _DrawnItems(Dataset):
         return self.dataset.draw_item(item)
 
 
-def device_batches(train_set, config, step, device, rank=0, world_size=1):
+def device_batches(train_set, config, step, device, rank=0, world_size=1, fused=None):
     """The batches of training_loader's stream from `step` on, rendered and augmented on `device` in this process,
     a batch at a time (synthetic pairs only): the same pairs, flips and augmentation, but for the sensor noise,
-    which is drawn on the device. config.workers DataLoader workers draw the scenes (on the CPU) meanwhile."""
+    which is drawn on the device. config.workers DataLoader workers draw the scenes (on the CPU) meanwhile.
+    `fused`: render_scenes' (None: on CUDA)."""
     stream = _SeededStream(ShardedShuffle(len(train_set), config.seed, rank, world_size,
                                           start=step * config.batch_size))
     if config.workers == 0:
         items = iter(stream)
         while True:
             yield train_set.render_items([train_set.draw_item(next(items)) for _ in range(config.batch_size)],
-                                         device)
+                                         device, fused)
     drawn = DataLoader(_DrawnItems(train_set), batch_size=config.batch_size, sampler=stream, collate_fn=list,
                        num_workers=config.workers, persistent_workers=True, prefetch_factor=4, drop_last=True,
                        worker_init_fn=ignore_stop_signals)
     for items in drawn:
-        yield train_set.render_items(items, device)
+        yield train_set.render_items(items, device, fused)
 
 
 def data_device(config, device):

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from msdc_ext.data import datasets, io, synthetic, transforms
-from msdc_ext.data.synthetic import SyntheticConfig, render_stereo_pair, render_stereo_pairs
+from msdc_ext.data.synthetic import SyntheticConfig, draw_scene, render_scenes, render_stereo_pair, render_stereo_pairs
 
 
 def test_pfm_round_trip_grey_and_colour(tmp_path):
@@ -459,9 +459,24 @@ def test_a_batched_pair_is_fixed_by_its_seed_alone():
         render_stereo_pairs([], config)
 
 
+def test_fused_rendering_matches_eager():
+    """The compiled layers' passes (render_scenes(fused=True), the default on CUDA) render the eager pairs."""
+    config = SyntheticConfig(height=32, width=64, max_disp=32)
+    scenes = [draw_scene(seed, config) for seed in range(6)]
+    eager, fused = render_scenes(scenes, config), render_scenes(scenes, config, fused=True)
+    for key in GEOMETRY + ("left", "right"):
+        torch.testing.assert_close(fused[key], eager[key], rtol=0, atol=1e-4)
+    for key in MASKS:
+        assert (fused[key] != eager[key]).float().mean() <= 1e-3, key
+    with pytest.raises(ValueError, match=r"drawn at \[\(32, 64\)\] \(H, W\), not at the config's \(48, 64\)"):
+        render_scenes(scenes, SyntheticConfig(height=48, width=64, max_disp=32))
+
+
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_batched_rendering_on_cuda_matches_the_cpu_scenes():
+@pytest.mark.parametrize("fused", [False, True])
+def test_batched_rendering_on_cuda_matches_the_cpu_scenes(fused):
     config = SyntheticConfig(height=256, width=512, max_disp=192)
     seeds = list(range(32))
-    assert_same_scenes(render_stereo_pairs(seeds, config, device="cuda"), seeds, config, mask_slack=1e-4)
+    batch = render_scenes([draw_scene(seed, config) for seed in seeds], config, "cuda", fused)
+    assert_same_scenes(batch, seeds, config, mask_slack=1e-4)

@@ -276,10 +276,12 @@ class Synthetic(Dataset):
             draws = self.transform.draw((self.config.height, self.config.width)) if self.transform is not None else None
         return draw_scene(self.seed * PAIRS_PER_SEED + index, self.config), flip, draws
 
-    def render_items(self, drawn, device):
-        """One batch (left, right, disparity, valid) rendered and augmented on `device` from draw_item's items."""
+    def render_items(self, drawn, device, fused=None):
+        """One batch (left, right, disparity, valid) rendered and augmented on `device` from draw_item's items;
+        `fused` as render_scenes' (None: on CUDA)."""
         scenes, flips, draws = zip(*drawn)
-        pairs = render_scenes(scenes, self.config, device)
+        fused = torch.device(device).type == "cuda" if fused is None else fused
+        pairs = render_scenes(scenes, self.config, device, fused)
         left_view = (pairs["left"], pairs["right"], pairs["disparity"], self._labelled(pairs["disparity"],
                                                                                       pairs["valid"]))
         if any(flips):  # horizontal_flip_swap, pair by pair
@@ -291,11 +293,11 @@ class Synthetic(Dataset):
         batch = _sample(*left_view)
         return self.transform.apply(batch, list(draws)) if self.transform is not None else batch
 
-    def render_batch(self, items, device):
+    def render_batch(self, items, device, fused=None):
         """The items (index, augmentation seed) of a training stream as one batch (left, right, disparity, valid)
         rendered and augmented on `device`: what the DataLoader gives for them (render_stereo_pairs' pairs, the
         same flips and augmentation draws, from the same seeds), but for the sensor noise, drawn on the device."""
-        return self.render_items([self.draw_item(item) for item in items], device)
+        return self.render_items([self.draw_item(item) for item in items], device, fused)
 
 
 DATASETS = ("synthetic", "sceneflow", "kitti2015", "kitti2012", "middlebury")

@@ -605,10 +605,11 @@ def _layer_fields(layer, height, width):
 class _Slot:
     """The k-th layer of every scene of a batch: each parameter a tensor [N, 1, 1] on the device."""
 
-    def __init__(self, floats, ints, polygons, blobs, kinds):
+    def __init__(self, floats, ints, polygons, blobs, kinds, curves):
         self.__dict__.update({name: floats[:, i].view(-1, 1, 1) for i, name in enumerate(_FLOAT_FIELDS)})
         self.__dict__.update({name: ints[:, i].view(-1, 1, 1) for i, name in enumerate(_INT_FIELDS)})
-        self.polygons, self.blobs, self.kinds = polygons, blobs, kinds  # [N, 3, sides], [N, 1, 6, 6], codes present
+        self.polygons, self.blobs = polygons, blobs  # [N, 3, sides], [N, 1, 6, 6]
+        self.kinds, self.curves = kinds, curves  # the codes to compute (those present, or all)
 
     def row_terms(self, y):
         dy = y - self.cy
@@ -772,12 +773,50 @@ def draw_scene(seed, config=None):
     return DrawnScene(seed, config or SyntheticConfig())
 
 
-class _Scenes:
-    """A batch of drawn scenes as slots of tensors on `device`: slot k holds every scene's k-th layer."""
+def _front_slot(slot, k, x, y, best_d, best_k, best_x, right_view, max_disp):
+    """One slot of _Scenes.front: where slot k covers a pixel nearer than the best so far, it wins."""
+    rows = torch.arange(x.shape[1], device=x.device).view(1, -1, 1)
+    cols = torch.arange(x.shape[2], device=x.device).view(1, 1, -1)
+    col0, col1 = (slot.right_col0, slot.right_col1) if right_view else (slot.col0, slot.col1)
+    in_box = (rows >= slot.row0) & (rows < slot.row1) & (cols >= col0) & (cols < col1)
+    source = slot.source_x(x, y, max_disp) if right_view else x
+    d = slot.disparity_and_slope(source, slot.row_terms(y), max_disp)[0]
+    wins = in_box & slot.mask(source, y) & (d > best_d)
+    return torch.where(wins, d, best_d), torch.where(wins, k, best_k), torch.where(wins, source, best_x)
 
-    def __init__(self, scenes, config, device):
+
+def _hidden_slot(slot, k, front_k, front_d, x_other, y, hidden, other_is_right, max_disp):
+    """One slot of _Scenes.hidden: pixels whose point, seen in the other view, lies behind slot k."""
+    rows = torch.arange(x_other.shape[1], device=x_other.device).view(1, -1, 1)
+    col0, col1 = (slot.right_col0, slot.right_col1) if other_is_right else (slot.col0, slot.col1)
+    near = (rows >= slot.row0) & (rows < slot.row1) & (front_k != k) & (x_other >= col0 - 1) & \
+        (x_other < col1 + 1)
+    source = slot.source_x(x_other, y, max_disp) if other_is_right else x_other
+    d = slot.disparity_and_slope(source, slot.row_terms(y), max_disp)[0]
+    return hidden | (near & slot.mask(source, y) & (d > front_d + 1e-3))
+
+
+_ALL_KINDS, _ALL_CURVES = frozenset(_KIND_CODES.values()), frozenset(_CURVE_CODES.values())
+_fused_steps = {}
+
+
+def _fused_slot_steps():
+    """_front_slot and _hidden_slot compiled: each slot's pass over the frames in a few fused kernels instead of
+    a hundred full-frame ops. Every slot then computes every kind and curve (one graph for all slots)."""
+    if not _fused_steps:
+        _fused_steps.update(front=torch.compile(_front_slot, dynamic=False),
+                            hidden=torch.compile(_hidden_slot, dynamic=False))
+    return _fused_steps["front"], _fused_steps["hidden"]
+
+
+class _Scenes:
+    """A batch of drawn scenes as slots of tensors on `device`: slot k holds every scene's k-th layer. With `fused`
+    the slots' passes run compiled (_fused_slot_steps)."""
+
+    def __init__(self, scenes, config, device, fused=False):
         n = len(scenes)
         self.config, self.device = config, device
+        self.front_slot, self.hidden_slot = _fused_slot_steps() if fused else (_front_slot, _hidden_slot)
         self.cameras = [scene.cameras for scene in scenes]
         recipes = [recipe for scene in scenes for recipe in scene.recipes]
         self.textures = _Textures(recipes, device)
@@ -801,9 +840,11 @@ class _Scenes:
             floats_of_slots.append(floats)
             ints_of_slots.append(ints)
             slot = _Slot(upload(floats, device), upload(ints, device), upload(polygons, device), upload(blobs, device),
-                         {row["kind"] for row in rows if row["exists"]})
-            slot.curves = {row["curve"] for row in rows if row["exists"]}
+                         _ALL_KINDS if fused else frozenset(row["kind"] for row in rows if row["exists"]),
+                         _ALL_CURVES if fused else frozenset(row["curve"] for row in rows if row["exists"]))
             self.slots.append(slot)
+        # the slots' numbers as tensors, which a compiled step takes without a graph for each
+        self.slot_numbers = upload(torch.arange(len(self.slots)), device).unbind()
         # [K, N, fields] of what shading reads, to gather each pixel's from its winning slot
         shading = [_FLOAT_FIELDS.index(name) for name in _SHADING_FIELDS]
         self.shading_floats = upload(torch.stack(floats_of_slots)[:, :, shading], device)
@@ -812,35 +853,20 @@ class _Scenes:
 
     def front(self, x, y, view):
         """_front over every scene: the winning slot, its disparity and the left-view x seen."""
-        max_disp = self.config.max_disp
-        rows = torch.arange(self.config.height, device=self.device).view(1, -1, 1)
-        cols = torch.arange(self.config.width, device=self.device).view(1, 1, -1)
         best_d = torch.full_like(x, -1.0)
         best_k = torch.zeros_like(x, dtype=torch.long)
         best_x = torch.zeros_like(x)
         for k, slot in enumerate(self.slots):
-            col0, col1 = (slot.col0, slot.col1) if view == "left" else (slot.right_col0, slot.right_col1)
-            in_box = (rows >= slot.row0) & (rows < slot.row1) & (cols >= col0) & (cols < col1)
-            source = x if view == "left" else slot.source_x(x, y, max_disp)
-            d = slot.disparity_and_slope(source, slot.row_terms(y), max_disp)[0]
-            wins = in_box & slot.mask(source, y) & (d > best_d)
-            best_d = torch.where(wins, d, best_d)
-            best_k = torch.where(wins, k, best_k)
-            best_x = torch.where(wins, source, best_x)
+            best_d, best_k, best_x = self.front_slot(slot, self.slot_numbers[k], x, y, best_d, best_k, best_x,
+                                                     view == "right", self.config.max_disp)
         return best_k, best_d, best_x
 
     def hidden(self, front_k, front_d, x_other, y, view_of_other):
         """_hidden over every scene."""
-        max_disp = self.config.max_disp
-        rows = torch.arange(self.config.height, device=self.device).view(1, -1, 1)
         hidden = torch.zeros_like(front_k, dtype=torch.bool)
         for k, slot in enumerate(self.slots):
-            col0, col1 = (slot.right_col0, slot.right_col1) if view_of_other == "right" else (slot.col0, slot.col1)
-            near = (rows >= slot.row0) & (rows < slot.row1) & (front_k != k) & (x_other >= col0 - 1) & \
-                (x_other < col1 + 1)
-            source = x_other if view_of_other == "left" else slot.source_x(x_other, y, max_disp)
-            d = slot.disparity_and_slope(source, slot.row_terms(y), max_disp)[0]
-            hidden |= near & slot.mask(source, y) & (d > front_d + 1e-3)
+            hidden = self.hidden_slot(slot, self.slot_numbers[k], front_k, front_d, x_other, y, hidden,
+                                      view_of_other == "right", self.config.max_disp)
         return hidden
 
     def shade(self, winner, x, y, view):
@@ -891,8 +917,10 @@ def render_stereo_pairs(seeds, config=None, device="cpu"):
     return render_scenes([DrawnScene(seed, config) for seed in seeds], config, device)
 
 
-def render_scenes(scenes, config=None, device="cpu"):
-    """render_stereo_pairs of scenes already drawn (draw_scene, with the same config)."""
+def render_scenes(scenes, config=None, device="cpu", fused=False):
+    """render_stereo_pairs of scenes already drawn (draw_scene, with the same config). `fused` compiles the
+    layers' passes (torch.compile, once per frame size): the same pairs to float rounding, for far less memory
+    traffic, which is what bounds the renderer on a GPU."""
     config = config or SyntheticConfig()
     if not scenes:
         raise ValueError("scenes must hold at least one scene")
@@ -902,7 +930,7 @@ def render_scenes(scenes, config=None, device="cpu"):
                          f"{(config.height, config.width)}")
     device = torch.device(device)
     seeds = [scene.seed for scene in scenes]
-    scenes = _Scenes(scenes, config, device)
+    scenes = _Scenes(scenes, config, device, fused)
     n, H, W = len(seeds), config.height, config.width
     y, x = torch.meshgrid(torch.arange(H, dtype=torch.float32, device=device),
                           torch.arange(W, dtype=torch.float32, device=device), indexing="ij")
