@@ -262,10 +262,11 @@ def corr_lookup_on_the_fly(left: Tensor, right_pyramid: list[Tensor], disparity:
 
     Returns:
         ``[B, levels * (2r + 1), H, W1]`` in left's dtype, summed in float32 for float16/bfloat16 features. The
-        forward stores nothing of size ``W1 x W2``. The backward builds one level's ``[B, H, W1, W_l]`` gradient at a
-        time (the stored lookup's gather) and takes the features' gradients from two matrix products with it, so
-        it needs at most one level's memory and is as deterministic as those products are (cuBLAS's are, for a
-        given GPU and setting).
+        forward stores nothing of size ``W1 x W2``. The backward builds one level's ``[B, rows, W1, W_l]`` gradient
+        at a time for a band of image rows (the stored lookup's gather) and takes the features' gradients from two
+        matrix products with it; the bands are sized so that this gradient holds at most a quarter of the
+        features' elements, which bounds the backward's memory by the features', and it is as deterministic as
+        those products are (cuBLAS's are, for a given GPU and setting).
     """
     _check_tensors(left=left, disparity=disparity)
     _check_tensor_list("right_pyramid", right_pyramid)
@@ -632,22 +633,25 @@ def _corr_lookup_on_the_fly_setup_context(ctx, inputs, output):
 def _corr_lookup_on_the_fly_backward(ctx, grad):
     need_left, need_levels, need_disparity = ctx.needs_input_grad[:3]
     left, disparity, *right_pyramid = ctx.saved_tensors
-    scale = 1 / math.sqrt(left.shape[1])
-    grad_left = None
-    grad_levels = [None] * len(right_pyramid)
-    for l, right in enumerate(right_pyramid):
-        if not (need_left or need_levels[l]):
-            continue
-        # level l's correlation gradient [B, H, W1, W_l], one level at a time
-        widths = [right.shape[-1] if i == l else 0 for i in range(len(right_pyramid))]
-        level_grad = _ops._corr_pyramid_lookup_backward(grad, disparity, widths, ctx.radius)[l]
-        if need_left:
-            term = torch.einsum("bhxu,bchu->bchx", level_grad, right) * scale
-            grad_left = term if grad_left is None else grad_left + term
-        if need_levels[l]:
-            grad_levels[l] = torch.einsum("bhxu,bchx->bchu", level_grad, left) * scale
-    if need_left and grad_left is None:
-        grad_left = torch.zeros_like(left)
+    B, C, H, W1 = left.shape
+    scale = 1 / math.sqrt(C)
+    grad_left = torch.zeros_like(left) if need_left else None
+    grad_levels = [torch.zeros_like(right) if need else None for right, need in zip(right_pyramid, need_levels)]
+    # bands of rows whose widest level gradient [B, rows, W1, W_l] holds at most a quarter of left's elements
+    widest = max(right.shape[-1] for right in right_pyramid)
+    rows = max(1, min(H, (B * C * H * W1 // 4) // max(1, B * W1 * widest)))
+    for top in range(0, H, rows):
+        band = slice(top, min(H, top + rows))
+        band_grad, band_disparity, band_left = grad[:, :, band], disparity[:, :, band], left[:, :, band]
+        for l, right in enumerate(right_pyramid):
+            if not (need_left or need_levels[l]):
+                continue
+            widths = [right.shape[-1] if i == l else 0 for i in range(len(right_pyramid))]
+            level_grad = _ops._corr_pyramid_lookup_backward(band_grad, band_disparity, widths, ctx.radius)[l]
+            if need_left:
+                grad_left[:, :, band] += torch.einsum("bhxu,bchu->bchx", level_grad, right[:, :, band]) * scale
+            if need_levels[l]:
+                grad_levels[l][:, :, band] += torch.einsum("bhxu,bchx->bchu", level_grad, band_left) * scale
     grad_disparity = _ops._corr_lookup_on_the_fly_disparity_backward(
         grad, left, right_pyramid, disparity, ctx.radius) if need_disparity else None
     return grad_left, grad_levels, grad_disparity, None
