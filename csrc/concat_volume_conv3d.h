@@ -2,8 +2,9 @@
 //
 // The volume's left half is left[c, y, x'] at every disparity d' (masked where x' < d'), and its right half
 // is right[c, y, x' - d']. So each 3x3x3 tap (kd, ky, kx) of the conv reads the same 2-D plane at every
-// d', shifted by d' in the right half. Summing over c and ky first gives, per (kd, kx), one 3x1 conv of
-// each view, the "taps" [B, 9F, H_out, W], which cost a factor D fewer operations than the conv3d. The
+// d', shifted by d' in the right half. Summing over c and ky first gives, per (kd, kx), a 3x1 conv of each
+// view (one grouped conv of both), the "taps" [B, 2, 9F, H_out, W], which cost a factor D fewer operations than
+// the conv3d. The
 // output is then a gather of 18 tap planes per element (9 left, 9 right shifted by d'), with the
 // volume's zero padding in d and x and its mask applied exactly:
 //   out[b, f, do, yo, xo] = sum over kd, kx with d' = s*do + kd - 1 in [0, D) and x' = s*xo + kx - 1 in [0, W) of
@@ -16,6 +17,7 @@
 // The taps are computed and gathered in float32 for float16/bfloat16 inputs (float64 for float64).
 #pragma once
 #include <ATen/ATen.h>
+#include <c10/macros/Macros.h>
 
 #include <algorithm>
 #include <tuple>
@@ -62,20 +64,27 @@ inline at::ScalarType concat_conv_compute_type(at::ScalarType type) {
   return type == at::kDouble ? at::kDouble : at::kFloat;
 }
 
-// One half (0: left, 1: right) of an nn.Conv3d weight [F, 2C, kd, ky, kx] as the weight of the
-// 3x1 taps conv: [kd, kx, F, C, ky] -> [9F, C, 3, 1].
-inline at::Tensor taps_weight(const at::Tensor& weight, int64_t half, int64_t C) {
+// An nn.Conv3d weight [F, 2C, kd, ky, kx] as the weight of the grouped 3x1 taps conv of both views: group 0
+// (left) then group 1 (right), each [kd, kx, F, C, ky] -> [9F, C, 3, 1].
+inline at::Tensor taps_weight(const at::Tensor& weight, int64_t C) {
   const int64_t F = weight.size(0);
-  return weight.narrow(1, half * C, C).permute({2, 4, 0, 1, 3}).reshape({9 * F, C, 3, 1});
+  return weight.reshape({F, 2, C, 3, 3, 3}).permute({1, 3, 5, 0, 2, 4}).reshape({18 * F, C, 3, 1});
 }
 
-// The taps conv's weight gradient [9F, C, 3, 1] back in nn.Conv3d's layout [F, C, kd, ky, kx].
-inline at::Tensor conv3d_weight_half(const at::Tensor& taps_grad, int64_t F, int64_t C) {
-  return taps_grad.reshape({3, 3, F, C, 3}).permute({2, 3, 0, 4, 1});
+// The taps conv's weight gradient [18F, C, 3, 1] back in nn.Conv3d's layout [F, 2C, kd, ky, kx].
+inline at::Tensor conv3d_weight(const at::Tensor& taps_grad, int64_t F, int64_t C) {
+  return taps_grad.reshape({2, 3, 3, F, C, 3}).permute({3, 0, 4, 1, 5, 2}).reshape({F, 2 * C, 3, 3, 3});
 }
 
-inline at::Tensor features_taps(const at::Tensor& features, const at::Tensor& weight_taps, int64_t stride) {
-  return at::conv2d(features, weight_taps, {}, {stride, 1}, {1, 0});
+// Both views' taps [B, 2, 3, 3, count, H_out, W] in one grouped conv of the views stacked [B, 2C, H, W].
+inline at::Tensor views_taps(const at::Tensor& views, const at::Tensor& weight_taps, int64_t stride) {
+  return at::conv2d(views, weight_taps, {}, {stride, 1}, {1, 0}, {1, 1}, 2);
+}
+
+// The offset of row yo of view `half`'s tap (kd, kx) for (b, f) in a pass's taps [B, 2, 3, 3, count, H_out, W].
+C10_HOST_DEVICE inline int64_t concat_tap_row(
+    int64_t b, int half, int kd, int kx, int64_t f, int64_t yo, int64_t count, int64_t H_out, int64_t W) {
+  return ((((b * 2 + half) * 3 + kd) * 3 + kx) * count + f) * H_out * W + yo * W;
 }
 
 // Output channels [f0, f0 + count): the taps of one pass.
@@ -83,19 +92,19 @@ struct ConcatConvChunk {
   int64_t f0, count;
 };
 
-// Output channels per pass: both views' taps of one pass take at most a quarter of the output's bytes (and hold
-// at least one channel), so that they add little to the output's own memory. Passes are near equal in size.
+// Output channels per pass: both views' taps of one pass take at most half the output's bytes (and hold at least
+// one channel), so that they add little to the output's own memory. Passes are near equal in size.
 inline int64_t concat_conv_channels_per_pass(
     const ConcatConvShape& s, int64_t out_element_size, int64_t tap_element_size) {
   const int64_t taps_per_channel = 2 * s.B * 9 * s.H_out * s.W * tap_element_size;
   const int64_t out_bytes = s.B * s.F * s.D_out * s.H_out * s.W_out * out_element_size;
-  const int64_t fit = std::max<int64_t>(1, out_bytes / 4 / std::max<int64_t>(1, taps_per_channel));
+  const int64_t fit = std::max<int64_t>(1, out_bytes / 2 / std::max<int64_t>(1, taps_per_channel));
   const int64_t passes = (s.F + fit - 1) / fit;
   return (s.F + passes - 1) / passes;
 }
 
-// Forward: GatherForward(taps_left, taps_right, out, shape, chunk, mask_left) fills the chunk's channels of out
-// [B, F, D_out, H_out, W_out] from the two taps tensors [B, 9 * chunk.count, H_out, W] of the compute type.
+// Forward: GatherForward(taps, out, shape, chunk, mask_left) fills the chunk's channels of out
+// [B, F, D_out, H_out, W_out] from both views' taps [B, 2, 3, 3, chunk.count, H_out, W] of the compute type.
 template <typename GatherForward>
 at::Tensor concat_volume_conv3d_forward(
     const at::Tensor& left, const at::Tensor& right, const at::Tensor& weight, int64_t max_disp, int64_t stride,
@@ -104,20 +113,19 @@ at::Tensor concat_volume_conv3d_forward(
   auto out = at::empty({shape.B, shape.F, shape.D_out, shape.H_out, shape.W_out}, left.options());
   if (out.numel() == 0) return out;
   const auto compute = concat_conv_compute_type(left.scalar_type());
-  const auto left_c = left.to(compute), right_c = right.to(compute), weight_c = weight.to(compute);
+  const auto views = at::cat({left, right}, 1).to(compute);
+  const auto weight_c = weight.to(compute);
   const int64_t per_pass = concat_conv_channels_per_pass(shape, out.element_size(), int64_t(c10::elementSize(compute)));
   for (int64_t f0 = 0; f0 < shape.F; f0 += per_pass) {
     const ConcatConvChunk chunk{f0, std::min(per_pass, shape.F - f0)};
-    const auto weight_chunk = weight_c.narrow(0, chunk.f0, chunk.count);
-    const auto taps_left = features_taps(left_c, taps_weight(weight_chunk, 0, shape.C), stride).contiguous();
-    const auto taps_right = features_taps(right_c, taps_weight(weight_chunk, 1, shape.C), stride).contiguous();
-    gather(taps_left, taps_right, out, shape, chunk, mask_left);
+    const auto taps = views_taps(views, taps_weight(weight_c.narrow(0, chunk.f0, chunk.count), shape.C), stride);
+    gather(taps.contiguous(), out, shape, chunk, mask_left);
   }
   return out;
 }
 
-// Backward: GatherBackward(grad, grad_taps_left, grad_taps_right, shape, chunk, mask_left) fills the two
-// [B, 9 * chunk.count, H_out, W] tensors of the compute type from the chunk's channels of grad
+// Backward: GatherBackward(grad, grad_taps, shape, chunk, mask_left) fills both views' tap gradients
+// [B, 2, 3, 3, chunk.count, H_out, W] of the compute type from the chunk's channels of grad
 // [B, F, D_out, H_out, W_out] (contiguous). The passes' feature gradients are summed in a fixed order.
 template <typename GatherBackward>
 std::tuple<at::Tensor, at::Tensor, at::Tensor> concat_volume_conv3d_backward(
@@ -135,32 +143,25 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> concat_volume_conv3d_backward(
   if (shape.B == 0) return {at::zeros_like(left), at::zeros_like(right), at::zeros_like(weight)};
   const auto compute = concat_conv_compute_type(left.scalar_type());
   const auto grad = grad_in.contiguous();
-  const auto options = left.options().dtype(compute);
+  const auto views = at::cat({left, right}, 1).to(compute);
   const auto weight_c = weight.to(compute);
-  const at::Tensor features[2] = {left.to(compute), right.to(compute)};
-  at::Tensor grads[2];
+  at::Tensor grad_views;
   std::vector<at::Tensor> weight_grads;
   const int64_t per_pass =
       concat_conv_channels_per_pass(shape, grad.element_size(), int64_t(c10::elementSize(compute)));
   for (int64_t f0 = 0; f0 < shape.F; f0 += per_pass) {
     const ConcatConvChunk chunk{f0, std::min(per_pass, shape.F - f0)};
-    const auto weight_chunk = weight_c.narrow(0, chunk.f0, chunk.count);
-    at::Tensor grad_taps[2] = {
-        at::empty({shape.B, 9 * chunk.count, shape.H_out, shape.W}, options),
-        at::empty({shape.B, 9 * chunk.count, shape.H_out, shape.W}, options)};
-    gather(grad, grad_taps[0], grad_taps[1], shape, chunk, mask_left);
-    at::Tensor weight_halves[2];
-    for (int64_t half = 0; half < 2; ++half) {
-      auto [grad_features, grad_weight_taps, grad_bias] = at::convolution_backward(
-          grad_taps[half], features[half], taps_weight(weight_chunk, half, shape.C), c10::nullopt, {stride, 1}, {1, 0},
-          {1, 1}, false, {0, 0}, 1, {true, true, false});
-      grads[half] = grads[half].defined() ? grads[half].add_(grad_features) : grad_features;
-      weight_halves[half] = conv3d_weight_half(grad_weight_taps, chunk.count, shape.C);
-    }
-    weight_grads.push_back(at::cat({weight_halves[0], weight_halves[1]}, 1));
+    auto grad_taps = at::empty({shape.B, 18 * chunk.count, shape.H_out, shape.W}, views.options());
+    gather(grad, grad_taps, shape, chunk, mask_left);
+    auto [grad_pass, grad_weight_taps, grad_bias] = at::convolution_backward(
+        grad_taps, views, taps_weight(weight_c.narrow(0, chunk.f0, chunk.count), shape.C), c10::nullopt, {stride, 1},
+        {1, 0}, {1, 1}, false, {0, 0}, 2, {true, true, false});
+    grad_views = grad_views.defined() ? grad_views.add_(grad_pass) : grad_pass;
+    weight_grads.push_back(conv3d_weight(grad_weight_taps, chunk.count, shape.C));
   }
   return {
-      grads[0].to(left.scalar_type()), grads[1].to(right.scalar_type()),
+      grad_views.narrow(1, 0, shape.C).to(left.scalar_type()).contiguous(),
+      grad_views.narrow(1, shape.C, shape.C).to(right.scalar_type()).contiguous(),
       at::cat(weight_grads, 0).to(weight.scalar_type()).contiguous()};
 }
 

@@ -11,10 +11,8 @@ namespace {
 // One output row out[b, f, do, yo, :] of the chunk's channels per work item: 18 tap planes summed per element.
 template <typename scalar_t, typename acc_t>
 void gather_taps_rows(
-    const acc_t* taps_left, const acc_t* taps_right, scalar_t* out, const ConcatConvShape& s,
-    const ConcatConvChunk& chunk, bool mask_left) {
+    const acc_t* taps, scalar_t* out, const ConcatConvShape& s, const ConcatConvChunk& chunk, bool mask_left) {
   const int64_t rows = s.B * chunk.count * s.D_out * s.H_out;
-  const int64_t tap_plane = s.H_out * s.W;
   at::parallel_for(0, rows, 1, [&](int64_t begin, int64_t end) {
     for (int64_t row = begin; row < end; ++row) {
       const int64_t yo = row % s.H_out;
@@ -30,11 +28,12 @@ void gather_taps_rows(
           for (int64_t kx = 0; kx < 3; ++kx) {
             const int64_t x = s.stride * xo + kx - 1;
             if (x < 0 || x >= s.W) continue;
-            const int64_t offset = (((b * 3 + kd) * 3 + kx) * chunk.count + f) * tap_plane + yo * s.W;
+            const acc_t* left = taps + concat_tap_row(b, 0, kd, kx, f, yo, chunk.count, s.H_out, s.W);
+            const acc_t* right = taps + concat_tap_row(b, 1, kd, kx, f, yo, chunk.count, s.H_out, s.W);
             if (x >= d) {
-              acc += taps_left[offset + x] + taps_right[offset + x - d];
+              acc += left[x] + right[x - d];
             } else if (!mask_left) {
-              acc += taps_left[offset + x];
+              acc += left[x];
             }
           }
         }
@@ -47,8 +46,7 @@ void gather_taps_rows(
 // The adjoint: each tap element of the chunk gathers the output gradient of every do that read it.
 template <typename scalar_t, typename acc_t>
 void gather_grad_rows(
-    const scalar_t* grad, acc_t* grad_left, acc_t* grad_right, const ConcatConvShape& s, const ConcatConvChunk& chunk,
-    bool mask_left) {
+    const scalar_t* grad, acc_t* grad_taps, const ConcatConvShape& s, const ConcatConvChunk& chunk, bool mask_left) {
   const int64_t rows = s.B * 9 * chunk.count * s.H_out;
   const int64_t out_plane = s.H_out * s.W_out;
   at::parallel_for(0, rows, 1, [&](int64_t begin, int64_t end) {
@@ -67,8 +65,8 @@ void gather_grad_rows(
         const int64_t xo = shifted / s.stride;
         return xo < s.W_out ? xo : int64_t(-1);
       };
-      acc_t* out_left = grad_left + row * s.W;
-      acc_t* out_right = grad_right + row * s.W;
+      acc_t* out_left = grad_taps + concat_tap_row(b, 0, int(kd), int(kx), f, yo, chunk.count, s.H_out, s.W);
+      acc_t* out_right = grad_taps + concat_tap_row(b, 1, int(kd), int(kx), f, yo, chunk.count, s.H_out, s.W);
       for (int64_t x = 0; x < s.W; ++x) {
         acc_t acc = 0;
         const int64_t xo = column(x);
@@ -103,13 +101,10 @@ at::Tensor concat_volume_conv3d_forward_kernel(
   TORCH_CHECK(left.is_cpu(), "left must be a CPU tensor for the CPU kernel");
   return concat_volume_conv3d_forward(
       left, right, weight, max_disp, stride, mask_left,
-      [](const at::Tensor& taps_left, const at::Tensor& taps_right, at::Tensor& out, const ConcatConvShape& s,
-         const ConcatConvChunk& chunk, bool mask) {
+      [](const at::Tensor& taps, at::Tensor& out, const ConcatConvShape& s, const ConcatConvChunk& chunk, bool mask) {
         AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, out.scalar_type(), "concat_volume_conv3d_cpu", [&] {
           using acc_t = at::opmath_type<scalar_t>;
-          gather_taps_rows<scalar_t, acc_t>(
-              taps_left.const_data_ptr<acc_t>(), taps_right.const_data_ptr<acc_t>(), out.data_ptr<scalar_t>(), s, chunk,
-              mask);
+          gather_taps_rows<scalar_t, acc_t>(taps.const_data_ptr<acc_t>(), out.data_ptr<scalar_t>(), s, chunk, mask);
         });
       });
 }
@@ -120,14 +115,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> concat_volume_conv3d_backward_ker
   TORCH_CHECK(grad.is_cpu(), "grad must be a CPU tensor for the CPU kernel");
   return concat_volume_conv3d_backward(
       grad, left, right, weight, max_disp, stride, mask_left,
-      [](const at::Tensor& g, at::Tensor& grad_left, at::Tensor& grad_right, const ConcatConvShape& s,
-         const ConcatConvChunk& chunk, bool mask) {
+      [](const at::Tensor& g, at::Tensor& grad_taps, const ConcatConvShape& s, const ConcatConvChunk& chunk,
+         bool mask) {
         AT_DISPATCH_FLOATING_TYPES_AND2(
             at::kHalf, at::kBFloat16, g.scalar_type(), "concat_volume_conv3d_backward_cpu", [&] {
               using acc_t = at::opmath_type<scalar_t>;
               gather_grad_rows<scalar_t, acc_t>(
-                  g.const_data_ptr<scalar_t>(), grad_left.data_ptr<acc_t>(), grad_right.data_ptr<acc_t>(), s, chunk,
-                  mask);
+                  g.const_data_ptr<scalar_t>(), grad_taps.data_ptr<acc_t>(), s, chunk, mask);
             });
       });
 }

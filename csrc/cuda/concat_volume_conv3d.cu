@@ -43,9 +43,8 @@ __device__ __forceinline__ RowColumn row_column(const Dims& s) {
   return {bf / s.count, bf % s.count, row - bf * s.H_out, column};
 }
 
-// The offset of row yo of tap (kd, kx)'s plane for (b, f) in a pass's taps [B, 3, 3, count, H_out, W].
-__device__ __forceinline__ int64_t tap_row(int64_t b, int kd, int kx, int f, int yo, const Dims& s) {
-  return (((b * 3 + kd) * 3 + kx) * s.count + f) * (int64_t(s.H_out) * s.W) + int64_t(yo) * s.W;
+__device__ __forceinline__ int64_t tap_row(int64_t b, int half, int kd, int kx, int f, int yo, const Dims& s) {
+  return concat_tap_row(b, half, kd, kx, f, yo, s.count, s.H_out, s.W);
 }
 
 // The volume's disparity that output plane dout reads through kd, or -1 where it reads the zero padding.
@@ -58,9 +57,8 @@ __device__ __forceinline__ int tap_disparity(int dout, int kd, const Dims& s) {
 // so they are read once; the right taps move by one column per disparity and are read from L1 by neighbouring
 // threads at neighbouring columns, and every store of a do plane coalesces.
 template <typename scalar_t, typename acc_t>
-__global__ void __launch_bounds__(kThreads) gather_taps_kernel(
-    const acc_t* __restrict__ taps_left, const acc_t* __restrict__ taps_right, scalar_t* __restrict__ out, Dims s,
-    bool mask_left) {
+__global__ void __launch_bounds__(kThreads)
+    gather_taps_kernel(const acc_t* __restrict__ taps, scalar_t* __restrict__ out, Dims s, bool mask_left) {
   const RowColumn at = row_column(s);
   const int xo = at.column;
   if (xo >= s.W_out) return;
@@ -73,9 +71,8 @@ __global__ void __launch_bounds__(kThreads) gather_taps_kernel(
     columns[kx] = x >= 0 && x < s.W ? x : -1;
 #pragma unroll
     for (int kd = 0; kd < 3; ++kd) {
-      const int64_t offset = tap_row(at.b, kd, kx, at.f, at.yo, s);
-      left[kd][kx] = columns[kx] >= 0 ? taps_left[offset + x] : acc_t(0);
-      right[kd][kx] = taps_right + offset;
+      left[kd][kx] = columns[kx] >= 0 ? taps[tap_row(at.b, 0, kd, kx, at.f, at.yo, s) + x] : acc_t(0);
+      right[kd][kx] = taps + tap_row(at.b, 1, kd, kx, at.f, at.yo, s);
     }
   }
   const int64_t out_plane = int64_t(s.H_out) * s.W_out;
@@ -116,9 +113,8 @@ __device__ __forceinline__ int reading_column(int x, int kx, const Dims& s) {
 // do of the output gradient elements that read it (a gather, no atomics). The left taps are read at x, the right
 // taps at u = x - d, so one pass over do fills both.
 template <typename scalar_t, typename acc_t, int kStride>
-__global__ void __launch_bounds__(kThreads) gather_grad_kernel(
-    const scalar_t* __restrict__ grad, acc_t* __restrict__ grad_left, acc_t* __restrict__ grad_right, Dims s,
-    bool mask_left) {
+__global__ void __launch_bounds__(kThreads)
+    gather_grad_kernel(const scalar_t* __restrict__ grad, acc_t* __restrict__ grad_taps, Dims s, bool mask_left) {
   const RowColumn at = row_column(s);
   const int x = at.column;
   if (x >= s.W) return;
@@ -148,9 +144,8 @@ __global__ void __launch_bounds__(kThreads) gather_grad_kernel(
   for (int kd = 0; kd < 3; ++kd) {
 #pragma unroll
     for (int kx = 0; kx < 3; ++kx) {
-      const int64_t offset = tap_row(at.b, kd, kx, at.f, at.yo, s) + x;
-      grad_left[offset] = left[kd][kx];
-      grad_right[offset] = right[kd][kx];
+      grad_taps[tap_row(at.b, 0, kd, kx, at.f, at.yo, s) + x] = left[kd][kx];
+      grad_taps[tap_row(at.b, 1, kd, kx, at.f, at.yo, s) + x] = right[kd][kx];
     }
   }
 }
@@ -162,15 +157,15 @@ at::Tensor concat_volume_conv3d_forward_kernel(
   const c10::cuda::CUDAGuard device_guard(left.device());
   return concat_volume_conv3d_forward(
       left, right, weight, max_disp, stride, mask_left,
-      [](const at::Tensor& taps_left, const at::Tensor& taps_right, at::Tensor& out, const ConcatConvShape& shape,
-         const ConcatConvChunk& chunk, bool mask) {
+      [](const at::Tensor& taps, at::Tensor& out, const ConcatConvShape& shape, const ConcatConvChunk& chunk,
+         bool mask) {
         const Dims s = device_dims(shape, chunk, shape.W_out);
         const int blocks = int(shape.B * chunk.count * shape.H_out * s.column_tiles);
         const auto stream = c10::cuda::getCurrentCUDAStream();
         AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, out.scalar_type(), "concat_volume_conv3d_cuda", [&] {
           using acc_t = at::opmath_type<scalar_t>;
-          gather_taps_kernel<scalar_t, acc_t><<<blocks, kThreads, 0, stream>>>(
-              taps_left.const_data_ptr<acc_t>(), taps_right.const_data_ptr<acc_t>(), out.data_ptr<scalar_t>(), s, mask);
+          gather_taps_kernel<scalar_t, acc_t>
+              <<<blocks, kThreads, 0, stream>>>(taps.const_data_ptr<acc_t>(), out.data_ptr<scalar_t>(), s, mask);
           C10_CUDA_KERNEL_LAUNCH_CHECK();
         });
       });
@@ -183,8 +178,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> concat_volume_conv3d_backward_ker
   const c10::cuda::CUDAGuard device_guard(grad.device());
   return concat_volume_conv3d_backward(
       grad, left, right, weight, max_disp, stride, mask_left,
-      [](const at::Tensor& g, at::Tensor& grad_left, at::Tensor& grad_right, const ConcatConvShape& shape,
-         const ConcatConvChunk& chunk, bool mask) {
+      [](const at::Tensor& g, at::Tensor& grad_taps, const ConcatConvShape& shape, const ConcatConvChunk& chunk,
+         bool mask) {
         const Dims s = device_dims(shape, chunk, shape.W);
         const int blocks = int(shape.B * chunk.count * shape.H_out * s.column_tiles);
         const auto stream = c10::cuda::getCurrentCUDAStream();
@@ -194,7 +189,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> concat_volume_conv3d_backward_ker
               const auto kernel =
                   s.stride == 1 ? gather_grad_kernel<scalar_t, acc_t, 1> : gather_grad_kernel<scalar_t, acc_t, 0>;
               kernel<<<blocks, kThreads, 0, stream>>>(
-                  g.const_data_ptr<scalar_t>(), grad_left.data_ptr<acc_t>(), grad_right.data_ptr<acc_t>(), s, mask);
+                  g.const_data_ptr<scalar_t>(), grad_taps.data_ptr<acc_t>(), s, mask);
               C10_CUDA_KERNEL_LAUNCH_CHECK();
             });
       });

@@ -39,13 +39,14 @@ def random_crop(sample, height, width, generator=None):
 
 
 _RGB_TO_YIQ = torch.tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]])
+_YIQ_TO_RGB = torch.linalg.inv(_RGB_TO_YIQ)
 
 
 def _colour_mix(saturation, hue):
     """The RGB matrix of a saturation factor and a hue rotation (radians) of the YIQ chroma plane."""
     c, s = math.cos(hue), math.sin(hue)
     chroma = torch.tensor([[1.0, 0, 0], [0, c * saturation, -s * saturation], [0, s * saturation, c * saturation]])
-    return torch.linalg.inv(_RGB_TO_YIQ) @ chroma @ _RGB_TO_YIQ
+    return _YIQ_TO_RGB @ chroma @ _RGB_TO_YIQ
 
 
 def _jitter_images(images, jitters):
@@ -127,18 +128,18 @@ def _shift_rows(images, shifts):
     """images [N, 3, H, W], each moved by its vertical shift in px (None: kept), linearly between rows."""
     if all(shift is None for shift in shifts):
         return images
-    H = images.shape[-2]
-    moved = []
-    for image, shift in zip(images, shifts):
-        if shift is None:
-            moved.append(image)
-            continue
-        whole, fraction = math.floor(shift), shift - math.floor(shift)
-        rows = torch.arange(H, device=images.device) + whole
-        upper = image[:, rows.clamp(0, H - 1)]
-        lower = image[:, (rows + 1).clamp(0, H - 1)]
-        moved.append(upper * (1 - fraction) + lower * fraction)
-    return torch.stack(moved)
+    N, C, H, W = images.shape
+    wholes = [0 if shift is None else math.floor(shift) for shift in shifts]
+    fractions = [0.0 if shift is None else shift - whole for shift, whole in zip(shifts, wholes)]
+    rows = upload(torch.tensor(wholes), images.device).view(N, 1) + torch.arange(H, device=images.device)
+
+    def at(rows):
+        return images.gather(2, rows.clamp(0, H - 1).view(N, 1, H, 1).expand(N, C, H, W))
+
+    keep, take = (upload(torch.tensor(values, dtype=images.dtype), images.device).view(N, 1, 1, 1)
+                  for values in ([1 - f for f in fractions], fractions))
+    # an image without a shift takes itself * 1 + its next row * 0: itself, exactly
+    return at(rows) * keep + at(rows + 1) * take
 
 
 def vertical_jitter(right, generator=None, prob=0.5, max_shift=1.0):
