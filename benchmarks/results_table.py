@@ -6,7 +6,8 @@
 Each JSON file holds one run: {"card", "torch", "cuda", "date", "commit", "command", "note" (optional), "kind",
 "results"}. "results" is a list of rows: bench_ops.py's for kind "ops", benchmarks/accuracy.py's for "accuracy", `eval
 --shift-test`'s for "shift_test", and
-for "gwc_timing", "train_step", "op_share", "ddp", "data_stream" and "training_stability" the small rows the
+for "gwc_timing", "train_step", "op_share", "ddp", "data_stream", "concat_conv" (bench_concat_conv.py's) and
+"training_stability" the small rows the
 renderers below read. For kinds "ablation" and "data_ablation" it is the table.json that `python -m msdc_ext
 ablation` writes (the architecture study and the data study), rendered by that command's own
 `msdc_ext.ablation.markdown_table` (so rendering needs the package installed). Output depends only on the files,
@@ -58,6 +59,17 @@ LIMITS = [
     "first touch of its fresh 50 MB gradient.",
     "gwc_volume through autograd at GwcNet's size takes 0.502 ms back to back on the H200, against 0.436 ms for "
     "the same kernels as raw ops: that path is bound by the host's autograd and launch overhead, not by the GPU.",
+    "corr_pyramid_lookup's backward writes every level's dense gradient, as any lookup's must: at RAFT-Stereo's "
+    "training shape in float32 it takes 0.5778 ms on the H100, against 0.5093 ms for CorrBlock1D's, so forward + "
+    "backward is 2.3x CorrBlock1D's, short of the three-fold goal, although the forward takes 0.04271 ms against "
+    "CorrBlock1D's 0.597.",
+    "corr_lookup_on_the_fly trades time for memory: in bfloat16 on the H100 its forward + backward takes 6.863 ms at "
+    "the training shape, against 1.671 ms for the stored pyramid built and looked up by msdc_ext, and 19.26 ms "
+    "against 8.344 ms at Middlebury's, where its peak is 753 MB against 1864 MB.",
+    "concat_volume_conv3d at e7cbf93 ran the bf16 stem shape forward + backward in 3.173 ms against 6.111 ms for "
+    "cost_volume + conv3d (1.9x) in 19.4 % of its peak memory (fp32: 6.2x in 17.1 %), short of the three-fold goal.",
+    "The GPU renderer at e7cbf93 gave 628.8 pairs/s fused at batch 128 on the H100 (187.0 eager), short of 700, "
+    "with 0.86 ms of GPU time a pair.",
     "Data-parallel scaling is measured only on the 2-core CPU with gloo (2 processes at 90.4 % efficiency); "
     "there is no multi-GPU figure.",
     "Table 1 at the compact width, after 60 minutes of one CPU core per variant, agrees with the paper at the top: "
@@ -89,19 +101,19 @@ NOT_MEASURED = [
     "gwc_volume's current kernels on the H100, and on either GPU against the GwcNet loop or torch.compile, "
     "with peak memory.",
     "torch.compile baselines for soft_argmin on either GPU and for upsample_soft_argmin on the H100.",
-    "bfloat16 and float16 on the GPU.",
+    "float16 on the GPU, and bfloat16 for the ops other than the lookups and concat_volume_conv3d.",
     "The training step's paths other than (d) with the current upsample_soft_argmin kernel, and (d) with it on the "
     "H100 (`python benchmarks/bench_train.py`), and data-parallel scaling on GPUs "
     "(`python benchmarks/bench_ddp.py --nprocs 1 2 4 8 --json ddp.json`).",
     "Table 1 at the paper width, or from a longer budget (on a GPU: `python -m msdc_ext ablation --width paper "
     "--time-limit 3600`).",
-    "concat_volume_conv3d on a GPU (`bash benchmarks/gpu_suite.sh build test-cuda bench-concat`), the training "
-    "step's profile by layer kind (`bash benchmarks/gpu_suite.sh build profile`) and B=1 inference latency "
-    "(`python -m msdc_ext bench --inference`).",
-    "corr_pyramid_lookup and corr_lookup_on_the_fly on a GPU (`BENCH_ARGS=\"--ops corr_pyramid_lookup "
-    "corr_lookup_on_the_fly\" bash benchmarks/gpu_suite.sh build test-cuda bench sanitize`).",
-    "The synthetic pairs rendered on the GPU (`bash benchmarks/gpu_suite.sh build bench-data`), and a training leg "
-    "with them against one with the DataLoader workers (`DATA_DEVICE=cpu`).",
+    "concat_volume_conv3d since 14554d0 (both views' taps in one grouped conv) on a GPU (`TEST_SELECT=concat "
+    "SANITIZE_TESTS=tests/test_concat_volume_conv3d.py bash benchmarks/gpu_suite.sh build test-cuda sanitize "
+    "bench-concat`), the training step's profile by layer kind (`bash benchmarks/gpu_suite.sh build profile`) and "
+    "B=1 inference latency (`python -m msdc_ext bench --inference`).",
+    "corr_lookup_on_the_fly in float32 on a GPU, and RAFT-Stereo's own CUDA corr_sampler, which is not built here.",
+    "The GPU renderer since 14554d0 (the augmentation's row shifts and colour mixes per batch), and a training leg "
+    "with it against one with the DataLoader workers (`DATA_DEVICE=cpu`).",
     "A TensorRT engine of the exported network (`python -m msdc_ext export --onnx msdcnet.onnx --fp16`, then "
     "TensorRT's ONNX parser) against `bench --inference`.",
 ]
@@ -210,9 +222,23 @@ def stability_detail(src):
 
 
 def data_stream_detail(src):
-    return table(["crop", "max_disp", "batch", "workers", "pairs/s"],
-                 [[r["size"], num(r["max_disp"]), num(r["batch"]), num(r["workers"]), f"{r['pairs_per_s']:.1f}"]
+    def source(row):  # the CPU DataLoader's workers, or the GPU renderer with its drawing workers
+        if "workers" in row:
+            return f"CPU, {row['workers']} workers"
+        return f"GPU, {'fused' if row['fused'] else 'eager'}, {row['draw_workers']} drawing workers"
+
+    return table(["crop", "max_disp", "batch", "rendered", "pairs/s"],
+                 [[r["size"], num(r["max_disp"]), num(r["batch"]), source(r), f"{r['pairs_per_s']:.1f}"]
                   for r in src["results"]])
+
+
+def concat_conv_detail(src):
+    return table(["shape", "dtype", "path", "fwd ms", "fwd+bwd ms", "fwd+bwd TFLOP/s", "peak extra MB",
+                  "speed-up fwd+bwd", "peak memory ratio"],
+                 [[r["shape"], r["dtype"], r["path"], num(r["fwd_ms"]), num(r["fwd_bwd_ms"]),
+                   f"{r['fwd_bwd_tflops']:.1f}", f"{r['peak_extra_mb']:.0f}",
+                   times(r["speedup_fwd_bwd"]) if "speedup_fwd_bwd" in r else NONE,
+                   pct(100 * r["memory_ratio"]) if "memory_ratio" in r else NONE] for r in src["results"]])
 
 
 def accuracy_detail(src):
@@ -250,6 +276,7 @@ SECTIONS = [("accuracy", "Accuracy against classical stereo", accuracy_detail),
             ("op_share", "op_share: the two fused ops alone at the model's shapes", op_share_detail),
             ("ddp", "Data-parallel smoke run", ddp_detail),
             ("data_stream", "The synthetic training stream", data_stream_detail),
+            ("concat_conv", "concat_volume_conv3d against cost_volume + conv3d", concat_conv_detail),
             ("training_stability", "Short CPU trainings: finite and reproducible?", stability_detail)]
 
 
