@@ -4,6 +4,7 @@ D=192 by default) for
   (d) ext ops, bf16, torch.compile of the model (the fastest path so far);
   (e)-(j) one change each against (d): the fused stem (concat_volume_conv3d), channels_last_3d in the 3D
   module, fused Adam, Inductor's max-autotune, CUDA graphs (reduce-overhead), twice the batch;
+  (k) (e), (f) and (g) together, and (l) that with CUDA graphs;
 plus the forward+backward time of the cost volume and the disparity head alone, to give their
 share of a step. The JSON is rewritten after every row, so a run cut short keeps what it measured.
 
@@ -29,13 +30,16 @@ CONFIGS = [("a", "reference ops, fp32", dict(ops_impl="reference", amp="none")),
            ("g", "(d) + fused Adam", dict(FASTEST, fused_adam=True)),
            ("h", "(d), max-autotune without CUDA graphs", dict(FASTEST, compile_mode="max-autotune-no-cudagraphs")),
            ("i", "(d), reduce-overhead (CUDA graphs)", dict(FASTEST, compile_mode="reduce-overhead")),
-           ("j", "(d) at twice the batch", dict(FASTEST, batch_scale=2))]
+           ("j", "(d) at twice the batch", dict(FASTEST, batch_scale=2)),
+           ("k", "(d) + (e) + (f) + (g)", dict(FASTEST, fused_stem=True, channels_last=True, fused_adam=True)),
+           ("l", "(k), reduce-overhead (CUDA graphs)", dict(FASTEST, fused_stem=True, channels_last=True,
+                                                          fused_adam=True, compile_mode="reduce-overhead"))]
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     step_arguments(parser)
-    parser.add_argument("--configs", default="abcdefghij", help="which of the configs a-j to run")
+    parser.add_argument("--configs", default="abcdefghijkl", help="which of the configs a-l to run")
     parser.add_argument("--small", action="store_true", help="the small model (a CPU smoke run)")
     parser.add_argument("--json")
     args = parser.parse_args()
