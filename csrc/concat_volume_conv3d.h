@@ -4,16 +4,15 @@
 // is right[c, y, x' - d']. So each 3x3x3 tap (kd, ky, kx) of the conv reads the same 2-D plane at every
 // d', shifted by d' in the right half. Summing over c and ky first gives, per (kd, kx), a 3x1 conv of each
 // view (one grouped conv of both), the "taps" [B, 2, 9F, H_out, W], which cost a factor D fewer operations than
-// the conv3d. The
-// output is then a gather of 18 tap planes per element (9 left, 9 right shifted by d'), with the
+// the conv3d. The output is then a gather of 18 tap planes per element (9 left, 9 right shifted by d'), with the
 // volume's zero padding in d and x and its mask applied exactly:
 //   out[b, f, do, yo, xo] = sum over kd, kx with d' = s*do + kd - 1 in [0, D) and x' = s*xo + kx - 1 in [0, W) of
 //       taps_left[b, kd, kx, f, yo, x']        where x' >= d' (or everywhere if !mask_left)
 //     + taps_right[b, kd, kx, f, yo, x' - d']  where x' >= d'.
 // The backward gathers the output gradient back onto the taps (a sum over do per tap element, no atomics)
 // and hands them to the 3x1 conv's own backward for the gradients of left, right and weight.
-// Both run over the output channels in passes (concat_conv_channels_per_pass), so that the taps of all F
-// channels never exist at once.
+// Both run over the output channels in passes (concat_conv_channels_per_pass), so that the taps held at once
+// take at most half the output's bytes.
 // The taps are computed and gathered in float32 for float16/bfloat16 inputs (float64 for float64).
 #pragma once
 #include <ATen/ATen.h>

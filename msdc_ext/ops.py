@@ -265,8 +265,8 @@ def corr_lookup_on_the_fly(left: Tensor, right_pyramid: list[Tensor], disparity:
         forward stores nothing of size ``W1 x W2``. The backward builds one level's ``[B, rows, W1, W_l]`` gradient
         at a time for a band of image rows (the stored lookup's gather) and takes the features' gradients from two
         matrix products with it; the bands are sized so that this gradient holds at most a quarter of the
-        features' elements, which bounds the backward's memory by the features', and it is as deterministic as
-        those products are (cuBLAS's are, for a given GPU and setting).
+        features' elements (or one row, where a row's is more), and it is as deterministic as those products are
+        (cuBLAS's are, for a given GPU and setting).
     """
     _check_tensors(left=left, disparity=disparity)
     _check_tensor_list("right_pyramid", right_pyramid)
@@ -638,6 +638,7 @@ def _corr_lookup_on_the_fly_backward(ctx, grad):
     grad_left = torch.zeros_like(left) if need_left else None
     grad_levels = [torch.zeros_like(right) if need else None for right, need in zip(right_pyramid, need_levels)]
     # bands of rows whose widest level gradient [B, rows, W1, W_l] holds at most a quarter of left's elements
+    # (or one row)
     widest = max(right.shape[-1] for right in right_pyramid)
     rows = max(1, min(H, (B * C * H * W1 // 4) // max(1, B * W1 * widest)))
     for top in range(0, H, rows):

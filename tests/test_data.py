@@ -403,8 +403,8 @@ def assert_same_scenes(batch, seeds, config, mask_slack=0):
                                     SyntheticConfig(height=96, width=160, max_disp=96, objects=(6, 9), thin_prob=0.5,
                                                     curved_prob=0.9)], ids=["small", "crowded"])
 def test_batched_rendering_draws_the_scenes_of_render_stereo_pair(config):
-    """On the CPU the batched renderer's geometry is render_stereo_pair's bit for bit, and so are its images but
-    for the sensor noise, which it draws on the device."""
+    """On the CPU the batched renderer's geometry and masks are render_stereo_pair's bit for bit (its images, but
+    for the sensor noise, to 1e-5: the next test)."""
     seeds = list(range(24))
     batch = render_stereo_pairs(seeds, config)
     assert batch["left"].shape == (24, 3, config.height, config.width) and batch["valid"].dtype == torch.bool
@@ -468,7 +468,8 @@ def test_fused_rendering_matches_eager():
         torch.testing.assert_close(fused[key], eager[key], rtol=0, atol=1e-4)
     for key in MASKS:
         assert (fused[key] != eager[key]).float().mean() <= 1e-3, key
-    with pytest.raises(ValueError, match=r"drawn at \[\(32, 64\)\] \(H, W\), not at the config's \(48, 64\)"):
+    with pytest.raises(ValueError, match=r"scene 0 was drawn with SyntheticConfig\(height=32, .*not with the config "
+                                         r"SyntheticConfig\(height=48"):
         render_scenes(scenes, SyntheticConfig(height=48, width=64, max_disp=32))
 
 

@@ -436,6 +436,16 @@ def test_the_batched_stream_draws_the_same_scenes_in_workers(tmp_path):
             assert torch.equal(got, want)
 
 
+def test_the_batched_stream_leaves_the_global_rng_alone(tmp_path):
+    """A resumed run restores the global RNG before its first batch: the stream must take nothing from it."""
+    config = small_config(tmp_path, workers=1)
+    train_set, _ = training_datasets(config)
+    stream = training.device_batches(train_set, config, 0, torch.device("cpu"))
+    state = torch.get_rng_state()
+    next(stream)
+    assert torch.equal(torch.get_rng_state(), state)
+
+
 def test_the_data_device_follows_the_training_device():
     cpu = torch.device("cpu")
     assert training.data_device(TrainConfig(), cpu) == cpu

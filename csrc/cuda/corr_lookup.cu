@@ -46,7 +46,7 @@ __global__ void __launch_bounds__(kThreads) lookup_kernel(
   for (int l = 0; l < level_count; ++l) {
     const int64_t width = levels.width[l];
     const auto w = lookup_window<acc_t>(x, d, l, radius, width);
-    any_nan |= w.nan;
+    if constexpr (kDisparityGrad) any_nan |= w.nan;
     const auto tap = [&](int64_t j) -> acc_t {
       const int64_t u = w.start + j;
       if (u < 0 || u >= width) return acc_t(0);

@@ -266,7 +266,8 @@ class Synthetic(Dataset):
         and its augmentation draws, the numbers that __getitem__ takes for them. Cheap to pickle, so DataLoader
         workers can draw while the GPU renders."""
         if self.cache_dir:
-            raise ValueError("render_batch renders on the device; cache_dir holds the CPU renderer's pairs")
+            raise ValueError("the device stream (draw_item, render_items, render_batch) renders its pairs; cache_dir "
+                             "holds the CPU renderer's")
         index, seed = item
         if not 0 <= index < self.length:
             raise IndexError(f"index {index} out of range for {self.length} pairs")

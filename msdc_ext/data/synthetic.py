@@ -126,45 +126,31 @@ def _stack(arrays, device):
 
 
 def _per_texture(values, device):
-    """Python numbers, one a texture, as float32 [T, 1, 1, 1]."""
+    """Python numbers, one a texture (or an image), as float32 [T, 1, 1, 1]."""
     return upload(torch.tensor(values, dtype=torch.float32), device).view(-1, 1, 1, 1)
 
 
-def _upsample_bilinear(grids, sizes, height, width):
-    """F.interpolate(grid, size=(height, width), mode="bilinear", align_corners=False) of every grid at once,
-    in its arithmetic: grids [T, C, GH, GW], each of its own size [T, 2] (h_t <= GH, w_t <= GW) at the top left."""
-    def axis(size_in, size_out):  # the source indices and weights of each output position, as upsample_bilinear2d
-        scale = size_in.float()[:, None] / size_out
-        source = ((torch.arange(size_out, dtype=torch.float32, device=grids.device) + 0.5) * scale - 0.5).clamp(min=0)
-        first = torch.minimum(source.long(), size_in[:, None] - 1)
-        weight = (source - first).clamp(0, 1)
-        return first, first + (first < size_in[:, None] - 1).long(), 1 - weight, weight
-
-    T, C, GH, _ = grids.shape
-    (y0, y1, wy0, wy1), (x0, x1, wx0, wx1) = axis(sizes[:, 0], height), axis(sizes[:, 1], width)
-
-    def columns(index):
-        return grids.gather(3, index.view(T, 1, 1, width).expand(T, C, GH, width))
-
-    rows = columns(x0) * wx0.view(T, 1, 1, width) + columns(x1) * wx1.view(T, 1, 1, width)
-
-    def lines(index):
-        return rows.gather(2, index.view(T, 1, height, 1).expand(T, C, height, width))
-
-    return lines(y0) * wy0.view(T, 1, height, 1) + lines(y1) * wy1.view(T, 1, height, 1)
+def _upsample_bilinear(grids, height, width, device):
+    """F.interpolate(grid, size=(height, width), mode="bilinear", align_corners=False) of each grid [1, C, h, w] (of
+    sizes of their own), [T, C, height, width]: one call for each size, which gives each grid what a call for it
+    alone gives."""
+    by_size = {}
+    for i, grid in enumerate(grids):
+        by_size.setdefault(tuple(grid.shape), []).append(i)
+    out = torch.empty(len(grids), grids[0].shape[1], height, width, device=device)
+    for indices in by_size.values():
+        same = upload(torch.cat([torch.as_tensor(grids[i]) for i in indices]), device)
+        up = F.interpolate(same, size=(height, width), mode="bilinear", align_corners=False)
+        out.index_copy_(0, upload(torch.tensor(indices), device), up)
+    return out
 
 
 def _paint_noise(draws, height, width, device):
     T = len(draws)
     octaves = torch.zeros(T, 3, height, width, device=device)
     for octave in range(len(draws[0][0])):
-        grids = [torch.as_tensor(d[0][octave])[0] for d in draws]
-        sizes = torch.tensor([grid.shape[1:] for grid in grids])
-        packed = torch.zeros(T, 3, *sizes.amax(0).tolist())
-        for packed_grid, grid in zip(packed, grids):
-            packed_grid[:, : grid.shape[1], : grid.shape[2]] = grid
         octaves += _per_texture([d[1][octave] for d in draws], device) * _upsample_bilinear(
-            upload(packed, device), upload(sizes, device), height, width)
+            [d[0][octave] for d in draws], height, width, device)
     stripes = [d[2] for d in draws]
     if any(stripe is not None for stripe in stripes):
         period = _per_texture([stripe[0] if stripe else 1.0 for stripe in stripes], device)
@@ -174,9 +160,7 @@ def _paint_noise(draws, height, width, device):
                               torch.arange(width, dtype=torch.float32, device=device), indexing="ij")
         striped = _per_texture([stripe is not None for stripe in stripes], device) > 0
         octaves += torch.where(striped, torch.sin((x * cos + y * sin) * 2 * math.pi / period), 0.0)
-    mix = _stack([d[3] for d in draws], device).view(T, 3, 3, 1, 1)
-    texture = mix[:, :, 0] * octaves[:, None, 0] + mix[:, :, 1] * octaves[:, None, 1] + \
-        mix[:, :, 2] * octaves[:, None, 2]
+    texture = torch.einsum("tij,tjhw->tihw", _stack([d[3] for d in draws], device), octaves)
     low, high = texture.amin((1, 2, 3), keepdim=True), texture.amax((1, 2, 3), keepdim=True)
     return (texture - low) / (high - low + 1e-6)
 
@@ -671,9 +655,9 @@ def _natural_atlas(device):
     """Every natural texture packed in one [3, texels] tensor on `device`, with each one's (offset, height, width)."""
     key = ("atlas", str(device))
     if key not in _natural_cache:
-        images = [_natural_texture(name, device) for name in NATURAL_TEXTURES]
+        images = [_natural_texture(name) for name in NATURAL_TEXTURES]
         offsets = torch.tensor([0] + [image[0].numel() for image in images[:-1]]).cumsum(0).tolist()
-        _natural_cache[key] = (torch.cat([image.reshape(3, -1) for image in images], dim=1),
+        _natural_cache[key] = (upload(torch.cat([image.reshape(3, -1) for image in images], dim=1), device),
                                [(offset, image.shape[1], image.shape[2]) for offset, image in zip(offsets, images)])
     return _natural_cache[key]
 
@@ -695,6 +679,8 @@ class _Textures:
         places, end = list(places), natural.shape[1]
         for kind, indices in kinds.items():
             _, height, width = recipes[indices[0]].shape
+            if any(recipes[i].shape != recipes[indices[0]].shape for i in indices):
+                raise ValueError(f"the {kind} textures of a batch must share one size to be painted together")
             painted = _PAINTERS[kind]([recipes[i].draws for i in indices], height, width, device)
             blocks.append(painted.transpose(0, 1).reshape(3, -1))
             for j, i in enumerate(indices):
@@ -758,7 +744,7 @@ class DrawnScene:
             torch.empty(3 * H * W // 2, dtype=torch.float64).uniform_(generator=g)
         else:
             torch.randn(3 * H * W, generator=g)
-        self.seed, self.size, self.cameras = int(seed), (H, W), (left, _draw_camera(g))
+        self.seed, self.config, self.cameras = int(seed), config, (left, _draw_camera(g))
         self.fields = [_layer_fields(layer, H, W) for layer in layers]
         self.polygons = [[(math.cos(normal), math.sin(normal), offset)
                           for normal, offset in zip(layer.normals.tolist(), layer.offsets.tolist())]
@@ -796,27 +782,47 @@ def _hidden_slot(slot, k, front_k, front_d, x_other, y, hidden, other_is_right, 
     return hidden | (near & slot.mask(source, y) & (d > front_d + 1e-3))
 
 
+# One function a view, so that a compiled one takes one graph for each batch size (the recompile limit counts per
+# function).
+def _front_left(slot, k, x, y, best_d, best_k, best_x, max_disp):
+    return _front_slot(slot, k, x, y, best_d, best_k, best_x, False, max_disp)
+
+
+def _front_right(slot, k, x, y, best_d, best_k, best_x, max_disp):
+    return _front_slot(slot, k, x, y, best_d, best_k, best_x, True, max_disp)
+
+
+def _hidden_left(slot, k, front_k, front_d, x_other, y, hidden, max_disp):
+    return _hidden_slot(slot, k, front_k, front_d, x_other, y, hidden, False, max_disp)
+
+
+def _hidden_right(slot, k, front_k, front_d, x_other, y, hidden, max_disp):
+    return _hidden_slot(slot, k, front_k, front_d, x_other, y, hidden, True, max_disp)
+
+
+_SLOT_STEPS = {("front", False): _front_left, ("front", True): _front_right, ("hidden", False): _hidden_left,
+               ("hidden", True): _hidden_right}  # (pass, the right view?)
 _ALL_KINDS, _ALL_CURVES = frozenset(_KIND_CODES.values()), frozenset(_CURVE_CODES.values())
 _fused_steps = {}
 
 
-def _fused_slot_steps():
-    """_front_slot and _hidden_slot compiled: each slot's pass over the frames in a few fused kernels instead of
-    a hundred full-frame ops. Every slot then computes every kind and curve (one graph for all slots)."""
-    if not _fused_steps:
-        _fused_steps.update(front=torch.compile(_front_slot, dynamic=False),
-                            hidden=torch.compile(_hidden_slot, dynamic=False))
-    return _fused_steps["front"], _fused_steps["hidden"]
+def _slot_steps(fused):
+    """The slots' passes, eager or compiled: fused, each slot's pass over the frames runs as a few kernels instead
+    of a hundred full-frame ops. Fused slots compute every kind and curve, so one graph serves all slots and scenes
+    of a batch size."""
+    if fused and not _fused_steps:
+        _fused_steps.update({key: torch.compile(step, dynamic=False) for key, step in _SLOT_STEPS.items()})
+    return _fused_steps if fused else _SLOT_STEPS
 
 
 class _Scenes:
     """A batch of drawn scenes as slots of tensors on `device`: slot k holds every scene's k-th layer. With `fused`
-    the slots' passes run compiled (_fused_slot_steps)."""
+    the slots' passes run compiled (_slot_steps)."""
 
     def __init__(self, scenes, config, device, fused=False):
         n = len(scenes)
         self.config, self.device = config, device
-        self.front_slot, self.hidden_slot = _fused_slot_steps() if fused else (_front_slot, _hidden_slot)
+        self.steps = _slot_steps(fused)
         self.cameras = [scene.cameras for scene in scenes]
         recipes = [recipe for scene in scenes for recipe in scene.recipes]
         self.textures = _Textures(recipes, device)
@@ -856,17 +862,18 @@ class _Scenes:
         best_d = torch.full_like(x, -1.0)
         best_k = torch.zeros_like(x, dtype=torch.long)
         best_x = torch.zeros_like(x)
+        step = self.steps["front", view == "right"]
         for k, slot in enumerate(self.slots):
-            best_d, best_k, best_x = self.front_slot(slot, self.slot_numbers[k], x, y, best_d, best_k, best_x,
-                                                     view == "right", self.config.max_disp)
+            best_d, best_k, best_x = step(slot, self.slot_numbers[k], x, y, best_d, best_k, best_x,
+                                          self.config.max_disp)
         return best_k, best_d, best_x
 
     def hidden(self, front_k, front_d, x_other, y, view_of_other):
         """_hidden over every scene."""
         hidden = torch.zeros_like(front_k, dtype=torch.bool)
+        step = self.steps["hidden", view_of_other == "right"]
         for k, slot in enumerate(self.slots):
-            hidden = self.hidden_slot(slot, self.slot_numbers[k], front_k, front_d, x_other, y, hidden,
-                                      view_of_other == "right", self.config.max_disp)
+            hidden = step(slot, self.slot_numbers[k], front_k, front_d, x_other, y, hidden, self.config.max_disp)
         return hidden
 
     def shade(self, winner, x, y, view):
@@ -886,8 +893,7 @@ class _Scenes:
     def photometric(self, images, view, seeds):
         """_photometric over every scene, the sensor noise drawn on the device from each pair's seed."""
         cameras = [cameras[0 if view == "left" else 1] for cameras in self.cameras]
-        gain, gamma, read, shot = (upload(torch.tensor([c[i] for c in cameras], dtype=torch.float32),
-                                          self.device).view(-1, 1, 1, 1) for i in (0, 1, 3, 4))
+        gain, gamma, read, shot = (_per_texture([c[i] for c in cameras], self.device) for i in (0, 1, 3, 4))
         images = (images.clamp(0, 1) * gain).clamp(0, 1) ** gamma
         identity = torch.tensor([0.0, 0.0, 1.0, 0.0, 0.0])
         kernels = upload(torch.stack([identity if c[2] is None else _blur_kernel(c[2]) for c in cameras]), self.device)
@@ -919,15 +925,14 @@ def render_stereo_pairs(seeds, config=None, device="cpu"):
 
 def render_scenes(scenes, config=None, device="cpu", fused=False):
     """render_stereo_pairs of scenes already drawn (draw_scene, with the same config). `fused` compiles the
-    layers' passes (torch.compile, once per frame size): the same pairs to float rounding, for far less memory
-    traffic, which is what bounds the renderer on a GPU."""
+    layers' passes (torch.compile, once for each frame and batch size): the same pairs to float rounding, for far
+    less memory traffic, which is what bounds the renderer on a GPU."""
     config = config or SyntheticConfig()
     if not scenes:
         raise ValueError("scenes must hold at least one scene")
-    sizes = {scene.size for scene in scenes}
-    if sizes != {(config.height, config.width)}:
-        raise ValueError(f"the scenes were drawn at {sorted(sizes)} (H, W), not at the config's "
-                         f"{(config.height, config.width)}")
+    for scene in scenes:
+        if scene.config != config:
+            raise ValueError(f"scene {scene.seed} was drawn with {scene.config}, not with the config {config}")
     device = torch.device(device)
     seeds = [scene.seed for scene in scenes]
     scenes = _Scenes(scenes, config, device, fused)
