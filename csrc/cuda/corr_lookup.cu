@@ -178,8 +178,13 @@ std::vector<at::Tensor> corr_pyramid_lookup_backward_kernel(
   const int64_t widest = *std::max_element(widths.begin(), widths.end()), pixels = s.B * s.H * s.W1;
   if (widest == 0 || pixels == 0) return grads;
   const at::Tensor grad = grad_in.contiguous(), disparity = disparity_in.contiguous();
+  // a few resident blocks per SM, each warp striding over many rows: a row is a few stores, too little work to
+  // pay for a block of its own
   const int64_t warps_per_block = kThreads / 32;
-  const int64_t blocks = std::min<int64_t>((pixels + warps_per_block - 1) / warps_per_block, int64_t(1) << 20);
+  int sm_count = 0;
+  C10_CUDA_CHECK(cudaDeviceGetAttribute(&sm_count, cudaDevAttrMultiProcessorCount, grad.get_device()));
+  const int64_t resident = int64_t(sm_count) * 8;
+  const int64_t blocks = std::min<int64_t>((pixels + warps_per_block - 1) / warps_per_block, resident);
   const auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, grad.scalar_type(), "corr_lookup_backward_cuda", [&] {
     using acc_t = at::opmath_type<scalar_t>;
