@@ -111,7 +111,8 @@ NOT_MEASURED = [
     "SANITIZE_TESTS=tests/test_concat_volume_conv3d.py bash benchmarks/gpu_suite.sh build test-cuda sanitize "
     "bench-concat`), the training step's profile by layer kind (`bash benchmarks/gpu_suite.sh build profile`) and "
     "B=1 inference latency (`python -m msdc_ext bench --inference`).",
-    "corr_lookup_on_the_fly in float32 on a GPU, and RAFT-Stereo's own CUDA corr_sampler, which is not built here.",
+    "corr_pyramid_lookup's backward since 4f71f87 (a grid of resident blocks), corr_lookup_on_the_fly in float32 on a "
+    "GPU, and RAFT-Stereo's own CUDA corr_sampler, which is not built here.",
     "The GPU renderer since 14554d0 (the augmentation's row shifts and colour mixes per batch), and a training leg "
     "with it against one with the DataLoader workers (`DATA_DEVICE=cpu`).",
     "A TensorRT engine of the exported network (`python -m msdc_ext export --onnx msdcnet.onnx --fp16`, then "
