@@ -14,7 +14,7 @@
 #   bench-train  benchmarks/bench_train.py: training-step throughput of each path
 #   bench-data   benchmarks/bench_synthetic.py: the synthetic training stream's pairs/s with WORKERS
 #                (default 14, as benchmarks/gpu_train.sh) and rendered on the GPU in batches of
-#                RENDER_BATCHES (default 32 64 128, the scenes drawn by WORKERS), to set beside the step's
+#                RENDER_BATCHES (default 64 128; eager and fused, the scenes drawn by WORKERS), beside the step's
 #   bench-concat benchmarks/bench_concat_conv.py: concat_volume_conv3d against cost_volume + conv3d
 #   profile      benchmarks/profile_step.py: where a training step's GPU time goes
 #   train        one time-boxed leg of benchmarks/gpu_train.sh, until 90 s before DEADLINE (split, two evals, demo)
@@ -116,7 +116,7 @@ for step in $steps; do
       timeout $(budget 120) python benchmarks/bench_synthetic.py --workers ${WORKERS:-14} --batches 60 \
         --json "$OUT/data_stream.json" 2>&1
       rc=$?
-      timeout $(budget 120) python benchmarks/bench_synthetic.py --workers --render-batches ${RENDER_BATCHES:-32 64 128} \
+      timeout $(budget 240) python benchmarks/bench_synthetic.py --workers --render-batches ${RENDER_BATCHES:-64 128} \
         --draw-workers ${WORKERS:-14} --batches 20 --json "$OUT/data_stream_gpu.json" 2>&1
       rc=$((rc | $?)) ;;
     bench-concat)
