@@ -14,7 +14,7 @@
 #   bench-train  benchmarks/bench_train.py: training-step throughput of each path
 #   bench-data   benchmarks/bench_synthetic.py: the synthetic training stream's pairs/s with WORKERS
 #                (default 14, as benchmarks/gpu_train.sh) and rendered on the GPU in batches of
-#                RENDER_BATCHES (default 64 128; eager and fused, the scenes drawn by WORKERS), beside the step's
+#                RENDER_BATCHES (default 64 128; eager and fused, the scenes drawn by WORKERS): set them beside the step's rate
 #   bench-concat benchmarks/bench_concat_conv.py: concat_volume_conv3d against cost_volume + conv3d
 #   profile      benchmarks/profile_step.py: where a training step's GPU time goes
 #   train        one time-boxed leg of benchmarks/gpu_train.sh, until 90 s before DEADLINE (split, two evals, demo)
