@@ -163,16 +163,13 @@ def device_batches(train_set, config, step, device, rank=0, world_size=1, fused=
     `fused`: render_scenes' (None: on CUDA)."""
     stream = _SeededStream(ShardedShuffle(len(train_set), config.seed, rank, world_size,
                                           start=step * config.batch_size))
-    if config.workers == 0:
-        items = iter(stream)
-        while True:
-            yield train_set.render_items([train_set.draw_item(next(items)) for _ in range(config.batch_size)],
-                                         device, fused)
-    # a generator of its own: the workers' base seed is drawn when the first batch is asked for, which must not
-    # take a number from the global RNG that a resumed run has just restored
+    # a generator of its own: the loader draws its workers' base seed when the first batch is asked for, which must
+    # not take a number from the global RNG that a resumed run has just restored
     drawn = DataLoader(_DrawnItems(train_set), batch_size=config.batch_size, sampler=stream, collate_fn=list,
-                       num_workers=config.workers, persistent_workers=True, prefetch_factor=2, drop_last=True,
-                       worker_init_fn=ignore_stop_signals, generator=torch.Generator().manual_seed(config.seed))
+                       num_workers=config.workers, persistent_workers=config.workers > 0,
+                       prefetch_factor=2 if config.workers > 0 else None, drop_last=True,
+                       worker_init_fn=ignore_stop_signals if config.workers > 0 else None,
+                       generator=torch.Generator().manual_seed(config.seed))
     for items in drawn:
         yield train_set.render_items(items, device, fused)
 
