@@ -155,6 +155,9 @@ def test_ablation_keeps_its_rows_and_the_cut_variant_goes_on(tmp_path):
 
 
 def test_stop_requests_record_the_first_signal_and_nest():
+    # the handler found at the start (default_int_handler, or SIG_IGN under nohup or in a background job) is the
+    # one restored
+    found = signal.getsignal(signal.SIGINT)
     with stop_requests() as outer:
         with stop_requests() as inner:
             assert inner is outer
@@ -162,7 +165,7 @@ def test_stop_requests_record_the_first_signal_and_nest():
             os.kill(os.getpid(), signal.SIGINT)
         assert outer.signum == signal.SIGTERM
         assert outer.unless_stopped(lambda: "ran") is None  # stopped already: the work does not start
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is found
     request = StopRequest()
     assert request.unless_stopped(lambda value: value, 3) == 3
 
