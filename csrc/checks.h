@@ -69,13 +69,11 @@ inline void check_soft_argmin_input(const at::Tensor& cost) {
 inline void check_soft_argmin_backward_inputs(
     const at::Tensor& grad, const at::Tensor& cost, const at::Tensor& disparity, const at::Tensor& logsumexp) {
   check_soft_argmin_input(cost);
-  const std::vector<int64_t> pixels{cost.size(0), cost.size(2), cost.size(3)};
-  TORCH_CHECK(
-      grad.sizes() == at::IntArrayRef(pixels), "grad_disparity must have shape ", pixels, ", got ", grad.sizes());
-  TORCH_CHECK(
-      disparity.sizes() == at::IntArrayRef(pixels), "disparity must have shape ", pixels, ", got ", disparity.sizes());
-  TORCH_CHECK(
-      logsumexp.sizes() == at::IntArrayRef(pixels), "logsumexp must have shape ", pixels, ", got ", logsumexp.sizes());
+  const std::vector<int64_t> pixel_sizes{cost.size(0), cost.size(2), cost.size(3)};
+  const at::IntArrayRef pixels(pixel_sizes);  // printed as [B, H, W]
+  TORCH_CHECK(grad.sizes() == pixels, "grad_disparity must have shape ", pixels, ", got ", grad.sizes());
+  TORCH_CHECK(disparity.sizes() == pixels, "disparity must have shape ", pixels, ", got ", disparity.sizes());
+  TORCH_CHECK(logsumexp.sizes() == pixels, "logsumexp must have shape ", pixels, ", got ", logsumexp.sizes());
   const auto stat_type = soft_argmin_output_type(cost.scalar_type());
   for (const at::Tensor* t : {&grad, &disparity, &logsumexp}) {
     TORCH_CHECK(t->device() == cost.device(), "soft_argmin backward tensors must be on ", cost.device());
@@ -94,12 +92,12 @@ inline void check_upsample_soft_argmin_backward_inputs(
     const at::Tensor& grad, const at::Tensor& cost, const at::Tensor& disparity, const at::Tensor& logsumexp,
     int64_t scale) {
   check_upsample_soft_argmin_inputs(cost, scale);
-  const std::vector<int64_t> pixels{cost.size(0), scale * cost.size(2), scale * cost.size(3)};
+  const std::vector<int64_t> pixel_sizes{cost.size(0), scale * cost.size(2), scale * cost.size(3)};
+  const at::IntArrayRef pixels(pixel_sizes);
   const auto stat_type = soft_argmin_output_type(cost.scalar_type());
   for (const at::Tensor* t : {&grad, &disparity, &logsumexp}) {
     TORCH_CHECK(
-        t->sizes() == at::IntArrayRef(pixels), "grad_disparity, disparity and logsumexp must have shape ", pixels,
-        ", got ", t->sizes());
+        t->sizes() == pixels, "grad_disparity, disparity and logsumexp must have shape ", pixels, ", got ", t->sizes());
     TORCH_CHECK(t->device() == cost.device(), "upsample_soft_argmin backward tensors must be on ", cost.device());
     TORCH_CHECK(
         t->scalar_type() == stat_type, "grad_disparity, disparity and logsumexp must be ", stat_type, " for a ",

@@ -19,6 +19,7 @@
 #include <c10/macros/Macros.h>
 
 #include <algorithm>
+#include <limits>
 #include <tuple>
 #include <vector>
 
@@ -48,7 +49,10 @@ inline ConcatConvShape check_concat_volume_conv3d(
       weight.scalar_type() == left.scalar_type() && weight.device() == left.device(),
       "weight must have the features' dtype and device (", left.scalar_type(), " on ", left.device(), "), got ",
       weight.scalar_type(), " on ", weight.device());
-  TORCH_CHECK(stride > 0, "stride must be a positive integer, got ", stride);
+  // the CUDA kernels index in int
+  TORCH_CHECK(
+      stride > 0 && stride <= std::numeric_limits<int>::max(), "stride must be an integer in [1, 2^31 - 1], got ",
+      stride);
   TORCH_CHECK(left.size(1) > 0 && weight.size(0) > 0, "the features and the weight need at least one channel");
   TORCH_CHECK(
       left.size(2) > 0 && left.size(3) > 0, "left and right must have a height and width of at least 1, got ",
@@ -102,13 +106,21 @@ inline int64_t concat_conv_channels_per_pass(
   return (s.F + passes - 1) / passes;
 }
 
+// After the shared checks, so that a tensor on the wrong device is named by them.
+inline void check_concat_conv_backend(const at::Tensor& left, c10::DeviceType backend) {
+  TORCH_CHECK(
+      left.device().type() == backend, "left, right and weight must be ", c10::DeviceTypeName(backend),
+      " tensors for the ", c10::DeviceTypeName(backend), " kernel, got ", left.device());
+}
+
 // Forward: GatherForward(taps, out, shape, chunk, mask_left) fills the chunk's channels of out
 // [B, F, D_out, H_out, W_out] from both views' taps [B, 2, 3, 3, chunk.count, H_out, W] of the compute type.
 template <typename GatherForward>
 at::Tensor concat_volume_conv3d_forward(
     const at::Tensor& left, const at::Tensor& right, const at::Tensor& weight, int64_t max_disp, int64_t stride,
-    bool mask_left, GatherForward gather) {
+    bool mask_left, c10::DeviceType backend, GatherForward gather) {
   const auto shape = check_concat_volume_conv3d(left, right, weight, max_disp, stride);
+  check_concat_conv_backend(left, backend);
   auto out = at::empty({shape.B, shape.F, shape.D_out, shape.H_out, shape.W_out}, left.options());
   if (out.numel() == 0) return out;
   const auto compute = concat_conv_compute_type(left.scalar_type());
@@ -129,8 +141,9 @@ at::Tensor concat_volume_conv3d_forward(
 template <typename GatherBackward>
 std::tuple<at::Tensor, at::Tensor, at::Tensor> concat_volume_conv3d_backward(
     const at::Tensor& grad_in, const at::Tensor& left, const at::Tensor& right, const at::Tensor& weight,
-    int64_t max_disp, int64_t stride, bool mask_left, GatherBackward gather) {
+    int64_t max_disp, int64_t stride, bool mask_left, c10::DeviceType backend, GatherBackward gather) {
   const auto shape = check_concat_volume_conv3d(left, right, weight, max_disp, stride);
+  check_concat_conv_backend(left, backend);
   TORCH_CHECK(
       grad_in.dim() == 5 && grad_in.size(0) == shape.B && grad_in.size(1) == shape.F &&
           grad_in.size(2) == shape.D_out && grad_in.size(3) == shape.H_out && grad_in.size(4) == shape.W_out,
@@ -138,7 +151,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> concat_volume_conv3d_backward(
       ", ", shape.W_out, "], got ", grad_in.sizes());
   TORCH_CHECK(
       grad_in.scalar_type() == left.scalar_type() && grad_in.device() == left.device(),
-      "grad must have the features' dtype and device");
+      "grad must have the features' dtype and device (", left.scalar_type(), " on ", left.device(), "), got ",
+      grad_in.scalar_type(), " on ", grad_in.device());
   if (shape.B == 0) return {at::zeros_like(left), at::zeros_like(right), at::zeros_like(weight)};
   const auto compute = concat_conv_compute_type(left.scalar_type());
   const auto grad = grad_in.contiguous();

@@ -32,17 +32,23 @@ struct LookupWindow {
   bool nan;       // a NaN disparity
 };
 
-// Beyond [-(r + 2), W_l + r + 1] every sample of the window reads zero padding only, so the center is clamped
-// there: floor() then fits an int64 for any finite disparity, and the samples are unchanged.
+// The window of the samples center + k, k = -r..r, in a signal of `width` taps. Beyond [-(r + 2), width + r + 1]
+// every sample reads zero padding only, so the center is clamped there: floor() then fits an int64 for any finite
+// center, and the samples are unchanged.
 template <typename acc_t>
-C10_HOST_DEVICE inline LookupWindow<acc_t> lookup_window(
-    int64_t x, acc_t disparity, int64_t level, int64_t radius, int64_t width) {
-  acc_t center = (acc_t(x) - disparity) / acc_t(int64_t(1) << level);
+C10_HOST_DEVICE inline LookupWindow<acc_t> window_at(acc_t center, int64_t radius, int64_t width) {
   if (center != center) return {0, acc_t(0), true};
   const acc_t low = -acc_t(radius + 2), high = acc_t(width + radius + 1);
   center = center < low ? low : (center > high ? high : center);
   const acc_t base = ::floor(center);
   return {int64_t(base) - radius, center - base, false};
+}
+
+// The correlation lookup's window: center (x - d) / 2^l.
+template <typename acc_t>
+C10_HOST_DEVICE inline LookupWindow<acc_t> lookup_window(
+    int64_t x, acc_t disparity, int64_t level, int64_t radius, int64_t width) {
+  return window_at<acc_t>((acc_t(x) - disparity) / acc_t(int64_t(1) << level), radius, width);
 }
 
 // The gradient of window tap j (counted from the window's start) from the samples' gradients g(k): tap j is the
@@ -70,17 +76,17 @@ inline void check_lookup_radius_and_levels(int64_t radius, int64_t levels, const
 
 // disparity [B, 1, H, W1] in the levels' accumulation type (float32 for float16/bfloat16/float32, float64 for
 // float64), on their device.
-inline void check_lookup_disparity(const at::Tensor& disparity, const at::Tensor& like, const LookupShape& s) {
+inline void check_lookup_disparity(
+    const at::Tensor& disparity, const at::Tensor& like, const LookupShape& s, const char* name = "disparity") {
   TORCH_CHECK(
       disparity.dim() == 4 && disparity.size(0) == s.B && disparity.size(1) == 1 && disparity.size(2) == s.H &&
           disparity.size(3) == s.W1,
-      "disparity must be [B, 1, H, W1] = [", s.B, ", 1, ", s.H, ", ", s.W1, "], got ", disparity.sizes());
-  TORCH_CHECK(
-      disparity.device() == like.device(), "disparity must be on ", like.device(), ", got ", disparity.device());
+      name, " must be [B, 1, H, W1] = [", s.B, ", 1, ", s.H, ", ", s.W1, "], got ", disparity.sizes());
+  TORCH_CHECK(disparity.device() == like.device(), name, " must be on ", like.device(), ", got ", disparity.device());
   const auto acc = at::toOpMathType(like.scalar_type());
   TORCH_CHECK(
-      disparity.scalar_type() == acc, "disparity must be ", acc, " for ", like.scalar_type(), " correlations, got ",
-      disparity.scalar_type(), " (msdc_ext.corr_pyramid_lookup converts it)");
+      disparity.scalar_type() == acc, name, " must be ", acc, " for ", like.scalar_type(), " levels, got ",
+      disparity.scalar_type(), " (the msdc_ext functions convert it)");
 }
 
 // Levels [B, H, W1, W_l] (stored) or [B, C, H, W_l] (on the fly: fixed C, H), all of one dtype and device.

@@ -45,7 +45,7 @@ TORCH_LIBRARY(msdc_ext, m) {
   // [B, 1, H, W1] -> [B, levels * (2 * radius + 1), H, W1].
   m.def("corr_pyramid_lookup(Tensor[] pyramid, Tensor disparity, int radius) -> Tensor");
   // The levels' gradients [B, H, W1, widths[l]] (a width of 0 skips a level); they need no level's values.
-  m.def("_corr_pyramid_lookup_backward(Tensor grad, Tensor disparity, int[] widths, int radius) -> Tensor[]");
+  m.def("_corr_pyramid_lookup_backward(Tensor grad, Tensor disparity, SymInt[] widths, int radius) -> Tensor[]");
   m.def(
       "_corr_pyramid_lookup_disparity_backward(Tensor grad, Tensor[] pyramid, Tensor disparity, int radius) -> "
       "Tensor");
@@ -55,4 +55,19 @@ TORCH_LIBRARY(msdc_ext, m) {
   m.def(
       "_corr_lookup_on_the_fly_disparity_backward(Tensor grad, Tensor left, Tensor[] right_pyramid, "
       "Tensor disparity, int radius) -> Tensor");
+  // IGEV's geometry lookup (csrc/volume_lookup.h): geometry levels [B, C, D_l, H, W] sampled at disparity / 2^l + k,
+  // and, with a non-empty corr_pyramid (levels [B, H, W, W_l]), the correlation at (x - corr_disparity) / 2^l + k after
+  // each level's geometry channels -> [B, levels * (C + [1 with corr]) * (2 * radius + 1), H, W].
+  m.def(
+      "volume_pyramid_lookup(Tensor[] pyramid, Tensor disparity, int radius, Tensor[] corr_pyramid, "
+      "Tensor? corr_disparity) -> Tensor");
+  // The levels' gradients: the geometry's [B, C, depths[l], H, W], then the correlation's [B, H, W, corr_widths[l]]
+  // (a depth or width of 0 skips a level); they need no level's values.
+  m.def(
+      "_volume_pyramid_lookup_backward(Tensor grad, Tensor disparity, Tensor? corr_disparity, SymInt[] depths, "
+      "SymInt[] corr_widths, int radius) -> Tensor[]");
+  // [grad_disparity] or [grad_disparity, grad_corr_disparity]
+  m.def(
+      "_volume_pyramid_lookup_disparity_backward(Tensor grad, Tensor[] pyramid, Tensor disparity, int radius, "
+      "Tensor[] corr_pyramid, Tensor? corr_disparity) -> Tensor[]");
 }

@@ -10,6 +10,7 @@ except ImportError as error:  # pragma: no cover - only hit on a broken install
     ) from error
 
 from .ops import (  # noqa: E402
+    CombinedGeoEncodingLookup,
     CostVolume,
     GwcVolume,
     SoftArgmin,
@@ -24,9 +25,12 @@ from .ops import (  # noqa: E402
     gwc_volume,
     soft_argmin,
     upsample_soft_argmin,
+    volume_pyramid_1d,
+    volume_pyramid_lookup,
 )
 
 __all__ = ["cost_volume", "gwc_volume", "correlation_volume", "soft_argmin", "upsample_soft_argmin",
            "concat_volume_conv3d", "corr_pyramid_1d", "feature_pyramid_1d", "corr_pyramid_lookup",
-           "corr_lookup_on_the_fly", "CostVolume", "GwcVolume", "SoftArgmin", "UpsampleSoftArgmin"]
+           "corr_lookup_on_the_fly", "volume_pyramid_1d", "volume_pyramid_lookup", "CombinedGeoEncodingLookup",
+           "CostVolume", "GwcVolume", "SoftArgmin", "UpsampleSoftArgmin"]
 __version__ = "0.1.0"

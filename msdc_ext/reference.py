@@ -5,7 +5,8 @@ import torch.nn.functional as F
 from torch import Tensor
 
 __all__ = ["cost_volume_loop", "cost_volume", "gwc_volume_loop", "correlation_volume_loop", "soft_argmin",
-           "upsample_soft_argmin", "concat_volume_conv3d", "corr_pyramid_lookup", "corr_lookup_on_the_fly"]
+           "upsample_soft_argmin", "concat_volume_conv3d", "corr_pyramid_lookup", "corr_lookup_on_the_fly",
+           "volume_pyramid_lookup", "CombinedGeoEncodingVolume"]
 
 
 def cost_volume_loop(left: Tensor, right: Tensor, max_disp: int, *, mask_left: bool = True) -> Tensor:
@@ -72,25 +73,53 @@ def concat_volume_conv3d(left: Tensor, right: Tensor, weight: Tensor, max_disp: 
     return F.conv3d(cost_volume(left, right, max_disp, mask_left=mask_left), weight, stride=stride, padding=1)
 
 
+def _sample_rows(rows: Tensor, positions: Tensor) -> Tensor:
+    """grid_sample(align_corners=True, zero padding) of the signals rows [N, C, width] at positions [N, S] (in
+    taps): [N, C, S]. One zero tap more lets a width of 1 be normalized, and zero padding reads the same; a width of
+    0 (a level pooled away) reads zero."""
+    N, C, width = rows.shape
+    if width == 0:
+        return rows.new_zeros(N, C, positions.shape[-1])
+    padded = F.pad(rows, (0, 1)).unsqueeze(2)  # [N, C, 1, width + 1]
+    x = 2 * positions / width - 1
+    grid = torch.stack([x, torch.zeros_like(x)], dim=-1).unsqueeze(1).to(rows.dtype)  # [N, 1, S, 2]
+    return F.grid_sample(padded, grid, mode="bilinear", padding_mode="zeros", align_corners=True)[:, :, 0]
+
+
+def _offsets(radius: int, like: Tensor) -> Tensor:
+    return torch.linspace(-radius, radius, 2 * radius + 1, dtype=like.dtype, device=like.device)
+
+
+def _corr_level_samples(level: Tensor, disparity: Tensor, level_index: int, radius: int) -> Tensor:
+    """Level [B, H, W1, W_l] sampled at (x - d) / 2**l + dx: [B, H, W1, 2r + 1]."""
+    B, _, H, W1 = disparity.shape
+    columns = torch.arange(W1, dtype=disparity.dtype, device=disparity.device)
+    coords = (columns - disparity).reshape(B * H * W1, 1)  # RAFT-Stereo's coords1 = x - d
+    rows = level.reshape(B * H * W1, 1, level.shape[-1])
+    return _sample_rows(rows, coords / 2**level_index + _offsets(radius, disparity)).view(B, H, W1, 2 * radius + 1)
+
+
 def corr_pyramid_lookup(pyramid: list, disparity: Tensor, radius: int) -> Tensor:
     """RAFT-Stereo's CorrBlock1D lookup: for each level, grid_sample of the [B*H*W1, 1, 1, W_l] rows at
     (x - d) / 2**l + dx, dx = -r..r, with zero padding and align_corners=True; the levels concatenated."""
-    B, _, H, W1 = disparity.shape
-    columns = torch.arange(W1, dtype=disparity.dtype, device=disparity.device)
-    coords = (columns - disparity).reshape(B * H * W1, 1, 1, 1)  # RAFT-Stereo's coords1 = x - d
-    dx = torch.linspace(-radius, radius, 2 * radius + 1, dtype=disparity.dtype, device=disparity.device)
+    samples = [_corr_level_samples(level, disparity, l, radius) for l, level in enumerate(pyramid)]
+    return torch.cat(samples, dim=-1).permute(0, 3, 1, 2)
+
+
+def volume_pyramid_lookup(pyramid: list, disparity: Tensor, radius: int, corr_pyramid: list = (),
+                          corr_disparity: Tensor = None) -> Tensor:
+    """IGEV's Combined_Geo_Encoding_Volume lookup: for each level [B, C, D_l, H, W], grid_sample of every pixel's
+    [C, 1, D_l] signal at d / 2**l + dx with zero padding and align_corners=True, then, with corr_pyramid, the
+    level's correlation row sampled at (x - corr_disparity) / 2**l + dx; the levels concatenated."""
+    B, C, _, H, W = pyramid[0].shape
+    positions = disparity.reshape(B * H * W, 1)
     samples = []
-    for level_index, level in enumerate(pyramid):
-        width = level.shape[-1]
-        if width == 0:  # a level pooled away: nothing to read
-            samples.append(level.new_zeros(B, H, W1, 2 * radius + 1))
-            continue
-        # one zero column more: a width of 1 can then be normalized, and zero padding reads the same
-        rows = F.pad(level.reshape(B * H * W1, 1, 1, width), (0, 1))
-        x0 = dx.view(2 * radius + 1, 1) + coords / 2**level_index
-        grid = torch.cat([2 * x0 / width - 1, torch.zeros_like(x0)], dim=-1).to(level.dtype)
-        sampled = F.grid_sample(rows, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-        samples.append(sampled.view(B, H, W1, 2 * radius + 1))
+    for l, level in enumerate(pyramid):
+        rows = level.permute(0, 3, 4, 1, 2).reshape(B * H * W, C, level.shape[2])
+        geometry = _sample_rows(rows, positions / 2**l + _offsets(radius, disparity))
+        samples.append(geometry.reshape(B, H, W, C * (2 * radius + 1)))
+        if len(corr_pyramid) > 0:
+            samples.append(_corr_level_samples(corr_pyramid[l], corr_disparity, l, radius))
     return torch.cat(samples, dim=-1).permute(0, 3, 1, 2)
 
 
@@ -100,3 +129,48 @@ def corr_lookup_on_the_fly(left: Tensor, right_pyramid: list, disparity: Tensor,
     scale = left.shape[1] ** -0.5
     pyramid = [torch.einsum("bchx,bchu->bhxu", left, right) * scale for right in right_pyramid]
     return corr_pyramid_lookup(pyramid, disparity, radius)
+
+
+class CombinedGeoEncodingVolume:
+    """IGEV-Stereo's Combined_Geo_Encoding_Volume (core/geometry.py) as its code builds and samples it: the
+    [B*H*W, C, 1, D] geometry view and [B*H*W, 1, 1, W2] correlation rows, avg_pool2d([1, 2]) pyramids, and
+    grid_sample(align_corners=True) at disp / 2**i + dx and (coords - disp) / 2**i + dx."""
+
+    def __init__(self, init_fmap1, init_fmap2, geo_volume, num_levels=2, radius=4):
+        self.num_levels, self.radius = num_levels, radius
+        self.geo_volume_pyramid, self.init_corr_pyramid = [], []
+        init_corr = torch.einsum("aijk,aijh->ajkh", init_fmap1, init_fmap2)
+        b, h, w, w2 = init_corr.shape
+        b, c, d, h, w = geo_volume.shape
+        geo_volume = geo_volume.permute(0, 3, 4, 1, 2).reshape(b * h * w, c, 1, d)
+        init_corr = init_corr.reshape(b * h * w, 1, 1, w2)
+        self.geo_volume_pyramid.append(geo_volume)
+        self.init_corr_pyramid.append(init_corr)
+        for _ in range(num_levels - 1):
+            geo_volume = F.avg_pool2d(geo_volume, [1, 2], stride=[1, 2])
+            self.geo_volume_pyramid.append(geo_volume)
+            init_corr = F.avg_pool2d(init_corr, [1, 2], stride=[1, 2])
+            self.init_corr_pyramid.append(init_corr)
+
+    @staticmethod
+    def bilinear_sampler(img, coords):
+        H, W = img.shape[-2:]
+        xgrid, ygrid = coords.split([1, 1], dim=-1)
+        xgrid = 2 * xgrid / (W - 1) - 1
+        assert torch.unique(ygrid).numel() == 1 and H == 1  # IGEV's host sync
+        return F.grid_sample(img, torch.cat([xgrid, ygrid], dim=-1), align_corners=True)
+
+    def __call__(self, disp, coords):
+        r = self.radius
+        b, _, h, w = disp.shape
+        out_pyramid = []
+        for i in range(self.num_levels):
+            dx = torch.linspace(-r, r, 2 * r + 1).view(1, 1, 2 * r + 1, 1).to(disp)
+            x0 = dx + disp.reshape(b * h * w, 1, 1, 1) / 2**i
+            y0 = torch.zeros_like(x0)
+            geo_volume = self.bilinear_sampler(self.geo_volume_pyramid[i], torch.cat([x0, y0], dim=-1))
+            out_pyramid.append(geo_volume.view(b, h, w, -1))
+            init_x0 = coords.reshape(b * h * w, 1, 1, 1) / 2**i - disp.reshape(b * h * w, 1, 1, 1) / 2**i + dx
+            init_corr = self.bilinear_sampler(self.init_corr_pyramid[i], torch.cat([init_x0, y0], dim=-1))
+            out_pyramid.append(init_corr.view(b, h, w, -1))
+        return torch.cat(out_pyramid, dim=-1).permute(0, 3, 1, 2).contiguous().float()

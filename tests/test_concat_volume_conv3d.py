@@ -150,8 +150,9 @@ def test_bad_inputs(device):
         msdc_ext.concat_volume_conv3d(left, right, weight[0], 5)
     with pytest.raises(RuntimeError, match="weight must have the features' dtype"):
         msdc_ext.concat_volume_conv3d(left, right, weight.float(), 5)
-    with pytest.raises(RuntimeError, match="stride must be a positive integer"):
-        msdc_ext.concat_volume_conv3d(left, right, weight, 5, stride=0)
+    for stride in (0, 2**31, 2**32):  # checked before the CUDA kernels narrow it to int
+        with pytest.raises(RuntimeError, match=rf"stride must be an integer in \[1, 2\^31 - 1\], got {stride}"):
+            msdc_ext.concat_volume_conv3d(left, right, weight, 5, stride=stride)
     with pytest.raises(RuntimeError, match="max_disp must be a positive integer"):
         msdc_ext.concat_volume_conv3d(left, right, weight, 0)
     with pytest.raises(RuntimeError, match="same shape"):

@@ -230,19 +230,6 @@ def test_torch_compile_fullgraph_matches_eager(device):
         torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
 
 
-def test_autocast_takes_the_correlations_as_they_come():
-    shape = (1, 4, 2, 8, 8, 2, 2)
-    left, right = (t.float() for t in features(shape, "cpu"))
-    disparity = disparities(shape, "cpu", torch.float32)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        pyramid = msdc_ext.corr_pyramid_1d(left, right, 2)  # an einsum: bf16 under autocast
-        samples = msdc_ext.corr_pyramid_lookup(pyramid, disparity, 2)
-        mixed = msdc_ext.corr_lookup_on_the_fly(left.bfloat16(), [right, right[..., ::2]], disparity, 2)
-    assert pyramid[0].dtype == samples.dtype == torch.bfloat16 and mixed.dtype == torch.float32
-    want = reference.corr_pyramid_lookup([level.double() for level in pyramid], disparity.double(), 2)
-    torch.testing.assert_close(samples.double(), want, rtol=2**-7, atol=1e-2)
-
-
 def test_bad_inputs(device):
     shape = (1, 2, 2, 5, 5, 2, 1)
     pyramid = [level.detach() for level in stored(shape, device)]

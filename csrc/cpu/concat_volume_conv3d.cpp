@@ -98,9 +98,8 @@ void gather_grad_rows(
 at::Tensor concat_volume_conv3d_forward_kernel(
     const at::Tensor& left, const at::Tensor& right, const at::Tensor& weight, int64_t max_disp, int64_t stride,
     bool mask_left) {
-  TORCH_CHECK(left.is_cpu(), "left must be a CPU tensor for the CPU kernel");
   return concat_volume_conv3d_forward(
-      left, right, weight, max_disp, stride, mask_left,
+      left, right, weight, max_disp, stride, mask_left, c10::DeviceType::CPU,
       [](const at::Tensor& taps, at::Tensor& out, const ConcatConvShape& s, const ConcatConvChunk& chunk, bool mask) {
         AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, out.scalar_type(), "concat_volume_conv3d_cpu", [&] {
           using acc_t = at::opmath_type<scalar_t>;
@@ -112,9 +111,8 @@ at::Tensor concat_volume_conv3d_forward_kernel(
 std::tuple<at::Tensor, at::Tensor, at::Tensor> concat_volume_conv3d_backward_kernel(
     const at::Tensor& grad, const at::Tensor& left, const at::Tensor& right, const at::Tensor& weight, int64_t max_disp,
     int64_t stride, bool mask_left) {
-  TORCH_CHECK(grad.is_cpu(), "grad must be a CPU tensor for the CPU kernel");
   return concat_volume_conv3d_backward(
-      grad, left, right, weight, max_disp, stride, mask_left,
+      grad, left, right, weight, max_disp, stride, mask_left, c10::DeviceType::CPU,
       [](const at::Tensor& g, at::Tensor& grad_taps, const ConcatConvShape& s, const ConcatConvChunk& chunk,
          bool mask) {
         AT_DISPATCH_FLOATING_TYPES_AND2(

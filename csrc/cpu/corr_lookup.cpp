@@ -9,6 +9,7 @@
 #include <vector>
 
 #include "../corr_lookup.h"
+#include "lookup_gradients.h"
 
 namespace msdc_ext {
 namespace {
@@ -137,38 +138,19 @@ at::Tensor run_lookup(
   return result;
 }
 
-// Level l's gradient, one row (b, h, x) per work item: a gather of the pixel's own 2r + 1 sample gradients (each
-// level row is read by its pixel alone), so no two items write one element.
 std::vector<at::Tensor> corr_pyramid_lookup_backward_kernel(
     const at::Tensor& grad_in, const at::Tensor& disparity_in, at::IntArrayRef widths, int64_t radius) {
   const auto s = check_lookup_levels_backward(grad_in, disparity_in, widths, radius);
   TORCH_CHECK(grad_in.is_cpu(), "grad must be on the CPU for the CPU kernel");
   auto grads = lookup_level_gradients(grad_in, s, widths);
   const at::Tensor grad = grad_in.contiguous(), disparity = disparity_in.contiguous();
-  const int64_t samples = s.samples(), plane = s.H * s.W1;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, grad.scalar_type(), "corr_lookup_backward_cpu", [&] {
     using acc_t = at::opmath_type<scalar_t>;
-    const scalar_t* g = grad.const_data_ptr<scalar_t>();
-    const acc_t* d = disparity.const_data_ptr<acc_t>();
     for (int64_t l = 0; l < s.levels; ++l) {
-      const int64_t width = widths[l];
       if (grads[l].numel() == 0) continue;
-      scalar_t* out = grads[l].data_ptr<scalar_t>();
-      at::parallel_for(0, s.B * plane, 16, [&](int64_t begin, int64_t end) {
-        for (int64_t pixel = begin; pixel < end; ++pixel) {
-          const int64_t x = pixel % s.W1, b = pixel / plane, in_plane = pixel % plane;
-          const auto window = lookup_window<acc_t>(x, d[pixel], l, s.radius, width);
-          const scalar_t* g_pixel = g + (b * s.levels + l) * samples * plane + in_plane;
-          const auto sample_grad = [&](int64_t k) { return acc_t(g_pixel[k * plane]); };
-          scalar_t* row = out + pixel * width;
-          for (int64_t u = 0; u < width; ++u) {
-            const int64_t j = u - window.start;
-            row[u] = window.nan || j < 0 || j > samples
-                         ? scalar_t(0)
-                         : scalar_t(lookup_tap_gradient(j, samples, window.frac, sample_grad));
-          }
-        }
-      });
+      corr_level_gradient<scalar_t>(
+          grad.const_data_ptr<scalar_t>(), disparity.const_data_ptr<acc_t>(), grads[l].data_ptr<scalar_t>(), s, l,
+          widths[l], s.levels * s.samples(), l * s.samples());
     }
   });
   return grads;

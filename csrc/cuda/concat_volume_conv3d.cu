@@ -153,12 +153,11 @@ __global__ void __launch_bounds__(kThreads)
 at::Tensor concat_volume_conv3d_forward_kernel(
     const at::Tensor& left, const at::Tensor& right, const at::Tensor& weight, int64_t max_disp, int64_t stride,
     bool mask_left) {
-  TORCH_CHECK(left.is_cuda(), "left must be a CUDA tensor for the CUDA kernel");
-  const c10::cuda::CUDAGuard device_guard(left.device());
   return concat_volume_conv3d_forward(
-      left, right, weight, max_disp, stride, mask_left,
+      left, right, weight, max_disp, stride, mask_left, c10::DeviceType::CUDA,
       [](const at::Tensor& taps, at::Tensor& out, const ConcatConvShape& shape, const ConcatConvChunk& chunk,
          bool mask) {
+        const c10::cuda::CUDAGuard device_guard(out.device());  // set after the checks, which name a CPU tensor
         const Dims s = device_dims(shape, chunk, shape.W_out);
         const int blocks = int(shape.B * chunk.count * shape.H_out * s.column_tiles);
         const auto stream = c10::cuda::getCurrentCUDAStream();
@@ -174,12 +173,11 @@ at::Tensor concat_volume_conv3d_forward_kernel(
 std::tuple<at::Tensor, at::Tensor, at::Tensor> concat_volume_conv3d_backward_kernel(
     const at::Tensor& grad, const at::Tensor& left, const at::Tensor& right, const at::Tensor& weight, int64_t max_disp,
     int64_t stride, bool mask_left) {
-  TORCH_CHECK(grad.is_cuda(), "grad must be a CUDA tensor for the CUDA kernel");
-  const c10::cuda::CUDAGuard device_guard(grad.device());
   return concat_volume_conv3d_backward(
-      grad, left, right, weight, max_disp, stride, mask_left,
+      grad, left, right, weight, max_disp, stride, mask_left, c10::DeviceType::CUDA,
       [](const at::Tensor& g, at::Tensor& grad_taps, const ConcatConvShape& shape, const ConcatConvChunk& chunk,
          bool mask) {
+        const c10::cuda::CUDAGuard device_guard(g.device());
         const Dims s = device_dims(shape, chunk, shape.W);
         const int blocks = int(shape.B * chunk.count * shape.H_out * s.column_tiles);
         const auto stream = c10::cuda::getCurrentCUDAStream();

@@ -11,17 +11,12 @@
 #include <vector>
 
 #include "../corr_lookup.h"
+#include "lookup_gradients.cuh"
 
 namespace msdc_ext {
 namespace {
 
-constexpr int kThreads = 256;
-
-template <typename T>
-struct LevelPointers {  // passed by value: one launch serves every level
-  T* data[kMaxLookupLevels];
-  int64_t width[kMaxLookupLevels];
-};
+constexpr int kThreads = kLookupThreads;
 
 // One thread per pixel, x fastest, every level in turn. A pixel's window of 2r + 2 taps is a short run of its own
 // correlation row (or, on the fly, of the right features' rows), which the thread reads as it slides along it,
@@ -83,48 +78,6 @@ __global__ void __launch_bounds__(kThreads) lookup_kernel(
   if constexpr (kDisparityGrad) grad_disparity[pixel] = any_nan ? nan : slope;
 }
 
-// Level l's gradient [B, H, W1, W_l]: one warp per (pixel, level) row, lanes along u, so that each warp's stores
-// are one coalesced row. Element u gathers the gradients of the pixel's own samples that read it (each row is
-// read by its pixel alone), so no atomics; the window is found once per row, not per element.
-template <typename scalar_t>
-__global__ void __launch_bounds__(kThreads) level_gradient_kernel(
-    LevelPointers<scalar_t> grads, const scalar_t* __restrict__ grad,
-    const at::opmath_type<scalar_t>* __restrict__ disparity, int64_t H, int64_t W1, int64_t pixels, int level_count,
-    int radius) {
-  using acc_t = at::opmath_type<scalar_t>;
-  constexpr int kWarp = 32;
-  const int l = blockIdx.y, lane = threadIdx.x % kWarp;
-  const int64_t width = grads.width[l], plane = H * W1;
-  if (width == 0) return;
-  const int samples = 2 * radius + 1;
-  const int64_t warps = int64_t(gridDim.x) * (blockDim.x / kWarp);
-  for (int64_t pixel = int64_t(blockIdx.x) * (blockDim.x / kWarp) + threadIdx.x / kWarp; pixel < pixels;
-       pixel += warps) {
-    const int64_t b = pixel / plane, in_plane = pixel - b * plane, x = in_plane % W1;
-    const auto w = lookup_window<acc_t>(x, disparity[pixel], l, radius, width);
-    const scalar_t* g = grad + (b * level_count + l) * samples * plane + in_plane;
-    scalar_t* row = grads.data[l] + pixel * width;
-    for (int64_t u = lane; u < width; u += kWarp) {
-      const int64_t j = u - w.start;
-      acc_t value = 0;
-      if (!w.nan && j >= 0 && j <= samples) {
-        value = lookup_tap_gradient<acc_t>(j, samples, w.frac, [&](int64_t k) { return acc_t(g[k * plane]); });
-      }
-      row[u] = static_cast<scalar_t>(value);
-    }
-  }
-}
-
-template <typename T>
-LevelPointers<T> level_pointers(std::vector<at::Tensor>& levels) {
-  LevelPointers<T> pointers{};
-  for (size_t l = 0; l < levels.size(); ++l) {
-    pointers.data[l] = levels[l].numel() ? static_cast<T*>(levels[l].data_ptr()) : nullptr;
-    pointers.width[l] = levels[l].size(3);
-  }
-  return pointers;
-}
-
 // The stored (left undefined) or on-the-fly lookup: the samples (grad undefined) or the disparity gradient.
 at::Tensor run_lookup(
     const LookupShape& s, const at::Tensor& left_in, const at::TensorList levels_in, const at::Tensor& disparity_in,
@@ -145,7 +98,7 @@ at::Tensor run_lookup(
   const auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, levels[0].scalar_type(), "corr_lookup_cuda", [&] {
     using acc_t = at::opmath_type<scalar_t>;
-    const auto pointers = level_pointers<const scalar_t>(levels);
+    const auto pointers = level_pointers<const scalar_t>(levels, 3);
     const acc_t scale = acc_t(1) / std::sqrt(acc_t(C));
     const scalar_t* left_data = left.defined() ? left.const_data_ptr<scalar_t>() : nullptr;
     const acc_t* d = disparity.const_data_ptr<acc_t>();
@@ -175,23 +128,14 @@ std::vector<at::Tensor> corr_pyramid_lookup_backward_kernel(
   TORCH_CHECK(grad_in.is_cuda(), "grad must be a CUDA tensor for the CUDA kernel");
   const c10::cuda::CUDAGuard device_guard(grad_in.device());
   auto grads = lookup_level_gradients(grad_in, s, widths);
-  const int64_t widest = *std::max_element(widths.begin(), widths.end()), pixels = s.B * s.H * s.W1;
-  if (widest == 0 || pixels == 0) return grads;
+  const int64_t widest = *std::max_element(widths.begin(), widths.end());
+  if (widest == 0 || s.B * s.H * s.W1 == 0) return grads;
   const at::Tensor grad = grad_in.contiguous(), disparity = disparity_in.contiguous();
-  // a few resident blocks per SM, each warp striding over many rows: a row is a few stores, too little work to
-  // pay for a block of its own
-  const int64_t warps_per_block = kThreads / 32;
-  int sm_count = 0;
-  C10_CUDA_CHECK(cudaDeviceGetAttribute(&sm_count, cudaDevAttrMultiProcessorCount, grad.get_device()));
-  const int64_t resident = int64_t(sm_count) * 8;
-  const int64_t blocks = std::min<int64_t>((pixels + warps_per_block - 1) / warps_per_block, resident);
   const auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, grad.scalar_type(), "corr_lookup_backward_cuda", [&] {
-    using acc_t = at::opmath_type<scalar_t>;
-    level_gradient_kernel<scalar_t><<<dim3(unsigned(blocks), unsigned(s.levels)), kThreads, 0, stream>>>(
-        level_pointers<scalar_t>(grads), grad.const_data_ptr<scalar_t>(), disparity.const_data_ptr<acc_t>(), s.H, s.W1,
-        pixels, int(s.levels), int(s.radius));
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    launch_corr_level_gradients<scalar_t>(
+        level_pointers<scalar_t>(grads, 3), s.levels, grad, disparity, s, {s.levels * s.samples(), s.samples(), 0},
+        stream);
   });
   return grads;
 }
