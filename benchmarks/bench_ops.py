@@ -31,7 +31,12 @@ from msdc_ext.arguments import POSITIVE_INT
 # (B, H, W1, W2, levels, radius); corr_lookup_on_the_fly: (B, C, H, W1, W2, levels, radius). The lookups at
 # RAFT-Stereo's training shape (1/4 of 320x720, 256 feature channels) and a Middlebury inference (1/4 of 2880x1984);
 # CorrBlock1D is RAFT-Stereo's grid_sample formulation (reference.corr_pyramid_lookup), and the on-the-fly lookup
-# runs against the stored pyramid built and looked up by msdc_ext and by CorrBlock1D.
+# runs against the stored pyramid built and looked up by msdc_ext and by CorrBlock1D. volume_pyramid_lookup:
+# (B, C_features, H, W, C, D, levels, radius), IGEV's combined geometry lookup at its training shape (1/4 of
+# 320x736, C = 8, D = 48): both pyramids built once, then IGEV_LOOKUPS lookups (22: IGEV's train_iters), against
+# IGEV's geometry.py as written (reference.CombinedGeoEncodingVolume, whose sampler syncs with the host on every
+# call) and the same grid_sample formulation without the sync (reference.volume_pyramid_lookup).
+IGEV_LOOKUPS = 22  # also the iterations of RAFT-Stereo's row below: (B, C, H, W1, W2, levels, radius), features in
 SHAPES = {
     "cuda": [  # each op's main shape first, so a run cut short still has all four
         ("cost_volume", "train B8 C32 D48 64x128", (8, 32, 48, 64, 128)),
@@ -45,6 +50,8 @@ SHAPES = {
         ("corr_lookup_on_the_fly", "raft train B8 C256 80x180 L4 r4", (8, 256, 80, 180, 180, 4, 4)),
         ("corr_pyramid_lookup", "middlebury B1 496x720 L4 r4", (1, 496, 720, 720, 4, 4)),
         ("corr_lookup_on_the_fly", "middlebury B1 C256 496x720 L4 r4", (1, 256, 496, 720, 720, 4, 4)),
+        ("volume_pyramid_lookup", "igev train B8 C96 80x184 G8 D48 L2 r4 x22", (8, 96, 80, 184, 8, 48, 2, 4)),
+        ("corr_pyramid_lookup", "raft B4 C256 80x180 L4 r4, pyramid + x22", (4, 256, 80, 180, 180, 4, 4)),
     ],
     "cpu": [
         ("cost_volume", "train/4 B2 C32 D48 64x128", (2, 32, 48, 64, 128)),
@@ -53,6 +60,7 @@ SHAPES = {
         ("upsample_soft_argmin", "B1 48x16x32 -> D192 64x128", (1, 48, 16, 32)),
         ("corr_pyramid_lookup", "B1 40x90 L4 r4", (1, 40, 90, 90, 4, 4)),
         ("corr_lookup_on_the_fly", "B1 C64 40x90 L4 r4", (1, 64, 40, 90, 90, 4, 4)),
+        ("volume_pyramid_lookup", "igev B1 C32 40x92 G8 D48 L2 r4 x22", (1, 32, 40, 92, 8, 48, 2, 4)),
     ],
 }
 
@@ -125,7 +133,26 @@ class Case:
         self.op, self.shape, self.dtype, self.device = op, shape, dtype, device
         element = torch.finfo(dtype).bits // 8
         self.differentiable = None  # the inputs that get gradients: all of them
-        if op == "corr_pyramid_lookup":
+        if op == "corr_pyramid_lookup" and len(shape) == 7:  # the pyramid from the features, then the iterations
+            B, C, H, W1, W2, levels, radius = shape
+            widths = [W2 // 2**l for l in range(levels)]
+            samples, pixels = B * levels * (2 * radius + 1) * H * W1 * element, B * H * W1
+            windows = pixels * levels * (2 * radius + 2) * element
+            # the lookups' bytes as for one lookup below, IGEV_LOOKUPS times (the pyramid's product is not counted)
+            self.bytes = {"fwd": IGEV_LOOKUPS * (windows + 4 * pixels + samples),
+                          "bwd": IGEV_LOOKUPS * (samples + 4 * pixels + sum(pixels * w for w in widths) * element)}
+            self.input_sets = [(*self._features_of(B, C, H, W1, W2), self._disparity(B, H, W1)) for _ in range(n_sets)]
+            self.differentiable = 2
+
+            def iterations(lookup):
+                def run(left, right, disparity):
+                    pyramid = msdc_ext.corr_pyramid_1d(left, right, levels)
+                    return tuple(lookup(pyramid, disparity + 0.5 * i, radius) for i in range(IGEV_LOOKUPS))
+                return run
+
+            self.impls = {"msdc_ext": iterations(msdc_ext.corr_pyramid_lookup),
+                          "CorrBlock1D": iterations(reference.corr_pyramid_lookup)}
+        elif op == "corr_pyramid_lookup":
             B, H, W1, W2, levels, radius = shape
             widths = [W2 // 2**l for l in range(levels)]
             samples, pixels = B * levels * (2 * radius + 1) * H * W1 * element, B * H * W1
@@ -159,6 +186,40 @@ class Case:
                 "CorrBlock1D": lambda l, r, d: reference.corr_pyramid_lookup(
                     msdc_ext.corr_pyramid_1d(l, r, levels), d, radius),
             }
+        elif op == "volume_pyramid_lookup":
+            B, F, H, W, C, D, levels, radius = shape
+            pixels, samples = B * H * W, 2 * radius + 1
+            depths, widths = [D // 2**l for l in range(levels)], [W // 2**l for l in range(levels)]
+            out = pixels * levels * (C + 1) * samples * element
+            # forward, per lookup: each pixel's windows of 2r + 2 taps per channel and level and both disparities
+            # in, the samples out; backward: the samples' gradient and the disparities in, every level's gradient
+            # out (the lookups' gradients summed by autograd are not counted)
+            windows = pixels * levels * (C + 1) * (2 * radius + 2) * element
+            levels_bytes = (pixels * C * sum(depths) + pixels * sum(widths)) * element
+            self.bytes = {"fwd": IGEV_LOOKUPS * (windows + 8 * pixels + out),
+                          "bwd": IGEV_LOOKUPS * (out + 8 * pixels + levels_bytes)}
+            self.input_sets = [(*self._features(B, F, H, W), torch.randn(B, C, D, H, W, device=device, dtype=dtype)
+                                .requires_grad_(), torch.rand(B, 1, H, W, device=device) * (D - 1))
+                               for _ in range(n_sets)]
+            self.differentiable = 3  # the features and the geometry volume; IGEV detaches the disparity
+            coords = torch.arange(W, device=device, dtype=torch.float32).reshape(1, 1, W, 1).repeat(B, H, 1, 1)
+
+            def lookups(block_class):
+                def run(fmap1, fmap2, geo_volume, disp):
+                    block = block_class(fmap1, fmap2, geo_volume, num_levels=levels, radius=radius)
+                    return tuple(block(disp + 0.5 * i, coords) for i in range(IGEV_LOOKUPS))
+                return run
+
+            def grid_sample_block(fmap1, fmap2, geo_volume, num_levels, radius):
+                geometry = msdc_ext.volume_pyramid_1d(geo_volume, num_levels)
+                corr = msdc_ext.corr_pyramid_1d(fmap1, fmap2, num_levels, scaled=False)
+                columns = torch.arange(W, device=device, dtype=torch.float32)
+                return lambda disp, coords: reference.volume_pyramid_lookup(
+                    geometry, disp, radius, corr, disp + (columns - coords.permute(0, 3, 1, 2)))
+
+            self.impls = {"msdc_ext": lookups(msdc_ext.CombinedGeoEncodingLookup),
+                          "IGEV geometry.py": lookups(reference.CombinedGeoEncodingVolume),
+                          "grid_sample, no sync": lookups(grid_sample_block)}
         elif op == "cost_volume":
             B, C, D, H, W = shape
             feature, volume = B * C * H * W * element, B * 2 * C * D * H * W * element
@@ -223,9 +284,10 @@ class Case:
         fn = self.impls[impl]
         cache = {}
 
-        def upstream(inputs, out):
+        def upstream(inputs, out):  # out: a tensor, or a tuple of them
             if id(inputs) not in cache:
-                cache[id(inputs)] = torch.ones_like(out)
+                cache[id(inputs)] = tuple(torch.ones_like(t) for t in out) if isinstance(out, tuple) \
+                    else torch.ones_like(out)
             return cache[id(inputs)]
 
         def forward(inputs):
@@ -253,7 +315,7 @@ def main():
     parser.add_argument("--dtype", default="float32", choices=["float32", "float64", "float16", "bfloat16"])
     parser.add_argument("--ops", nargs="*",
                         default=["cost_volume", "soft_argmin", "gwc_volume", "upsample_soft_argmin",
-                                 "corr_pyramid_lookup", "corr_lookup_on_the_fly"])
+                                 "corr_pyramid_lookup", "corr_lookup_on_the_fly", "volume_pyramid_lookup"])
     parser.add_argument("--repeats", type=POSITIVE_INT, default=None, help="timed runs per measurement")
     parser.add_argument("--no-compile", action="store_true", help="skip torch.compile(reference)")
     parser.add_argument("--ext-only", action="store_true", help="time msdc_ext alone (bench_ab.py's A/B runs)")

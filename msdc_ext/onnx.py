@@ -1,6 +1,8 @@
 """ONNX translations of the msdc_ext ops, built from standard ONNX operators only (opset 18, the
 default domain), so that a network that calls them exports with `torch.onnx.export(..., dynamo=True)`
-and runs in onnxruntime and TensorRT as it is, with no plugin. torchvision does the same for its ops.
+and runs in onnxruntime as it is, with no plugin (the tests check every op there). torchvision does
+the same for its ops. Standard operators are what TensorRT's ONNX parser takes too, but no TensorRT
+engine is built or run by the tests.
 
     import msdc_ext.onnx
     msdc_ext.onnx.export(net, (left, right), "net.onnx")        # dynamic batch, height and width
@@ -114,32 +116,39 @@ def _concat_volume_conv3d(left, right, weight, max_disp: int, stride: int = 1, m
     return op.Conv(volume, weight, kernel_shape=[3, 3, 3], pads=[1] * 6, strides=[stride] * 3)
 
 
-def _lookup_level(level, disparity, level_index, radius):
-    """Samples [B, H, W1, 2r + 1] of one level [B, H, W1, W_l] at (x - d) / 2^l + k: the window's 2r + 2 taps by
-    one GatherElements along W_l of the level padded with a zero column, which every tap outside the row reads
-    (so a level of width 0 works too), then interpolated."""
-    width = op.Shape(level, start=3, end=4)
-    columns = op.CastLike(_range(op.Shape(disparity, start=3, end=4)), disparity)
-    center = op.Div(op.Sub(op.Reshape(columns, op.Constant(value_ints=[1, 1, 1, -1])), disparity),
-                    op.CastLike(op.Constant(value_float=float(2**level_index)), disparity))
-    center = op.Transpose(center, perm=[0, 2, 3, 1])  # [B, H, W1, 1]
-    # past these bounds every tap is outside the row: clamping keeps the int64 cast in range
-    low = op.CastLike(op.Constant(value_float=-float(radius + 2)), disparity)
-    high = op.Add(op.CastLike(width, disparity), op.CastLike(op.Constant(value_float=float(radius + 1)), disparity))
+def _window_samples(signal, center, radius):
+    """Samples [..., 2r + 1] of the signals [..., width] at center + k (center [..., 1], of the signals' leading
+    shape or broadcast to it): the window's 2r + 2 taps by one GatherElements along the last axis of the signals
+    padded with a zero tap, which every tap outside the signal reads (so a width of 0 works too), then
+    interpolated."""
+    width = op.Shape(signal, start=-1)
+    # past these bounds every tap is outside the signal: clamping keeps the int64 cast in range
+    low = op.CastLike(op.Constant(value_float=-float(radius + 2)), center)
+    high = op.Add(op.CastLike(width, center), op.CastLike(op.Constant(value_float=float(radius + 1)), center))
     clamped = op.Min(op.Max(center, low), high)
     base = op.Floor(clamped)
     frac = op.Sub(clamped, base)
     offsets = op.Constant(value_ints=list(range(-radius, radius + 2)))
-    taps = op.Add(op.Cast(base, to=DataType.INT64), op.Reshape(offsets, op.Constant(value_ints=[1, 1, 1, -1])))
+    taps = op.Add(op.Cast(base, to=DataType.INT64), offsets)
     inside = op.And(op.GreaterOrEqual(taps, op.Constant(value_int=0)), op.Less(taps, width))
-    padded = op.Pad(level, op.Constant(value_ints=[0, 0, 0, 0, 0, 0, 0, 1]))
-    values = op.GatherElements(padded, op.Where(inside, taps, width), axis=3)
+    leading = op.Shape(signal, start=0, end=-1)
+    index = op.Expand(op.Where(inside, taps, width), op.Concat(leading, op.Constant(value_ints=[1]), axis=0))
+    padded = op.Pad(signal, op.Constant(value_ints=[0, 1]), None, op.Constant(value_ints=[-1]))
+    values = op.GatherElements(padded, index, axis=-1)
     values = op.CastLike(values, frac)  # float16/bfloat16 levels are interpolated in float32
-    first = op.Slice(values, [0], [2 * radius + 1], [3])
-    second = op.Slice(values, [1], [2 * radius + 2], [3])
+    first = op.Slice(values, [0], [2 * radius + 1], [-1])
+    second = op.Slice(values, [1], [2 * radius + 2], [-1])
     samples = op.Add(first, op.Mul(frac, op.Sub(second, first)))
     nan = op.CastLike(op.Constant(value_float=float("nan")), samples)
     return op.Where(op.IsNaN(center), nan, samples)  # a NaN disparity samples NaN, as grid_sample does
+
+
+def _lookup_level(level, disparity, level_index, radius):
+    """Samples [B, H, W1, 2r + 1] of one level [B, H, W1, W_l] at (x - d) / 2^l + k."""
+    columns = op.CastLike(_range(op.Shape(disparity, start=3, end=4)), disparity)
+    center = op.Div(op.Sub(op.Reshape(columns, op.Constant(value_ints=[1, 1, 1, -1])), disparity),
+                    op.CastLike(op.Constant(value_float=float(2**level_index)), disparity))
+    return _window_samples(level, op.Transpose(center, perm=[0, 2, 3, 1]), radius)  # center [B, H, W1, 1]
 
 
 def _corr_pyramid_lookup(pyramid, disparity, radius: int):
@@ -157,25 +166,52 @@ def _corr_lookup_on_the_fly(left, right_pyramid, disparity, radius: int):
     return _corr_pyramid_lookup(pyramid, disparity, radius)
 
 
+def _volume_pyramid_lookup(pyramid, disparity, radius: int, corr_pyramid, corr_disparity):
+    # each level [B, C, D_l, H, W] as signals [B, C, H, W, D_l], sampled at d / 2^l + k: [B, C * (2r + 1), H, W],
+    # then the level's correlation samples
+    samples = []
+    for l, level in enumerate(pyramid):
+        center = op.Unsqueeze(op.Div(disparity, op.CastLike(op.Constant(value_float=float(2**l)), disparity)), [4])
+        geometry = _window_samples(op.Transpose(level, perm=[0, 1, 3, 4, 2]), center, radius)  # [B, C, H, W, 2r+1]
+        geometry = op.Transpose(geometry, perm=[0, 1, 4, 2, 3])
+        shape = op.Concat(op.Shape(geometry, start=0, end=1), op.Constant(value_ints=[-1]),
+                          op.Shape(geometry, start=3, end=5), axis=0)
+        samples.append(op.CastLike(op.Reshape(geometry, shape), level))
+        if corr_pyramid:
+            corr = _lookup_level(corr_pyramid[l], corr_disparity, l, radius)
+            samples.append(op.CastLike(op.Transpose(corr, perm=[0, 3, 1, 2]), level))
+    return op.Concat(*samples, axis=1)
+
+
 _ops = torch.ops.msdc_ext
 # the custom_translation_table for torch.onnx.export(..., dynamo=True) of any network that uses the ops
 TRANSLATIONS = {_ops.cost_volume.default: _cost_volume, _ops.gwc_volume.default: _gwc_volume,
                 _ops.soft_argmin.default: _soft_argmin, _ops.upsample_soft_argmin.default: _upsample_soft_argmin,
                 _ops.concat_volume_conv3d.default: _concat_volume_conv3d,
                 _ops.corr_pyramid_lookup.default: _corr_pyramid_lookup,
-                _ops.corr_lookup_on_the_fly.default: _corr_lookup_on_the_fly}
+                _ops.corr_lookup_on_the_fly.default: _corr_lookup_on_the_fly,
+                _ops.volume_pyramid_lookup.default: _volume_pyramid_lookup}
 
 
 def _dynamic_shapes(args, multiple):
     """Batch, height and width dynamic in every 4-D tensor argument ([B, C, H, W] images or
-    features), height and width shared between them and multiples of `multiple`."""
+    features) and 5-D one ([B, C, D, H, W] volumes, whose depth is dynamic too), height and width
+    shared between them and multiples of `multiple`."""
     batch = torch.export.Dim("batch")
     if multiple > 1:
         height, width = multiple * torch.export.Dim("height_blocks"), multiple * torch.export.Dim("width_blocks")
     else:
         height, width = torch.export.Dim("height"), torch.export.Dim("width")
-    return tuple({0: batch, 2: height, 3: width} if isinstance(arg, torch.Tensor) and arg.dim() == 4 else None
-                 for arg in args)
+    depth = torch.export.Dim("depth")
+
+    def dims(arg):
+        if isinstance(arg, torch.Tensor) and arg.dim() == 4:
+            return {0: batch, 2: height, 3: width}
+        if isinstance(arg, torch.Tensor) and arg.dim() == 5:
+            return {0: batch, 2: depth, 3: height, 4: width}
+        return None
+
+    return tuple(dims(arg) for arg in args)
 
 
 def export(model, args, path, dynamic=True, multiple=None, **options):

@@ -99,6 +99,35 @@ def test_the_lookups_export_with_their_pyramids(tmp_path, on_the_fly):
         torch.testing.assert_close(got.nan_to_num(), want.nan_to_num(), rtol=0, atol=1e-4 * scale)
 
 
+class GeometryLookup(torch.nn.Module):
+    """IGEV's combined geometry lookup: 2 levels of geometry and unscaled correlation, radius 4."""
+
+    def forward(self, left, right, volume, disparity):
+        lookup = msdc_ext.CombinedGeoEncodingLookup(left, right, volume, num_levels=2, radius=4)
+        B, _, H, W = disparity.shape
+        coords = torch.arange(W, dtype=disparity.dtype).reshape(1, 1, W, 1).expand(B, H, W, 1)
+        return lookup(disparity, coords)
+
+
+def test_the_geometry_lookup_exports_with_its_pyramids(tmp_path):
+    """Disparities past the volume read zero and a NaN disparity samples NaN, at any size and depth."""
+    def inputs(batch, height, width, depth):
+        disparity = torch.rand(batch, 1, height, width) * (depth + 12) - 6
+        disparity[0, 0, 0, :2] = torch.tensor([float("nan"), 1e9])
+        return (torch.randn(batch, 8, height, width), torch.randn(batch, 8, height, width),
+                torch.randn(batch, 4, depth, height, width), disparity)
+
+    model = GeometryLookup()
+    example = inputs(2, 5, 24, 12)
+    assert_standard(msdc_ext.onnx.export(model, example, tmp_path / "geometry.onnx"))
+    for args in (example, inputs(1, 3, 17, 9), inputs(1, 2, 5, 1)):  # depth 1: level 1 has depth 0
+        got = run_onnx(tmp_path / "geometry.onnx", args)
+        want = model(*args)
+        assert torch.equal(got.isnan(), want.isnan()) and got.isnan().any()
+        scale = want.nan_to_num().abs().max()
+        torch.testing.assert_close(got.nan_to_num(), want.nan_to_num(), rtol=0, atol=1e-4 * scale)
+
+
 @pytest.mark.parametrize("name", OPS)
 def test_each_op_exports_and_matches_at_any_size(tmp_path, name):
     model, shapes = OPS[name]
