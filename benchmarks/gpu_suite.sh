@@ -2,8 +2,12 @@
 # The GPU test and benchmark suite in one command, for an NVIDIA GPU with nvcc (built for sm_90,
 # H100/H200, unless TORCH_CUDA_ARCH_LIST says otherwise). Run it from the repository root:
 #   bash benchmarks/gpu_suite.sh [build] [test|test-cuda] [sanitize] [bench] [bench-ab] [timing] [ncu]
-#                                [bench-train] [bench-data] [bench-concat] [profile] [train]
+#                                [bench-train] [bench-data] [bench-concat] [bench-inference] [profile] [train]
+#                                [summary] | proof
 # Steps (default: build test bench sanitize):
+#   proof        every headline figure at this commit, on a bare machine, within 9 minutes: build, test-cuda
+#                (-n 8), sanitize (memcheck on the newest kernels), bench-concat, bench (the lookups, float32),
+#                bench-train (configs d and k), bench-inference, then summary
 #   build        compiles the extension in place (and each A/B tree, see bench-ab)
 #   test         the whole test suite; test-cuda only the CUDA tests (TEST_SELECT: a pytest -k filter)
 #   sanitize     compute-sanitizer memcheck and racecheck over the CUDA op tests
@@ -16,6 +20,8 @@
 #                (default 14, as benchmarks/gpu_train.sh) and rendered on the GPU in batches of
 #                RENDER_BATCHES (default 64 128; eager and fused, the scenes drawn by WORKERS): set them beside the step's rate
 #   bench-concat benchmarks/bench_concat_conv.py: concat_volume_conv3d against cost_volume + conv3d
+#   bench-inference  python -m msdc_ext bench --inference: B=1 latency of each inference path (inference.jsonl)
+#   summary      benchmarks/summarize_gpu_run.py: the JSON under $OUT as one table, beside the goals
 #   profile      benchmarks/profile_step.py: where a training step's GPU time goes
 #   train        one time-boxed leg of benchmarks/gpu_train.sh, until 90 s before DEADLINE (split, two evals, demo)
 # JSON goes under $OUT (default runs/gpu_suite), logs under $LOG_DIR (default $OUT); a summary prints last.
@@ -26,6 +32,15 @@ mkdir -p "$OUT" "$LOG_DIR"
 # The in-place build is imported from the repo root (benchmarks/ scripts need it on the path).
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0} MAX_JOBS=${MAX_JOBS:-16}
 steps=${*:-build test bench sanitize}
+if [ "$steps" = proof ]; then  # each step's share of the 9 minutes, unless set
+  steps="build test-cuda sanitize bench-concat bench bench-train bench-inference summary"
+  export PYTEST_ARGS=${PYTEST_ARGS:-"-n 8"} TEST_SECONDS=${TEST_SECONDS:-150} SANITIZE_TOOLS=${SANITIZE_TOOLS:-memcheck}
+  export SANITIZE_TESTS=${SANITIZE_TESTS:-"tests/test_volume_lookup.py tests/test_concat_volume_conv3d.py"}
+  export SANITIZE_SECONDS=${SANITIZE_SECONDS:-60} CONCAT_SECONDS=${CONCAT_SECONDS:-60} BENCH_DTYPES=${BENCH_DTYPES:-float32}
+  export BENCH_ARGS=${BENCH_ARGS:-"--ops corr_pyramid_lookup volume_pyramid_lookup --no-compile --repeats 10"}
+  export BENCH_SECONDS=${BENCH_SECONDS:-90} TRAIN_CONFIGS=${TRAIN_CONFIGS:-dk} TRAIN_BENCH_SECONDS=${TRAIN_BENCH_SECONDS:-100}
+  export DEADLINE=${DEADLINE:-540}
+fi
 AB_BASE=${AB_BASE:-ab_base}
 summary=()
 note() { summary+=("$1"); echo "== $1"; }
@@ -62,7 +77,8 @@ for step in $steps; do
       timeout $(budget 240) python -m pytest -q -rs ${PYTEST_ARGS:-} tests > "$LOG_DIR/pytest.log" 2>&1
       rc=$?; tail -15 "$LOG_DIR/pytest.log" ;;
     test-cuda)  # only the tests that touch the GPU (TEST_SELECT: a pytest -k filter)
-      timeout $(budget 200) python -m pytest -q -rs ${PYTEST_ARGS:-} -m cuda -k "${TEST_SELECT:-}" tests > "$LOG_DIR/pytest.log" 2>&1
+      timeout $(budget ${TEST_SECONDS:-200}) python -m pytest -q -rs ${PYTEST_ARGS:-} -m cuda -k "${TEST_SELECT:-}" tests \
+        > "$LOG_DIR/pytest.log" 2>&1
       rc=$?; tail -15 "$LOG_DIR/pytest.log" ;;
     sanitize)
       # gradcheck and opcheck launch thousands of tiny kernels: too slow under the sanitizer.
@@ -70,8 +86,8 @@ for step in $steps; do
       select=${SANITIZE_SELECT:-"not compile and not reduce_overhead and not gradcheck and not opcheck"}
       files=${SANITIZE_TESTS:-"tests/test_cost_volume.py tests/test_soft_argmin.py tests/test_gwc_volume.py
         tests/test_upsample_soft_argmin.py tests/test_concat_volume_conv3d.py tests/test_corr_lookup.py
-        tests/test_autocast.py"}
-      for tool in memcheck racecheck; do
+        tests/test_volume_lookup.py tests/test_autocast.py"}
+      for tool in ${SANITIZE_TOOLS:-memcheck racecheck}; do
         timeout $(budget ${SANITIZE_SECONDS:-150}) compute-sanitizer --tool $tool --error-exitcode 3 python -m pytest -q -x -m cuda \
           -k "$select" $files > "$LOG_DIR/sanitizer_$tool.log" 2>&1
         rc=$?; tail -4 "$LOG_DIR/sanitizer_$tool.log"; note "compute-sanitizer $tool rc=$rc ($((SECONDS - start)) s)"
@@ -109,7 +125,7 @@ for step in $steps; do
         echo "-- $step $name rc=$tree_rc"; tail -12 "$LOG_DIR/${step}_$name.log"
       done ;;
     bench-train)  # TRAIN_CONFIGS: which of bench_train.py's configs (default all)
-      timeout $(budget 300) python benchmarks/bench_train.py --configs "${TRAIN_CONFIGS:-abcdefghijkl}" \
+      timeout $(budget ${TRAIN_BENCH_SECONDS:-300}) python benchmarks/bench_train.py --configs "${TRAIN_CONFIGS:-abcdefghijkl}" \
         --json "$OUT/train_cuda.json" 2>&1
       rc=$? ;;
     bench-data)
@@ -120,8 +136,13 @@ for step in $steps; do
         --draw-workers ${WORKERS:-14} --batches 20 --json "$OUT/data_stream_gpu.json" 2>&1
       rc=$((rc | $?)) ;;
     bench-concat)
-      timeout $(budget 200) python benchmarks/bench_concat_conv.py --json "$OUT/concat_conv.json" 2>&1
+      timeout $(budget ${CONCAT_SECONDS:-200}) python benchmarks/bench_concat_conv.py --json "$OUT/concat_conv.json" 2>&1
       rc=$? ;;
+    bench-inference)
+      timeout $(budget ${INFERENCE_SECONDS:-150}) python -m msdc_ext bench --inference > "$OUT/inference.jsonl" 2>"$LOG_DIR/inference.log"
+      rc=$?; cat "$OUT/inference.jsonl" ;;
+    summary)
+      python benchmarks/summarize_gpu_run.py "$OUT"; rc=$? ;;
     profile)
       timeout $(budget ${PROFILE_SECONDS:-240}) python benchmarks/profile_step.py ${PROFILE_ARGS:-} \
         --json "$OUT/profile.json" 2>&1 | grep -v "^USDT" | tee "$LOG_DIR/profile.log"
