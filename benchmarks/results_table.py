@@ -22,7 +22,7 @@ HERE = Path(__file__).resolve().parent
 RESULTS_DIR, OUTPUT = HERE / "results", HERE / "RESULTS.md"
 PYTORCH_PATH = {"cost_volume": "loop (PSMNet)", "gwc_volume": "loop (GwcNet)", "soft_argmin": "softmax+sum (PSMNet)",
                 "upsample_soft_argmin": "interpolate+softmax", "corr_pyramid_lookup": "CorrBlock1D",
-                "corr_lookup_on_the_fly": "CorrBlock1D"}
+                "corr_lookup_on_the_fly": "CorrBlock1D", "volume_pyramid_lookup": "IGEV geometry.py"}
 NONE = "–"
 
 HOW_TO = """\
@@ -107,14 +107,15 @@ NOT_MEASURED = [
     "(`python benchmarks/bench_ddp.py --nprocs 1 2 4 8 --json ddp.json`).",
     "Table 1 at the paper width, or from a longer budget (on a GPU: `python -m msdc_ext ablation --width paper "
     "--time-limit 3600`).",
-    "concat_volume_conv3d since 14554d0 (both views' taps in one grouped conv) on a GPU (`TEST_SELECT=concat "
-    "SANITIZE_TESTS=tests/test_concat_volume_conv3d.py bash benchmarks/gpu_suite.sh build test-cuda sanitize "
-    "bench-concat`), the training step's profile by layer kind (`bash benchmarks/gpu_suite.sh build profile`) and "
-    "B=1 inference latency (`python -m msdc_ext bench --inference`).",
-    "corr_pyramid_lookup's backward since 4f71f87 (a grid of resident blocks), corr_lookup_on_the_fly in float32 on a "
-    "GPU, and RAFT-Stereo's own CUDA corr_sampler, which is not built here.",
+    "The training step's profile by layer kind (`bash benchmarks/gpu_suite.sh build profile`), and the training "
+    "step (d) and (k) at the current commit (`bash benchmarks/gpu_suite.sh proof`, whose bench-train share its "
+    "compile outran).",
+    "torch.compile of CorrBlock1D at the current commit, corr_lookup_on_the_fly in float32 on a GPU, and "
+    "RAFT-Stereo's own CUDA corr_sampler, which is not built here.",
     "The GPU renderer since 14554d0 (the augmentation's row shifts and colour mixes per batch), and a training leg "
     "with it against one with the DataLoader workers (`DATA_DEVICE=cpu`).",
+    "volume_pyramid_lookup in bfloat16 on a GPU (`BENCH_DTYPES=bfloat16 BENCH_ARGS=\"--ops volume_pyramid_lookup\" "
+    "bash benchmarks/gpu_suite.sh build bench`).",
     "A TensorRT engine of the exported network (`python -m msdc_ext export --onnx msdcnet.onnx --fp16`, then "
     "TensorRT's ONNX parser) against `bench --inference`.",
 ]
@@ -242,6 +243,11 @@ def concat_conv_detail(src):
                    pct(100 * r["memory_ratio"]) if "memory_ratio" in r else NONE] for r in src["results"]])
 
 
+def inference_detail(src):
+    return table(["size", "path", "ms", "peak GB"], [[f"{r['size'][0]}x{r['size'][1]}", r["path"], num(r["ms"]),
+                                                      num(r.get("peak_memory_gb"))] for r in src["results"]])
+
+
 def accuracy_detail(src):
     def band(metrics, key):
         return f"{metrics[key]['epe']:.2f}" if key in metrics else "–"
@@ -278,6 +284,7 @@ SECTIONS = [("accuracy", "Accuracy against classical stereo", accuracy_detail),
             ("ddp", "Data-parallel smoke run", ddp_detail),
             ("data_stream", "The synthetic training stream", data_stream_detail),
             ("concat_conv", "concat_volume_conv3d against cost_volume + conv3d", concat_conv_detail),
+            ("inference", "B=1 inference latency (bench --inference)", inference_detail),
             ("training_stability", "Short CPU trainings: finite and reproducible?", stability_detail)]
 
 

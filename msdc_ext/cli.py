@@ -472,7 +472,7 @@ def build_parser():
     sub.add_argument("--out", default="demo_output", help="output folder")
     sub.set_defaults(run=demo)
 
-    sub = add("export", "the network as an ONNX file of standard operators, for onnxruntime and TensorRT: inputs left "
+    sub = add("export", "the network as an ONNX file of standard operators, checked in onnxruntime: inputs left "
               "and right [B, 3, H, W] in [0, 1], output disparity [B, H, W], with B, H and W dynamic (H and W "
               "multiples of 32)", [runtime_options(device=False)])
     sub.add_argument("--onnx", required=True, metavar="PATH", help="the ONNX file to write (required)")
