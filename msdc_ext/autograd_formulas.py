@@ -335,6 +335,16 @@ _register("corr_lookup_on_the_fly", _corr_lookup_on_the_fly_backward, _corr_look
 _refuse_second_order("_corr_lookup_on_the_fly_disparity_backward", "corr_lookup_on_the_fly")
 
 
+def _volume_disparity_gradients(grad, pyramid, disparity, radius, corr_pyramid, corr_disparity, need_disparity,
+                                need_corr_disparity):
+    """(grad_disparity, grad_corr_disparity) of the volume lookup, each None unless needed."""
+    if not (need_disparity or need_corr_disparity):
+        return None, None
+    grads = _ops._volume_pyramid_lookup_disparity_backward(grad, pyramid, disparity, radius, corr_pyramid,
+                                                           corr_disparity)
+    return grads[0] if need_disparity else None, grads[1] if need_corr_disparity else None
+
+
 def _volume_pyramid_lookup_setup_context(ctx, inputs, output):
     pyramid, disparity, ctx.radius, corr_pyramid, corr_disparity = inputs
     ctx.levels, ctx.corr = len(pyramid), len(corr_pyramid) > 0
@@ -365,12 +375,8 @@ def _volume_pyramid_lookup_backward(ctx, grad):
         grads = _ops._volume_pyramid_lookup_backward(grad, disparity, corr_disparity, depths, corr_widths, ctx.radius)
         grad_pyramid = [g if need else None for g, need in zip(grads[:ctx.levels], need_levels)]
         grad_corr_pyramid = [g if need else None for g, need in zip(grads[ctx.levels:], need_corr_levels)]
-    grad_disparity = grad_corr_disparity = None
-    if need_disparity or need_corr_disparity:
-        grads = _ops._volume_pyramid_lookup_disparity_backward(grad, pyramid, disparity, ctx.radius, corr_pyramid,
-                                                               corr_disparity)
-        grad_disparity = grads[0] if need_disparity else None
-        grad_corr_disparity = grads[1] if need_corr_disparity else None
+    grad_disparity, grad_corr_disparity = _volume_disparity_gradients(
+        grad, pyramid, disparity, ctx.radius, corr_pyramid, corr_disparity, need_disparity, need_corr_disparity)
     return grad_pyramid, grad_disparity, None, grad_corr_pyramid, grad_corr_disparity
 
 
@@ -394,12 +400,8 @@ def _volume_level_gradients_backward(ctx, v_levels):
     v_pyramid, v_corr = v_levels[:levels], v_levels[levels:]
     grad_grad = _ops.volume_pyramid_lookup(v_pyramid, disparity, ctx.radius, v_corr, corr_disparity) \
         if need_grad else None
-    grad_disparity = grad_corr_disparity = None
-    if need_disparity or need_corr_disparity:
-        grads = _ops._volume_pyramid_lookup_disparity_backward(grad, v_pyramid, disparity, ctx.radius, v_corr,
-                                                               corr_disparity)
-        grad_disparity = grads[0] if need_disparity else None
-        grad_corr_disparity = grads[1] if need_corr_disparity else None
+    grad_disparity, grad_corr_disparity = _volume_disparity_gradients(
+        grad, v_pyramid, disparity, ctx.radius, v_corr, corr_disparity, need_disparity, need_corr_disparity)
     return grad_grad, grad_disparity, grad_corr_disparity, None, None, None
 
 

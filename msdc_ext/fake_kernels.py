@@ -170,6 +170,13 @@ def _check_lookup_disparity(disparity, like, B, H, W1, name="disparity"):
                          f"{_dtype(disparity.dtype)} (the msdc_ext functions convert it)")
 
 
+def _check_level_like_first(level, first, l, name):
+    torch._check(level.dtype == first.dtype and level.device == first.device,
+                 lambda: f"{name}'s levels must share one dtype and device, got {_dtype(level.dtype)} on "
+                         f"{level.device} at level {l} and {_dtype(first.dtype)} on {first.device} at level 0")
+    _check_floating(level, name)
+
+
 def _check_lookup_levels(levels, name, fixed_1, fixed_2):
     first = levels[0]
     for l, level in enumerate(levels):
@@ -178,11 +185,7 @@ def _check_lookup_levels(levels, name, fixed_1, fixed_2):
         torch._check(level.shape[0] == first.shape[0] and level.shape[1] == fixed_1 and level.shape[2] == fixed_2,
                      lambda level=level, l=l: f"{name}[{l}] must be [{first.shape[0]}, {fixed_1}, {fixed_2}, W_l], "
                                               f"got {_sizes(level.shape)}")
-        torch._check(level.dtype == first.dtype and level.device == first.device,
-                     lambda level=level, l=l: f"{name}'s levels must share one dtype and device, got "
-                                              f"{_dtype(level.dtype)} on {level.device} at level {l} and "
-                                              f"{_dtype(first.dtype)} on {first.device} at level 0")
-        _check_floating(level, name)
+        _check_level_like_first(level, first, l, name)
 
 
 def _check_corr_pyramid_lookup(pyramid, disparity, radius):
@@ -243,11 +246,7 @@ def _check_volume_levels(pyramid):
                      and level.shape[4] == W,
                      lambda level=level, l=l: f"pyramid[{l}] must be [{B}, {C}, D_l, {H}, {W}], got "
                                               f"{_sizes(level.shape)}")
-        torch._check(level.dtype == first.dtype and level.device == first.device,
-                     lambda level=level, l=l: f"pyramid's levels must share one dtype and device, got "
-                                              f"{_dtype(level.dtype)} on {level.device} at level {l} and "
-                                              f"{_dtype(first.dtype)} on {first.device} at level 0")
-        _check_floating(level, "pyramid")
+        _check_level_like_first(level, first, l, "pyramid")
 
 
 def _check_corr_levels(corr_pyramid, like, B, H, W, levels):

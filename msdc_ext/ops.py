@@ -159,6 +159,14 @@ def _pool_by_two(tensor: Tensor, dim: int) -> Tensor:
     return tensor.narrow(dim, 0, 2 * pairs).unflatten(dim, (pairs, 2)).mean(dim + 1)
 
 
+def _pooled_pyramid(tensor: Tensor, levels: int, dim: int) -> list[Tensor]:
+    """tensor, then levels - 1 poolings by 2 along dim, each of the one before."""
+    pyramid = [tensor]
+    for _ in range(levels - 1):
+        pyramid.append(_pool_by_two(pyramid[-1], dim))
+    return pyramid
+
+
 def _check_levels(levels: int) -> None:
     if isinstance(levels, bool) or not isinstance(levels, int) or levels < 1:
         raise ValueError(f"levels must be a positive int, got {levels!r}")
@@ -185,10 +193,7 @@ def corr_pyramid_1d(left: Tensor, right: Tensor, levels: int, *, scaled: bool = 
         raise ValueError(f"left and right must be [B, C, H, W1] and [B, C, H, W2], got {tuple(left.shape)} and "
                          f"{tuple(right.shape)}")
     correlation = torch.einsum("bchx,bchu->bhxu", left, right)
-    pyramid = [correlation / math.sqrt(left.shape[1]) if scaled else correlation]
-    for _ in range(levels - 1):
-        pyramid.append(_pool_by_two(pyramid[-1], -1))
-    return pyramid
+    return _pooled_pyramid(correlation / math.sqrt(left.shape[1]) if scaled else correlation, levels, -1)
 
 
 def feature_pyramid_1d(features: Tensor, levels: int) -> list[Tensor]:
@@ -199,10 +204,7 @@ def feature_pyramid_1d(features: Tensor, levels: int) -> list[Tensor]:
     _check_levels(levels)
     if features.dim() != 4:
         raise ValueError(f"features must be [B, C, H, W], got {tuple(features.shape)}")
-    pyramid = [features]
-    for _ in range(levels - 1):
-        pyramid.append(_pool_by_two(pyramid[-1], -1))
-    return pyramid
+    return _pooled_pyramid(features, levels, -1)
 
 
 def _check_tensor_list(name, tensors):
@@ -294,10 +296,7 @@ def volume_pyramid_1d(volume: Tensor, levels: int) -> list[Tensor]:
     _check_levels(levels)
     if volume.dim() != 5:
         raise ValueError(f"volume must be [B, C, D, H, W], got {tuple(volume.shape)}")
-    pyramid = [volume]
-    for _ in range(levels - 1):
-        pyramid.append(_pool_by_two(pyramid[-1], 2))
-    return pyramid
+    return _pooled_pyramid(volume, levels, 2)
 
 
 def volume_pyramid_lookup(pyramid: list[Tensor], disparity: Tensor, radius: int, *,
