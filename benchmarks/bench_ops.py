@@ -36,7 +36,9 @@ from msdc_ext.arguments import POSITIVE_INT
 # 320x736, C = 8, D = 48): both pyramids built once, then IGEV_LOOKUPS lookups (22: IGEV's train_iters), against
 # IGEV's geometry.py as written (reference.CombinedGeoEncodingVolume, whose sampler syncs with the host on every
 # call) and the same grid_sample formulation without the sync (reference.volume_pyramid_lookup).
-IGEV_LOOKUPS = 22  # also the iterations of RAFT-Stereo's row below: (B, C, H, W1, W2, levels, radius), features in
+# The same 22 iterations for RAFT-Stereo: a corr_pyramid_lookup shape of seven numbers (B, C, H, W1, W2, levels,
+# radius) builds the pyramid from features [B, C, H, W] and looks it up IGEV_LOOKUPS times.
+IGEV_LOOKUPS = 22
 SHAPES = {
     "cuda": [  # each op's main shape first, so a run cut short still has all four
         ("cost_volume", "train B8 C32 D48 64x128", (8, 32, 48, 64, 128)),
@@ -133,7 +135,7 @@ class Case:
         self.op, self.shape, self.dtype, self.device = op, shape, dtype, device
         element = torch.finfo(dtype).bits // 8
         self.differentiable = None  # the inputs that get gradients: all of them
-        if op == "corr_pyramid_lookup" and len(shape) == 7:  # the pyramid from the features, then the iterations
+        if op == "corr_pyramid_lookup" and len(shape) == 7:  # features in: the pyramid, then IGEV_LOOKUPS lookups
             B, C, H, W1, W2, levels, radius = shape
             widths = [W2 // 2**l for l in range(levels)]
             samples, pixels = B * levels * (2 * radius + 1) * H * W1 * element, B * H * W1

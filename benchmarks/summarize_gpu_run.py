@@ -1,6 +1,7 @@
 """The headline figures of a GPU suite run, beside their goals, as one Markdown table: read from the JSON files that
-`bash benchmarks/gpu_suite.sh proof` writes under a folder (concat_conv.json, ops_cuda_float32.json,
-ops_cuda_bfloat16.json, train_cuda.json, inference.jsonl). A file that is missing gives a row that says so.
+`bash benchmarks/gpu_suite.sh proof` writes under a folder (concat_conv.json, ops_cuda_float32.json, train_cuda.json,
+inference.jsonl; ops_cuda_bfloat16.json too where BENCH_DTYPES adds bfloat16). A file that is missing gives a row
+that says so.
 
     python benchmarks/summarize_gpu_run.py runs/gpu_suite
 """
@@ -25,7 +26,8 @@ def concat_rows(report):
     for row in report["results"]:
         if row.get("path") == "concat_volume_conv3d" and "speedup_fwd_bwd" in row:
             rows.append((f"concat_volume_conv3d {row['dtype']} {row['shape']}, fwd+bwd vs cost_volume + conv3d",
-                         f"{row['speedup_fwd_bwd']:.2f}x, {100 * row['memory_ratio']:.1f} % memory",
+                         f"{row['speedup_fwd_bwd']:.2f}x" + (f", {100 * row['memory_ratio']:.1f} % memory"
+                                                              if "memory_ratio" in row else ""),
                          ">= 3x, <= 25 % memory (bf16)"))
     return rows
 

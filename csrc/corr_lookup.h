@@ -77,11 +77,12 @@ inline void check_lookup_radius_and_levels(int64_t radius, int64_t levels, const
 // disparity [B, 1, H, W1] in the levels' accumulation type (float32 for float16/bfloat16/float32, float64 for
 // float64), on their device.
 inline void check_lookup_disparity(
-    const at::Tensor& disparity, const at::Tensor& like, const LookupShape& s, const char* name = "disparity") {
+    const at::Tensor& disparity, const at::Tensor& like, const LookupShape& s, const char* name = "disparity",
+    const char* width = "W1") {
   TORCH_CHECK(
       disparity.dim() == 4 && disparity.size(0) == s.B && disparity.size(1) == 1 && disparity.size(2) == s.H &&
           disparity.size(3) == s.W1,
-      name, " must be [B, 1, H, W1] = [", s.B, ", 1, ", s.H, ", ", s.W1, "], got ", disparity.sizes());
+      name, " must be [B, 1, H, ", width, "] = [", s.B, ", 1, ", s.H, ", ", s.W1, "], got ", disparity.sizes());
   TORCH_CHECK(disparity.device() == like.device(), name, " must be on ", like.device(), ", got ", disparity.device());
   const auto acc = at::toOpMathType(like.scalar_type());
   TORCH_CHECK(

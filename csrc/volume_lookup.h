@@ -66,10 +66,10 @@ inline void check_corr_levels(const at::TensorList corr_pyramid, const at::Tenso
 inline void check_volume_lookup_disparities(
     const at::Tensor& disparity, const std::optional<at::Tensor>& corr_disparity, const at::Tensor& like,
     const VolumeLookupShape& s) {
-  check_lookup_disparity(disparity, like, s.pixels());
+  check_lookup_disparity(disparity, like, s.pixels(), "disparity", "W");
   if (s.corr) {
     TORCH_CHECK(corr_disparity.has_value(), "corr_disparity must be given with a correlation pyramid");
-    check_lookup_disparity(*corr_disparity, like, s.pixels(), "corr_disparity");
+    check_lookup_disparity(*corr_disparity, like, s.pixels(), "corr_disparity", "W");
   } else {
     TORCH_CHECK(!corr_disparity.has_value(), "corr_disparity is given without a correlation pyramid");
   }

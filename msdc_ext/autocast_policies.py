@@ -4,11 +4,13 @@ formulation (msdc_ext/reference.py) does under the same autocast.
 - Only floating inputs other than float64 are ever cast, as native autocast casts: float64 stays float64.
 - ``concat_volume_conv3d`` is a convolution: lower precision (the autocast dtype), as ``conv3d``.
 - The volumes and heads are indexing, products, means and a softmax over disparities: their inputs are taken as
-  they come, mixed floating dtypes promoted to a common one (the heads return a float32 disparity for a
-  float16/bfloat16 cost whatever the autocast, as ``softmax``'s float32 policy does).
-- The lookups are ``grid_sample``: float32 under CPU autocast, promotion under CUDA autocast, as
-  ``grid_sampler``'s policies; ``corr_lookup_on_the_fly`` is the correlation's matrix product (lower precision) then
-  that sampling. A lookup's disparities follow its levels' dtype (float32, or float64 for float64 levels).
+  they come, mixed floating dtypes promoted to a common one. The heads return a float32 disparity for a
+  float16/bfloat16 cost whatever the autocast: what ``softmax``'s float32 policy gives under CUDA autocast, but not
+  under CPU autocast, where native ``softmax`` stays in bfloat16 (the one exception to the rule above).
+- The stored lookups are ``grid_sample``: float32 under CPU autocast, promotion under CUDA autocast, as
+  ``grid_sampler``'s policies; ``corr_lookup_on_the_fly`` is the correlation's matrix product then that sampling, so
+  it returns float32 under CPU autocast and the autocast dtype under CUDA's. A lookup's disparities follow its
+  levels' dtype (float32, or float64 for float64 levels).
 
 ``torch.library.register_autocast`` casts to one fixed dtype and does not accept keyword arguments, so the kernels
 are registered directly.
@@ -17,6 +19,8 @@ import functools
 
 import torch
 from torch import Tensor
+
+from .ops import _accumulation_dtype
 
 _ops = torch.ops.msdc_ext
 _library = torch.library.Library("msdc_ext", "IMPL")
@@ -65,7 +69,7 @@ def _register(name, policies, disparity_indices=()):
                 args = [a if i in disparity_indices else cast(a) for i, a in enumerate(args)]
                 if disparity_indices:
                     levels = next(t for i, a in enumerate(args) if i not in disparity_indices for t in _floating(a))
-                    accumulation = torch.float32 if levels.dtype in (torch.float16, torch.bfloat16) else levels.dtype
+                    accumulation = _accumulation_dtype(levels.dtype)
                     args = [a.to(accumulation) if i in disparity_indices and _floating(a) else a
                             for i, a in enumerate(args)]
             with torch._C._ExcludeDispatchKeyGuard(autocast_key):

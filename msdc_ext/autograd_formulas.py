@@ -16,6 +16,7 @@ import math
 import torch
 
 from . import reference
+from .ops import _accumulation_dtype
 
 _ops = torch.ops.msdc_ext
 
@@ -29,7 +30,7 @@ def _zeros_for_none(tensors, likes):
 
 
 def _opmath(tensor):
-    return tensor.float() if tensor.dtype in (torch.float16, torch.bfloat16) else tensor
+    return tensor.to(_accumulation_dtype(tensor.dtype))
 
 
 def _reference_gradients(function, inputs, needs, grad):

@@ -1,10 +1,14 @@
 """Fake (meta) kernels of the msdc_ext ops: output shapes and dtypes for torch.compile and torch.export.
 
 Each fake runs the checks of its C++ kernel (csrc/checks.h, csrc/concat_volume_conv3d.h, csrc/corr_lookup.h,
-csrc/volume_lookup.h) in the same order and raises the same message, so that a bad input fails alike in eager mode
-and while torch.compile traces. The helpers below mirror the C++ helpers one to one.
+csrc/volume_lookup.h, and the CUDA kernels' own size limits for CUDA tensors) in the same order and raises the same
+message, so that a bad input fails alike in eager mode and while torch.compile traces. The helpers below mirror the
+C++ helpers one to one. Left out: the limits the CUDA lookups check on their launch grids (2^31 - 1 blocks), which
+only inputs of hundreds of GB reach.
 """
 import torch
+
+from .ops import _accumulation_dtype
 
 _INT_MAX = 2**31 - 1
 _MAX_LOOKUP_LEVELS = 8
@@ -26,10 +30,6 @@ def _dtype(dtype: torch.dtype) -> str:
 def _sizes(shape) -> str:
     """Sizes as c10 prints an IntArrayRef: [2, 3, 4]."""
     return "[" + ", ".join(str(size) for size in shape) + "]"
-
-
-def _opmath(dtype: torch.dtype) -> torch.dtype:
-    return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
 
 
 def _check_floating(tensor, name):
@@ -86,7 +86,7 @@ def _check_soft_argmin_input(cost):
 
 
 def _check_soft_argmin_statistics(grad, cost, disparity, logsumexp, op_name):
-    stat_type = _opmath(cost.dtype)
+    stat_type = _accumulation_dtype(cost.dtype)
     for tensor in (grad, disparity, logsumexp):
         torch._check(tensor.device == cost.device, lambda: f"{op_name} backward tensors must be on {cost.device}")
         torch._check(tensor.dtype == stat_type,
@@ -118,7 +118,7 @@ def _check_upsample_soft_argmin_cuda_sizes(cost, scale):
 def _check_upsample_soft_argmin_backward_inputs(grad, cost, disparity, logsumexp, scale):
     _check_upsample_soft_argmin_inputs(cost, scale)
     pixels = (cost.shape[0], scale * cost.shape[2], scale * cost.shape[3])
-    stat_type = _opmath(cost.dtype)
+    stat_type = _accumulation_dtype(cost.dtype)
     for tensor in (grad, disparity, logsumexp):
         torch._check(tuple(tensor.shape) == pixels,
                      lambda tensor=tensor: f"grad_disparity, disparity and logsumexp must have shape "
@@ -128,6 +128,14 @@ def _check_upsample_soft_argmin_backward_inputs(grad, cost, disparity, logsumexp
         torch._check(tensor.dtype == stat_type,
                      lambda tensor=tensor: f"grad_disparity, disparity and logsumexp must be {_dtype(stat_type)} for "
                                            f"a {_dtype(cost.dtype)} cost, got {_dtype(tensor.dtype)}")
+
+
+def _check_volume_cuda_sizes(tensor, H, W, channels, max_disp, op_name, channels_name, nonempty):
+    """The CUDA volume kernels index a plane, the channels and the disparities in int (checked where they have work:
+    an empty output returns first)."""
+    if tensor.device.type == "cuda" and nonempty:
+        torch._check(H * W <= _INT_MAX and channels <= _INT_MAX and max_disp <= _INT_MAX,
+                     lambda: f"{op_name} on CUDA supports H * W, {channels_name} and max_disp up to 2^31 - 1")
 
 
 # csrc/concat_volume_conv3d.h
@@ -160,11 +168,11 @@ def _check_lookup_radius_and_levels(radius, levels, name):
                  lambda: f"{name} must have 1 to {_MAX_LOOKUP_LEVELS} levels, got {levels}")
 
 
-def _check_lookup_disparity(disparity, like, B, H, W1, name="disparity"):
+def _check_lookup_disparity(disparity, like, B, H, W1, name="disparity", width="W1"):
     torch._check(disparity.dim() == 4 and tuple(disparity.shape) == (B, 1, H, W1),
-                 lambda: f"{name} must be [B, 1, H, W1] = [{B}, 1, {H}, {W1}], got {_sizes(disparity.shape)}")
+                 lambda: f"{name} must be [B, 1, H, {width}] = [{B}, 1, {H}, {W1}], got {_sizes(disparity.shape)}")
     torch._check(disparity.device == like.device, lambda: f"{name} must be on {like.device}, got {disparity.device}")
-    accumulation = _opmath(like.dtype)
+    accumulation = _accumulation_dtype(like.dtype)
     torch._check(disparity.dtype == accumulation,
                  lambda: f"{name} must be {_dtype(accumulation)} for {_dtype(like.dtype)} levels, got "
                          f"{_dtype(disparity.dtype)} (the msdc_ext functions convert it)")
@@ -263,10 +271,10 @@ def _check_corr_levels(corr_pyramid, like, B, H, W, levels):
 
 
 def _check_volume_lookup_disparities(disparity, corr_disparity, like, B, H, W, corr):
-    _check_lookup_disparity(disparity, like, B, H, W)
+    _check_lookup_disparity(disparity, like, B, H, W, "disparity", "W")
     if corr:
         torch._check(corr_disparity is not None, lambda: "corr_disparity must be given with a correlation pyramid")
-        _check_lookup_disparity(corr_disparity, like, B, H, W, "corr_disparity")
+        _check_lookup_disparity(corr_disparity, like, B, H, W, "corr_disparity", "W")
     else:
         torch._check(corr_disparity is None, lambda: "corr_disparity is given without a correlation pyramid")
 
@@ -321,26 +329,32 @@ def _check_volume_lookup_levels_backward(grad, disparity, corr_disparity, depths
 def _cost_volume_fake(left, right, max_disp, *, mask_left=True):
     _check_cost_volume_inputs(left, right, max_disp)
     B, C, H, W = left.shape
+    _check_volume_cuda_sizes(left, H, W, 2 * C, max_disp, "cost_volume", "2C", B * C * max_disp * H * W > 0)
     return left.new_empty((B, 2 * C, max_disp, H, W))
 
 
 @torch.library.register_fake("msdc_ext::_cost_volume_backward")
 def _cost_volume_backward_fake(grad_volume, mask_left):
     _check_cost_volume_grad(grad_volume)
-    B, C2, _, H, W = grad_volume.shape
+    B, C2, D, H, W = grad_volume.shape
+    _check_volume_cuda_sizes(grad_volume, H, W, C2, D, "cost_volume", "2C", B * C2 * H * W > 0 and D > 0)
     return grad_volume.new_empty((B, C2 // 2, H, W)), grad_volume.new_empty((B, C2 // 2, H, W))
 
 
 @torch.library.register_fake("msdc_ext::gwc_volume")
 def _gwc_volume_fake(left, right, max_disp, groups):
     _check_gwc_volume_inputs(left, right, max_disp, groups)
-    B, _, H, W = left.shape
+    B, C, H, W = left.shape
+    _check_volume_cuda_sizes(left, H, W, C, max_disp, "gwc_volume", "C", B * groups * max_disp * H * W > 0)
     return left.new_empty((B, groups, max_disp, H, W))
 
 
 @torch.library.register_fake("msdc_ext::_gwc_volume_backward")
 def _gwc_volume_backward_fake(grad_volume, left, right):
     _check_gwc_volume_grad(grad_volume, left, right)
+    B, C, H, W = left.shape
+    D = grad_volume.shape[2]
+    _check_volume_cuda_sizes(left, H, W, C, D, "gwc_volume", "C", B * C * H * W > 0 and D > 0)
     return left.new_empty(left.shape), right.new_empty(right.shape)
 
 
@@ -350,7 +364,7 @@ def _soft_argmin_fake(cost, *, negate=True):
     if cost.device.type == "cuda":
         torch._check(cost.shape[1] <= _INT_MAX, lambda: "cost: at most 2^31 - 1 disparities")
     B, _, H, W = cost.shape
-    dtype = _opmath(cost.dtype)
+    dtype = _accumulation_dtype(cost.dtype)
     return cost.new_empty((B, H, W), dtype=dtype), cost.new_empty((B, H, W), dtype=dtype)
 
 
@@ -368,7 +382,7 @@ def _upsample_soft_argmin_fake(cost, scale=4, *, negate=True):
     _check_upsample_soft_argmin_inputs(cost, scale)
     _check_upsample_soft_argmin_cuda_sizes(cost, scale)
     B, _, H, W = cost.shape
-    dtype = _opmath(cost.dtype)
+    dtype = _accumulation_dtype(cost.dtype)
     shape = (B, scale * H, scale * W)
     return cost.new_empty(shape, dtype=dtype), cost.new_empty(shape, dtype=dtype)
 

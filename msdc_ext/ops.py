@@ -220,6 +220,7 @@ def _disparity_for(disparity: Tensor, like: Tensor, name: str = "disparity") -> 
 
 
 def _accumulation_dtype(dtype: torch.dtype) -> torch.dtype:
+    """float32 for float16/bfloat16, the dtype itself otherwise: what the kernels accumulate in."""
     return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
 
 
@@ -341,7 +342,7 @@ def volume_pyramid_lookup(pyramid: list[Tensor], disparity: Tensor, radius: int,
 
 class CombinedGeoEncodingLookup:
     """IGEV-Stereo's ``Combined_Geo_Encoding_Volume`` on the fused lookup: the same constructor, call, output shape,
-    channel order and values, so that porting IGEV (IGEV++, RT-IGEV, Selective-IGEV, ...) is a one-line change:
+    channel order and values, so that porting IGEV-Stereo is a one-line change:
 
         geo_block = msdc_ext.CombinedGeoEncodingLookup(match_left.float(), match_right.float(),
                                                        geo_encoding_volume.float(), radius=r, num_levels=L)

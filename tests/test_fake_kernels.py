@@ -113,20 +113,34 @@ def bad_inputs(device):
         "_volume_pyramid_lookup_disparity_backward: grad dtype": (
             ops._volume_pyramid_lookup_disparity_backward, (volume_grad.double(), geometry, d, 1, corr, d)),
     }
-    if device.type == "cuda":  # one tensor on the wrong device: the message names it
-        cpu = torch.device("cpu")
-        cases.update({
-            "concat_volume_conv3d: weight on another device": (
-                ops.concat_volume_conv3d, (left.to(cpu), left.to(cpu), weight, 4)),
-            "cost_volume: right on another device": (ops.cost_volume, (left, left.to(cpu), 4)),
-            "corr_pyramid_lookup: disparity on another device": (ops.corr_pyramid_lookup, (pyramid, d.to(cpu), 1)),
-            "volume_pyramid_lookup: corr on another device": (
-                ops.volume_pyramid_lookup, (geometry, d, 1, [level.to(cpu) for level in corr], d)),
-        })
     return cases
 
 
 CASES = list(bad_inputs(torch.device("cpu")))
+
+
+def wrong_device_inputs():
+    """name -> (op, args) with one tensor on the CPU and the others on CUDA: the message names that tensor."""
+    cuda, cpu = torch.device("cuda"), torch.device("cpu")
+    left, weight = torch.randn(1, 2, 3, 4, device=cuda), torch.randn(3, 4, 3, 3, 3, device=cuda)
+    pyramid, d = [torch.randn(1, 2, 4, 6, device=cuda)], torch.randn(1, 1, 2, 4, device=cuda)
+    geometry, corr = [torch.randn(1, 2, 6, 2, 4, device=cuda)], [torch.randn(1, 2, 4, 4, device=cuda)]
+    return {
+        "concat_volume_conv3d: weight on another device": (
+            ops.concat_volume_conv3d, (left.to(cpu), left.to(cpu), weight, 4)),
+        "cost_volume: right on another device": (ops.cost_volume, (left, left.to(cpu), 4)),
+        "corr_pyramid_lookup: disparity on another device": (ops.corr_pyramid_lookup, (pyramid, d.to(cpu), 1)),
+        "volume_pyramid_lookup: corr on another device": (
+            ops.volume_pyramid_lookup, (geometry, d, 1, [level.to(cpu) for level in corr], d)),
+    }
+
+
+def fake_message(op, args, kwargs):
+    with FakeTensorMode(allow_non_fake_inputs=False) as mode:
+        fakes = torch.utils._pytree.tree_map_only(torch.Tensor, mode.from_tensor, args)
+        with pytest.raises(RuntimeError) as raised:
+            op(*fakes, **kwargs)
+    return str(raised.value)
 
 
 def eager_message(op, args, kwargs):
@@ -139,12 +153,20 @@ def eager_message(op, args, kwargs):
 def test_the_fake_kernel_raises_the_real_kernels_message(device, name):
     op, args, *kwargs = bad_inputs(device)[name]
     kwargs = kwargs[0] if kwargs else {}
-    message = eager_message(op, args, kwargs)
-    with FakeTensorMode(allow_non_fake_inputs=False) as mode:
-        fakes = torch.utils._pytree.tree_map_only(torch.Tensor, mode.from_tensor, args)
-        with pytest.raises(RuntimeError) as raised:
-            op(*fakes, **kwargs)
-    assert str(raised.value) == message
+    assert fake_message(op, args, kwargs) == eager_message(op, args, kwargs)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("name, named", [
+    ("concat_volume_conv3d: weight on another device", "weight must have the features' dtype and device"),
+    ("cost_volume: right on another device", "left and right must be on the same device"),
+    ("corr_pyramid_lookup: disparity on another device", "disparity must be on cuda:0, got cpu"),
+    ("volume_pyramid_lookup: corr on another device", "corr_pyramid must have pyramid's dtype and device")])
+def test_a_tensor_on_another_device_is_named_alike(name, named):
+    op, args = wrong_device_inputs()[name]
+    message = eager_message(op, args, {})
+    assert named in message and fake_message(op, args, {}) == message
 
 
 @pytest.mark.parametrize("name", [name for name in CASES if not name.startswith("_")])

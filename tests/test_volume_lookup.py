@@ -1,6 +1,7 @@
 import pytest
 import torch
 import torch.nn.functional as F
+from conftest import assert_cuda_graphs_match_eager
 
 import msdc_ext
 from msdc_ext import reference
@@ -13,6 +14,7 @@ SHAPES = [
     (2, 2, 1, 1, 6, 2, 1, True),  # D = 1: level 1 has depth 0; H = 1
     (3, 2, 10, 2, 5, 1, 0, False),  # one level, radius 0, no correlation
     (1, 1, 5, 2, 7, 2, 9, False),  # a radius wider than the volume
+    (2, 3, 8, 2, 1, 2, 2, True),  # W = 1: correlation rows of width 1, then 0
 ]
 
 
@@ -171,7 +173,15 @@ def test_the_class_makes_no_host_sync_and_compiles_whole(device):
 
     compiled = torch.compile(lookups, fullgraph=True)
     args = (fmap1, fmap2, geo_volume, disp)
-    eager_out, compiled_out = lookups(*args), compiled(*args)
+    if device.type == "cuda":  # any synchronizing call in the eager lookups raises
+        torch.cuda.set_sync_debug_mode("error")
+        try:
+            eager_out = lookups(*args)
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+    else:
+        eager_out = lookups(*args)
+    compiled_out = compiled(*args)
     torch.testing.assert_close(compiled_out, eager_out)
     grad = torch.randn_like(eager_out)
     for got, want in zip(torch.autograd.grad(compiled_out, args[:3], grad), torch.autograd.grad(eager_out, args[:3],
@@ -240,7 +250,7 @@ def test_bad_inputs(device):
         lookup([pyramid[0], pyramid[1][:, :1]], disparity, 1)
     with pytest.raises(RuntimeError, match="pyramid's levels must share one dtype and device"):
         lookup([pyramid[0], pyramid[1].float()], disparity, 1)
-    with pytest.raises(RuntimeError, match=r"disparity must be \[B, 1, H, W1\] = \[1, 1, 2, 5\], got \[1, 1, 2, 4\]"):
+    with pytest.raises(RuntimeError, match=r"disparity must be \[B, 1, H, W\] = \[1, 1, 2, 5\], got \[1, 1, 2, 4\]"):
         lookup(pyramid, disparity[..., :4], 1)
     with pytest.raises(RuntimeError, match="corr_pyramid must have pyramid's 2 levels, got 1"):
         lookup(pyramid, disparity, 1, corr_pyramid=corr_pyramid[:1], corr_disparity=corr_disparity)
@@ -337,3 +347,19 @@ def test_cpu_cuda_parity_float64_and_deterministic_backward():
         torch.testing.assert_close(b.cpu(), a, rtol=0, atol=1e-10)
     again = torch.autograd.grad(lookup(*cuda), cuda, grad.cuda())
     assert all(torch.equal(a, b) for a, b in zip(cuda_grads, again))
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_graphs_reduce_overhead_match_eager():
+    shape = (2, 4, 16, 5, 24, 2, 3, True)
+    left, right = features(shape, "cuda", torch.float32)
+    geometry = volume(shape, "cuda", torch.float32)
+    disparity = disparities(shape, "cuda", 16, torch.float32, requires_grad=False)
+
+    def lookup(left, right, geometry):
+        block = msdc_ext.CombinedGeoEncodingLookup(left, right, geometry, num_levels=2, radius=3)
+        coords = torch.arange(24, device="cuda", dtype=torch.float32).reshape(1, 1, 24, 1).expand(2, 5, 24, 1)
+        return block(disparity, coords).square().mean(dim=1)
+
+    assert_cuda_graphs_match_eager(lookup, left, right, geometry)
