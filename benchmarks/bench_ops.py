@@ -220,8 +220,9 @@ class Case:
                     geometry, disp, radius, corr, disp + (columns - coords.permute(0, 3, 1, 2)))
 
             self.impls = {"msdc_ext": lookups(msdc_ext.CombinedGeoEncodingLookup),
-                          "IGEV geometry.py": lookups(reference.CombinedGeoEncodingVolume),
                           "grid_sample, no sync": lookups(grid_sample_block)}
+            if dtype == torch.float32:  # IGEV builds its block from .float() tensors: its sampler takes no other
+                self.impls["IGEV geometry.py"] = lookups(reference.CombinedGeoEncodingVolume)
         elif op == "cost_volume":
             B, C, D, H, W = shape
             feature, volume = B * C * H * W * element, B * 2 * C * D * H * W * element

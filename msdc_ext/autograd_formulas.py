@@ -8,8 +8,9 @@ Each first-order backward calls its own backward op, so it is itself traceable b
   and the backward ops: the fast kernels all the way down, to any order.
 - Where a gradient is nonlinear in an input (the softmax of the heads; a lookup's interpolation weights in the
   disparity), the first-order backward, when it runs under create_graph, differentiates the op's PyTorch reference
-  (msdc_ext/reference.py) instead: exact, at the reference's memory. The backward ops of those gradients refuse to
-  be differentiated themselves, naming the op, so that no autograd fallback ever guesses.
+  (msdc_ext/reference.py) instead: exact, at the reference's memory. The lookups' reference there samples by
+  gathers (reference.gather_rows), since grid_sample's backward has no derivative on CUDA. The backward ops of
+  those gradients refuse to be differentiated themselves, naming the op, so that no autograd fallback ever guesses.
 """
 import math
 
@@ -257,7 +258,8 @@ def _corr_pyramid_lookup_backward(ctx, grad):
     disparity, *pyramid = ctx.saved_tensors
     if need_disparity and torch.is_grad_enabled():
         grad_disparity, *grad_pyramid = _reference_gradients(
-            lambda d, *levels: reference.corr_pyramid_lookup(levels, d, ctx.radius), [disparity, *pyramid],
+            lambda d, *levels: reference.corr_pyramid_lookup(levels, d, ctx.radius, reference.gather_rows),
+            [disparity, *pyramid],
             [True, *need_levels], grad)
         return grad_pyramid, grad_disparity, None
     grad_pyramid = [None] * len(pyramid)
@@ -304,7 +306,7 @@ def _corr_lookup_on_the_fly_backward(ctx, grad):
     left, disparity, *right_pyramid = ctx.saved_tensors
     if need_disparity and torch.is_grad_enabled():
         grads = _reference_gradients(
-            lambda l, d, *levels: reference.corr_lookup_on_the_fly(l, levels, d, ctx.radius),
+            lambda l, d, *levels: reference.corr_lookup_on_the_fly(l, levels, d, ctx.radius, reference.gather_rows),
             [left, disparity, *right_pyramid], [need_left, True, *need_levels], grad)
         return grads[0], grads[2:], grads[1], None
     B, C, H, W1 = left.shape
@@ -363,7 +365,7 @@ def _volume_pyramid_lookup_backward(ctx, grad):
     if (need_disparity or need_corr_disparity) and torch.is_grad_enabled():
         def lookup(d, d_corr, *all_levels):
             return reference.volume_pyramid_lookup(all_levels[:ctx.levels], d, ctx.radius, all_levels[ctx.levels:],
-                                                   d_corr)
+                                                   d_corr, reference.gather_rows)
 
         grads = _reference_gradients(
             lookup, [disparity, corr_disparity, *pyramid, *corr_pyramid],

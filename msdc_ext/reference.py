@@ -6,7 +6,7 @@ from torch import Tensor
 
 __all__ = ["cost_volume_loop", "cost_volume", "gwc_volume_loop", "correlation_volume_loop", "soft_argmin",
            "upsample_soft_argmin", "concat_volume_conv3d", "corr_pyramid_lookup", "corr_lookup_on_the_fly",
-           "volume_pyramid_lookup", "CombinedGeoEncodingVolume"]
+           "volume_pyramid_lookup", "CombinedGeoEncodingVolume", "grid_sample_rows", "gather_rows"]
 
 
 def cost_volume_loop(left: Tensor, right: Tensor, max_disp: int, *, mask_left: bool = True) -> Tensor:
@@ -73,62 +73,84 @@ def concat_volume_conv3d(left: Tensor, right: Tensor, weight: Tensor, max_disp: 
     return F.conv3d(cost_volume(left, right, max_disp, mask_left=mask_left), weight, stride=stride, padding=1)
 
 
-def _sample_rows(rows: Tensor, positions: Tensor) -> Tensor:
+def grid_sample_rows(rows: Tensor, positions: Tensor) -> Tensor:
     """grid_sample(align_corners=True, zero padding) of the signals rows [N, C, width] at positions [N, S] (in
-    taps): [N, C, S]. One zero tap more lets a width of 1 be normalized, and zero padding reads the same; a width of
-    0 (a level pooled away) reads zero."""
+    taps): [N, C, S], as RAFT-Stereo and IGEV sample. One zero tap more lets a width of 1 be normalized, and zero
+    padding reads the same; a width of 0 (a level pooled away) reads zero."""
     N, C, width = rows.shape
-    if width == 0:
-        return rows.new_zeros(N, C, positions.shape[-1])
+    if width == 0:  # zero, or NaN at a NaN position, as the kernels read
+        zeros = rows.new_zeros(N, C, positions.shape[-1])
+        return torch.where(positions.isnan()[:, None, :], torch.full_like(zeros, float("nan")), zeros)
     padded = F.pad(rows, (0, 1)).unsqueeze(2)  # [N, C, 1, width + 1]
     x = 2 * positions / width - 1
     grid = torch.stack([x, torch.zeros_like(x)], dim=-1).unsqueeze(1).to(rows.dtype)  # [N, 1, S, 2]
     return F.grid_sample(padded, grid, mode="bilinear", padding_mode="zeros", align_corners=True)[:, :, 0]
 
 
+def gather_rows(rows: Tensor, positions: Tensor) -> Tensor:
+    """The same samples as grid_sample_rows from two gathers and a blend: differentiable to any order, where
+    grid_sample's backward has no derivative on CUDA. Taps outside the signal read zero, and a NaN position NaN."""
+    N, C, width = rows.shape
+    base = positions.floor()
+    frac = (positions - base).to(rows.dtype)
+    padded = F.pad(rows, (0, 1))  # tap `width` is the zero that every outside tap reads
+    low, high = (base.nan_to_num(nan=-2.0).clamp(-2, width) + offset for offset in (0, 1))  # both outside past the ends
+    taps = []
+    for tap in (low, high):
+        inside = (tap >= 0) & (tap < width)
+        index = torch.where(inside, tap, torch.full_like(tap, width)).long()
+        taps.append(padded.gather(2, index[:, None, :].expand(N, C, -1)))
+    samples = taps[0] + frac[:, None, :] * (taps[1] - taps[0])
+    return torch.where(positions.isnan()[:, None, :], torch.full_like(samples, float("nan")), samples)
+
+
 def _offsets(radius: int, like: Tensor) -> Tensor:
     return torch.linspace(-radius, radius, 2 * radius + 1, dtype=like.dtype, device=like.device)
 
 
-def _corr_level_samples(level: Tensor, disparity: Tensor, level_index: int, radius: int) -> Tensor:
+def _corr_level_samples(level: Tensor, disparity: Tensor, level_index: int, radius: int,
+                        sample_rows=grid_sample_rows) -> Tensor:
     """Level [B, H, W1, W_l] sampled at (x - d) / 2**l + dx: [B, H, W1, 2r + 1]."""
     B, _, H, W1 = disparity.shape
     columns = torch.arange(W1, dtype=disparity.dtype, device=disparity.device)
     coords = (columns - disparity).reshape(B * H * W1, 1)  # RAFT-Stereo's coords1 = x - d
     rows = level.reshape(B * H * W1, 1, level.shape[-1])
-    return _sample_rows(rows, coords / 2**level_index + _offsets(radius, disparity)).view(B, H, W1, 2 * radius + 1)
+    return sample_rows(rows, coords / 2**level_index + _offsets(radius, disparity)).view(B, H, W1, 2 * radius + 1)
 
 
-def corr_pyramid_lookup(pyramid: list, disparity: Tensor, radius: int) -> Tensor:
+def corr_pyramid_lookup(pyramid: list, disparity: Tensor, radius: int, sample_rows=grid_sample_rows) -> Tensor:
     """RAFT-Stereo's CorrBlock1D lookup: for each level, grid_sample of the [B*H*W1, 1, 1, W_l] rows at
-    (x - d) / 2**l + dx, dx = -r..r, with zero padding and align_corners=True; the levels concatenated."""
-    samples = [_corr_level_samples(level, disparity, l, radius) for l, level in enumerate(pyramid)]
+    (x - d) / 2**l + dx, dx = -r..r, with zero padding and align_corners=True; the levels concatenated.
+    sample_rows=gather_rows gives the same samples differentiable to any order."""
+    samples = [_corr_level_samples(level, disparity, l, radius, sample_rows) for l, level in enumerate(pyramid)]
     return torch.cat(samples, dim=-1).permute(0, 3, 1, 2)
 
 
 def volume_pyramid_lookup(pyramid: list, disparity: Tensor, radius: int, corr_pyramid: list = (),
-                          corr_disparity: Tensor = None) -> Tensor:
+                          corr_disparity: Tensor = None, sample_rows=grid_sample_rows) -> Tensor:
     """IGEV's Combined_Geo_Encoding_Volume lookup: for each level [B, C, D_l, H, W], grid_sample of every pixel's
     [C, 1, D_l] signal at d / 2**l + dx with zero padding and align_corners=True, then, with corr_pyramid, the
-    level's correlation row sampled at (x - corr_disparity) / 2**l + dx; the levels concatenated."""
+    level's correlation row sampled at (x - corr_disparity) / 2**l + dx; the levels concatenated.
+    sample_rows=gather_rows gives the same samples differentiable to any order."""
     B, C, _, H, W = pyramid[0].shape
     positions = disparity.reshape(B * H * W, 1)
     samples = []
     for l, level in enumerate(pyramid):
         rows = level.permute(0, 3, 4, 1, 2).reshape(B * H * W, C, level.shape[2])
-        geometry = _sample_rows(rows, positions / 2**l + _offsets(radius, disparity))
+        geometry = sample_rows(rows, positions / 2**l + _offsets(radius, disparity))
         samples.append(geometry.reshape(B, H, W, C * (2 * radius + 1)))
         if len(corr_pyramid) > 0:
-            samples.append(_corr_level_samples(corr_pyramid[l], corr_disparity, l, radius))
+            samples.append(_corr_level_samples(corr_pyramid[l], corr_disparity, l, radius, sample_rows))
     return torch.cat(samples, dim=-1).permute(0, 3, 1, 2)
 
 
-def corr_lookup_on_the_fly(left: Tensor, right_pyramid: list, disparity: Tensor, radius: int) -> Tensor:
+def corr_lookup_on_the_fly(left: Tensor, right_pyramid: list, disparity: Tensor, radius: int,
+                           sample_rows=grid_sample_rows) -> Tensor:
     """The lookup of the correlation pyramid that left and the pooled right features make (RAFT-Stereo's
     CorrBlock1D.corr at each level)."""
     scale = left.shape[1] ** -0.5
     pyramid = [torch.einsum("bchx,bchu->bhxu", left, right) * scale for right in right_pyramid]
-    return corr_pyramid_lookup(pyramid, disparity, radius)
+    return corr_pyramid_lookup(pyramid, disparity, radius, sample_rows)
 
 
 class CombinedGeoEncodingVolume:

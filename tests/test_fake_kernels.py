@@ -191,7 +191,9 @@ def test_torch_compile_fails_while_tracing_with_the_same_message(device, name):
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_a_stride_past_int_is_refused_on_cuda_before_any_narrowing():
-    left, weight = torch.randn(1, 2, 3, 4, device="cuda"), torch.randn(3, 4, 3, 3, 3, device="cuda")
+    # float64: no TF32 in either conv
+    left = torch.randn(1, 2, 3, 4, device="cuda", dtype=torch.float64)
+    weight = torch.randn(3, 4, 3, 3, 3, device="cuda", dtype=torch.float64)
     with pytest.raises(RuntimeError, match=r"stride must be an integer in \[1, 2\^31 - 1\], got 4294967296"):
         msdc_ext.concat_volume_conv3d(left, left, weight, 4, stride=2**32)
     out = msdc_ext.concat_volume_conv3d(left, left, weight, 4, stride=1000)  # past every size: one output each

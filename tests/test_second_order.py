@@ -77,11 +77,26 @@ CASES = list(cases("cpu"))
 @pytest.mark.parametrize("name", CASES)
 def test_gradgradcheck(device, name):
     function, inputs = cases(device)[name]
+    # the second order of upsample_soft_argmin differentiates trilinear interpolation's backward, whose CUDA kernel
+    # adds with atomics (PyTorch lists it as nondeterministic): float64 sums in another order
+    nondet_tol = 1e-10 if device.type == "cuda" and name == "upsample_soft_argmin" else 0.0
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        assert torch.autograd.gradgradcheck(function, inputs)
+        assert torch.autograd.gradgradcheck(function, inputs, nondet_tol=nondet_tol)
     fallbacks = [str(w.message) for w in caught if "autograd kernel was not registered" in str(w.message)]
     assert not fallbacks, fallbacks
+
+
+def test_the_gathers_sample_as_grid_sample(device):
+    """reference.gather_rows, which the lookups' second order differentiates, against grid_sample: inside the
+    signals, half a tap and far past their ends, NaN, and signals of width 1 and 0."""
+    for width in (7, 1, 0):
+        rows = torch.randn(40, 3, width, device=device, dtype=torch.float64)
+        positions = torch.rand(40, 9, device=device, dtype=torch.float64) * (width + 10) - 5
+        positions[0, :5] = torch.tensor([float("nan"), 1e30, -1e30, -0.5, width - 0.5])
+        want, got = reference.grid_sample_rows(rows, positions), reference.gather_rows(rows, positions)
+        assert torch.equal(got.isnan(), want.isnan())
+        torch.testing.assert_close(got.nan_to_num(), want.nan_to_num(), rtol=0, atol=1e-12)
 
 
 def test_gradient_penalty_through_concat_volume_conv3d_matches_conv3d(device):
