@@ -114,8 +114,6 @@ NOT_MEASURED = [
     "RAFT-Stereo's own CUDA corr_sampler, which is not built here.",
     "The GPU renderer since 14554d0 (the augmentation's row shifts and colour mixes per batch), and a training leg "
     "with it against one with the DataLoader workers (`DATA_DEVICE=cpu`).",
-    "volume_pyramid_lookup in bfloat16 on a GPU (`BENCH_DTYPES=bfloat16 BENCH_ARGS=\"--ops volume_pyramid_lookup\" "
-    "bash benchmarks/gpu_suite.sh build bench`).",
     "A TensorRT engine of the exported network (`python -m msdc_ext export --onnx msdcnet.onnx --fp16`, then "
     "TensorRT's ONNX parser) against `bench --inference`.",
 ]
