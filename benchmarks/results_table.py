@@ -60,14 +60,15 @@ LIMITS = [
     "gwc_volume through autograd at GwcNet's size takes 0.502 ms back to back on the H200, against 0.436 ms for "
     "the same kernels as raw ops: that path is bound by the host's autograd and launch overhead, not by the GPU.",
     "corr_pyramid_lookup's backward writes every level's dense gradient, as any lookup's must: at RAFT-Stereo's "
-    "training shape in float32 it takes 0.5778 ms on the H100, against 0.5093 ms for CorrBlock1D's, so forward + "
-    "backward is 2.3x CorrBlock1D's, although the forward takes 0.04271 ms against CorrBlock1D's 0.597.",
+    "training shape in float32 it takes 0.3874 ms on the H100, against 0.9355 ms for CorrBlock1D's, and forward + "
+    "backward 1.073 ms (3.9x CorrBlock1D's), although the forward alone takes 0.04333 ms.",
     "corr_lookup_on_the_fly trades time for memory: in bfloat16 on the H100 its forward + backward takes 6.863 ms at "
     "the training shape, against 1.671 ms for the stored pyramid built and looked up by msdc_ext, and 19.26 ms "
     "against 8.344 ms at Middlebury's, where its peak is 753 MB against 1864 MB.",
-    "concat_volume_conv3d at e7cbf93 ran the bf16 stem shape forward + backward in 3.173 ms against 6.111 ms for "
-    "cost_volume + conv3d (1.9x) in 19.4 % of its peak memory (fp32: 6.2x in 17.1 %): in bf16 the taps convs, not "
-    "the gathers, hold it.",
+    "concat_volume_conv3d ran the bf16 stem shape forward + backward in 5.473 ms against 5.998 ms for cost_volume + "
+    "conv3d (1.1x) in 26.3 % of its peak memory, and float32 at 4.0x in 24.2 %: its passes over the output channels "
+    "are sized against the output's bytes, so bfloat16 gets twice float32's passes, each with its own cuDNN "
+    "backward (not yet profiled).",
     "The GPU renderer at e7cbf93 gave 628.8 pairs/s fused at batch 128 on the H100 (187.0 eager), with 0.86 ms of "
     "GPU time a pair: the training process's own work per batch takes the rest.",
     "Data-parallel scaling is measured only on the 2-core CPU with gloo (2 processes at 90.4 % efficiency); "
