@@ -2,8 +2,9 @@
 and the fp16 weights file that `predict`, `eval` and `demo` load.
 
 A training checkpoint holds model, optimizer, scaler, step, RNG states, the run's config and the
-seeds of the synthetic pairs its network trained on; a weights file holds the model (fp16), the
-config, the step and those seeds. Both are dicts with "model" and "config" entries, so either loads
+seeds of the synthetic pairs its network trained on, and with --ema-decay the weight average ("ema");
+a weights file holds the model (fp16: the average where the checkpoint has one), the config, the
+step and those seeds. Both are dicts with "model" and "config" entries, so either loads
 for inference.
 """
 import os
@@ -43,12 +44,15 @@ def _save(state, path):
     write_atomically(path, lambda temporary: torch.save(state, temporary))
 
 
-def save_checkpoint(path, model, optimizer, scaler, step, config, seeds=None):
+def save_checkpoint(path, model, optimizer, scaler, step, config, seeds=None, average=None):
     """The whole training state; `config` is a dict (the run's TrainConfig as a dict), `seeds` the
-    synthetic pairs' seeds the network trained on (see synthetic_seeds; None: the config's seed)."""
+    synthetic pairs' seeds the network trained on (see synthetic_seeds; None: the config's seed),
+    `average` the model holding the weight average, if the run keeps one."""
     state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
              "scaler": scaler.state_dict() if scaler is not None else None, "step": step,
              "rng": rng_state(), "config": dict(config)}
+    if average is not None:
+        state["ema"] = average.state_dict()
     if seeds is not None:
         state["synthetic_seeds"] = list(seeds)
     _save(state, path)
@@ -118,8 +122,9 @@ def check_same_model(path, saved_config, config, keys=tuple(MODEL_KEYS)):
 
 def export_weights(checkpoint_path, weights_path):
     """The model of a training checkpoint as an fp16 weights file (about half the size of the fp32
-    weights, a sixth of the checkpoint), with its config, step and synthetic seeds."""
+    weights, a sixth of the checkpoint), with its config, step and synthetic seeds: the weight
+    average where the run kept one, else the weights as trained."""
     state = read_checkpoint(checkpoint_path)
-    model = {k: v.half() if v.is_floating_point() else v for k, v in state["model"].items()}
+    model = {k: v.half() if v.is_floating_point() else v for k, v in state.get("ema", state["model"]).items()}
     _save({"model": model, "config": state["config"], "step": state.get("step"),
            "synthetic_seeds": synthetic_seeds(state)}, weights_path)

@@ -120,6 +120,9 @@ class TrainConfig:
     compile: bool = option(False, "torch.compile the model")
     cudnn_benchmark: bool = option(True, "cuDNN autotuning of the convolutions")
     grad_clip: float = option(0.0, "gradient-norm clip (0: off)")
+    ema_decay: float = option(0.0, "keep an exponential moving average of the weights and BatchNorm statistics, "
+                              "this much of the average kept a step (e.g. 0.999; 0: off): validation scores it, "
+                              "checkpoints carry it and export_weights ships it")
     # bookkeeping
     seed: int = option(0, "seed of the model's initialisation, the data order, the augmentation and the "
                        "synthetic pairs")
@@ -173,6 +176,7 @@ class TrainConfig:
             (0 <= self.flip_prob <= 1 and 0 <= self.eraser_prob <= 1,
              f"flip_prob and eraser_prob must be in [0, 1], got {self.flip_prob} and {self.eraser_prob}"),
             (self.vertical_shift >= 0, f"vertical_shift must be >= 0, got {self.vertical_shift}"),
+            (0 <= self.ema_decay < 1, f"ema_decay must be in [0, 1), got {self.ema_decay}"),
             (self.train_size > 0 and self.val_size >= 0, "train_size must be positive and val_size >= 0"),
             (self.train_size < PAIRS_PER_SEED, f"train_size must be below {PAIRS_PER_SEED:,} (the held-out "
                                                f"pairs' seeds start there), got {self.train_size}"),

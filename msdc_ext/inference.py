@@ -40,7 +40,8 @@ def load_checkpoint(path, device="cpu", state=None, search_range=None):
     the file's content when the caller has read it already (with read_checkpoint). With
     `search_range`, the network searches 0 to that many px instead of its training range (its 3D
     convs share their weights across disparities): `model.max_disp` is the range it searches,
-    and the config stays the one it trained with."""
+    and the config stays the one it trained with. A checkpoint with a weight average (--ema-decay)
+    loads the average, the weights export_weights ships."""
     state = read_checkpoint(path) if state is None else state
     config = state["config"]
     if config.get("model") not in MODEL_PRESETS:
@@ -48,7 +49,8 @@ def load_checkpoint(path, device="cpu", state=None, search_range=None):
                          f"expected one of {sorted(MODEL_PRESETS)}")
     model = build_model(config if search_range is None else {**config, "max_disp": search_range})
     try:
-        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["model"].items()})
+        weights = state.get("ema", state["model"])
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in weights.items()})
     except RuntimeError as error:
         raise ValueError(f"checkpoint {path!r}: its weights do not fit {describe_model(config)} "
                          f"({str(error).splitlines()[0]})") from None

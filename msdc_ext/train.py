@@ -22,6 +22,7 @@ A CPU-trainable recipe (the compact network at the paper's range, about 2 pairs/
     python -m msdc_ext train --model compact --crop 128 256 --batch-size 4 --workers 1 \
         --out-dir runs/compact --time-limit 3600 --resume auto
 """
+import copy
 import dataclasses
 import json
 import math
@@ -297,6 +298,29 @@ def _device(config):
     return device
 
 
+class WeightAverage:
+    """An exponential moving average of a model's weights and floating buffers (BatchNorm's statistics), kept in a
+    copy of the model: after each step, average = decay * average + (1 - decay) * weights. Integer buffers (the
+    steps BatchNorm counted) follow the model's. Constant-lr training is good to ship at any step this way, which a
+    campaign of time-boxed legs needs."""
+
+    def __init__(self, model, decay):
+        self.decay = decay
+        self.model = copy.deepcopy(model)
+        self.model.requires_grad_(False)
+        self.model.eval()
+
+    @torch.no_grad()
+    def update(self, model):
+        averages, current = self.model.state_dict(keep_vars=True), model.state_dict(keep_vars=True)
+        floating = [key for key, value in averages.items() if value.is_floating_point()]
+        torch._foreach_lerp_([averages[k].data for k in floating], [current[k].data for k in floating],
+                             1 - self.decay)
+        for key, value in averages.items():
+            if not value.is_floating_point():
+                value.data.copy_(current[key].data)
+
+
 def train(config):
     """Runs (or resumes) training; returns the last logged metrics with the final "step".
 
@@ -368,6 +392,13 @@ def _train(config, stop):
             if trained_on != config.occluded:  # allowed, like a new lr, but never silent
                 print(f"msdc_ext train: {resume_path} trained with --occluded {trained_on}; it goes on with "
                       f"--occluded {config.occluded}", flush=True)
+    average = WeightAverage(model, config.ema_decay) if config.ema_decay else None
+    if average is not None and state is not None:
+        if "ema" in state:
+            average.model.load_state_dict(state["ema"])
+        elif rank == 0:
+            print(f"msdc_ext train: {resume_path} holds no weight average; the average starts from its weights",
+                  flush=True)
     if step >= config.steps:
         if rank == 0:
             print(f"msdc_ext train: {resume_path} is already at step {step} of --steps {config.steps}; "
@@ -420,17 +451,20 @@ def _train(config, stop):
                                                  "the checkpoint is written")
         return TrainingStopped(signum, step, f"stopped at step {step}; resume with --resume auto")
 
+    scored = average.model if average is not None else model  # the weights that export_weights ships
+
     def validate():
         if not config.progress:
             print(f"msdc_ext train: validating on {len(val_set)} pairs at step {step}", flush=True)
-        metrics = evaluate(model, val_set, device, config.max_disp, amp, progress=config.progress)
+        metrics = evaluate(scored, val_set, device, config.max_disp, amp, progress=config.progress)
         logger.scalars(step, {k: v for k, v in metrics.items() if not isinstance(v, dict)}, "val")
         last.update({f"val_{k}": v for k, v in metrics.items() if not isinstance(v, dict)})
         if step % config.image_every == 0 or step == config.steps:
             left_v, right_v, gt_v, _ = val_set[0]
-            model.eval()  # a training-mode forward would move the BN statistics
-            pred_v = predict_disparity(model, left_v[None].to(device), right_v[None].to(device), amp)[0]
-            model.train()
+            was_training = scored.training
+            scored.eval()  # a training-mode forward would move the BN statistics
+            pred_v = predict_disparity(scored, left_v[None].to(device), right_v[None].to(device), amp)[0]
+            scored.train(was_training)
             logger.image(step, "val/prediction", pred_v, config.max_disp)
             logger.image(step, "val/ground_truth", gt_v, config.max_disp)
 
@@ -442,7 +476,8 @@ def _train(config, stop):
             if signum or out_of_time:
                 window_mean_loss()
                 if rank == 0:
-                    save_checkpoint(checkpoint_path, model, optimizer, scaler, step, run_config, seeds)
+                    save_checkpoint(checkpoint_path, model, optimizer, scaler, step, run_config, seeds,
+                                    average.model if average is not None else None)
                 if world_size > 1:
                     dist.barrier()  # no rank leaves before the checkpoint is written
                 if signum:
@@ -454,6 +489,8 @@ def _train(config, stop):
             loss = train_step(forward, model.parameters(), optimizer, scaler, left, right, gt, valid,
                               config.max_disp, amp, lr=learning_rate(config, step), grad_clip=config.grad_clip)
             step += 1
+            if average is not None:
+                average.update(model)
             window_loss = window_loss + loss  # summed on the device: no sync per step
             window_steps += 1
             logger.step_done()
@@ -473,7 +510,8 @@ def _train(config, stop):
                 logger.progress(f"step {step} loss {last['loss']:.3f} {last['samples_per_s']:.1f} samples/s")
                 window_loss, window_steps, window_start = 0.0, 0, time.perf_counter()
             if rank == 0 and (step % config.checkpoint_every == 0 or step == config.steps):
-                save_checkpoint(checkpoint_path, model, optimizer, scaler, step, run_config, seeds)
+                save_checkpoint(checkpoint_path, model, optimizer, scaler, step, run_config, seeds,
+                                average.model if average is not None else None)
             if val_set is not None and (step % config.eval_every == 0 or step == config.steps):
                 if rank == 0:
                     stop.unless_stopped(validate)

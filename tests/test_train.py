@@ -23,7 +23,7 @@ from msdc_ext.data import io
 from msdc_ext.data.datasets import held_out_seed
 from msdc_ext.data.synthetic import SyntheticConfig
 from msdc_ext.inference import load_checkpoint, load_network, predict_disparity
-from msdc_ext.train import ShardedShuffle, train, training_datasets, training_loader
+from msdc_ext.train import ShardedShuffle, WeightAverage, train, training_datasets, training_loader
 
 # on the CPU even where CUDA is present: the resume test compares weights bitwise
 SMALL = dict(device="cpu", model="small", max_disp=32, crop=(64, 96), batch_size=2, val_size=2, workers=0, amp="none",
@@ -65,6 +65,42 @@ def test_resume_repeats_the_uninterrupted_run(tmp_path):
         assert torch.equal(straight[key], split[key]), key
     with pytest.raises(FileNotFoundError, match="does not exist"):
         train(small_config(tmp_path, "other", steps=2, resume=str(tmp_path / "missing.pt")))
+
+
+def test_the_weight_average_follows_each_step_and_resumes_bitwise(tmp_path):
+    model = torch.nn.Sequential(torch.nn.Linear(3, 2), torch.nn.BatchNorm1d(2))
+    average = WeightAverage(model, 0.75)
+    before = {k: v.clone() for k, v in average.model.state_dict().items()}
+    with torch.no_grad():
+        model[0].weight.add_(1.0)
+    model.train()
+    model(torch.randn(4, 3))  # moves BatchNorm's statistics and its step count
+    average.update(model)
+    now = model.state_dict()
+    for key, value in average.model.state_dict().items():
+        want = 0.75 * before[key] + 0.25 * now[key] if value.is_floating_point() else now[key]
+        torch.testing.assert_close(value, want, rtol=0, atol=1e-7)
+    assert not any(p.requires_grad for p in average.model.parameters())
+    # a run split by a resume keeps the same average as one without, and export_weights ships the average
+    train(small_config(tmp_path, "straight", steps=4, ema_decay=0.5))
+    train(small_config(tmp_path, "split", steps=2, ema_decay=0.5))
+    train(small_config(tmp_path, "split", steps=4, ema_decay=0.5, resume="auto"))
+    straight = torch.load(tmp_path / "straight/checkpoint.pt", weights_only=False)
+    split = torch.load(tmp_path / "split/checkpoint.pt", weights_only=False)
+    assert straight["ema"].keys() == split["ema"].keys() == straight["model"].keys()
+    for key in straight["ema"]:
+        assert torch.equal(straight["ema"][key], split["ema"][key]), key
+    assert any(not torch.equal(straight["ema"][k], straight["model"][k]) for k in straight["ema"]
+               if straight["ema"][k].is_floating_point())
+    export_weights(str(tmp_path / "straight/checkpoint.pt"), str(tmp_path / "shipped.pt"))
+    shipped = weights(tmp_path / "shipped.pt")
+    for key, value in straight["ema"].items():
+        assert torch.equal(shipped[key], value.half() if value.is_floating_point() else value), key
+    loaded, _ = load_checkpoint(str(tmp_path / "straight/checkpoint.pt"))  # eval and predict score the average
+    for key, value in loaded.state_dict().items():
+        assert torch.equal(value, straight["ema"][key]), key
+    with pytest.raises(ValueError, match=r"ema_decay must be in \[0, 1\), got 1.0"):
+        TrainConfig(ema_decay=1.0)
 
 
 def test_resume_with_a_data_worker_repeats_the_uninterrupted_run(tmp_path):
