@@ -368,12 +368,11 @@ class CombinedGeoEncodingLookup:
 
     def __call__(self, disp: Tensor, coords: Tensor) -> Tensor:
         _check_tensors(disp=disp, coords=coords)
-        B, _, H, W = disp.shape if disp.dim() == 4 else (None, None, None, None)
-        if disp.dim() != 4 or tuple(coords.shape) != (B, H, W, 1):
+        if disp.dim() != 4 or tuple(coords.shape) != (disp.shape[0], *disp.shape[2:], 1):
             raise ValueError(f"disp must be [B, 1, H, W] and coords [B, H, W, 1], got {tuple(disp.shape)} and "
                              f"{tuple(coords.shape)}")
         # the correlation's column coords - disp, as the disparity x - corr_disparity that the kernel reads
-        columns = torch.arange(W, dtype=disp.dtype, device=disp.device)
+        columns = torch.arange(disp.shape[-1], dtype=disp.dtype, device=disp.device)
         corr_disparity = disp + (columns - coords.to(disp.dtype).permute(0, 3, 1, 2))
         return volume_pyramid_lookup(self.geo_volume_pyramid, disp, self.radius, corr_pyramid=self.init_corr_pyramid,
                                      corr_disparity=corr_disparity).float()

@@ -309,16 +309,18 @@ class WeightAverage:
         self.model = copy.deepcopy(model)
         self.model.requires_grad_(False)
         self.model.eval()
+        # load_state_dict copies in place, so these pairs hold across a resume
+        averages, current = self.model.state_dict(keep_vars=True), model.state_dict(keep_vars=True)
+        pairs = [(averages[k].data, current[k].data) for k in averages]
+        self._floating = [list(side) for side in zip(*[p for p in pairs if p[0].is_floating_point()])]
+        self._counts = [p for p in pairs if not p[0].is_floating_point()]
 
     @torch.no_grad()
-    def update(self, model):
-        averages, current = self.model.state_dict(keep_vars=True), model.state_dict(keep_vars=True)
-        floating = [key for key, value in averages.items() if value.is_floating_point()]
-        torch._foreach_lerp_([averages[k].data for k in floating], [current[k].data for k in floating],
-                             1 - self.decay)
-        for key, value in averages.items():
-            if not value.is_floating_point():
-                value.data.copy_(current[key].data)
+    def update(self):
+        """One step of the average, after an optimizer step of the model it was built from."""
+        torch._foreach_lerp_(*self._floating, 1 - self.decay)
+        for average, value in self._counts:
+            average.copy_(value)
 
 
 def train(config):
@@ -490,7 +492,7 @@ def _train(config, stop):
                               config.max_disp, amp, lr=learning_rate(config, step), grad_clip=config.grad_clip)
             step += 1
             if average is not None:
-                average.update(model)
+                average.update()
             window_loss = window_loss + loss  # summed on the device: no sync per step
             window_steps += 1
             logger.step_done()

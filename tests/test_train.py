@@ -75,7 +75,7 @@ def test_the_weight_average_follows_each_step_and_resumes_bitwise(tmp_path):
         model[0].weight.add_(1.0)
     model.train()
     model(torch.randn(4, 3))  # moves BatchNorm's statistics and its step count
-    average.update(model)
+    average.update()
     now = model.state_dict()
     for key, value in average.model.state_dict().items():
         want = 0.75 * before[key] + 0.25 * now[key] if value.is_floating_point() else now[key]
