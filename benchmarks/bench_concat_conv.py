@@ -4,6 +4,7 @@ at MSDC-Net's stem shape and GwcNet's concat branch, in float32 and bfloat16.
 
     python benchmarks/bench_concat_conv.py --json concat_conv.json              # on a GPU
     python benchmarks/bench_concat_conv.py --device cpu --small --dtypes float32
+    python benchmarks/bench_concat_conv.py --profile     # and each path's kernels, by GPU time
 """
 import argparse
 import json
@@ -14,7 +15,7 @@ import torch.nn.functional as F
 
 import msdc_ext
 from msdc_ext.arguments import POSITIVE_INT
-from msdc_ext.benchmark import median_call_ms
+from msdc_ext.benchmark import median_call_ms, synchronize, top_kernels
 
 # name: (B, C, H, W, F, D): features [B, C, H, W] at 1/4 resolution, F output channels, D = max_disp / 4
 SHAPES = {"msdcnet B8 C32 D48 64x128 F32": (8, 32, 64, 128, 32, 48),
@@ -33,7 +34,7 @@ def _peak_mb(fn, device):
     return (torch.cuda.max_memory_allocated(device) - base) / 2**20
 
 
-def measure(name, shape, dtype, device, repeats):
+def measure(name, shape, dtype, device, repeats, profiled=False):
     B, C, H, W, Fo, D = shape
     left = torch.randn(B, C, H, W, device=device, dtype=dtype, requires_grad=True)
     right = torch.randn_like(left, requires_grad=True)
@@ -54,6 +55,12 @@ def measure(name, shape, dtype, device, repeats):
         rows.append({"shape": name, "dtype": str(dtype).split(".")[-1], "path": path, "fwd_ms": forward_ms,
                      "fwd_bwd_ms": both_ms, "peak_extra_mb": peak, "fwd_tflops": flops / forward_ms / 1e9,
                      "fwd_bwd_tflops": 3 * flops / both_ms / 1e9})
+        if profiled:  # the kernels of 4 forward + backward calls
+            with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
+                for _ in range(4):
+                    forward_backward()
+                synchronize(device)
+            rows[-1]["top_kernels_4_calls"] = top_kernels(prof, 12)
     rows[0]["speedup_fwd_bwd"] = rows[1]["fwd_bwd_ms"] / rows[0]["fwd_bwd_ms"]
     if rows[0]["peak_extra_mb"] is not None:
         rows[0]["memory_ratio"] = rows[0]["peak_extra_mb"] / rows[1]["peak_extra_mb"]
@@ -66,8 +73,11 @@ def main():
     parser.add_argument("--dtypes", nargs="*", default=["bfloat16", "float32"])
     parser.add_argument("--repeats", type=POSITIVE_INT, default=20)
     parser.add_argument("--small", action="store_true", help="one small shape (a CPU check)")
+    parser.add_argument("--profile", action="store_true", help="each path's kernels by GPU time (CUDA only)")
     parser.add_argument("--json")
     args = parser.parse_args()
+    if args.profile and args.device == "cpu":
+        parser.error("--profile lists CUDA kernels: it needs --device cuda")
     device = torch.device(args.device)
     torch.backends.cudnn.benchmark = True
     env = {"device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
@@ -77,11 +87,13 @@ def main():
     print(f"{'shape':<38}{'dtype':<10}{'path':<24}{'fwd ms':>9}{'f+b ms':>9}{'f+b TF/s':>10}{'peak MB':>9}")
     for dtype in args.dtypes:
         for name, shape in (SMALL if args.small else SHAPES).items():
-            for row in measure(name, shape, getattr(torch, dtype), device, args.repeats):
+            for row in measure(name, shape, getattr(torch, dtype), device, args.repeats, args.profile):
                 rows.append(row)
                 peak = "-" if row["peak_extra_mb"] is None else f"{row['peak_extra_mb']:.0f}"
                 print(f"{row['shape']:<38}{row['dtype']:<10}{row['path']:<24}{row['fwd_ms']:>9.3f}"
                       f"{row['fwd_bwd_ms']:>9.3f}{row['fwd_bwd_tflops']:>10.1f}{peak:>9}", flush=True)
+                for kernel in row.get("top_kernels_4_calls", []):
+                    print(f"    {kernel['ms'] / 4:8.3f} ms/call {kernel['launches'] // 4:3d}x  {kernel['kernel'][:96]}")
             if args.json:
                 with open(args.json, "w") as f:
                     json.dump({"env": env, "results": rows}, f, indent=1)

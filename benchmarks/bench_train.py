@@ -17,23 +17,7 @@ import time
 
 import torch
 
-from msdc_ext.benchmark import op_share, step_arguments, train_step_throughput
-
-# (name, what it is, train_step_throughput's options); e-j each change one thing against (d)
-FASTEST = dict(ops_impl="ext", amp="bf16", compile=True)
-CONFIGS = [("a", "reference ops, fp32", dict(ops_impl="reference", amp="none")),
-           ("b", "ext ops, fp32", dict(ops_impl="ext", amp="none")),
-           ("c", "ext ops, bf16", dict(ops_impl="ext", amp="bf16")),
-           ("d", "ext ops, bf16, torch.compile", FASTEST),
-           ("e", "(d) + fused stem", dict(FASTEST, fused_stem=True)),
-           ("f", "(d) + channels_last_3d", dict(FASTEST, channels_last=True)),
-           ("g", "(d) + fused Adam", dict(FASTEST, fused_adam=True)),
-           ("h", "(d), max-autotune without CUDA graphs", dict(FASTEST, compile_mode="max-autotune-no-cudagraphs")),
-           ("i", "(d), reduce-overhead (CUDA graphs)", dict(FASTEST, compile_mode="reduce-overhead")),
-           ("j", "(d) at twice the batch", dict(FASTEST, batch_scale=2)),
-           ("k", "(d) + (e) + (f) + (g)", dict(FASTEST, fused_stem=True, channels_last=True, fused_adam=True)),
-           ("l", "(k), reduce-overhead (CUDA graphs)", dict(FASTEST, fused_stem=True, channels_last=True,
-                                                          fused_adam=True, compile_mode="reduce-overhead"))]
+from msdc_ext.benchmark import STEP_CONFIGS, op_share, step_arguments, train_step_throughput
 
 
 def main():
@@ -56,7 +40,7 @@ def main():
 
     print("# " + ", ".join(f"{k}={v}" for k, v in env.items()), flush=True)
     print(f"{'cfg':<4}{'what':<42}{'batch':>6}{'ms/step':>9}{'samples/s':>11}{'peak GB':>9}")
-    for name, label, options in CONFIGS:
+    for name, label, options in STEP_CONFIGS:
         if name not in args.configs:
             continue
         options = dict(options)

@@ -1,19 +1,20 @@
 """Where one MSDC-Net training step goes: the paper model at B8, 256x512, D192, bf16 by default.
 
-For each path (eager, and torch.compile of the model) it profiles a few steps with
-torch.profiler and sums the GPU kernel time by layer kind: 2D conv, 3D conv, 3D transposed conv,
+For each of bench_train.py's configurations asked for (default: (d), the compiled model, and (k), (d) with
+the fused stem, channels_last_3d and fused Adam) it profiles two steps with torch.profiler, lists the
+kernels that take the most time, and sums the GPU kernel time by layer kind: 2D conv, 3D conv, 3D transposed conv,
 BN/ReLU and the residual adds, the fused msdc_ext ops, the optimizer, and the rest. A kernel is
 charged to the nearest enclosing operator that names a kind; Inductor's fused Triton kernels
 (BN, ReLU, adds) count as BN/ReLU. It also reports the step time, the model's TFLOP/s by
 torch.utils.flop_counter and the peak memory.
 
 Then, for every distinct 3D conv of the model, the conv alone (forward, and forward + backward)
-against a bf16 matrix product of the same implicit-GEMM size (M = output positions, N = output
-channels, K = input channels x 27), timed with torch.matmul in the same run: the card's
-practical ceiling for that layer.
+in the default and the channels_last_3d layout, against a bf16 matrix product of the same implicit-GEMM
+size (M = output positions, N = output channels, K = input channels x 27), timed with torch.matmul in the
+same run: the card's practical ceiling for that layer.
 
-    python benchmarks/profile_step.py --json $OUT/profile.json           # on a GPU
-    python benchmarks/profile_step.py --small --device cpu --paths eager  # the logic, on a CPU
+    python benchmarks/profile_step.py --json $OUT/profile.json            # configs d and k, on a GPU
+    python benchmarks/profile_step.py --small --device cpu --configs b    # the logic, on a CPU
 """
 import argparse
 import collections
@@ -28,7 +29,15 @@ from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
 from msdc_ext.arguments import POSITIVE_INT
-from msdc_ext.benchmark import median_call_ms, step_arguments, synchronize, timed_runs
+from msdc_ext.benchmark import (
+    STEP_CONFIGS,
+    median_call_ms,
+    step_arguments,
+    synchronize,
+    timed_runs,
+    top_kernels,
+    training_step,
+)
 from msdc_ext.models import MSDCNet, msdcnet_small
 from msdc_ext.train import train_step
 
@@ -89,16 +98,9 @@ def step_flops(model, left, right, max_disp, amp):
     return counter.get_total_flops()
 
 
-def profile_path(name, model, device, batch, height, width, max_disp, amp, steps, warmup):
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
-    forward = torch.compile(model) if name == "compiled" else model
-    left = torch.rand(batch, 3, height, width, device=device)
-    right = torch.rand(batch, 3, height, width, device=device)
-    gt = torch.rand(batch, height, width, device=device) * (max_disp - 1)
-
-    def step():
-        train_step(forward, model.parameters(), optimizer, None, left, right, gt, None, max_disp, amp)
-
+def profile_config(name, options, device, batch, height, width, max_disp, steps, warmup, small):
+    """One of STEP_CONFIGS' training steps: its time, and the GPU time of two profiled steps by layer kind."""
+    _, step = training_step(device, batch, height, width, max_disp, small=small, **options)
     started = time.perf_counter()
     step()  # the first step compiles
     synchronize(device)
@@ -110,10 +112,11 @@ def profile_path(name, model, device, batch, height, width, max_disp, amp, steps
             step()
         synchronize(device)
     by_kind = {kind: ms / 2 for kind, ms in kernel_time_by_kind(prof, device.type).items()}
-    result = {"path": name, "step_ms": 1e3 * statistics.median(times), "warmup_s": warmup_s,
+    result = {"config": name, "options": options, "step_ms": 1e3 * statistics.median(times), "warmup_s": warmup_s,
               "kernel_ms_by_kind": by_kind, "kernel_ms_total": sum(by_kind.values())}
     if device.type == "cuda":
         result["peak_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
+        result["top_kernels_2_steps"] = top_kernels(prof, 25)
     return result
 
 
@@ -159,10 +162,14 @@ def _time_conv3d(module, kind, in_shape, c_in, c_out, stride, out_shape, dtype, 
     b = torch.randn(K, N, device=device, dtype=dtype)
     forward_ms = median_call_ms(conv, device, repeats)
     both_ms = median_call_ms(lambda: torch.autograd.grad(conv(), (x, weight), grad), device, repeats)
+    x, weight, grad = (t.to(memory_format=torch.channels_last_3d) for t in (x.detach(), weight.detach(), grad))
+    x.requires_grad_(), weight.requires_grad_()
+    channels_last_ms = median_call_ms(lambda: torch.autograd.grad(conv(), (x, weight), grad), device, repeats)
     gemm_ms = median_call_ms(lambda: a @ b, device, repeats)
     return {"kind": kind, "input": list(in_shape), "output": list(out_shape), "gemm_mnk": [M, N, K],
             "forward_ms": forward_ms, "forward_tflops": flops / forward_ms / 1e9,
             "fwd_bwd_ms": both_ms, "fwd_bwd_tflops": 3 * flops / both_ms / 1e9,
+            "fwd_bwd_channels_last_ms": channels_last_ms,
             "gemm_ms": gemm_ms, "gemm_tflops": flops / gemm_ms / 1e9,
             "forward_over_gemm": forward_ms / gemm_ms, "fwd_bwd_over_3_gemms": both_ms / (3 * gemm_ms)}
 
@@ -170,8 +177,7 @@ def _time_conv3d(module, kind, in_shape, c_in, c_out, stride, out_shape, dtype, 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     step_arguments(parser)
-    parser.add_argument("--amp", default="bf16", choices=["bf16", "none"])
-    parser.add_argument("--paths", nargs="*", default=["eager", "compiled"], choices=["eager", "compiled"])
+    parser.add_argument("--configs", default="dk", help="which of bench_train.py's configs a-l to profile (not j)")
     parser.add_argument("--warmup", type=POSITIVE_INT, default=3, help="untimed steps first (at least 1: it compiles)")
     parser.add_argument("--repeats", type=POSITIVE_INT, default=20, help="timed runs of each 3D conv and GEMM")
     parser.add_argument("--small", action="store_true", help="the small test network at 64x128, D32 (CPU check)")
@@ -187,10 +193,15 @@ def main():
         torch.manual_seed(0)
         return (msdcnet_small if args.small else MSDCNet)(max_disp=max_disp).to(device).train()
 
+    configs = [(name, label, options) for name, label, options in STEP_CONFIGS if name in args.configs]
+    if not configs or "j" in args.configs:
+        parser.error(f"--configs must name some of {''.join(n for n, *_ in STEP_CONFIGS if n != 'j')}, "
+                     f"got {args.configs!r}")
+    amp = configs[0][2]["amp"]  # the FLOP count and the conv timings use the first config's precision
     env = {"device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
            "torch": torch.__version__, "cuda": torch.version.cuda, "date": time.strftime("%Y-%m-%d"),
-           "batch": args.batch, "size": [args.height, args.width], "max_disp": max_disp, "amp": args.amp}
-    report = {"env": env, "paths": [], "conv3d": []}
+           "batch": args.batch, "size": [args.height, args.width], "max_disp": max_disp}
+    report = {"env": env, "configs": [], "conv3d": []}
 
     def save():
         if args.json:
@@ -199,26 +210,31 @@ def main():
 
     left = torch.rand(args.batch, 3, args.height, args.width, device=device)
     right = torch.rand_like(left)
-    report["flops_per_step"] = step_flops(new_model(), left, right, max_disp, args.amp)
+    report["flops_per_step"] = step_flops(new_model(), left, right, max_disp, amp)
     print(f"# {env}\n# model FLOP per step (fwd + bwd): {report['flops_per_step'] / 1e12:.3f} T", flush=True)
-    for path in args.paths:
-        row = profile_path(path, new_model(), device, args.batch, args.height, args.width, max_disp, args.amp,
-                           args.steps, args.warmup)
+    for name, label, options in configs:
+        row = profile_config(name, options, device, args.batch, args.height, args.width, max_disp, args.steps,
+                             args.warmup, args.small)
+        row["label"] = label
         row["model_tflops"] = report["flops_per_step"] / row["step_ms"] / 1e9
-        report["paths"].append(row)
+        report["configs"].append(row)
         save()
         shares = ", ".join(f"{k} {v:.1f}" for k, v in row["kernel_ms_by_kind"].items())
-        print(f"{path}: {row['step_ms']:.1f} ms/step, {row['model_tflops']:.1f} TFLOP/s, "
-              f"peak {row.get('peak_memory_gb', float('nan')):.2f} GB; kernel ms: {shares} "
-              f"(sum {row['kernel_ms_total']:.1f})", flush=True)
-    dtype = torch.bfloat16 if args.amp == "bf16" else torch.float32
+        print(f"({name}) {label}: {row['step_ms']:.1f} ms/step, {row['model_tflops']:.1f} TFLOP/s, "
+              f"peak {row.get('peak_memory_gb', float('nan')):.2f} GB, compile {row['warmup_s']:.0f} s; "
+              f"kernel ms: {shares} (sum {row['kernel_ms_total']:.1f})", flush=True)
+        for kernel in row.get("top_kernels_2_steps", []):
+            print(f"    {kernel['ms'] / 2:8.2f} ms/step {kernel['launches'] // 2:5d}x  {kernel['kernel'][:110]}")
+    dtype = torch.bfloat16 if amp == "bf16" else torch.float32
     report["conv3d"] = conv3d_against_gemm(new_model().to(dtype), left.to(dtype), right.to(dtype), dtype,
                                            args.repeats)
     save()
-    print(f"{'kind':<16}{'input':<28}{'fwd ms':>8}{'fwd TF/s':>9}{'f+b ms':>8}{'f+b TF/s':>9}{'GEMM TF/s':>10}")
+    print(f"{'kind':<16}{'input':<28}{'fwd ms':>8}{'fwd TF/s':>9}{'f+b ms':>8}{'f+b TF/s':>9}{'f+b CL ms':>10}"
+          f"{'GEMM TF/s':>10}")
     for r in report["conv3d"]:
         print(f"{r['kind']:<16}{str(r['input']):<28}{r['forward_ms']:>8.3f}{r['forward_tflops']:>9.1f}"
-              f"{r['fwd_bwd_ms']:>8.3f}{r['fwd_bwd_tflops']:>9.1f}{r['gemm_tflops']:>10.1f}")
+              f"{r['fwd_bwd_ms']:>8.3f}{r['fwd_bwd_tflops']:>9.1f}{r['fwd_bwd_channels_last_ms']:>10.3f}"
+              f"{r['gemm_tflops']:>10.1f}")
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@
 - `inference_latency`: one B=1 prediction at a given size, eager in fp32 or bf16, compiled, or
   replayed from a captured CUDA graph.
 """
+import collections
 import statistics
 import time
 
@@ -18,8 +19,9 @@ from .models import MSDCNet, msdcnet_small, pad_to_multiple
 from .runtime import autocast
 from .train import train_step
 
-__all__ = ["train_step_throughput", "op_share", "inference_latency", "INFERENCE_PATHS", "timed_runs", "median_call_ms",
-           "step_arguments", "synchronize"]
+__all__ = ["STEP_CONFIGS", "training_step",
+           "train_step_throughput", "op_share", "inference_latency", "INFERENCE_PATHS", "timed_runs", "median_call_ms",
+           "step_arguments", "synchronize", "top_kernels"]
 
 
 def synchronize(device):
@@ -60,6 +62,16 @@ def median_call_ms(fn, device, repeats):
     return statistics.median(begin.elapsed_time(end) for begin, end in events)
 
 
+def top_kernels(prof, count):
+    """The `count` GPU kernels that take the most time in a torch.profiler profile: name, ms, launches."""
+    totals, launches = collections.Counter(), collections.Counter()
+    for event in prof.events():
+        for kernel in getattr(event, "kernels", None) or []:
+            totals[kernel.name] += kernel.duration / 1e3
+            launches[kernel.name] += 1
+    return [{"kernel": name[:160], "ms": ms, "launches": launches[name]} for name, ms in totals.most_common(count)]
+
+
 def step_arguments(parser, steps=10):
     """The options every training-step benchmark takes: device, batch, size, timed steps."""
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -69,16 +81,35 @@ def step_arguments(parser, steps=10):
     parser.add_argument("--steps", type=POSITIVE_INT, default=steps, help="timed steps")
 
 
-def train_step_throughput(device, batch=8, height=256, width=512, max_disp=192, ops_impl="ext", amp="none",
-                          compile=False, steps=10, warmup=3, small=False, progress=None, fused_stem=False,
-                          channels_last=False, fused_adam=False, compile_mode=None):
-    """Median samples/s and peak memory (GB, CUDA only) of one training step, the one `train` runs
-    (`msdc_ext.train.train_step`). `amp` is a resolved mode; `progress` is called after each step.
-    The candidates for a faster step: `fused_stem` (the stem's first conv without the volume),
-    `channels_last` (the 3D module's weights in channels_last_3d), `fused_adam` (Adam's fused
-    kernel) and `compile_mode` (torch.compile's mode, e.g. "reduce-overhead" for CUDA graphs)."""
+# The training-step configurations that bench_train.py times and profile_step.py profiles:
+# (name, what it is, train_step_throughput's options); e-j each change one thing against (d)
+FASTEST = dict(ops_impl="ext", amp="bf16", compile=True)
+STEP_CONFIGS = [("a", "reference ops, fp32", dict(ops_impl="reference", amp="none")),
+                ("b", "ext ops, fp32", dict(ops_impl="ext", amp="none")),
+                ("c", "ext ops, bf16", dict(ops_impl="ext", amp="bf16")),
+                ("d", "ext ops, bf16, torch.compile", FASTEST),
+                ("e", "(d) + fused stem", dict(FASTEST, fused_stem=True)),
+                ("f", "(d) + channels_last_3d", dict(FASTEST, channels_last=True)),
+                ("g", "(d) + fused Adam", dict(FASTEST, fused_adam=True)),
+                ("h", "(d), max-autotune without CUDA graphs",
+                 dict(FASTEST, compile_mode="max-autotune-no-cudagraphs")),
+                ("i", "(d), reduce-overhead (CUDA graphs)", dict(FASTEST, compile_mode="reduce-overhead")),
+                ("j", "(d) at twice the batch", dict(FASTEST, batch_scale=2)),
+                ("k", "(d) + (e) + (f) + (g)", dict(FASTEST, fused_stem=True, channels_last=True, fused_adam=True)),
+                ("l", "(k), reduce-overhead (CUDA graphs)", dict(FASTEST, fused_stem=True, channels_last=True,
+                                                               fused_adam=True, compile_mode="reduce-overhead"))]
+
+
+def training_step(device, batch=8, height=256, width=512, max_disp=192, ops_impl="ext", amp="none", compile=False,
+                  small=False, fused_stem=False, channels_last=False, fused_adam=False, compile_mode=None):
+    """(model, step): a fresh network and a closure that runs one training step on fixed random images, the
+    step `train` runs (`msdc_ext.train.train_step`). `amp` is a resolved mode. The candidates for a faster step:
+    `fused_stem` (the stem's first conv without the volume), `channels_last` (the 3D module's weights in
+    channels_last_3d), `fused_adam` (Adam's fused kernel) and `compile_mode` (torch.compile's mode, e.g.
+    "reduce-overhead" for CUDA graphs)."""
     device = torch.device(device)
     torch.backends.cudnn.benchmark = True
+    torch.manual_seed(0)
     model = (msdcnet_small if small else MSDCNet)(max_disp=max_disp, ops=ops_impl, fused_stem=fused_stem)
     model = model.to(device).train()
     if channels_last:
@@ -93,13 +124,29 @@ def train_step_throughput(device, batch=8, height=256, width=512, max_disp=192, 
 
     def step():
         train_step(forward, model.parameters(), optimizer, scaler, left, right, gt, None, max_disp, amp)
+
+    return model, step
+
+
+def train_step_throughput(device, batch=8, height=256, width=512, max_disp=192, steps=10, warmup=3, progress=None,
+                          **options):
+    """Median samples/s and peak memory (GB, CUDA only) of one `training_step` (its options), timed after
+    warm-up; `progress` is called after each step."""
+    device = torch.device(device)
+    _, step = training_step(device, batch, height, width, max_disp, **options)
+
+    def run():
+        step()
         if progress is not None:
             progress()
 
-    times = timed_runs(step, device, steps, warmup)
-    result = {"ops": ops_impl, "amp": amp, "compile": compile, "compile_mode": compile_mode, "fused_stem": fused_stem,
-              "channels_last": channels_last, "fused_adam": fused_adam, "batch": batch, "size": [height, width],
-              "step_ms": 1e3 * statistics.median(times), "samples_per_s": batch / statistics.median(times)}
+    times = timed_runs(run, device, steps, warmup)
+    result = {option: options.get(option, default) for option, default in (
+        ("ops_impl", "ext"), ("amp", "none"), ("compile", False), ("compile_mode", None), ("fused_stem", False),
+        ("channels_last", False), ("fused_adam", False))}
+    result["ops"] = result.pop("ops_impl")
+    result.update(batch=batch, size=[height, width], step_ms=1e3 * statistics.median(times),
+                  samples_per_s=batch / statistics.median(times))
     if device.type == "cuda":
         result["peak_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
     return result

@@ -286,8 +286,8 @@ def bench(args):
     try:
         for ops_impl, amp in configs:
             row = train_step_throughput(device, sizes["batch"], sizes["height"], sizes["width"], sizes["max_disp"],
-                                        ops_impl, amp, steps=sizes["steps"], warmup=sizes["warmup"], small=args.small,
-                                        progress=bar.update if bar is not None else None)
+                                        steps=sizes["steps"], warmup=sizes["warmup"], ops_impl=ops_impl, amp=amp,
+                                        small=args.small, progress=bar.update if bar is not None else None)
             print(json.dumps(row), flush=True)
     finally:
         if bar is not None:
