@@ -34,20 +34,28 @@ def _peak_mb(fn, device):
     return (torch.cuda.max_memory_allocated(device) - base) / 2**20
 
 
-def measure(name, shape, dtype, device, repeats, profiled=False):
+def inputs(shape, dtype, device):
     B, C, H, W, Fo, D = shape
     left = torch.randn(B, C, H, W, device=device, dtype=dtype, requires_grad=True)
     right = torch.randn_like(left, requires_grad=True)
     weight = (0.05 * torch.randn(Fo, 2 * C, 3, 3, 3, device=device, dtype=dtype)).requires_grad_(True)
-    flops = 2 * Fo * 2 * C * 27 * D * H * W * B
     grad = torch.randn(B, Fo, D, H, W, device=device, dtype=dtype)
-    paths = {"concat_volume_conv3d": lambda: msdc_ext.concat_volume_conv3d(left, right, weight, D),
-             "cost_volume + conv3d": lambda: F.conv3d(msdc_ext.cost_volume(left, right, D), weight, padding=1)}
-    rows = []
-    for path, forward in paths.items():
-        def forward_backward(forward=forward):
-            return torch.autograd.grad(forward(), (left, right, weight), grad)
+    return left, right, weight, grad
 
+
+def paths(left, right, weight, grad, D):
+    """{path: (forward, forward + backward)}: the fused op, and the volume + conv3d it replaces."""
+    forwards = {"concat_volume_conv3d": lambda: msdc_ext.concat_volume_conv3d(left, right, weight, D),
+                "cost_volume + conv3d": lambda: F.conv3d(msdc_ext.cost_volume(left, right, D), weight, padding=1)}
+    return {path: (forward, lambda forward=forward: torch.autograd.grad(forward(), (left, right, weight), grad))
+            for path, forward in forwards.items()}
+
+
+def measure(name, shape, dtype, device, repeats):
+    B, C, H, W, Fo, D = shape
+    flops = 2 * Fo * 2 * C * 27 * D * H * W * B
+    rows = []
+    for path, (forward, forward_backward) in paths(*inputs(shape, dtype, device), D).items():
         with torch.no_grad():
             forward_ms = median_call_ms(forward, device, repeats)
         both_ms = median_call_ms(forward_backward, device, repeats)
@@ -55,16 +63,25 @@ def measure(name, shape, dtype, device, repeats, profiled=False):
         rows.append({"shape": name, "dtype": str(dtype).split(".")[-1], "path": path, "fwd_ms": forward_ms,
                      "fwd_bwd_ms": both_ms, "peak_extra_mb": peak, "fwd_tflops": flops / forward_ms / 1e9,
                      "fwd_bwd_tflops": 3 * flops / both_ms / 1e9})
-        if profiled:  # the kernels of 4 forward + backward calls
-            with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
-                for _ in range(4):
-                    forward_backward()
-                synchronize(device)
-            rows[-1]["top_kernels_4_calls"] = top_kernels(prof, 12)
     rows[0]["speedup_fwd_bwd"] = rows[1]["fwd_bwd_ms"] / rows[0]["fwd_bwd_ms"]
     if rows[0]["peak_extra_mb"] is not None:
         rows[0]["memory_ratio"] = rows[0]["peak_extra_mb"] / rows[1]["peak_extra_mb"]
     return rows
+
+
+def kernels(shape, dtype, device):
+    """{path: the kernels of 4 forward + backward calls, by GPU time}, after 2 untimed calls."""
+    activities = [torch.profiler.ProfilerActivity.CPU, torch.profiler.ProfilerActivity.CUDA]
+    found = {}
+    for path, (_, forward_backward) in paths(*inputs(shape, dtype, device), shape[5]).items():
+        for _ in range(2):
+            forward_backward()
+        with torch.profiler.profile(activities=activities) as prof:
+            for _ in range(4):
+                forward_backward()
+            synchronize(device)
+        found[path] = top_kernels(prof, 12)
+    return found
 
 
 def main():
@@ -83,20 +100,33 @@ def main():
     env = {"device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
            "torch": torch.__version__, "cuda": torch.version.cuda, "date": time.strftime("%Y-%m-%d")}
     rows = []
+
+    def save(rows):
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump({"env": env, "results": rows}, f, indent=1)
+
     print(f"# {env}")
     print(f"{'shape':<38}{'dtype':<10}{'path':<24}{'fwd ms':>9}{'f+b ms':>9}{'f+b TF/s':>10}{'peak MB':>9}")
     for dtype in args.dtypes:
         for name, shape in (SMALL if args.small else SHAPES).items():
-            for row in measure(name, shape, getattr(torch, dtype), device, args.repeats, args.profile):
+            for row in measure(name, shape, getattr(torch, dtype), device, args.repeats):
                 rows.append(row)
                 peak = "-" if row["peak_extra_mb"] is None else f"{row['peak_extra_mb']:.0f}"
                 print(f"{row['shape']:<38}{row['dtype']:<10}{row['path']:<24}{row['fwd_ms']:>9.3f}"
                       f"{row['fwd_bwd_ms']:>9.3f}{row['fwd_bwd_tflops']:>10.1f}{peak:>9}", flush=True)
-                for kernel in row.get("top_kernels_4_calls", []):
-                    print(f"    {kernel['ms'] / 4:8.3f} ms/call {kernel['launches'] // 4:3d}x  {kernel['kernel'][:96]}")
-            if args.json:
-                with open(args.json, "w") as f:
-                    json.dump({"env": env, "results": rows}, f, indent=1)
+            save(rows)
+    if args.profile:  # after every timing: the profiler slows the calls that follow it
+        for dtype in args.dtypes:
+            for name, shape in SHAPES.items():
+                for path, found in kernels(shape, getattr(torch, dtype), device).items():
+                    for row in rows:
+                        if (row["shape"], row["dtype"], row["path"]) == (name, dtype, path):
+                            row["top_kernels_4_calls"] = found
+                    print(f"# {name} {dtype} {path}: kernels of one forward + backward")
+                    for kernel in found:
+                        print(f"    {kernel['ms'] / 4:8.3f} ms {kernel['launches'] // 4:3d}x  {kernel['kernel'][:100]}")
+        save(rows)
 
 
 if __name__ == "__main__":

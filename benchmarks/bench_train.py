@@ -4,7 +4,7 @@ D=192 by default) for
   (d) ext ops, bf16, torch.compile of the model (the fastest path so far);
   (e)-(j) one change each against (d): the fused stem (concat_volume_conv3d), channels_last_3d in the 3D
   module, fused Adam, Inductor's max-autotune, CUDA graphs (reduce-overhead), twice the batch;
-  (k) (e), (f) and (g) together, and (l) that with CUDA graphs;
+  (k) (e), (f) and (g) together, (l) that with CUDA graphs, and (m) (k) with the 2D module in channels_last;
 plus the forward+backward time of the cost volume and the disparity head alone, to give their
 share of a step. The JSON is rewritten after every row, so a run cut short keeps what it measured.
 
@@ -23,7 +23,7 @@ from msdc_ext.benchmark import STEP_CONFIGS, op_share, step_arguments, train_ste
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     step_arguments(parser)
-    parser.add_argument("--configs", default="abcdefghijkl", help="which of the configs a-l to run")
+    parser.add_argument("--configs", default="abcdefghijklm", help="which of the configs a-m to run")
     parser.add_argument("--small", action="store_true", help="the small model (a CPU smoke run)")
     parser.add_argument("--json")
     args = parser.parse_args()

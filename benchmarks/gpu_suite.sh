@@ -125,7 +125,7 @@ for step in $steps; do
         echo "-- $step $name rc=$tree_rc"; tail -12 "$LOG_DIR/${step}_$name.log"
       done ;;
     bench-train)  # TRAIN_CONFIGS: which of bench_train.py's configs (default all)
-      timeout $(budget ${TRAIN_BENCH_SECONDS:-300}) python benchmarks/bench_train.py --configs "${TRAIN_CONFIGS:-abcdefghijkl}" \
+      timeout $(budget ${TRAIN_BENCH_SECONDS:-300}) python benchmarks/bench_train.py --configs "${TRAIN_CONFIGS:-abcdefghijklm}" \
         --json "$OUT/train_cuda.json" 2>&1
       rc=$? ;;
     bench-data)

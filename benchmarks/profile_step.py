@@ -177,7 +177,7 @@ def _time_conv3d(module, kind, in_shape, c_in, c_out, stride, out_shape, dtype, 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     step_arguments(parser)
-    parser.add_argument("--configs", default="dk", help="which of bench_train.py's configs a-l to profile (not j)")
+    parser.add_argument("--configs", default="dk", help="which of bench_train.py's configs a-m to profile (not j)")
     parser.add_argument("--warmup", type=POSITIVE_INT, default=3, help="untimed steps first (at least 1: it compiles)")
     parser.add_argument("--repeats", type=POSITIVE_INT, default=20, help="timed runs of each 3D conv and GEMM")
     parser.add_argument("--small", action="store_true", help="the small test network at 64x128, D32 (CPU check)")

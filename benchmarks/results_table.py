@@ -30,7 +30,7 @@ HOW_TO = """\
 python benchmarks/bench_ops.py --device cpu --json cpu_ops.json   # every op on the CPU, against its PyTorch paths
 bash benchmarks/gpu_suite.sh build test bench sanitize            # on a GPU machine; bench_ops.py JSON under $OUT
 bash benchmarks/gpu_suite.sh build timing                         # gwc_volume's time split (bench_gwc_timing.py)
-python benchmarks/bench_train.py --json train.json                # the MSDC-Net training step, configs a-l
+python benchmarks/bench_train.py --json train.json                # the MSDC-Net training step, configs a-m
 python benchmarks/bench_synthetic.py --workers 0 2                # the synthetic training stream, pairs/s
 python -m msdc_ext eval --shift-test                              # the weights' sub-pixel bias
 python -m msdc_ext ablation --width compact --time-limit 3600 --crop 128 256 --batch-size 4 --workers 0  # Table 1

@@ -97,16 +97,19 @@ STEP_CONFIGS = [("a", "reference ops, fp32", dict(ops_impl="reference", amp="non
                 ("j", "(d) at twice the batch", dict(FASTEST, batch_scale=2)),
                 ("k", "(d) + (e) + (f) + (g)", dict(FASTEST, fused_stem=True, channels_last=True, fused_adam=True)),
                 ("l", "(k), reduce-overhead (CUDA graphs)", dict(FASTEST, fused_stem=True, channels_last=True,
-                                                               fused_adam=True, compile_mode="reduce-overhead"))]
+                                                               fused_adam=True, compile_mode="reduce-overhead")),
+                ("m", "(k) + the 2D module in channels_last", dict(FASTEST, fused_stem=True, channels_last=True,
+                                                                   fused_adam=True, channels_last_features=True))]
 
 
 def training_step(device, batch=8, height=256, width=512, max_disp=192, ops_impl="ext", amp="none", compile=False,
-                  small=False, fused_stem=False, channels_last=False, fused_adam=False, compile_mode=None):
+                  small=False, fused_stem=False, channels_last=False, fused_adam=False, compile_mode=None,
+                  channels_last_features=False):
     """(model, step): a fresh network and a closure that runs one training step on fixed random images, the
     step `train` runs (`msdc_ext.train.train_step`). `amp` is a resolved mode. The candidates for a faster step:
     `fused_stem` (the stem's first conv without the volume), `channels_last` (the 3D module's weights in
-    channels_last_3d), `fused_adam` (Adam's fused kernel) and `compile_mode` (torch.compile's mode, e.g.
-    "reduce-overhead" for CUDA graphs)."""
+    channels_last_3d), `channels_last_features` (the 2D module's in channels_last), `fused_adam` (Adam's fused
+    kernel) and `compile_mode` (torch.compile's mode, e.g. "reduce-overhead" for CUDA graphs)."""
     device = torch.device(device)
     torch.backends.cudnn.benchmark = True
     torch.manual_seed(0)
@@ -114,6 +117,8 @@ def training_step(device, batch=8, height=256, width=512, max_disp=192, ops_impl
     model = model.to(device).train()
     if channels_last:
         model.matching.to(memory_format=torch.channels_last_3d)
+    if channels_last_features:
+        model.features.to(memory_format=torch.channels_last)
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3, fused=fused_adam or None)
     forward = torch.compile(model, mode=compile_mode) if compile else model
     generator = torch.Generator(device="cpu").manual_seed(0)
@@ -143,7 +148,7 @@ def train_step_throughput(device, batch=8, height=256, width=512, max_disp=192, 
     times = timed_runs(run, device, steps, warmup)
     result = {option: options.get(option, default) for option, default in (
         ("ops_impl", "ext"), ("amp", "none"), ("compile", False), ("compile_mode", None), ("fused_stem", False),
-        ("channels_last", False), ("fused_adam", False))}
+        ("channels_last", False), ("channels_last_features", False), ("fused_adam", False))}
     result["ops"] = result.pop("ops_impl")
     result.update(batch=batch, size=[height, width], step_ms=1e3 * statistics.median(times),
                   samples_per_s=batch / statistics.median(times))

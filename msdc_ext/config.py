@@ -118,6 +118,9 @@ class TrainConfig:
     amp: str = option("auto", "mixed precision: auto is bf16 on CUDA and none on the CPU; fp16 adds a GradScaler",
                       AMP_MODES)
     compile: bool = option(False, "torch.compile the model")
+    channels_last: bool = option(True, "on CUDA, the 3D module's weights and so its activations in channels_last_3d, "
+                                 "cuDNN's own layout for 3D convs, which saves a layout transpose around each conv "
+                                 "(no effect on the CPU)")
     cudnn_benchmark: bool = option(True, "cuDNN autotuning of the convolutions")
     grad_clip: float = option(0.0, "gradient-norm clip (0: off)")
     ema_decay: float = option(0.0, "keep an exponential moving average of the weights and BatchNorm statistics, "

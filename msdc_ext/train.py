@@ -369,6 +369,8 @@ def _train(config, stop):
     np.random.seed(config.seed + rank)
     random.seed(config.seed + rank)
     model = build_model(run_config).to(device)
+    if config.channels_last and device.type == "cuda":
+        model.matching.to(memory_format=torch.channels_last_3d)
     if config.sync_bn and dist.is_initialized():
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, betas=config.betas)

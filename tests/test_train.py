@@ -493,3 +493,27 @@ def test_the_data_device_follows_the_training_device():
         gpu = torch.device("cuda", 0)
         assert training.data_device(TrainConfig(), gpu) == gpu
         assert training.data_device(TrainConfig(data_device="cpu"), gpu) == cpu
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_trains_the_3d_module_in_channels_last_and_its_files_load_anywhere(tmp_path):
+    """On CUDA the 3D module trains in channels_last_3d (unless --no-channels-last); its checkpoint, resumed
+    run and fp16 export load into a fresh, contiguous network on the CPU."""
+    seen = {}
+    for name, channels_last in (("last", True), ("contiguous", False)):
+        config = small_config(tmp_path, name, device="cuda", amp="bf16", steps=2, channels_last=channels_last,
+                              ema_decay=0.5)
+        train(config)
+        state = torch.load(tmp_path / name / "checkpoint.pt", weights_only=False)
+        conv = next(k for k, v in state["model"].items() if k.startswith("matching.") and v.dim() == 5)
+        seen[name] = state["model"][conv].is_contiguous(memory_format=torch.channels_last_3d)
+        assert state["model"][conv].is_contiguous() is not channels_last
+        train(small_config(tmp_path, name, device="cuda", amp="bf16", steps=4, channels_last=channels_last,
+                           ema_decay=0.5, resume="auto"))
+        export_weights(str(tmp_path / name / "checkpoint.pt"), str(tmp_path / f"{name}.pt"))
+        model, _ = load_checkpoint(str(tmp_path / f"{name}.pt"))
+        assert all(p.is_contiguous() for p in model.parameters())
+        left = torch.rand(1, 3, 64, 96)
+        assert torch.isfinite(predict_disparity(model, left, left, "none")).all()
+    assert seen == {"last": True, "contiguous": False}
