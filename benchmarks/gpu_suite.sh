@@ -74,10 +74,10 @@ for step in $steps; do
       [ $rc -ne 0 ] && { tail -40 "$LOG_DIR/build.log"; note "build FAILED"; break; } ;;
     test)
       # PYTEST_ARGS: e.g. "-n 6" (with pytest-xdist) for a shorter run
-      timeout $(budget 240) python -m pytest -q -rs ${PYTEST_ARGS:-} tests > "$LOG_DIR/pytest.log" 2>&1
+      timeout -k 10 $(budget 240) python -m pytest -q -rs ${PYTEST_ARGS:-} tests > "$LOG_DIR/pytest.log" 2>&1
       rc=$?; tail -15 "$LOG_DIR/pytest.log" ;;
     test-cuda)  # only the tests that touch the GPU (TEST_SELECT: a pytest -k filter)
-      timeout $(budget ${TEST_SECONDS:-200}) python -m pytest -q -rs ${PYTEST_ARGS:-} -m cuda -k "${TEST_SELECT:-}" tests \
+      timeout -k 10 $(budget ${TEST_SECONDS:-200}) python -m pytest -q -rs ${PYTEST_ARGS:-} -m cuda -k "${TEST_SELECT:-}" tests \
         > "$LOG_DIR/pytest.log" 2>&1
       rc=$?; tail -15 "$LOG_DIR/pytest.log" ;;
     sanitize)
@@ -88,7 +88,7 @@ for step in $steps; do
         tests/test_upsample_soft_argmin.py tests/test_concat_volume_conv3d.py tests/test_corr_lookup.py
         tests/test_volume_lookup.py tests/test_autocast.py"}
       for tool in ${SANITIZE_TOOLS:-memcheck racecheck}; do
-        timeout $(budget ${SANITIZE_SECONDS:-150}) compute-sanitizer --tool $tool --error-exitcode 3 python -m pytest -q -x -m cuda \
+        timeout -k 10 $(budget ${SANITIZE_SECONDS:-150}) compute-sanitizer --tool $tool --error-exitcode 3 python -m pytest -q -x -m cuda \
           -k "$select" $files > "$LOG_DIR/sanitizer_$tool.log" 2>&1
         rc=$?; tail -4 "$LOG_DIR/sanitizer_$tool.log"; note "compute-sanitizer $tool rc=$rc ($((SECONDS - start)) s)"
       done ;;
@@ -97,14 +97,14 @@ for step in $steps; do
       rc=0
       for dtype in ${BENCH_DTYPES:-float32 bfloat16}; do
         extra=$([ "$dtype" = float32 ] || echo "--no-compile --repeats 30")
-        timeout $(budget ${BENCH_SECONDS:-300}) python benchmarks/bench_ops.py --device cuda --dtype $dtype $extra ${BENCH_ARGS:-} \
+        timeout -k 10 $(budget ${BENCH_SECONDS:-300}) python benchmarks/bench_ops.py --device cuda --dtype $dtype $extra ${BENCH_ARGS:-} \
           --json "$OUT/ops_cuda_$dtype.json" 2>&1 | tee -a "$LOG_DIR/bench.log"
         rc=$((rc | $?))
       done ;;
     bench-ab)  # BENCH_ARGS as for bench (--ops ..., --dtype ...); AB_ROUNDS alternations of each base and this tree
       rc=0
       for base in $AB_BASE; do
-        timeout $(budget ${BENCH_SECONDS:-300}) python benchmarks/bench_ab.py --base "$base" --rounds ${AB_ROUNDS:-2} \
+        timeout -k 10 $(budget ${BENCH_SECONDS:-300}) python benchmarks/bench_ab.py --base "$base" --rounds ${AB_ROUNDS:-2} \
           --device cuda ${BENCH_ARGS:-} --json "$OUT/ab_$base.json" 2>&1 | tee -a "$LOG_DIR/bench_ab.log"
         rc=$((rc | PIPESTATUS[0]))
       done ;;
@@ -120,35 +120,35 @@ for step in $steps; do
                    --section Occupancy --section WarpStateStats --section MemoryWorkloadAnalysis
                    python "$PWD/benchmarks/bench_gwc_timing.py" --profile)
         fi
-        (cd "$tree" && PYTHONPATH=$PWD timeout $(budget 90) "${command[@]}") > "$LOG_DIR/${step}_$name.log" 2>&1
+        (cd "$tree" && PYTHONPATH=$PWD timeout -k 10 $(budget 90) "${command[@]}") > "$LOG_DIR/${step}_$name.log" 2>&1
         tree_rc=$?; rc=$((rc | tree_rc))
         echo "-- $step $name rc=$tree_rc"; tail -12 "$LOG_DIR/${step}_$name.log"
       done ;;
     bench-train)  # TRAIN_CONFIGS: which of bench_train.py's configs (default all)
-      timeout $(budget ${TRAIN_BENCH_SECONDS:-300}) python benchmarks/bench_train.py --configs "${TRAIN_CONFIGS:-abcdefghijklm}" \
+      timeout -k 10 $(budget ${TRAIN_BENCH_SECONDS:-300}) python benchmarks/bench_train.py --configs "${TRAIN_CONFIGS:-abcdefghijklm}" \
         --json "$OUT/train_cuda.json" 2>&1
       rc=$? ;;
     bench-data)
-      timeout $(budget 120) python benchmarks/bench_synthetic.py --workers ${WORKERS:-14} --batches 60 \
+      timeout -k 10 $(budget 120) python benchmarks/bench_synthetic.py --workers ${WORKERS:-14} --batches 60 \
         --json "$OUT/data_stream.json" 2>&1
       rc=$?
-      timeout $(budget 240) python benchmarks/bench_synthetic.py --workers --render-batches ${RENDER_BATCHES:-64 128} \
+      timeout -k 10 $(budget 240) python benchmarks/bench_synthetic.py --workers --render-batches ${RENDER_BATCHES:-64 128} \
         --draw-workers ${WORKERS:-14} --batches 20 --json "$OUT/data_stream_gpu.json" 2>&1
       rc=$((rc | $?)) ;;
     bench-concat)
-      timeout $(budget ${CONCAT_SECONDS:-200}) python benchmarks/bench_concat_conv.py --json "$OUT/concat_conv.json" 2>&1
+      timeout -k 10 $(budget ${CONCAT_SECONDS:-200}) python benchmarks/bench_concat_conv.py --json "$OUT/concat_conv.json" 2>&1
       rc=$? ;;
     bench-inference)
-      timeout $(budget ${INFERENCE_SECONDS:-150}) python -m msdc_ext bench --inference > "$OUT/inference.jsonl" 2>"$LOG_DIR/inference.log"
+      timeout -k 10 $(budget ${INFERENCE_SECONDS:-150}) python -m msdc_ext bench --inference > "$OUT/inference.jsonl" 2>"$LOG_DIR/inference.log"
       rc=$?; cat "$OUT/inference.jsonl" ;;
     summary)
       python benchmarks/summarize_gpu_run.py "$OUT"; rc=$? ;;
     profile)
-      timeout $(budget ${PROFILE_SECONDS:-240}) python benchmarks/profile_step.py ${PROFILE_ARGS:-} \
+      timeout -k 10 $(budget ${PROFILE_SECONDS:-240}) python benchmarks/profile_step.py ${PROFILE_ARGS:-} \
         --json "$OUT/profile.json" 2>&1 | grep -v "^USDT" | tee "$LOG_DIR/profile.log"
       rc=${PIPESTATUS[0]} ;;
     train)
-      TRAIN_SECONDS=$(( $(budget 1000) - 90 )) timeout $(budget 1000) bash benchmarks/gpu_train.sh 2>&1 \
+      TRAIN_SECONDS=$(( $(budget 1000) - 90 )) timeout -k 10 $(budget 1000) bash benchmarks/gpu_train.sh 2>&1 \
         | tee "$LOG_DIR/train.log" | tail -30
       rc=${PIPESTATUS[0]} ;;
     *) echo "unknown step $step"; rc=2 ;;

@@ -502,15 +502,15 @@ def test_cuda_trains_the_3d_module_in_channels_last_and_its_files_load_anywhere(
     run and fp16 export load into a fresh, contiguous network on the CPU."""
     seen = {}
     for name, channels_last in (("last", True), ("contiguous", False)):
-        config = small_config(tmp_path, name, device="cuda", amp="bf16", steps=2, channels_last=channels_last,
-                              ema_decay=0.5)
+        # the pairs from the CPU: the GPU renderer's compile would take minutes
+        config = small_config(tmp_path, name, device="cuda", data_device="cpu", amp="bf16", steps=2,
+                              channels_last=channels_last, ema_decay=0.5)
         train(config)
         state = torch.load(tmp_path / name / "checkpoint.pt", weights_only=False)
         conv = next(k for k, v in state["model"].items() if k.startswith("matching.") and v.dim() == 5)
         seen[name] = state["model"][conv].is_contiguous(memory_format=torch.channels_last_3d)
         assert state["model"][conv].is_contiguous() is not channels_last
-        train(small_config(tmp_path, name, device="cuda", amp="bf16", steps=4, channels_last=channels_last,
-                           ema_decay=0.5, resume="auto"))
+        train(dataclasses.replace(config, steps=4, resume="auto"))
         export_weights(str(tmp_path / name / "checkpoint.pt"), str(tmp_path / f"{name}.pt"))
         model, _ = load_checkpoint(str(tmp_path / f"{name}.pt"))
         assert all(p.is_contiguous() for p in model.parameters())
