@@ -6,7 +6,7 @@
 Each JSON file holds one run: {"card", "torch", "cuda", "date", "commit", "command", "note" (optional), "kind",
 "results"}. "results" is a list of rows: bench_ops.py's for kind "ops", benchmarks/accuracy.py's for "accuracy", `eval
 --shift-test`'s for "shift_test", and
-for "gwc_timing", "train_step", "op_share", "ddp", "data_stream", "concat_conv" (bench_concat_conv.py's) and
+for "gwc_timing", "train_step", "step_profile" (profile_step.py's configs), "op_share", "ddp", "data_stream", "concat_conv" (bench_concat_conv.py's) and
 "training_stability" the small rows the
 renderers below read. For kinds "ablation" and "data_ablation" it is the table.json that `python -m msdc_ext
 ablation` writes (the architecture study and the data study), rendered by that command's own
@@ -65,10 +65,10 @@ LIMITS = [
     "corr_lookup_on_the_fly trades time for memory: in bfloat16 on the H100 its forward + backward takes 6.863 ms at "
     "the training shape, against 1.671 ms for the stored pyramid built and looked up by msdc_ext, and 19.26 ms "
     "against 8.344 ms at Middlebury's, where its peak is 753 MB against 1864 MB.",
-    "concat_volume_conv3d ran the bf16 stem shape forward + backward in 5.473 ms against 5.998 ms for cost_volume + "
-    "conv3d (1.1x) in 26.3 % of its peak memory, and float32 at 4.0x in 24.2 %: its passes over the output channels "
-    "are sized against the output's bytes, so bfloat16 gets twice float32's passes, each with its own cuDNN "
-    "backward (not yet profiled).",
+    "concat_volume_conv3d at the bf16 stem shape, forward + backward: 2.358 ms against 5.392 ms for cost_volume + "
+    "conv3d on the H200 (2.3x, 26.3 % of its peak memory; float32 6.7x), where our two gather kernels take 1.45 ms "
+    "of the 2.36 at about a tenth of the card's bandwidth, the pass count costing little; on the H100 the same call "
+    "took 5.473 ms against 5.998 ms (1.1x), not yet profiled there.",
     "The GPU renderer at e7cbf93 gave 628.8 pairs/s fused at batch 128 on the H100 (187.0 eager), with 0.86 ms of "
     "GPU time a pair: the training process's own work per batch takes the rest.",
     "Data-parallel scaling is measured only on the 2-core CPU with gloo (2 processes at 90.4 % efficiency); "
@@ -108,9 +108,9 @@ NOT_MEASURED = [
     "(`python benchmarks/bench_ddp.py --nprocs 1 2 4 8 --json ddp.json`).",
     "Table 1 at the paper width, or from a longer budget (on a GPU: `python -m msdc_ext ablation --width paper "
     "--time-limit 3600`).",
-    "The training step's profile by layer kind (`bash benchmarks/gpu_suite.sh build profile`), and the training "
-    "step (d) and (k) at the current commit (`bash benchmarks/gpu_suite.sh proof`, whose bench-train share its "
-    "compile outran).",
+    "The training step's profile of (d) and (k) on one card in one run, (m)'s, and the 3D convs against GEMMs in "
+    "both layouts (`PROFILE_SECONDS=400 bash benchmarks/gpu_suite.sh build profile`), and the training step (d) and "
+    "(k) at the current commit (`bash benchmarks/gpu_suite.sh proof`, whose bench-train share its compile outran).",
     "torch.compile of CorrBlock1D at the current commit, corr_lookup_on_the_fly in float32 on a GPU, and "
     "RAFT-Stereo's own CUDA corr_sampler, which is not built here.",
     "The GPU renderer since 14554d0 (the augmentation's row shifts and colour mixes per batch), and a training leg "
@@ -242,6 +242,20 @@ def concat_conv_detail(src):
                    pct(100 * r["memory_ratio"]) if "memory_ratio" in r else NONE] for r in src["results"]])
 
 
+def step_profile_detail(src):
+    kinds = list(src["results"][0]["kernel_ms_by_kind"])
+    out = table(["config", "ms/step", "model TFLOP/s", "peak GB", *(f"{k} ms" for k in kinds), "kernel ms"],
+                [[f"({r['config']}) {r['label']}", num(r["step_ms"]), f"{r['model_tflops']:.1f}",
+                  num(r["peak_memory_gb"]), *(f"{r['kernel_ms_by_kind'][k]:.1f}" for k in kinds),
+                  f"{r['kernel_ms_total']:.1f}"] for r in src["results"]])
+    for r in src["results"]:
+        out += ["", f"({r['config']})'s kernels that take the most time a step:", ""]
+        out += table(["kernel", "ms a step", "launches a step"],
+                     [[f"`{k['kernel'][:90]}`", f"{k['ms']:.2f}", num(k["launches"])]
+                      for k in r["top_kernels_per_step"]])
+    return out
+
+
 def inference_detail(src):
     return table(["size", "path", "ms", "peak GB"], [[f"{r['size'][0]}x{r['size'][1]}", r["path"], num(r["ms"]),
                                                       num(r.get("peak_memory_gb"))] for r in src["results"]])
@@ -279,6 +293,7 @@ SECTIONS = [("accuracy", "Accuracy against classical stereo", accuracy_detail),
             ("data_ablation", "Training data: each realism and augmentation change left out", ablation_detail),
             ("ops", "Every implementation", ops_detail), ("gwc_timing", "gwc_volume's time split", gwc_detail),
             ("train_step", "MSDC-Net training step", train_detail),
+            ("step_profile", "Where a training step's GPU time goes (profile_step.py)", step_profile_detail),
             ("op_share", "op_share: the two fused ops alone at the model's shapes", op_share_detail),
             ("ddp", "Data-parallel smoke run", ddp_detail),
             ("data_stream", "The synthetic training stream", data_stream_detail),
