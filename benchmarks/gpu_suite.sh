@@ -5,10 +5,13 @@
 #                                [bench-train] [bench-data] [bench-concat] [bench-inference] [profile] [train]
 #                                [summary] | proof
 # Steps (default: build test bench sanitize):
-#   proof        every headline figure at this commit, on a bare machine, within 9 minutes: build, test-cuda
-#                (-n 8), sanitize (memcheck on the newest kernels), bench-concat, bench (the lookups, float32),
-#                bench-train (configs d and k), bench-inference, then summary
+#   proof        every headline figure at this commit, on a bare machine, within 9 minutes: build, warm-compile,
+#                test-cuda (-n 8), sanitize (memcheck on the newest kernels), bench-concat, bench (the lookups,
+#                float32), bench-train (configs d and k), bench-inference, then summary
 #   build        compiles the extension in place (and each A/B tree, see bench-ab)
+#   warm-compile starts, in the background, untimed runs of bench-train's configs and bench-inference, so that
+#                their torch.compile work (minutes, on the CPU) fills Inductor's caches while the tests run; the
+#                first timing step waits for it (at most WARM_SECONDS from its start, default 300)
 #   test         the whole test suite; test-cuda only the CUDA tests (TEST_SELECT: a pytest -k filter)
 #   sanitize     compute-sanitizer memcheck and racecheck over the CUDA op tests
 #   bench        benchmarks/bench_ops.py in float32 and bfloat16 (BENCH_DTYPES, BENCH_ARGS)
@@ -33,7 +36,7 @@ mkdir -p "$OUT" "$LOG_DIR"
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0} MAX_JOBS=${MAX_JOBS:-16}
 steps=${*:-build test bench sanitize}
 if [ "$steps" = proof ]; then  # each step's share of the 9 minutes, unless set
-  steps="build test-cuda sanitize bench-concat bench bench-train bench-inference summary"
+  steps="build warm-compile test-cuda sanitize bench-concat bench bench-train bench-inference summary"
   export PYTEST_ARGS=${PYTEST_ARGS:-"-n 8"} TEST_SECONDS=${TEST_SECONDS:-150} SANITIZE_TOOLS=${SANITIZE_TOOLS:-memcheck}
   export SANITIZE_TESTS=${SANITIZE_TESTS:-"tests/test_volume_lookup.py tests/test_concat_volume_conv3d.py"}
   export SANITIZE_SECONDS=${SANITIZE_SECONDS:-60} CONCAT_SECONDS=${CONCAT_SECONDS:-60} BENCH_DTYPES=${BENCH_DTYPES:-float32}
@@ -53,9 +56,16 @@ grep -E "H100|H200|torch|release" "$LOG_DIR/build.log"
 # the files under $OUT are written before a job's wall-clock limit (600 s by default).
 DEADLINE=${DEADLINE:-570}
 budget() { local left=$((DEADLINE - SECONDS)); echo $(( left < $1 ? left : $1 )); }
+# timeout -k: SIGTERM first (train checkpoints on it and a test run goes on), SIGKILL 10 s later
+warm_pid=
+settle() {  # before a timing step: the background compile is done, or stopped
+  [ -n "$warm_pid" ] || return 0
+  wait $warm_pid; note "warm-compile rc=$? (done $((SECONDS - warm_start)) s after its start)"; warm_pid=
+}
 for step in $steps; do
   start=$SECONDS
   if [ "$(budget 1000)" -lt 20 ]; then note "$step skipped: deadline"; continue; fi
+  case $step in bench*|timing|ncu|profile|train) settle ;; esac
   case $step in
     build)
       bases=()
@@ -72,6 +82,13 @@ for step in $steps; do
         wait ${pids[$i]} || { tail -20 "$LOG_DIR/build_${bases[$i]}.log"; note "build of ${bases[$i]} FAILED"; }
       done
       [ $rc -ne 0 ] && { tail -40 "$LOG_DIR/build.log"; note "build FAILED"; break; } ;;
+    warm-compile)  # both runs within WARM_SECONDS; settle() waits for them
+      warm_start=$SECONDS warm_end=$((SECONDS + $(budget ${WARM_SECONDS:-300})))
+      warm_left() { local left=$((warm_end - SECONDS)); echo $(( left > 1 ? left : 1 )); }
+      (timeout -k 10 $(warm_left) python benchmarks/bench_train.py --configs "${TRAIN_CONFIGS:-dk}" --steps 1 \
+         > "$LOG_DIR/warm_compile.log" 2>&1
+       timeout -k 10 $(warm_left) python -m msdc_ext bench --inference --steps 1 >> "$LOG_DIR/warm_compile.log" 2>&1) &
+      warm_pid=$!; rc=0 ;;
     test)
       # PYTEST_ARGS: e.g. "-n 6" (with pytest-xdist) for a shorter run
       timeout -k 10 $(budget 240) python -m pytest -q -rs ${PYTEST_ARGS:-} tests > "$LOG_DIR/pytest.log" 2>&1
@@ -155,4 +172,5 @@ for step in $steps; do
   esac
   note "$step rc=$rc ($((SECONDS - start)) s)"
 done
+settle
 printf '%s\n' "${summary[@]}"

@@ -6,8 +6,8 @@
 Each JSON file holds one run: {"card", "torch", "cuda", "date", "commit", "command", "note" (optional), "kind",
 "results"}. "results" is a list of rows: bench_ops.py's for kind "ops", benchmarks/accuracy.py's for "accuracy", `eval
 --shift-test`'s for "shift_test", and
-for "gwc_timing", "train_step", "step_profile" (profile_step.py's configs), "op_share", "ddp", "data_stream", "concat_conv" (bench_concat_conv.py's) and
-"training_stability" the small rows the
+for "gwc_timing", "train_step", "step_profile" (profile_step.py's configs), "op_share", "ddp", "data_stream",
+"concat_conv" (bench_concat_conv.py's) and "training_stability" the small rows the
 renderers below read. For kinds "ablation" and "data_ablation" it is the table.json that `python -m msdc_ext
 ablation` writes (the architecture study and the data study), rendered by that command's own
 `msdc_ext.ablation.markdown_table` (so rendering needs the package installed). Output depends only on the files,

@@ -98,14 +98,16 @@ def evaluate(model, dataset, device, max_disp, amp="none", limit=None, bands=DIS
     return pooled.compute()
 
 
-def shift_test(model, device, amp="none", disparities=SHIFT_TEST_DISPARITIES, margin=32, progress=False):
-    """The network on pure horizontal shifts of natural photographs (data.datasets.shift_test_photographs):
+def shift_test(model, device, amp="none", disparities=SHIFT_TEST_DISPARITIES, margin=32, progress=False,
+               images=None):
+    """The network on pure horizontal shifts of `images` ({name: [3, H, W]}; by default natural photographs,
+    data.datasets.shift_test_photographs):
     for each disparity d, the signed error pred - d over the interior of every photograph (the left pixels
     at least `margin` px inside the image and d + margin px from its left edge, whose match is in the right
     view). A median away from zero is a sub-pixel bias at that d. Returns one dict per d:
     "d", "median" and "mean" signed error (px), "bad_1" (% of |error| > 1 px), "pixels", and "photographs"
-    (the same figures per photograph)."""
-    photographs = shift_test_photographs()
+    (the same figures per image)."""
+    photographs = shift_test_photographs() if images is None else images
     bar = progress_bar(len(disparities) * len(photographs), "shift test") if progress else None
     rows = []
     for d in disparities:

@@ -12,6 +12,7 @@
 and the command line alike.
 """
 import glob
+import math
 import os
 import re
 
@@ -26,7 +27,7 @@ from .transforms import horizontal_flip_swap
 
 __all__ = ["SceneFlow", "KITTI2012", "KITTI2015", "Middlebury2014", "Synthetic", "DATASETS", "PAIRS_PER_SEED",
            "LABELLED_PIXELS", "check_occluded", "make_dataset", "held_out_seed", "check_held_out_is_new",
-           "motorcycle_pair", "SHIFT_TEST_DISPARITIES", "shift_test_photographs", "shifted_pair"]
+           "motorcycle_pair", "SHIFT_TEST_DISPARITIES", "shift_test_photographs", "shifted_pair", "band_limited_noise"]
 
 # synthetic pair i of seed s is rendered from s * PAIRS_PER_SEED + i, and seed s's held-out pairs are
 # seed s + 1's first ones: a training set must stay below this size
@@ -385,6 +386,21 @@ def shift_test_photographs(height=384, width=640):
         top, left = (full_height - height) // 2, (full_width - width) // 2
         crops[name] = io.image_tensor(np.ascontiguousarray(image[top:top + height, left:left + width, :3]))
     return crops
+
+
+def band_limited_noise(frequency, height=256, width=512, seed=0):
+    """[3, height, width] noise in [0, 1] whose spatial frequencies lie within a factor 1.4 of `frequency`
+    (cycles/px, isotropic, random phases; mean 0.5, std 0.18 before clipping): a texture of one scale, to ask
+    whether a network's sub-pixel bias depends on the texture's frequency."""
+    if not 0 < frequency < 0.5:
+        raise ValueError(f"frequency must lie in (0, 0.5) cycles/px, got {frequency}")
+    g = torch.Generator().manual_seed(seed)
+    radius = (torch.fft.fftfreq(height)[:, None].square() + torch.fft.rfftfreq(width)[None, :].square()).sqrt()
+    band = ((radius > frequency / 1.4) & (radius < frequency * 1.4)).double()
+    phases = torch.rand(3, height, width // 2 + 1, generator=g, dtype=torch.float64)
+    image = torch.fft.irfft2(band * torch.exp(2j * math.pi * phases), s=(height, width))
+    image = image / image.flatten(1).std(1)[:, None, None]
+    return (0.5 + 0.18 * image).clamp(0, 1).float()
 
 
 def shifted_pair(image, disparity):

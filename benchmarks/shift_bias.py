@@ -1,0 +1,69 @@
+"""Where a network's sub-pixel bias comes from: the shift test on textures of one spatial frequency, and the
+disparity head alone on synthetic costs.
+
+1. Texture frequency: `eval --shift-test`'s measurement (median of pred - d over the interior of a pure
+   horizontal shift) on band-limited noise (data.datasets.band_limited_noise) at each of --frequencies
+   cycles/px. A bias that changes with the frequency at a fixed d comes from the matching, not the head.
+2. The head alone: upsample_soft_argmin (trilinear upsampling of the 1/4-resolution cost by 4, then
+   soft-argmin) on a quadratic cost a * (k - k0)^2 over 48 quarter-resolution bins, with k0 placed so that the
+   head's grid gives d (bin k is d = 4k + 1.5 under align_corners=False), for each sharpness a. Any error is
+   the head's own.
+
+    python benchmarks/shift_bias.py --json shift_bias.json        # the shipped paper weights, on the CPU
+"""
+import argparse
+import json
+import time
+
+import torch
+
+import msdc_ext
+from msdc_ext.data.datasets import band_limited_noise
+from msdc_ext.inference import BUNDLED_WEIGHTS, load_network, shift_test
+
+DISPARITIES = (2, 3, 4, 5, 6, 7, 8, 9, 20, 21, 22, 23, 48.5, 90)
+HEAD_DISPARITIES = tuple(1.5 + 0.25 * i for i in range(31))  # 1.5 to 9 px: the range's start and two periods
+
+
+def head_error(sharpness, d, bins=48):
+    """pred - d of upsample_soft_argmin on a quadratic cost whose minimum lies at d on the head's grid."""
+    k = torch.arange(bins, dtype=torch.float64)
+    cost = sharpness * (k - (d - 1.5) / 4).square()
+    pred = msdc_ext.upsample_soft_argmin(cost.view(1, bins, 1, 1).expand(1, bins, 2, 2).contiguous(), 4)
+    return pred.mean().item() - d
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", default=BUNDLED_WEIGHTS["paper"])
+    parser.add_argument("--frequencies", type=float, nargs="+", default=[0.03, 0.08, 0.15, 0.25, 0.35])
+    parser.add_argument("--disparities", type=float, nargs="+", default=list(DISPARITIES))
+    parser.add_argument("--sharpness", type=float, nargs="+", default=[2.0, 8.0, 32.0])
+    parser.add_argument("--size", type=int, nargs=2, default=[256, 512], metavar=("H", "W"))
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--json")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    results = []
+    for a in args.sharpness:
+        errors = [head_error(a, d) for d in HEAD_DISPARITIES]
+        results.append({"part": "head", "sharpness": a, "d": list(HEAD_DISPARITIES), "error": errors})
+        print(f"head, a = {a:g}: error {min(errors):+.3f} to {max(errors):+.3f} px over d = 1.5-9 px", flush=True)
+    model, _ = load_network(args.checkpoint, "cpu")
+    for frequency in args.frequencies:
+        image = band_limited_noise(frequency, *args.size)
+        rows = shift_test(model, "cpu", disparities=args.disparities, images={f"noise {frequency:g}": image})
+        results.append({"part": "texture", "frequency": frequency, "d": [r["d"] for r in rows],
+                        "median": [r["median"] for r in rows], "bad_1": [r["bad_1"] for r in rows]})
+        print(f"noise at {frequency:g} cycles/px: median " + " ".join(f"{r['d']:g}:{r['median']:+.3f}" for r in rows),
+              flush=True)
+    if args.json:
+        env = {"torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "checkpoint": args.checkpoint,
+               "size": args.size}
+        with open(args.json, "w") as f:
+            json.dump({"env": env, "results": results}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
