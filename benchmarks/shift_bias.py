@@ -50,7 +50,7 @@ def main():
         errors = [head_error(a, d) for d in HEAD_DISPARITIES]
         results.append({"part": "head", "sharpness": a, "d": list(HEAD_DISPARITIES), "error": errors})
         print(f"head, a = {a:g}: error {min(errors):+.3f} to {max(errors):+.3f} px over d = 1.5-9 px", flush=True)
-    model, _ = load_network(args.checkpoint, "cpu")
+    model, *_ = load_network(args.checkpoint, "cpu")
     for frequency in args.frequencies:
         image = band_limited_noise(frequency, *args.size)
         rows = shift_test(model, "cpu", disparities=args.disparities, images={f"noise {frequency:g}": image})

@@ -416,3 +416,22 @@ def test_the_shifted_pairs_are_exact_for_whole_disparities_and_cubic_between():
     ramp = torch.linspace(0, 0.9, 96).expand(3, 64, 96).contiguous()  # cubic convolution keeps a linear ramp
     _, shifted = shifted_pair(ramp, 7.5)
     torch.testing.assert_close(shifted[..., :-9], ramp[..., :-9] + 7.5 * 0.9 / 95, rtol=0, atol=1e-6)
+
+
+def test_band_limited_noise_holds_one_frequency_and_the_shift_test_takes_it(tmp_path):
+    from msdc_ext.data.datasets import band_limited_noise
+    from msdc_ext.inference import load_network, shift_test
+
+    image = band_limited_noise(0.1, 64, 128, seed=3)
+    assert image.shape == (3, 64, 128) and image.dtype == torch.float32 and 0 <= image.min() <= image.max() <= 1
+    assert torch.equal(image, band_limited_noise(0.1, 64, 128, seed=3))
+    power = torch.fft.rfft2(image - image.mean((1, 2), keepdim=True)).abs().square().sum(0)
+    radius = (torch.fft.fftfreq(64)[:, None].square() + torch.fft.rfftfreq(128)[None, :].square()).sqrt()
+    in_band = power[(radius > 0.1 / 1.4) & (radius < 0.1 * 1.4)].sum()
+    assert in_band > 0.95 * power.sum()  # only the clipping at 0 and 1 leaks
+    for bad in (0, 0.5, -0.1):
+        with pytest.raises(ValueError, match=rf"frequency must lie in \(0, 0.5\) cycles/px, got {bad}"):
+            band_limited_noise(bad)
+    model, *_ = load_network(small_checkpoint(tmp_path / "s.pt"))
+    rows = shift_test(model, "cpu", disparities=[3], images={"noise": band_limited_noise(0.1, 96, 128)})
+    assert list(rows[0]["photographs"]) == ["noise"] and rows[0]["pixels"] == (96 - 64) * (128 - 32 - 35)
