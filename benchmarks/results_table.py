@@ -5,7 +5,7 @@
 
 Each JSON file holds one run: {"card", "torch", "cuda", "date", "commit", "command", "note" (optional), "kind",
 "results"}. "results" is a list of rows: bench_ops.py's for kind "ops", benchmarks/accuracy.py's for "accuracy", `eval
---shift-test`'s for "shift_test", and
+--shift-test`'s for "shift_test", benchmarks/shift_bias.py's for "shift_bias", and
 for "gwc_timing", "train_step", "step_profile" (profile_step.py's configs), "op_share", "ddp", "data_stream",
 "concat_conv" (bench_concat_conv.py's) and "training_stability" the small rows the
 renderers below read. For kinds "ablation" and "data_ablation" it is the table.json that `python -m msdc_ext
@@ -281,6 +281,21 @@ def shift_test_detail(src):
                    *(f"{r['photographs'][name]['median']:+.3f}" for name in names)] for r in src["results"]])
 
 
+def shift_bias_detail(src):
+    textures = [r for r in src["results"] if r["part"] == "texture"]
+    heads = [r for r in src["results"] if r["part"] == "head"]
+    out = ["Median signed error (px) of the network on band-limited noise shifted by d px:", ""]
+    out += table(["noise frequency, cycles/px", *(f"d {d:g}" for d in textures[0]["d"])],
+                 [[f"{r['frequency']:g}", *(f"{m:+.3f}" for m in r["median"])] for r in textures])
+    shown = [i for i, d in enumerate(heads[0]["d"]) if d == int(d) or d in (1.5, 8.5)]
+    out += ["", "The head alone (upsample_soft_argmin) on a quadratic cost a (k - k0)^2 whose minimum lies at d, "
+            "error in px:", ""]
+    out += table(["sharpness a", *(f"d {heads[0]['d'][i]:g}" for i in shown), "smallest", "largest"],
+                 [[f"{r['sharpness']:g}", *(f"{r['error'][i]:+.3f}" for i in shown), f"{min(r['error']):+.3f}",
+                   f"{max(r['error']):+.3f}"] for r in heads])
+    return out
+
+
 def ablation_detail(src):
     from msdc_ext.ablation import markdown_table  # the table `python -m msdc_ext ablation` prints
 
@@ -289,6 +304,7 @@ def ablation_detail(src):
 
 SECTIONS = [("accuracy", "Accuracy against classical stereo", accuracy_detail),
             ("shift_test", "Sub-pixel bias: photographs shifted by d px (eval --shift-test)", shift_test_detail),
+            ("shift_bias", "Where the sub-pixel bias comes from (shift_bias.py)", shift_bias_detail),
             ("ablation", "The paper's Table 1: the four variants trained alike", ablation_detail),
             ("data_ablation", "Training data: each realism and augmentation change left out", ablation_detail),
             ("ops", "Every implementation", ops_detail), ("gwc_timing", "gwc_volume's time split", gwc_detail),

@@ -8,17 +8,23 @@ disparity head alone on synthetic costs.
    soft-argmin) on a quadratic cost a * (k - k0)^2 over 48 quarter-resolution bins, with k0 placed so that the
    head's grid gives d (bin k is d = 4k + 1.5 under align_corners=False), for each sharpness a. Any error is
    the head's own.
+3. The generator's sampling: each view samples its textures at the pixel centres (a point sample of the
+   continuous texture). For the background layer of --scenes scenes, the RMS difference between that and the
+   mean of 4x4 samples over the pixel (a box filter, as a sensor integrates), over the texture's contrast, in the
+   left view and in the right view: aliasing if large, and one view blurred more than the other if they differ.
 
     python benchmarks/shift_bias.py --json shift_bias.json        # the shipped paper weights, on the CPU
 """
 import argparse
 import json
+import statistics
 import time
 
 import torch
 
 import msdc_ext
 from msdc_ext.data.datasets import band_limited_noise
+from msdc_ext.data.synthetic import SyntheticConfig, _make_layers
 from msdc_ext.inference import BUNDLED_WEIGHTS, load_network, shift_test
 
 DISPARITIES = (2, 3, 4, 5, 6, 7, 8, 9, 20, 21, 22, 23, 48.5, 90)
@@ -33,6 +39,23 @@ def head_error(sharpness, d, bins=48):
     return pred.mean().item() - d
 
 
+def point_against_box(seed, height=64, width=256, supersampling=4):
+    """(texture scale, left-view and right-view RMS of point - box samples over the texture's contrast) for the
+    background layer of scene `seed`, without the view effects."""
+    layer = _make_layers(torch.Generator().manual_seed(seed), SyntheticConfig(height, width, photometric=False))[0]
+    layer.view_effects = False
+    y, x = (t.flatten() for t in torch.meshgrid(torch.arange(height, dtype=torch.float32),
+                                                  torch.arange(width, dtype=torch.float32), indexing="ij"))
+    offsets = [(i + 0.5) / supersampling - 0.5 for i in range(supersampling)]
+    ratios = []
+    for to_surface in (lambda x, y: x, layer.source_x):  # the left view's pixels, then the right view's
+        point = layer.colour(to_surface(x, y), y)
+        box = sum(layer.colour(to_surface(x + dx, y + dy), y + dy) for dx in offsets for dy in offsets)
+        box = box / supersampling**2
+        ratios.append(((point - box).square().mean().sqrt() / box.std().clamp_min(1e-6)).item())
+    return layer.tex_scale, *ratios
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", default=BUNDLED_WEIGHTS["paper"])
@@ -40,6 +63,7 @@ def main():
     parser.add_argument("--disparities", type=float, nargs="+", default=list(DISPARITIES))
     parser.add_argument("--sharpness", type=float, nargs="+", default=[2.0, 8.0, 32.0])
     parser.add_argument("--size", type=int, nargs=2, default=[256, 512], metavar=("H", "W"))
+    parser.add_argument("--scenes", type=int, default=40, help="scenes whose sampling part 3 measures")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--json")
     args = parser.parse_args()
@@ -50,6 +74,12 @@ def main():
         errors = [head_error(a, d) for d in HEAD_DISPARITIES]
         results.append({"part": "head", "sharpness": a, "d": list(HEAD_DISPARITIES), "error": errors})
         print(f"head, a = {a:g}: error {min(errors):+.3f} to {max(errors):+.3f} px over d = 1.5-9 px", flush=True)
+    sampling = [point_against_box(seed) for seed in range(args.scenes)]
+    results.append({"part": "sampling", "scenes": args.scenes, "tex_scale": [r[0] for r in sampling],
+                    "left": [r[1] for r in sampling], "right": [r[2] for r in sampling]})
+    print(f"point against 4x4 box samples, RMS over contrast, median of {args.scenes} backgrounds: left "
+          f"{statistics.median(r[1] for r in sampling):.4f}, right {statistics.median(r[2] for r in sampling):.4f}",
+          flush=True)
     model, *_ = load_network(args.checkpoint, "cpu")
     for frequency in args.frequencies:
         image = band_limited_noise(frequency, *args.size)
