@@ -15,6 +15,7 @@ read in sorted order, and on that table format.
 """
 import argparse
 import json
+import statistics
 import sys
 from pathlib import Path
 
@@ -293,6 +294,11 @@ def shift_bias_detail(src):
     out += table(["sharpness a", *(f"d {heads[0]['d'][i]:g}" for i in shown), "smallest", "largest"],
                  [[f"{r['sharpness']:g}", *(f"{r['error'][i]:+.3f}" for i in shown), f"{min(r['error']):+.3f}",
                    f"{max(r['error']):+.3f}"] for r in heads])
+    for r in (r for r in src["results"] if r["part"] == "sampling"):
+        median = {view: statistics.median(r[view]) for view in ("left", "right")}
+        out += ["", f"The generator's point samples against a 4x4 box filter over each pixel, RMS difference over "
+                f"the texture's contrast, median over the backgrounds of {r['scenes']} scenes: "
+                f"{median['left']:.4f} in the left view, {median['right']:.4f} in the right view."]
     return out
 
 
