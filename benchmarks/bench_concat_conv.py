@@ -118,7 +118,7 @@ def main():
             save(rows)
     if args.profile:  # after every timing: the profiler slows the calls that follow it
         for dtype in args.dtypes:
-            for name, shape in SHAPES.items():
+            for name, shape in (SMALL if args.small else SHAPES).items():
                 for path, found in kernels(shape, getattr(torch, dtype), device).items():
                     for row in rows:
                         if (row["shape"], row["dtype"], row["path"]) == (name, dtype, path):

@@ -27,6 +27,9 @@ def main():
     parser.add_argument("--small", action="store_true", help="the small model (a CPU smoke run)")
     parser.add_argument("--json")
     args = parser.parse_args()
+    known = "".join(name for name, *_ in STEP_CONFIGS)
+    if not args.configs or set(args.configs) - set(known):
+        parser.error(f"--configs must name some of {known}, got {args.configs!r}")
     device = torch.device(args.device)
     env = {"device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
            "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "batch": args.batch,

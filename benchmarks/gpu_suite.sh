@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU test and benchmark suite in one command, for an NVIDIA GPU with nvcc (built for sm_90,
 # H100/H200, unless TORCH_CUDA_ARCH_LIST says otherwise). Run it from the repository root:
-#   bash benchmarks/gpu_suite.sh [build] [test|test-cuda] [sanitize] [bench] [bench-ab] [timing] [ncu]
+#   bash benchmarks/gpu_suite.sh [build] [warm-compile] [test|test-cuda] [sanitize] [bench] [bench-ab] [timing] [ncu]
 #                                [bench-train] [bench-data] [bench-concat] [bench-inference] [profile] [train]
 #                                [summary] | proof
 # Steps (default: build test bench sanitize):
@@ -9,9 +9,10 @@
 #                test-cuda (-n 8), sanitize (memcheck on the newest kernels), bench-concat, bench (the lookups,
 #                float32), bench-train (configs d and k), bench-inference, then summary
 #   build        compiles the extension in place (and each A/B tree, see bench-ab)
-#   warm-compile starts, in the background, untimed runs of bench-train's configs and bench-inference, so that
-#                their torch.compile work (minutes, on the CPU) fills Inductor's caches while the tests run; the
-#                first timing step waits for it (at most WARM_SECONDS from its start, default 300)
+#   warm-compile starts, in the background, untimed runs of bench-train's configs (TRAIN_CONFIGS, default d and k)
+#                and of bench-inference, so that their torch.compile work (minutes, on the CPU) fills Inductor's
+#                caches while the tests run; the first timing step waits for it (at most WARM_SECONDS from its
+#                start, default 300)
 #   test         the whole test suite; test-cuda only the CUDA tests (TEST_SELECT: a pytest -k filter)
 #   sanitize     compute-sanitizer memcheck and racecheck over the CUDA op tests
 #   bench        benchmarks/bench_ops.py in float32 and bfloat16 (BENCH_DTYPES, BENCH_ARGS)
@@ -55,17 +56,19 @@ grep -E "H100|H200|torch|release" "$LOG_DIR/build.log"
 # DEADLINE (seconds from the start, default 570) caps every step's timeout, so that the summary and
 # the files under $OUT are written before a job's wall-clock limit (600 s by default).
 DEADLINE=${DEADLINE:-570}
-budget() { local left=$((DEADLINE - SECONDS)); echo $(( left < $1 ? left : $1 )); }
-# timeout -k: SIGTERM first (train checkpoints on it and a test run goes on), SIGKILL 10 s later
+budget() { local left=$((DEADLINE - SECONDS)); left=$(( left < $1 ? left : $1 )); echo $(( left > 1 ? left : 1 )); }
+# timeout -k 10: SIGKILL 10 s after the SIGTERM, for a command that outlives it (train checkpoints and stops
+# cleanly on SIGTERM, so a test that trains would go on to its next step)
 warm_pid=
 settle() {  # before a timing step: the background compile is done, or stopped
   [ -n "$warm_pid" ] || return 0
   wait $warm_pid; note "warm-compile rc=$? (done $((SECONDS - warm_start)) s after its start)"; warm_pid=
 }
+budget_left() { echo $((DEADLINE - SECONDS)); }
 for step in $steps; do
-  start=$SECONDS
-  if [ "$(budget 1000)" -lt 20 ]; then note "$step skipped: deadline"; continue; fi
   case $step in bench*|timing|ncu|profile|train) settle ;; esac
+  start=$SECONDS
+  if [ "$(budget_left)" -lt 20 ]; then note "$step skipped: deadline"; continue; fi
   case $step in
     build)
       bases=()
@@ -86,8 +89,9 @@ for step in $steps; do
       warm_start=$SECONDS warm_end=$((SECONDS + $(budget ${WARM_SECONDS:-300})))
       warm_left() { local left=$((warm_end - SECONDS)); echo $(( left > 1 ? left : 1 )); }
       (timeout -k 10 $(warm_left) python benchmarks/bench_train.py --configs "${TRAIN_CONFIGS:-dk}" --steps 1 \
-         > "$LOG_DIR/warm_compile.log" 2>&1
-       timeout -k 10 $(warm_left) python -m msdc_ext bench --inference --steps 1 >> "$LOG_DIR/warm_compile.log" 2>&1) &
+         > "$LOG_DIR/warm_compile.log" 2>&1; train_rc=$?
+       timeout -k 10 $(warm_left) python -m msdc_ext bench --inference --steps 1 >> "$LOG_DIR/warm_compile.log" 2>&1
+       exit $((train_rc | $?))) &
       warm_pid=$!; rc=0 ;;
     test)
       # PYTEST_ARGS: e.g. "-n 6" (with pytest-xdist) for a shorter run

@@ -112,11 +112,12 @@ def profile_config(name, options, device, batch, height, width, max_disp, steps,
             step()
         synchronize(device)
     by_kind = {kind: ms / 2 for kind, ms in kernel_time_by_kind(prof, device.type).items()}
-    result = {"config": name, "options": options, "step_ms": 1e3 * statistics.median(times), "warmup_s": warmup_s,
+    result = {"config": name, "options": options, "step_ms": 1e3 * statistics.median(times), "compile_s": warmup_s,
               "kernel_ms_by_kind": by_kind, "kernel_ms_total": sum(by_kind.values())}
     if device.type == "cuda":
         result["peak_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
-        result["top_kernels_2_steps"] = top_kernels(prof, 25)
+        result["top_kernels_per_step"] = [dict(k, ms=k["ms"] / 2, launches=k["launches"] // 2)
+                                          for k in top_kernels(prof, 25)]
     return result
 
 
@@ -194,9 +195,9 @@ def main():
         return (msdcnet_small if args.small else MSDCNet)(max_disp=max_disp).to(device).train()
 
     configs = [(name, label, options) for name, label, options in STEP_CONFIGS if name in args.configs]
-    if not configs or "j" in args.configs:
-        parser.error(f"--configs must name some of {''.join(n for n, *_ in STEP_CONFIGS if n != 'j')}, "
-                     f"got {args.configs!r}")
+    known = "".join(n for n, *_ in STEP_CONFIGS if n != "j")
+    if not configs or set(args.configs) - set(known):
+        parser.error(f"--configs must name some of {known}, got {args.configs!r}")
     amp = configs[0][2]["amp"]  # the FLOP count and the conv timings use the first config's precision
     env = {"device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
            "torch": torch.__version__, "cuda": torch.version.cuda, "date": time.strftime("%Y-%m-%d"),
@@ -221,10 +222,10 @@ def main():
         save()
         shares = ", ".join(f"{k} {v:.1f}" for k, v in row["kernel_ms_by_kind"].items())
         print(f"({name}) {label}: {row['step_ms']:.1f} ms/step, {row['model_tflops']:.1f} TFLOP/s, "
-              f"peak {row.get('peak_memory_gb', float('nan')):.2f} GB, compile {row['warmup_s']:.0f} s; "
+              f"peak {row.get('peak_memory_gb', float('nan')):.2f} GB, compile {row['compile_s']:.0f} s; "
               f"kernel ms: {shares} (sum {row['kernel_ms_total']:.1f})", flush=True)
-        for kernel in row.get("top_kernels_2_steps", []):
-            print(f"    {kernel['ms'] / 2:8.2f} ms/step {kernel['launches'] // 2:5d}x  {kernel['kernel'][:110]}")
+        for kernel in row.get("top_kernels_per_step", []):
+            print(f"    {kernel['ms']:8.2f} ms/step {kernel['launches']:5d}x  {kernel['kernel'][:110]}")
     dtype = torch.bfloat16 if amp == "bf16" else torch.float32
     report["conv3d"] = conv3d_against_gemm(new_model().to(dtype), left.to(dtype), right.to(dtype), dtype,
                                            args.repeats)

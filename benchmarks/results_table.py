@@ -32,6 +32,8 @@ python benchmarks/bench_ops.py --device cpu --json cpu_ops.json   # every op on 
 bash benchmarks/gpu_suite.sh build test bench sanitize            # on a GPU machine; bench_ops.py JSON under $OUT
 bash benchmarks/gpu_suite.sh build timing                         # gwc_volume's time split (bench_gwc_timing.py)
 python benchmarks/bench_train.py --json train.json                # the MSDC-Net training step, configs a-m
+python benchmarks/profile_step.py --json profile.json             # where (d)'s and (k)'s step time goes
+python benchmarks/shift_bias.py --json shift_bias.json            # the sub-pixel bias by texture, and the head's
 python benchmarks/bench_synthetic.py --workers 0 2                # the synthetic training stream, pairs/s
 python -m msdc_ext eval --shift-test                              # the weights' sub-pixel bias
 python -m msdc_ext ablation --width compact --time-limit 3600 --crop 128 256 --batch-size 4 --workers 0  # Table 1
@@ -68,8 +70,8 @@ LIMITS = [
     "against 8.344 ms at Middlebury's, where its peak is 753 MB against 1864 MB.",
     "concat_volume_conv3d at the bf16 stem shape, forward + backward: 2.358 ms against 5.392 ms for cost_volume + "
     "conv3d on the H200 (2.3x, 26.3 % of its peak memory; float32 6.7x), where our two gather kernels take 1.45 ms "
-    "of the 2.36 at about a tenth of the card's bandwidth, the pass count costing little; on the H100 the same call "
-    "took 5.473 ms against 5.998 ms (1.1x), not yet profiled there.",
+    "of the 2.36 at about a tenth of the card's bandwidth, the pass count costing little; on the H100 the same kernel "
+    "code took 5.473 ms against 5.998 ms (1.1x), not yet profiled there.",
     "The GPU renderer at e7cbf93 gave 628.8 pairs/s fused at batch 128 on the H100 (187.0 eager), with 0.86 ms of "
     "GPU time a pair: the training process's own work per batch takes the rest.",
     "Data-parallel scaling is measured only on the 2-core CPU with gloo (2 processes at 90.4 % efficiency); "

@@ -23,6 +23,7 @@ import time
 import torch
 
 import msdc_ext
+from msdc_ext.arguments import POSITIVE_INT
 from msdc_ext.data.datasets import band_limited_noise
 from msdc_ext.data.synthetic import SyntheticConfig, _make_layers
 from msdc_ext.inference import BUNDLED_WEIGHTS, load_network, shift_test
@@ -63,10 +64,15 @@ def main():
     parser.add_argument("--disparities", type=float, nargs="+", default=list(DISPARITIES))
     parser.add_argument("--sharpness", type=float, nargs="+", default=[2.0, 8.0, 32.0])
     parser.add_argument("--size", type=int, nargs=2, default=[256, 512], metavar=("H", "W"))
-    parser.add_argument("--scenes", type=int, default=40, help="scenes whose sampling part 3 measures")
-    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--scenes", type=POSITIVE_INT, default=40, help="scenes whose sampling part 3 measures")
+    parser.add_argument("--threads", type=POSITIVE_INT, default=None)
     parser.add_argument("--json")
     args = parser.parse_args()
+    for frequency in args.frequencies:  # a bad one fails here, before the parts that come first
+        try:
+            band_limited_noise(frequency, *args.size)
+        except ValueError as error:
+            parser.error(f"--frequencies: {error}")
     if args.threads:
         torch.set_num_threads(args.threads)
     results = []

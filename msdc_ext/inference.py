@@ -115,7 +115,10 @@ def shift_test(model, device, amp="none", disparities=SHIFT_TEST_DISPARITIES, ma
         for name, image in photographs.items():
             left, right = shifted_pair(image, d)
             pred = predict_disparity(model, left[None].to(device), right[None].to(device), amp)[0].cpu()
-            _, width = pred.shape
+            height, width = pred.shape
+            if height <= 2 * margin:
+                raise ValueError(f"images: {name} is {height} px high, which leaves no interior inside the "
+                                 f"{margin} px margins")
             first = int(math.ceil(d)) + margin
             if first >= width - margin:
                 raise ValueError(f"disparities: {d} px leaves no interior in a {width} px wide photograph")

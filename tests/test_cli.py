@@ -429,9 +429,13 @@ def test_band_limited_noise_holds_one_frequency_and_the_shift_test_takes_it(tmp_
     radius = (torch.fft.fftfreq(64)[:, None].square() + torch.fft.rfftfreq(128)[None, :].square()).sqrt()
     in_band = power[(radius > 0.1 / 1.4) & (radius < 0.1 * 1.4)].sum()
     assert in_band > 0.95 * power.sum()  # only the clipping at 0 and 1 leaks
-    for bad in (0, 0.5, -0.1):
-        with pytest.raises(ValueError, match=rf"frequency must lie in \(0, 0.5\) cycles/px, got {bad}"):
+    for bad in (0, 0.36, -0.1):
+        with pytest.raises(ValueError, match=rf"frequency must lie in \(0, 0.357\] cycles/px, got {bad}"):
             band_limited_noise(bad)
+    with pytest.raises(ValueError, match="frequency 0.001 cycles/px is too low for a 128x64"):
+        band_limited_noise(0.001, 64, 128)
     model, *_ = load_network(small_checkpoint(tmp_path / "s.pt"))
     rows = shift_test(model, "cpu", disparities=[3], images={"noise": band_limited_noise(0.1, 96, 128)})
     assert list(rows[0]["photographs"]) == ["noise"] and rows[0]["pixels"] == (96 - 64) * (128 - 32 - 35)
+    with pytest.raises(ValueError, match="images: flat is 64 px high, which leaves no interior inside the 32 px"):
+        shift_test(model, "cpu", disparities=[3], images={"flat": band_limited_noise(0.1, 64, 128)})

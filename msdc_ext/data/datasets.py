@@ -392,11 +392,14 @@ def band_limited_noise(frequency, height=256, width=512, seed=0):
     """[3, height, width] noise in [0, 1] whose spatial frequencies lie within a factor 1.4 of `frequency`
     (cycles/px, isotropic, random phases; mean 0.5, std 0.18 before clipping): a texture of one scale, to ask
     whether a network's sub-pixel bias depends on the texture's frequency."""
-    if not 0 < frequency < 0.5:
-        raise ValueError(f"frequency must lie in (0, 0.5) cycles/px, got {frequency}")
+    if not 0 < frequency <= 0.5 / 1.4:  # the band's ring inside the Nyquist square
+        raise ValueError(f"frequency must lie in (0, {0.5 / 1.4:.3f}] cycles/px, got {frequency}")
     g = torch.Generator().manual_seed(seed)
     radius = (torch.fft.fftfreq(height)[:, None].square() + torch.fft.rfftfreq(width)[None, :].square()).sqrt()
     band = ((radius > frequency / 1.4) & (radius < frequency * 1.4)).double()
+    if not band.any():
+        raise ValueError(f"frequency {frequency} cycles/px is too low for a {width}x{height} (WxH) image: no "
+                         "frequency of it lies within a factor 1.4")
     phases = torch.rand(3, height, width // 2 + 1, generator=g, dtype=torch.float64)
     image = torch.fft.irfft2(band * torch.exp(2j * math.pi * phases), s=(height, width))
     image = image / image.flatten(1).std(1)[:, None, None]
