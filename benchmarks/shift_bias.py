@@ -2,8 +2,9 @@
 disparity head alone on synthetic costs.
 
 1. Texture frequency: `eval --shift-test`'s measurement (median of pred - d over the interior of a pure
-   horizontal shift) on band-limited noise (data.datasets.band_limited_noise) at each of --frequencies
-   cycles/px. A bias that changes with the frequency at a fixed d comes from the matching, not the head.
+   horizontal shift) on --images band-limited noise images (data.datasets.band_limited_noise) at each of
+   --frequencies cycles/px, pooled and per image. A bias that changes with the frequency at a fixed d, by more
+   than its spread over the images, comes from the matching, not the head.
 2. The head alone: upsample_soft_argmin (trilinear upsampling of the 1/4-resolution cost by 4, then
    soft-argmin) on a quadratic cost a * (k - k0)^2 over 48 quarter-resolution bins, with k0 placed so that the
    head's grid gives d (bin k is d = 4k + 1.5 under align_corners=False), for each sharpness a. Any error is
@@ -64,6 +65,8 @@ def main():
     parser.add_argument("--disparities", type=float, nargs="+", default=list(DISPARITIES))
     parser.add_argument("--sharpness", type=float, nargs="+", default=[2.0, 8.0, 32.0])
     parser.add_argument("--size", type=int, nargs=2, default=[256, 512], metavar=("H", "W"))
+    parser.add_argument("--images", type=POSITIVE_INT, default=3,
+                        help="noise images (seeds) per frequency: the median pools them, the range spans theirs")
     parser.add_argument("--scenes", type=POSITIVE_INT, default=40, help="scenes whose sampling part 3 measures")
     parser.add_argument("--threads", type=POSITIVE_INT, default=None)
     parser.add_argument("--json")
@@ -88,10 +91,12 @@ def main():
           flush=True)
     model, *_ = load_network(args.checkpoint, "cpu")
     for frequency in args.frequencies:
-        image = band_limited_noise(frequency, *args.size)
-        rows = shift_test(model, "cpu", disparities=args.disparities, images={f"noise {frequency:g}": image})
+        images = {f"seed {seed}": band_limited_noise(frequency, *args.size, seed=seed) for seed in range(args.images)}
+        rows = shift_test(model, "cpu", disparities=args.disparities, images=images)
+        per_image = [[r["photographs"][name]["median"] for r in rows] for name in images]
         results.append({"part": "texture", "frequency": frequency, "d": [r["d"] for r in rows],
-                        "median": [r["median"] for r in rows], "bad_1": [r["bad_1"] for r in rows]})
+                        "median": [r["median"] for r in rows], "bad_1": [r["bad_1"] for r in rows],
+                        "median_per_image": per_image})
         print(f"noise at {frequency:g} cycles/px: median " + " ".join(f"{r['d']:g}:{r['median']:+.3f}" for r in rows),
               flush=True)
     if args.json:
