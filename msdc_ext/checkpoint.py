@@ -107,17 +107,19 @@ def describe_model(config):
     return ", ".join([text, *variant])
 
 
-def check_same_model(path, saved_config, config, keys=tuple(MODEL_KEYS)):
+def check_same_model(path, saved_config, config, keys=tuple(MODEL_KEYS), same_weights=False):
     """A ValueError unless the checkpoint at `path` was trained with the network that `config` asks
     for (its `keys`: the 3D convs share their weights across disparities, so initialising from
-    another max_disp leaves "max_disp" out)."""
+    another max_disp leaves "max_disp" out). With `same_weights` the recovery need only have the same
+    weights: the trilinear and cubic heads have none, so either initialises the other."""
     def entry(c, key):
-        return c.get(key, MODEL_KEYS[key])
+        value = c.get(key, MODEL_KEYS[key])
+        return value == "deconv" if same_weights and key == "recovery" else value
 
     if any(entry(saved_config, key) != entry(config, key) for key in keys):
         raise ValueError(f"checkpoint {path!r} was trained with {describe_model(saved_config)}, recovery "
-                         f"{entry(saved_config, 'recovery')!r}; this run asks for {describe_model(config)}, "
-                         f"recovery {entry(config, 'recovery')!r}")
+                         f"{saved_config.get('recovery', 'trilinear')!r}; this run asks for {describe_model(config)}, "
+                         f"recovery {config.get('recovery', 'trilinear')!r}")
 
 
 def export_weights(checkpoint_path, weights_path):

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from .data.datasets import LABELLED_PIXELS, PAIRS_PER_SEED, check_occluded
 from .data.synthetic import SyntheticConfig
 from .inference import MODEL_PRESETS
-from .models import MSDCNet, check_max_disp
+from .models import RECOVERIES, MSDCNet, check_max_disp
 from .runtime import AMP_MODES
 
 __all__ = ["TrainConfig", "field_help"]
@@ -98,8 +98,9 @@ class TrainConfig:
     matching: str = option("multiscale", "the 3D module: the paper's multi-scale residual one, or the "
                            "single-scale ablation variant", ("multiscale", "single"))
     max_disp: int = option(192, "disparity range in px, a multiple of 32")
-    recovery: str = option("trilinear", "scale recovery: fused trilinear upsampling + soft-argmin, or learned "
-                           "transposed convs", ("trilinear", "deconv"))
+    recovery: str = option("trilinear", "scale recovery: fused trilinear upsampling + soft-argmin (the paper's), "
+                           "cubic upsampling along D + soft-argmin (no periodic pull towards the 1/4 bins; builds the "
+                           "full volume), or learned transposed convs", RECOVERIES)
     ops: str = option("ext", "the fused msdc_ext kernels or the pure-PyTorch references", ("ext", "reference"))
     fused_stem: bool = option(False, "compute the 3D module's first conv from the features, without the cost volume")
     sync_bn: bool = option(False, "SyncBatchNorm across processes under torchrun")

@@ -350,7 +350,8 @@ def _train(config, stop):
         _check_same_data_stream(resume_path, state["config"], run_config)
     initial = read_checkpoint(config.init) if config.init and state is None else None
     if initial is not None:
-        check_same_model(config.init, initial["config"], run_config, keys=("model", "recovery", "features", "matching"))
+        check_same_model(config.init, initial["config"], run_config, keys=("model", "recovery", "features", "matching"),
+                         same_weights=True)
     # the held-out pairs of eval, and the validation pairs here (split "val", rendered from seed + 1),
     # must be new to every run this network trained in
     goes_on_from = state if state is not None else initial

@@ -2,9 +2,20 @@
 import pytest
 import torch
 
+import msdc_ext
 from msdc_ext.inference import predict_disparity
 from msdc_ext.losses import msdc_smooth_l1
-from msdc_ext.models import MSDCNet, count_parameters, crop_to, msdcnet_compact, msdcnet_small, pad_to_multiple
+from msdc_ext.models import (
+    RECOVERIES,
+    MSDCNet,
+    count_parameters,
+    crop_to,
+    cubic_upsample_soft_argmin,
+    cubic_upsampling_matrix,
+    msdcnet_compact,
+    msdcnet_small,
+    pad_to_multiple,
+)
 
 
 def test_paper_configuration_counts():
@@ -36,9 +47,43 @@ def assert_ext_and_reference_agree(model):
         torch.testing.assert_close(a, b, rtol=1e-7, atol=1e-9)
 
 
-@pytest.mark.parametrize("recovery", ["trilinear", "deconv"])
+@pytest.mark.parametrize("recovery", RECOVERIES)
 def test_ext_and_reference_ops_agree(recovery):
     assert_ext_and_reference_agree(msdcnet_small(recovery=recovery))
+
+
+def test_the_cubic_head_keeps_a_quadratic_costs_minimum_where_the_trilinear_head_pulls_it():
+    """On a cost a (k - k0)^2 over 48 quarter-resolution bins whose minimum lies at d on the heads' shared grid
+    (bin k at d = 4k + 1.5), past the range's first 8 px: the paper's trilinear head is off by a 4-px-periodic
+    error that grows with the sharpness a, the cubic head by at most 0.03 px at any a."""
+    k = torch.arange(48, dtype=torch.float64)
+    matrix = cubic_upsampling_matrix(48, 4, torch.float64)
+    torch.testing.assert_close(matrix.sum(1), torch.ones(192, dtype=torch.float64))
+    grid = (torch.arange(192, dtype=torch.float64) + 0.5) / 4 - 0.5
+    torch.testing.assert_close((matrix @ (k - 20.3).square())[8:-8], (grid - 20.3).square()[8:-8])
+    disparities = [9 + 0.25 * i for i in range(33)]  # two periods of the trilinear head's error
+
+    def errors(head, a):
+        costs = torch.stack([a * (k - (d - 1.5) / 4).square() for d in disparities]).view(-1, 48, 1, 1)
+        return (head(costs.expand(-1, 48, 2, 2).contiguous()).mean((1, 2)) - torch.tensor(disparities)).abs()
+
+    def cubic(cost):
+        return cubic_upsample_soft_argmin(cost, 4, msdc_ext.soft_argmin)
+
+    def trilinear(cost):
+        return msdc_ext.upsample_soft_argmin(cost, 4)
+
+    for a in (2, 8, 32):
+        assert errors(cubic, a).max() < 0.03
+    assert errors(trilinear, 8).max() > 0.25 and errors(trilinear, 32).max() > 0.8
+
+
+def test_the_trilinear_and_cubic_heads_share_their_weights():
+    trilinear, cubic = msdcnet_small(), msdcnet_small(recovery="cubic")
+    cubic.load_state_dict(trilinear.state_dict())
+    left, right = torch.rand(1, 3, 64, 96), torch.rand(1, 3, 64, 96)
+    a, b = predict_disparity(trilinear.eval(), left, right), predict_disparity(cubic.eval(), left, right)
+    assert a.shape == b.shape and (a - b).abs().mean() < 1.0  # the same network up to its head
 
 
 def test_output_range_and_any_size_by_padding():

@@ -160,6 +160,19 @@ def test_the_bundled_networks_export_and_match(tmp_path, weights):
     assert_matches(tmp_path / "net.onnx", model, other)
 
 
+def test_the_cubic_head_exports_and_matches(tmp_path):
+    from msdc_ext.models import msdcnet_small
+
+    torch.manual_seed(0)
+    model = msdcnet_small(recovery="cubic").eval()
+    generator = torch.Generator().manual_seed(0)
+    example = tuple(torch.rand(1, 3, 64, 96, generator=generator) for _ in range(2))
+    other = tuple(torch.rand(2, 3, 96, 128, generator=generator) for _ in range(2))
+    assert_standard(msdc_onnx.export(model, example, tmp_path / "net.onnx"))
+    assert_matches(tmp_path / "net.onnx", model, example)
+    assert_matches(tmp_path / "net.onnx", model, other)
+
+
 @pytest.mark.parametrize("volume", ["concat", "gwc"])
 def test_the_ported_psmnet_and_gwcnet_nets_still_export(tmp_path, volume):
     torch.manual_seed(0)

@@ -517,3 +517,16 @@ def test_cuda_trains_the_3d_module_in_channels_last_and_its_files_load_anywhere(
         left = torch.rand(1, 3, 64, 96)
         assert torch.isfinite(predict_disparity(model, left, left, "none")).all()
     assert seen == {"last": True, "contiguous": False}
+
+
+def test_init_crosses_between_the_heads_without_weights_but_not_to_the_learned_one(tmp_path):
+    train(small_config(tmp_path, "trilinear", steps=1, val_size=0))
+    export_weights(str(tmp_path / "trilinear/checkpoint.pt"), str(tmp_path / "trilinear.pt"))
+    train(small_config(tmp_path, "cubic", steps=1, val_size=0, seed=2, recovery="cubic",
+                       init=str(tmp_path / "trilinear.pt")))
+    model, config = load_checkpoint(str(tmp_path / "cubic/checkpoint.pt"))
+    assert config["recovery"] == "cubic" and model.recovery == "cubic"
+    with pytest.raises(ValueError, match=r"was trained with model 'small', max_disp 32, recovery 'trilinear'; this "
+                                         r"run asks for model 'small', max_disp 32, recovery 'deconv'"):
+        train(small_config(tmp_path, "deconv", steps=1, val_size=0, seed=2, recovery="deconv",
+                           init=str(tmp_path / "trilinear.pt")))

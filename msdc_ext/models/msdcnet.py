@@ -30,7 +30,13 @@ Choices where the paper is vague, and why:
   GB. ``recovery="deconv"`` is the learned alternative: two stride-2 3x3x3 transposed convs
   (32 -> 16 -> 1 channels) produce the H x W x D cost, followed by `msdc_ext.soft_argmin`; it adds
   a few thousand parameters but materializes the full volume (B x 192 x H x W x 16 activations),
-  which is what rules it out for the default.
+  which is what rules it out for the default. ``recovery="cubic"`` has no parameters either: it
+  upsamples the cost along D by cubic convolution (Keys, a = -0.5) on the same grid as the trilinear
+  head, bilinearly in H and W, then soft-argmin. Cubic convolution reproduces a quadratic exactly, so
+  a cost that is quadratic around its minimum keeps its minimum between the 1/4 bins, where linear
+  interpolation adds a 4-px-periodic error that grows with the peak's sharpness
+  (benchmarks/shift_bias.py). It builds the full-resolution volume, as the deconv head does. The
+  trilinear and cubic heads share every weight, so either initialises the other (``--init``).
 * Parameters: 4.72M with the defaults (the paper reports 4.6M); `tests/test_model.py` checks the
   10 % band. The 3D module holds most of them: a 256-channel 3x3x3 layer alone costs 0.9-1.8M, so
   level 4 is reached and left by one strided conv each, with no 256-to-256 layer.
@@ -62,7 +68,8 @@ import torch.nn.functional as F
 from .. import ops as fused_ops
 from .. import reference
 
-__all__ = ["MSDCNet", "msdcnet_small", "msdcnet_compact", "count_parameters", "pad_to_multiple", "crop_to"]
+__all__ = ["MSDCNet", "msdcnet_small", "msdcnet_compact", "count_parameters", "pad_to_multiple", "crop_to",
+           "check_max_disp", "RECOVERIES", "cubic_upsample_soft_argmin", "cubic_upsampling_matrix"]
 
 
 def conv2d_bn_relu(in_channels, out_channels, kernel_size, stride=1):
@@ -242,10 +249,40 @@ class DeconvRecovery(nn.Module):
         return self.body(cost[:, None])[:, 0]
 
 
+def cubic_upsampling_matrix(size, scale, dtype=torch.float32, device="cpu"):
+    """[scale * size, size]: cubic convolution (Keys, a = -0.5) from `size` samples to `scale` times as many, on
+    F.interpolate's align_corners=False grid (output j at input (j + 0.5) / scale - 0.5), samples past either end
+    taken from the end (as bicubic interpolation does)."""
+    a = -0.5
+    position = (torch.arange(scale * size, dtype=torch.float64) + 0.5) / scale - 0.5
+    first = position.floor()
+    matrix = torch.zeros(scale * size, size, dtype=torch.float64)
+    for tap in range(-1, 3):
+        distance = (position - (first + tap)).abs()
+        near = ((a + 2) * distance - (a + 3)) * distance.square() + 1
+        far = ((a * distance - 5 * a) * distance + 8 * a) * distance - 4 * a
+        weight = torch.where(distance <= 1, near, torch.where(distance < 2, far, torch.zeros_like(distance)))
+        source = (first + tap).clamp(0, size - 1).long()
+        matrix.index_put_((torch.arange(scale * size), source), weight, accumulate=True)
+    return matrix.to(dtype=dtype, device=device)
+
+
+def cubic_upsample_soft_argmin(cost, scale, soft_argmin):
+    """The cubic head: cost [B, D', H', W'] -> disparity [B, s H', s W'] by cubic convolution along D (see
+    cubic_upsampling_matrix), bilinear upsampling in H and W, then `soft_argmin` (the fused op or its reference)."""
+    matrix = cubic_upsampling_matrix(cost.shape[1], scale, cost.dtype, cost.device)
+    along_d = torch.einsum("jk,bkhw->bjhw", matrix, cost)
+    return soft_argmin(F.interpolate(along_d, scale_factor=scale, mode="bilinear", align_corners=False))
+
+
 def check_max_disp(max_disp, name="max_disp"):
     """Refuses a disparity range the network can't search, naming the argument `name`."""
     if not isinstance(max_disp, int) or max_disp <= 0 or max_disp % 32:
         raise ValueError(f"{name} must be a positive multiple of 32 (D/4 is subsampled 3 times), got {max_disp}")
+
+
+# the scale recoveries: the fused trilinear head (the paper's), the cubic one, and learned transposed convs
+RECOVERIES = ("trilinear", "cubic", "deconv")
 
 
 class MSDCNet(nn.Module):
@@ -263,8 +300,8 @@ class MSDCNet(nn.Module):
             if value not in ("multiscale", "single"):
                 raise ValueError(f"{name} must be 'multiscale' or 'single', got {value!r}")
         check_max_disp(max_disp)
-        if recovery not in ("trilinear", "deconv"):
-            raise ValueError(f"recovery must be 'trilinear' or 'deconv', got {recovery!r}")
+        if recovery not in RECOVERIES:
+            raise ValueError(f"recovery must be one of {', '.join(map(repr, RECOVERIES))}, got {recovery!r}")
         if ops not in ("ext", "reference"):
             raise ValueError(f"ops must be 'ext' or 'reference', got {ops!r}")
         self.max_disp, self.recovery, self.ops, self.fused_stem = max_disp, recovery, ops, fused_stem
@@ -297,6 +334,8 @@ class MSDCNet(nn.Module):
     def _regress(self, cost):
         """The soft-argmin of equation (1) over the recovered H x W x D cost."""
         ext = self.ops == "ext"
+        if self.recovery == "cubic":
+            return cubic_upsample_soft_argmin(cost, 4, fused_ops.soft_argmin if ext else reference.soft_argmin)
         if self.scale_recovery is None:
             return (fused_ops.upsample_soft_argmin(cost, 4) if ext else reference.upsample_soft_argmin(cost, 4))
         full = self.scale_recovery(cost)
