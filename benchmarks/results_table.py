@@ -287,9 +287,15 @@ def shift_test_detail(src):
 def shift_bias_detail(src):
     textures = [r for r in src["results"] if r["part"] == "texture"]
     heads = [r for r in src["results"] if r["part"] == "head"]
-    out = ["Median signed error (px) of the network on band-limited noise shifted by d px:", ""]
-    out += table(["noise frequency, cycles/px", *(f"d {d:g}" for d in textures[0]["d"])],
-                 [[f"{r['frequency']:g}", *(f"{m:+.3f}" for m in r["median"])] for r in textures])
+    images = len(textures[0]["median_per_image"])
+    out = [f"Median signed error (px) of the network on band-limited noise shifted by d px, pooled over {images} "
+           "noise images, and below it the range of the images' own medians:", ""]
+    rows = []
+    for r in textures:
+        rows.append([f"{r['frequency']:g}", *(f"{m:+.3f}" for m in r["median"])])
+        spans = zip(*r["median_per_image"])
+        rows.append(["", *(f"{min(span):+.2f} to {max(span):+.2f}" for span in spans)])
+    out += table(["noise frequency, cycles/px", *(f"d {d:g}" for d in textures[0]["d"])], rows)
     shown = [i for i, d in enumerate(heads[0]["d"]) if d == int(d) or d in (1.5, 8.5)]
     out += ["", "The head alone (upsample_soft_argmin) on a quadratic cost a (k - k0)^2 whose minimum lies at d, "
             "error in px:", ""]
