@@ -78,6 +78,18 @@ def test_the_cubic_head_keeps_a_quadratic_costs_minimum_where_the_trilinear_head
     assert errors(trilinear, 8).max() > 0.25 and errors(trilinear, 32).max() > 0.8
 
 
+def test_the_cubic_head_computes_in_float32_under_autocast_and_for_bfloat16_costs():
+    cost = 4 * torch.rand(2, 12, 4, 6)
+    want = cubic_upsample_soft_argmin(cost, 4, msdc_ext.soft_argmin)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        under_autocast = cubic_upsample_soft_argmin(cost, 4, msdc_ext.soft_argmin)
+    assert under_autocast.dtype == torch.float32
+    torch.testing.assert_close(under_autocast, want)
+    rounded = cost.bfloat16()
+    torch.testing.assert_close(cubic_upsample_soft_argmin(rounded, 4, msdc_ext.soft_argmin),
+                               cubic_upsample_soft_argmin(rounded.float(), 4, msdc_ext.soft_argmin))
+
+
 def test_the_trilinear_and_cubic_heads_share_their_weights():
     trilinear, cubic = msdcnet_small(), msdcnet_small(recovery="cubic")
     cubic.load_state_dict(trilinear.state_dict())

@@ -269,10 +269,15 @@ def cubic_upsampling_matrix(size, scale, dtype=torch.float32, device="cpu"):
 
 def cubic_upsample_soft_argmin(cost, scale, soft_argmin):
     """The cubic head: cost [B, D', H', W'] -> disparity [B, s H', s W'] by cubic convolution along D (see
-    cubic_upsampling_matrix), bilinear upsampling in H and W, then `soft_argmin` (the fused op or its reference)."""
-    matrix = cubic_upsampling_matrix(cost.shape[1], scale, cost.dtype, cost.device)
-    along_d = torch.einsum("jk,bkhw->bjhw", matrix, cost)
-    return soft_argmin(F.interpolate(along_d, scale_factor=scale, mode="bilinear", align_corners=False))
+    cubic_upsampling_matrix), bilinear upsampling in H and W, then `soft_argmin` (the fused op or its reference).
+    In float32 for float16/bfloat16 costs and under autocast, as the fused trilinear head computes: a cost
+    rounded to bfloat16 moves the softmax's peak."""
+    if cost.dtype in (torch.float16, torch.bfloat16):
+        cost = cost.float()
+    with torch.autocast(cost.device.type, enabled=False):
+        matrix = cubic_upsampling_matrix(cost.shape[1], scale, cost.dtype, cost.device)
+        along_d = torch.einsum("jk,bkhw->bjhw", matrix, cost)
+        return soft_argmin(F.interpolate(along_d, scale_factor=scale, mode="bilinear", align_corners=False))
 
 
 def check_max_disp(max_disp, name="max_disp"):
