@@ -148,29 +148,28 @@ def test_the_graph_does_not_grow_with_the_disparities(tmp_path):
     assert sizes[0] == sizes[1] == sizes[2] <= 20, sizes
 
 
+def assert_network_exports_and_matches(model, path):
+    """Exported at 64x96, the file runs at another batch and size (any multiple of 32) as the network does."""
+    generator = torch.Generator().manual_seed(0)
+    example = tuple(torch.rand(1, 3, 64, 96, generator=generator) for _ in range(2))
+    other = tuple(torch.rand(2, 3, 96, 160, generator=generator) for _ in range(2))
+    assert_standard(msdc_onnx.export(model, example, path))
+    assert_matches(path, model, example)
+    assert_matches(path, model, other)
+
+
 @pytest.mark.parametrize("weights", ["compact", "paper"])
 def test_the_bundled_networks_export_and_match(tmp_path, weights):
     """The paper-size network at a small size: any multiple of 32 runs from the one file."""
     model, _, _ = load_network(BUNDLED_WEIGHTS[weights])
-    generator = torch.Generator().manual_seed(0)
-    example = tuple(torch.rand(1, 3, 64, 96, generator=generator) for _ in range(2))
-    other = tuple(torch.rand(2, 3, 96, 160, generator=generator) for _ in range(2))
-    assert_standard(msdc_onnx.export(model, example, tmp_path / "net.onnx"))
-    assert_matches(tmp_path / "net.onnx", model, example)
-    assert_matches(tmp_path / "net.onnx", model, other)
+    assert_network_exports_and_matches(model, tmp_path / "net.onnx")
 
 
 def test_the_cubic_head_exports_and_matches(tmp_path):
     from msdc_ext.models import msdcnet_small
 
     torch.manual_seed(0)
-    model = msdcnet_small(recovery="cubic").eval()
-    generator = torch.Generator().manual_seed(0)
-    example = tuple(torch.rand(1, 3, 64, 96, generator=generator) for _ in range(2))
-    other = tuple(torch.rand(2, 3, 96, 128, generator=generator) for _ in range(2))
-    assert_standard(msdc_onnx.export(model, example, tmp_path / "net.onnx"))
-    assert_matches(tmp_path / "net.onnx", model, example)
-    assert_matches(tmp_path / "net.onnx", model, other)
+    assert_network_exports_and_matches(msdcnet_small(recovery="cubic").eval(), tmp_path / "net.onnx")
 
 
 @pytest.mark.parametrize("volume", ["concat", "gwc"])
