@@ -70,7 +70,7 @@ def measure(name, shape, dtype, device, repeats):
 
 
 def kernels(shape, dtype, device):
-    """{path: the kernels of 4 forward + backward calls, by GPU time}, after 2 untimed calls."""
+    """{path: its kernels by GPU time, per forward + backward call (the mean of 4, after 2 untimed ones)}."""
     activities = [torch.profiler.ProfilerActivity.CPU, torch.profiler.ProfilerActivity.CUDA]
     found = {}
     for path, (_, forward_backward) in paths(*inputs(shape, dtype, device), shape[5]).items():
@@ -80,7 +80,7 @@ def kernels(shape, dtype, device):
             for _ in range(4):
                 forward_backward()
             synchronize(device)
-        found[path] = top_kernels(prof, 12)
+        found[path] = [dict(k, ms=k["ms"] / 4, launches=k["launches"] // 4) for k in top_kernels(prof, 12)]
     return found
 
 
@@ -122,10 +122,10 @@ def main():
                 for path, found in kernels(shape, getattr(torch, dtype), device).items():
                     for row in rows:
                         if (row["shape"], row["dtype"], row["path"]) == (name, dtype, path):
-                            row["top_kernels_4_calls"] = found
+                            row["top_kernels_per_call"] = found
                     print(f"# {name} {dtype} {path}: kernels of one forward + backward")
                     for kernel in found:
-                        print(f"    {kernel['ms'] / 4:8.3f} ms {kernel['launches'] // 4:3d}x  {kernel['kernel'][:100]}")
+                        print(f"    {kernel['ms']:8.3f} ms {kernel['launches']:3d}x  {kernel['kernel'][:100]}")
         save(rows)
 
 

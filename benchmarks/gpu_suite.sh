@@ -56,7 +56,8 @@ grep -E "H100|H200|torch|release" "$LOG_DIR/build.log"
 # DEADLINE (seconds from the start, default 570) caps every step's timeout, so that the summary and
 # the files under $OUT are written before a job's wall-clock limit (600 s by default).
 DEADLINE=${DEADLINE:-570}
-budget() { local left=$((DEADLINE - SECONDS)); left=$(( left < $1 ? left : $1 )); echo $(( left > 1 ? left : 1 )); }
+seconds_until() { local left=$(($1 - SECONDS)); echo $(( left > 1 ? left : 1 )); }  # at least 1: timeout 0 never ends
+budget() { seconds_until $(( SECONDS + $1 < DEADLINE ? SECONDS + $1 : DEADLINE )); }
 # timeout -k 10: SIGKILL 10 s after the SIGTERM, for a command that outlives it (train checkpoints and stops
 # cleanly on SIGTERM, so a test that trains would go on to its next step)
 warm_pid=
@@ -64,11 +65,10 @@ settle() {  # before a timing step: the background compile is done, or stopped
   [ -n "$warm_pid" ] || return 0
   wait $warm_pid; note "warm-compile rc=$? (done $((SECONDS - warm_start)) s after its start)"; warm_pid=
 }
-budget_left() { echo $((DEADLINE - SECONDS)); }
 for step in $steps; do
   case $step in bench*|timing|ncu|profile|train) settle ;; esac
   start=$SECONDS
-  if [ "$(budget_left)" -lt 20 ]; then note "$step skipped: deadline"; continue; fi
+  if [ $((DEADLINE - SECONDS)) -lt 20 ]; then note "$step skipped: deadline"; continue; fi
   case $step in
     build)
       bases=()
@@ -87,10 +87,9 @@ for step in $steps; do
       [ $rc -ne 0 ] && { tail -40 "$LOG_DIR/build.log"; note "build FAILED"; break; } ;;
     warm-compile)  # both runs within WARM_SECONDS; settle() waits for them
       warm_start=$SECONDS warm_end=$((SECONDS + $(budget ${WARM_SECONDS:-300})))
-      warm_left() { local left=$((warm_end - SECONDS)); echo $(( left > 1 ? left : 1 )); }
-      (timeout -k 10 $(warm_left) python benchmarks/bench_train.py --configs "${TRAIN_CONFIGS:-dk}" --steps 1 \
+      (timeout -k 10 $(seconds_until $warm_end) python benchmarks/bench_train.py --configs "${TRAIN_CONFIGS:-dk}" --steps 1 \
          > "$LOG_DIR/warm_compile.log" 2>&1; train_rc=$?
-       timeout -k 10 $(warm_left) python -m msdc_ext bench --inference --steps 1 >> "$LOG_DIR/warm_compile.log" 2>&1
+       timeout -k 10 $(seconds_until $warm_end) python -m msdc_ext bench --inference --steps 1 >> "$LOG_DIR/warm_compile.log" 2>&1
        exit $((train_rc | $?))) &
       warm_pid=$!; rc=0 ;;
     test)

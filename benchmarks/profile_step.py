@@ -100,7 +100,7 @@ def step_flops(model, left, right, max_disp, amp):
 
 def profile_config(name, options, device, batch, height, width, max_disp, steps, warmup, small):
     """One of STEP_CONFIGS' training steps: its time, and the GPU time of two profiled steps by layer kind."""
-    _, step = training_step(device, batch, height, width, max_disp, small=small, **options)
+    step, _ = training_step(device, batch, height, width, max_disp, small=small, **options)
     started = time.perf_counter()
     step()  # the first step compiles
     synchronize(device)

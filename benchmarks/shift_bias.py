@@ -43,9 +43,8 @@ def head_error(sharpness, d, bins=48):
 
 def point_against_box(seed, height=64, width=256, supersampling=4):
     """(texture scale, left-view and right-view RMS of point - box samples over the texture's contrast) for the
-    background layer of scene `seed`, without the view effects."""
+    background layer of scene `seed`, without the view effects (photometric off)."""
     layer = _make_layers(torch.Generator().manual_seed(seed), SyntheticConfig(height, width, photometric=False))[0]
-    layer.view_effects = False
     y, x = (t.flatten() for t in torch.meshgrid(torch.arange(height, dtype=torch.float32),
                                                   torch.arange(width, dtype=torch.float32), indexing="ij"))
     offsets = [(i + 0.5) / supersampling - 0.5 for i in range(supersampling)]

@@ -105,8 +105,9 @@ STEP_CONFIGS = [("a", "reference ops, fp32", dict(ops_impl="reference", amp="non
 def training_step(device, batch=8, height=256, width=512, max_disp=192, ops_impl="ext", amp="none", compile=False,
                   small=False, fused_stem=False, channels_last=False, fused_adam=False, compile_mode=None,
                   channels_last_features=False):
-    """(model, step): a fresh network and a closure that runs one training step on fixed random images, the
-    step `train` runs (`msdc_ext.train.train_step`). `amp` is a resolved mode. The candidates for a faster step:
+    """(step, settings): a closure that runs one training step of a fresh network (seeded with 0) on fixed random
+    images, the step `train` runs (`msdc_ext.train.train_step`), and the settings it runs with. `amp` is a
+    resolved mode. The candidates for a faster step:
     `fused_stem` (the stem's first conv without the volume), `channels_last` (the 3D module's weights in
     channels_last_3d), `channels_last_features` (the 2D module's in channels_last), `fused_adam` (Adam's fused
     kernel) and `compile_mode` (torch.compile's mode, e.g. "reduce-overhead" for CUDA graphs)."""
@@ -130,7 +131,10 @@ def training_step(device, batch=8, height=256, width=512, max_disp=192, ops_impl
     def step():
         train_step(forward, model.parameters(), optimizer, scaler, left, right, gt, None, max_disp, amp)
 
-    return model, step
+    settings = {"ops": ops_impl, "amp": amp, "compile": compile, "compile_mode": compile_mode, "fused_stem": fused_stem,
+                "channels_last": channels_last, "channels_last_features": channels_last_features,
+                "fused_adam": fused_adam}
+    return step, settings
 
 
 def train_step_throughput(device, batch=8, height=256, width=512, max_disp=192, steps=10, warmup=3, progress=None,
@@ -138,7 +142,7 @@ def train_step_throughput(device, batch=8, height=256, width=512, max_disp=192, 
     """Median samples/s and peak memory (GB, CUDA only) of one `training_step` (its options), timed after
     warm-up; `progress` is called after each step."""
     device = torch.device(device)
-    _, step = training_step(device, batch, height, width, max_disp, **options)
+    step, settings = training_step(device, batch, height, width, max_disp, **options)
 
     def run():
         step()
@@ -146,11 +150,7 @@ def train_step_throughput(device, batch=8, height=256, width=512, max_disp=192, 
             progress()
 
     times = timed_runs(run, device, steps, warmup)
-    result = {option: options.get(option, default) for option, default in (
-        ("ops_impl", "ext"), ("amp", "none"), ("compile", False), ("compile_mode", None), ("fused_stem", False),
-        ("channels_last", False), ("channels_last_features", False), ("fused_adam", False))}
-    result["ops"] = result.pop("ops_impl")
-    result.update(batch=batch, size=[height, width], step_ms=1e3 * statistics.median(times),
+    result = dict(settings, batch=batch, size=[height, width], step_ms=1e3 * statistics.median(times),
                   samples_per_s=batch / statistics.median(times))
     if device.type == "cuda":
         result["peak_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30

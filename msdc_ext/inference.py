@@ -113,15 +113,15 @@ def shift_test(model, device, amp="none", disparities=SHIFT_TEST_DISPARITIES, ma
     for d in disparities:
         errors = {}
         for name, image in photographs.items():
-            left, right = shifted_pair(image, d)
-            pred = predict_disparity(model, left[None].to(device), right[None].to(device), amp)[0].cpu()
-            height, width = pred.shape
+            height, width = image.shape[-2:]  # predict_disparity crops its output back to the image's size
             if height <= 2 * margin:
                 raise ValueError(f"images: {name} is {height} px high, which leaves no interior inside the "
                                  f"{margin} px margins")
             first = int(math.ceil(d)) + margin
             if first >= width - margin:
                 raise ValueError(f"disparities: {d} px leaves no interior in a {width} px wide photograph")
+            left, right = shifted_pair(image, d)
+            pred = predict_disparity(model, left[None].to(device), right[None].to(device), amp)[0].cpu()
             errors[name] = (pred[margin:-margin, first:width - margin] - d).flatten().double()
             if bar is not None:
                 bar.update()
