@@ -68,10 +68,10 @@ LIMITS = [
     "corr_lookup_on_the_fly trades time for memory: in bfloat16 on the H100 its forward + backward takes 6.863 ms at "
     "the training shape, against 1.671 ms for the stored pyramid built and looked up by msdc_ext, and 19.26 ms "
     "against 8.344 ms at Middlebury's, where its peak is 753 MB against 1864 MB.",
-    "concat_volume_conv3d at the bf16 stem shape, forward + backward: 2.358 ms against 5.392 ms for cost_volume + "
-    "conv3d on the H200 (2.3x, 26.3 % of its peak memory; float32 6.7x), where our two gather kernels take 1.45 ms "
-    "of the 2.36 at about a tenth of the card's bandwidth, the pass count costing little; on the H100 the same kernel "
-    "code took 5.473 ms against 5.998 ms (1.1x), not yet profiled there.",
+    "concat_volume_conv3d at the bf16 stem shape, forward + backward: 2.984 ms against 5.429 ms for cost_volume + "
+    "conv3d on the H200 (1.8x, 26.3 % of its peak memory; float32 6.5x), and 5.473 ms against 5.998 ms on the H100 "
+    "(1.1x, not yet profiled there). The same kernel code took 2.36 ms on another H200, where the profile put 1.45 ms "
+    "of it in our two gather kernels at about a tenth of the card's bandwidth: the gathers are the gap to 3x.",
     "The GPU renderer at e7cbf93 gave 628.8 pairs/s fused at batch 128 on the H100 (187.0 eager), with 0.86 ms of "
     "GPU time a pair: the training process's own work per batch takes the rest.",
     "Data-parallel scaling is measured only on the 2-core CPU with gloo (2 processes at 90.4 % efficiency); "
@@ -89,10 +89,11 @@ LIMITS = [
     "row lies within 0.22 px of that span. On Motorcycle, leaving out any one change but the natural-image textures "
     "gives 2.39-2.66 px, above both seeds (all but the untextured-surface row by more than the seeds' 0.15 px); "
     "leaving out natural-image textures gives 2.12 px, just below them. So every change stays on by default.",
-    "On the H200 host the paper run's compiled bf16 step alone runs at 68.0 pairs/s, and the training leg after it, "
-    "in the same command, logged 67-71 pairs/s: the step sets the pace. Its 14 renderer workers alone measured 64.3 "
-    "pairs/s there, below what they then fed the leg, so the stream benchmark reads low by about a tenth and the "
-    "renderer has little to spare: a host with fewer free cores would be bound by it.",
+    "The training step sets a leg's pace only when the pairs come from the CPU's workers. On an H200 host, legs "
+    "with 14 DataLoader workers logged 67-71 pairs/s, and those workers alone measured 64.3 pairs/s; a leg with the "
+    "pairs rendered on the GPU (the renderer compiled at batch 8, between the steps) spent about 390 s on its first "
+    "100 steps (both compiles) and then logged 34-42 pairs/s, against 76.6 for (k)'s step alone. So "
+    "benchmarks/gpu_train.sh renders on the CPU unless DATA_DEVICE=cuda.",
     "The bundled `msdcnet_paper.pt` (the paper-size network after 42,563 steps, 102 minutes on an H100 and an H200) "
     "is ahead of SGBM in EPE and bad-2 on Motorcycle (1.08 against 1.44 px, 7.5 % against 9.0 %) and on the held-out "
     "synthetic pairs in every band, but not yet at 1 px there: 3.93 px on all their pixels (SGBM 28.72 px) and 2.09 "
@@ -112,12 +113,12 @@ NOT_MEASURED = [
     "Table 1 at the paper width, or from a longer budget (on a GPU: `python -m msdc_ext ablation --width paper "
     "--time-limit 3600`).",
     "The training step's profile of (d) and (k) on one card in one run, (m)'s, and the 3D convs against GEMMs in "
-    "both layouts (`PROFILE_SECONDS=400 bash benchmarks/gpu_suite.sh build profile`), and the training step (d) and "
-    "(k) at the current commit (`bash benchmarks/gpu_suite.sh proof`, whose bench-train share its compile outran).",
+    "both layouts (`PROFILE_SECONDS=400 bash benchmarks/gpu_suite.sh build profile`), and (m)'s step beside (d) "
+    "and (k) (`python benchmarks/bench_train.py --configs dkm`, whose compiles take about two minutes each).",
     "torch.compile of CorrBlock1D at the current commit, corr_lookup_on_the_fly in float32 on a GPU, and "
     "RAFT-Stereo's own CUDA corr_sampler, which is not built here.",
-    "The GPU renderer since 14554d0 (the augmentation's row shifts and colour mixes per batch), and a training leg "
-    "with it against one with the DataLoader workers (`DATA_DEVICE=cpu`).",
+    "The GPU renderer's stream alone since 14554d0 (the augmentation's row shifts and colour mixes per batch), and "
+    "a leg with each stream on one machine in one command (`DATA_DEVICE=cuda` and `DATA_DEVICE=cpu`).",
     "A TensorRT engine of the exported network (`python -m msdc_ext export --onnx msdcnet.onnx --fp16`, then "
     "TensorRT's ONNX parser) against `bench --inference`.",
 ]
