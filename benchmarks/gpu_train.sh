@@ -9,7 +9,8 @@
 #   4. evaluates the weights on the held-out synthetic pairs (all pixels, then the visible ones) and on
 #      the Middlebury Motorcycle pair (read only; nothing is tuned on it).
 #   RUN_ARGS: the network, data and schedule; they must be the same on every leg of a run.
-#   DATA_DEVICE: cuda (the default: the pairs rendered on the GPU) or cpu (WORKERS DataLoader workers).
+#   DATA_DEVICE: cpu (the default: WORKERS DataLoader workers render the pairs, which keeps pace with the step on
+#   a 16-core host) or cuda (rendered on the GPU between the steps, after minutes of compiling the renderer).
 #   STEPS: the run's --steps (default 1000000: legs end by TRAIN_SECONDS); a cosine schedule spans it.
 #   EVAL_ARGS: more eval options, e.g. "--seed 0" to score a network on seed 0's held-out pairs.
 #   usage: STATE_IN=runs/gpu_state STATE_OUT=$OUT/state bash benchmarks/gpu_train.sh
@@ -24,7 +25,7 @@ if [ -f "$STATE_IN/manifest.json" ] && [ ! -f "$RUN/checkpoint.pt" ]; then
   python tools/checkpoint_split.py join "$STATE_IN" "$RUN/checkpoint.pt" || exit 1
 fi
 python -m msdc_ext train $RUN_ARGS --out-dir "$RUN" --resume auto --time-limit "${TRAIN_SECONDS:-300}" \
-  --steps "${STEPS:-1000000}" --data-device "${DATA_DEVICE:-cuda}" --workers "${WORKERS:-14}" --log-every 100 --eval-every 1000000 \
+  --steps "${STEPS:-1000000}" --data-device "${DATA_DEVICE:-cpu}" --workers "${WORKERS:-14}" --log-every 100 --eval-every 1000000 \
   --checkpoint-every 1000 --val-size 0 --no-progress --no-tensorboard
 rc=$?
 python tools/checkpoint_split.py split "$RUN/checkpoint.pt" "$STATE_OUT" || exit 1
