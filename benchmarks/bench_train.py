@@ -42,7 +42,7 @@ def main():
                 json.dump(report, f, indent=1)
 
     print("# " + ", ".join(f"{k}={v}" for k, v in env.items()), flush=True)
-    print(f"{'cfg':<4}{'what':<42}{'batch':>6}{'ms/step':>9}{'samples/s':>11}{'peak GB':>9}")
+    print(f"{'cfg':<4}{'what':<42}{'batch':>6}{'ms/step':>9}{'samples/s':>11}{'peak GB':>9}{'first s':>9}")
     for name, label, options in STEP_CONFIGS:
         if name not in args.configs:
             continue
@@ -62,8 +62,8 @@ def main():
             print(f"{name:<4}{label:<42} {row['error']}", flush=True)
         else:
             peak = row.get("peak_memory_gb", float("nan"))
-            print(f"{name:<4}{label:<42}{batch:>6}{row['step_ms']:9.1f}{row['samples_per_s']:11.2f}{peak:9.2f}",
-                  flush=True)
+            print(f"{name:<4}{label:<42}{batch:>6}{row['step_ms']:9.1f}{row['samples_per_s']:11.2f}{peak:9.2f}"
+                  f"{row['first_step_s']:9.1f}", flush=True)
         if device.type == "cuda":
             torch.cuda.empty_cache()
     if not args.small:

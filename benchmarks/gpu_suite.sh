@@ -6,15 +6,17 @@
 #                                [summary] | proof
 # Steps (default: build test bench sanitize):
 #   proof        every headline figure at this commit, on a bare machine, within 9 minutes: build, warm-compile,
-#                test-cuda (-n 8), sanitize (memcheck on the newest kernels), bench-concat, bench (the lookups,
-#                float32), bench-train (configs d and k), bench-inference, then summary
+#                test-cuda (-n 8, one thread a worker), sanitize (memcheck on the newest kernels, a process a test
+#                file), bench-concat, bench (the lookups, float32), bench-train (configs d and k), bench-inference
+#                (384x1248), then summary; the logs are packed into $OUT/logs.tar.gz
 #   build        compiles the extension in place (and each A/B tree, see bench-ab)
 #   warm-compile starts, in the background, untimed runs of bench-train's configs (TRAIN_CONFIGS, default d and k)
-#                and of bench-inference, so that their torch.compile work (minutes, on the CPU) fills Inductor's
-#                caches while the tests run; the first timing step waits for it (at most WARM_SECONDS from its
-#                start, default 300)
-#   test         the whole test suite; test-cuda only the CUDA tests (TEST_SELECT: a pytest -k filter)
-#   sanitize     compute-sanitizer memcheck and racecheck over the CUDA op tests
+#                and of bench-inference, one process each, so that their torch.compile work (minutes of the host's
+#                CPU) fills Inductor's caches while the tests run; the first timing step waits for them (at most
+#                WARM_SECONDS from their start, default 300)
+#   test         the whole test suite; test-cuda only the CUDA tests (TEST_SELECT: a pytest -k filter; TEST_THREADS:
+#                each worker's OMP_NUM_THREADS, default torch's)
+#   sanitize     compute-sanitizer memcheck and racecheck over the CUDA op tests, the test files side by side
 #   bench        benchmarks/bench_ops.py in float32 and bfloat16 (BENCH_DTYPES, BENCH_ARGS)
 #   bench-ab     this tree's ops against other trees in the same run: AB_BASE names their folders
 #                (ab_* folders are git-ignored: `mkdir ab_base && git archive main | tar -x -C ab_base`)
@@ -24,27 +26,33 @@
 #                (default 14, as benchmarks/gpu_train.sh) and rendered on the GPU in batches of
 #                RENDER_BATCHES (default 64 128; eager and fused, the scenes drawn by WORKERS): set them beside the step's rate
 #   bench-concat benchmarks/bench_concat_conv.py: concat_volume_conv3d against cost_volume + conv3d
-#   bench-inference  python -m msdc_ext bench --inference: B=1 latency of each inference path (inference.jsonl)
+#   bench-inference  python -m msdc_ext bench --inference: B=1 latency of each inference path (inference.jsonl;
+#                INFERENCE_ARGS adds options, e.g. --sizes 384x1248)
 #   summary      benchmarks/summarize_gpu_run.py: the JSON under $OUT as one table, beside the goals
 #   profile      benchmarks/profile_step.py: where a training step's GPU time goes
 #   train        one time-boxed leg of benchmarks/gpu_train.sh, until 90 s before DEADLINE (split, two evals, demo)
-# JSON goes under $OUT (default runs/gpu_suite), logs under $LOG_DIR (default $OUT); a summary prints last.
+# JSON goes under $OUT (default runs/gpu_suite), logs under $LOG_DIR (default $OUT; for proof a
+# temporary folder, packed into $OUT/logs.tar.gz); a summary prints last.
 set -uo pipefail
 export OUT=${OUT:-runs/gpu_suite}
-LOG_DIR=${LOG_DIR:-$OUT}
-mkdir -p "$OUT" "$LOG_DIR"
 # The in-place build is imported from the repo root (benchmarks/ scripts need it on the path).
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0} MAX_JOBS=${MAX_JOBS:-16}
 steps=${*:-build test bench sanitize}
 if [ "$steps" = proof ]; then  # each step's share of the 9 minutes, unless set
   steps="build warm-compile test-cuda sanitize bench-concat bench bench-train bench-inference summary"
-  export PYTEST_ARGS=${PYTEST_ARGS:-"-n 8"} TEST_SECONDS=${TEST_SECONDS:-150} SANITIZE_TOOLS=${SANITIZE_TOOLS:-memcheck}
+  # one thread a test worker: 8 workers of 16 threads each would starve the background compile of the host's cores
+  export PYTEST_ARGS=${PYTEST_ARGS:-"-n 8 --durations 15"} TEST_THREADS=${TEST_THREADS:-1} TEST_SECONDS=${TEST_SECONDS:-150}
+  export SANITIZE_TOOLS=${SANITIZE_TOOLS:-memcheck} SANITIZE_SECONDS=${SANITIZE_SECONDS:-70}
   export SANITIZE_TESTS=${SANITIZE_TESTS:-"tests/test_volume_lookup.py tests/test_concat_volume_conv3d.py"}
-  export SANITIZE_SECONDS=${SANITIZE_SECONDS:-60} CONCAT_SECONDS=${CONCAT_SECONDS:-60} BENCH_DTYPES=${BENCH_DTYPES:-float32}
+  export CONCAT_SECONDS=${CONCAT_SECONDS:-60} BENCH_DTYPES=${BENCH_DTYPES:-float32} BENCH_SECONDS=${BENCH_SECONDS:-90}
   export BENCH_ARGS=${BENCH_ARGS:-"--ops corr_pyramid_lookup volume_pyramid_lookup --no-compile --repeats 10"}
-  export BENCH_SECONDS=${BENCH_SECONDS:-90} TRAIN_CONFIGS=${TRAIN_CONFIGS:-dk} TRAIN_BENCH_SECONDS=${TRAIN_BENCH_SECONDS:-100}
-  export DEADLINE=${DEADLINE:-540}
+  export TRAIN_CONFIGS=${TRAIN_CONFIGS:-dk} TRAIN_BENCH_SECONDS=${TRAIN_BENCH_SECONDS:-100}
+  export INFERENCE_ARGS=${INFERENCE_ARGS:-"--sizes 384x1248"} INFERENCE_SECONDS=${INFERENCE_SECONDS:-80}
+  export DEADLINE=${DEADLINE:-550}
+  [ -n "${LOG_DIR:-}" ] || { LOG_DIR=$(mktemp -d); pack_logs=1; }  # packed into $OUT/logs.tar.gz: few files in $OUT
 fi
+LOG_DIR=${LOG_DIR:-$OUT}
+mkdir -p "$OUT" "$LOG_DIR"
 AB_BASE=${AB_BASE:-ab_base}
 summary=()
 note() { summary+=("$1"); echo "== $1"; }
@@ -85,20 +93,30 @@ for step in $steps; do
         wait ${pids[$i]} || { tail -20 "$LOG_DIR/build_${bases[$i]}.log"; note "build of ${bases[$i]} FAILED"; }
       done
       [ $rc -ne 0 ] && { tail -40 "$LOG_DIR/build.log"; note "build FAILED"; break; } ;;
-    warm-compile)  # both runs within WARM_SECONDS; settle() waits for them
+    warm-compile)  # a process a config and one for inference, side by side, within WARM_SECONDS; settle() waits
       warm_start=$SECONDS warm_end=$((SECONDS + $(budget ${WARM_SECONDS:-300})))
-      (timeout -k 10 $(seconds_until $warm_end) python benchmarks/bench_train.py --configs "${TRAIN_CONFIGS:-dk}" --steps 1 \
-         > "$LOG_DIR/warm_compile.log" 2>&1; train_rc=$?
-       timeout -k 10 $(seconds_until $warm_end) python -m msdc_ext bench --inference --steps 1 >> "$LOG_DIR/warm_compile.log" 2>&1
-       exit $((train_rc | $?))) &
+      configs=${TRAIN_CONFIGS:-dk}
+      (pids=()
+       for ((i = 0; i < ${#configs}; i++)); do
+         timeout -k 10 $(seconds_until $warm_end) python benchmarks/bench_train.py --configs "${configs:i:1}" --steps 1 \
+           > "$LOG_DIR/warm_compile_${configs:i:1}.log" 2>&1 &
+         pids+=($!)
+       done
+       timeout -k 10 $(seconds_until $warm_end) python -m msdc_ext bench --inference --steps 1 ${INFERENCE_ARGS:-} \
+         > "$LOG_DIR/warm_compile_inference.log" 2>&1 &
+       pids+=($!)
+       failed=0
+       for pid in "${pids[@]}"; do wait $pid || failed=1; done
+       exit $failed) &
       warm_pid=$!; rc=0 ;;
     test)
       # PYTEST_ARGS: e.g. "-n 6" (with pytest-xdist) for a shorter run
-      timeout -k 10 $(budget 240) python -m pytest -q -rs ${PYTEST_ARGS:-} tests > "$LOG_DIR/pytest.log" 2>&1
+      env ${TEST_THREADS:+OMP_NUM_THREADS=$TEST_THREADS} timeout -k 10 $(budget 240) python -m pytest -q -rs ${PYTEST_ARGS:-} tests \
+        > "$LOG_DIR/pytest.log" 2>&1
       rc=$?; tail -15 "$LOG_DIR/pytest.log" ;;
     test-cuda)  # only the tests that touch the GPU (TEST_SELECT: a pytest -k filter)
-      timeout -k 10 $(budget ${TEST_SECONDS:-200}) python -m pytest -q -rs ${PYTEST_ARGS:-} -m cuda -k "${TEST_SELECT:-}" tests \
-        > "$LOG_DIR/pytest.log" 2>&1
+      env ${TEST_THREADS:+OMP_NUM_THREADS=$TEST_THREADS} timeout -k 10 $(budget ${TEST_SECONDS:-200}) \
+        python -m pytest -q -rs ${PYTEST_ARGS:-} -m cuda -k "${TEST_SELECT:-}" tests > "$LOG_DIR/pytest.log" 2>&1
       rc=$?; tail -15 "$LOG_DIR/pytest.log" ;;
     sanitize)
       # gradcheck and opcheck launch thousands of tiny kernels: too slow under the sanitizer.
@@ -108,9 +126,15 @@ for step in $steps; do
         tests/test_upsample_soft_argmin.py tests/test_concat_volume_conv3d.py tests/test_corr_lookup.py
         tests/test_volume_lookup.py tests/test_autocast.py"}
       for tool in ${SANITIZE_TOOLS:-memcheck racecheck}; do
-        timeout -k 10 $(budget ${SANITIZE_SECONDS:-150}) compute-sanitizer --tool $tool --error-exitcode 3 python -m pytest -q -x -m cuda \
-          -k "$select" $files > "$LOG_DIR/sanitizer_$tool.log" 2>&1
-        rc=$?; tail -4 "$LOG_DIR/sanitizer_$tool.log"; note "compute-sanitizer $tool rc=$rc ($((SECONDS - start)) s)"
+        limit=$(budget ${SANITIZE_SECONDS:-150}) pids=() rc=0
+        for file in $files; do  # a process a file: the sanitizer's cost is the host's, per launch
+          log="$LOG_DIR/sanitizer_${tool}_$(basename "$file" .py).log"
+          env ${TEST_THREADS:+OMP_NUM_THREADS=$TEST_THREADS} timeout -k 10 $limit compute-sanitizer --tool $tool \
+            --error-exitcode 3 python -m pytest -q -x -m cuda -k "$select" "$file" > "$log" 2>&1 &
+          pids+=($!)
+        done
+        for pid in "${pids[@]}"; do wait $pid || rc=$?; done
+        tail -qn 2 "$LOG_DIR"/sanitizer_${tool}_*.log; note "compute-sanitizer $tool rc=$rc ($((SECONDS - start)) s)"
       done ;;
     bench)  # BENCH_DTYPES narrows the dtypes, BENCH_SECONDS caps each, BENCH_ARGS adds options (--ops ...);
             # torch.compile baselines only in float32
@@ -159,7 +183,7 @@ for step in $steps; do
       timeout -k 10 $(budget ${CONCAT_SECONDS:-200}) python benchmarks/bench_concat_conv.py --json "$OUT/concat_conv.json" 2>&1
       rc=$? ;;
     bench-inference)
-      timeout -k 10 $(budget ${INFERENCE_SECONDS:-150}) python -m msdc_ext bench --inference > "$OUT/inference.jsonl" 2>"$LOG_DIR/inference.log"
+      timeout -k 10 $(budget ${INFERENCE_SECONDS:-150}) python -m msdc_ext bench --inference ${INFERENCE_ARGS:-} > "$OUT/inference.jsonl" 2>"$LOG_DIR/inference.log"
       rc=$?; cat "$OUT/inference.jsonl" ;;
     summary)
       python benchmarks/summarize_gpu_run.py "$OUT"; rc=$? ;;
@@ -177,3 +201,4 @@ for step in $steps; do
 done
 settle
 printf '%s\n' "${summary[@]}"
+[ -z "${pack_logs:-}" ] || tar -czf "$OUT/logs.tar.gz" -C "$LOG_DIR" .

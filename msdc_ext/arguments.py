@@ -4,7 +4,8 @@ that a bad value is refused before any work, with the flag's name."""
 import argparse
 import math
 
-__all__ = ["OneLineErrorParser", "integer", "POSITIVE_INT", "NON_NEGATIVE_INT", "MULTIPLE_OF_32", "positive_float"]
+__all__ = ["OneLineErrorParser", "integer", "POSITIVE_INT", "NON_NEGATIVE_INT", "MULTIPLE_OF_32", "positive_float",
+           "image_size"]
 
 
 class OneLineErrorParser(argparse.ArgumentParser):
@@ -45,3 +46,11 @@ def positive_float(text):
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text}")
     return value
+
+
+def image_size(text):
+    """An argparse type: HxW, two positive integers (an image's height and width), as a tuple."""
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(part.isdigit() and int(part) > 0 for part in parts):
+        raise argparse.ArgumentTypeError(f"expected HxW, two positive integers such as 384x1248, got {text!r}")
+    return int(parts[0]), int(parts[1])

@@ -4,8 +4,8 @@
   update on random images), timed after warm-up; peak memory is what the step allocates on the GPU.
 - `op_share`: the cost volume and the disparity head alone (forward + backward at the model's
   shapes), to give their share of a step.
-- `inference_latency`: one B=1 prediction at a given size, eager in fp32 or bf16, compiled, or
-  replayed from a captured CUDA graph.
+- `inference_latency`: one B=1 prediction at a given size, eager in fp32, bf16 or fp16, compiled,
+  replayed from a captured CUDA graph, or compiled and replayed as CUDA graphs (reduce-overhead).
 """
 import collections
 import statistics
@@ -140,7 +140,8 @@ def training_step(device, batch=8, height=256, width=512, max_disp=192, ops_impl
 def train_step_throughput(device, batch=8, height=256, width=512, max_disp=192, steps=10, warmup=3, progress=None,
                           **options):
     """Median samples/s and peak memory (GB, CUDA only) of one `training_step` (its options), timed after
-    warm-up; `progress` is called after each step."""
+    warm-up, and the first warm-up step's seconds (torch.compile's work included); `progress` is called after each
+    step."""
     device = torch.device(device)
     step, settings = training_step(device, batch, height, width, max_disp, **options)
 
@@ -149,9 +150,15 @@ def train_step_throughput(device, batch=8, height=256, width=512, max_disp=192, 
         if progress is not None:
             progress()
 
-    times = timed_runs(run, device, steps, warmup)
+    first_step_s = None
+    if warmup:
+        start = time.perf_counter()
+        run()
+        synchronize(device)
+        first_step_s = time.perf_counter() - start
+    times = timed_runs(run, device, steps, warmup - 1 if warmup else 0)
     result = dict(settings, batch=batch, size=[height, width], step_ms=1e3 * statistics.median(times),
-                  samples_per_s=batch / statistics.median(times))
+                  samples_per_s=batch / statistics.median(times), first_step_s=first_step_s)
     if device.type == "cuda":
         result["peak_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
     return result
@@ -181,22 +188,29 @@ def op_share(device, batch=8, height=256, width=512, max_disp=192, ops_impl="ext
 
 # path: (amp, how the forward runs)
 INFERENCE_PATHS = {"eager fp32": ("none", "eager"), "eager bf16": ("bf16", "eager"),
-                   "compiled bf16": ("bf16", "compiled"), "CUDA graph bf16": ("bf16", "graph")}
+                   "eager fp16": ("fp16", "eager"), "compiled bf16": ("bf16", "compiled"),
+                   "CUDA graph bf16": ("bf16", "graph"), "compiled CUDA graph bf16": ("bf16", "reduce-overhead")}
 
 
 def inference_latency(device, height, width, path, repeats=10, warmup=3, small=False):
     """Median ms and peak memory (GB, CUDA only) of the paper network's forward on one B=1 pair of
-    height x width, padded to the network's multiple as predict pads it, by one of INFERENCE_PATHS."""
+    height x width, padded to the network's multiple as predict pads it, by one of INFERENCE_PATHS, and the row's
+    wall seconds (the compile or capture, warm-up and timing)."""
+    start = time.perf_counter()
     device = torch.device(device)
     amp, mode = INFERENCE_PATHS[path]
-    if mode == "graph" and device.type != "cuda":
+    if mode in ("graph", "reduce-overhead") and device.type != "cuda":
         raise ValueError("CUDA graphs need a CUDA device")
     torch.backends.cudnn.benchmark = True
     model = (msdcnet_small() if small else MSDCNet()).to(device).eval()
     generator = torch.Generator(device="cpu").manual_seed(0)
     left = pad_to_multiple(torch.rand(1, 3, height, width, generator=generator).to(device))[0]
     right = pad_to_multiple(torch.rand(1, 3, height, width, generator=generator).to(device))[0]
-    forward = torch.compile(model) if mode == "compiled" else model
+    # reduce-overhead: Inductor's kernels replayed as CUDA graphs, so that B=1's many small launches cost no host time
+    if mode in ("compiled", "reduce-overhead"):
+        forward = torch.compile(model, mode=None if mode == "compiled" else mode)
+    else:
+        forward = model
 
     def run():
         with torch.no_grad(), autocast(device, amp):
@@ -217,4 +231,5 @@ def inference_latency(device, height, width, path, repeats=10, warmup=3, small=F
     result = {"path": path, "size": [height, width], "ms": 1e3 * statistics.median(times)}
     if device.type == "cuda":
         result["peak_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
+    result["seconds"] = time.perf_counter() - start
     return result

@@ -19,7 +19,7 @@ import warnings
 import numpy as np
 import torch
 
-from .arguments import MULTIPLE_OF_32, NON_NEGATIVE_INT, POSITIVE_INT, OneLineErrorParser, positive_float
+from .arguments import MULTIPLE_OF_32, NON_NEGATIVE_INT, POSITIVE_INT, OneLineErrorParser, image_size, positive_float
 from .checkpoint import describe_model
 from .config import TrainConfig, field_help
 from .data import io
@@ -259,7 +259,7 @@ def bench_inference(args, device):
     from .benchmark import INFERENCE_PATHS, inference_latency
 
     paths = list(INFERENCE_PATHS) if device.type == "cuda" else ["eager fp32"]
-    sizes = [(64, 128)] if args.small else [(384, 1248), (540, 960)]
+    sizes = args.sizes or ([(64, 128)] if args.small else [(384, 1248), (540, 960)])
     print(json.dumps({"paper_seconds": INFERENCE_SECONDS}))
     for height, width in sizes:
         for path in paths:
@@ -274,6 +274,9 @@ def bench(args):
     device = resolve_device(args.device)
     if args.inference:
         return bench_inference(args, device)
+    if args.sizes:
+        raise ValueError("--sizes: the image sizes of --inference, which was not given; the training step takes "
+                         "--height and --width")
     sizes = dict(batch=2, height=64, width=128, max_disp=32, steps=3, warmup=1) if args.small else \
         dict(batch=8, height=256, width=512, max_disp=192, steps=10, warmup=3)
     sizes.update({k: getattr(args, k) for k in sizes if getattr(args, k) is not None})
@@ -494,7 +497,10 @@ def build_parser():
                      "CPU run")
     sub.add_argument("--inference", action="store_true",
                      help="B=1 prediction latency of the paper network at KITTI's 1248x384 (WxH) and Scene Flow's "
-                     "960x540: eager fp32 and bf16, compiled, CUDA graph (on CUDA; eager fp32 alone on the CPU)")
+                     "960x540: eager fp32, bf16 and fp16, compiled, CUDA graph, compiled + CUDA graph (on CUDA; "
+                     "eager fp32 alone on the CPU)")
+    sub.add_argument("--sizes", nargs="+", type=image_size, default=None, metavar="HxW",
+                     help="--inference's image sizes (default: 384x1248 540x960, or 64x128 with --small)")
     for name, kind, help in (
             ("batch", POSITIVE_INT, "pairs per step (default: 8, or 2 with --small)"),
             ("height", MULTIPLE_OF_32, "image height, a multiple of 32 (default: 256, or 64 with --small)"),

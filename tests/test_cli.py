@@ -269,6 +269,7 @@ def test_bench_small_is_quick_and_honours_amp(capsys):
     rows = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
     assert [(r["ops"], r["amp"]) for r in rows] == [("reference", "none"), ("ext", "none"), ("ext", "bf16")]
     assert all(r["size"] == [64, 128] and r["batch"] == 2 for r in rows)
+    assert all(r["first_step_s"] > 0 for r in rows)  # the first warm-up step, compile included where there is one
     cli.main(["bench", "--small", "--device", "cpu", "--no-progress", "--amp", "auto", "--steps", "1"])
     rows = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
     assert [(r["ops"], r["amp"]) for r in rows] == [("reference", "none"), ("ext", "none")]
@@ -309,6 +310,20 @@ def test_bench_inference_small(capsys):
     lines = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
     assert lines[0]["paper_seconds"]["MSDC-Net, KITTI 1248x384"] == 0.7
     assert [(r["path"], r["size"]) for r in lines[1:]] == [("eager fp32", [64, 128])] and lines[1]["ms"] > 0
+    assert lines[1]["seconds"] > lines[1]["ms"] / 1e3  # the row's wall time spans its timed call
+    cli.main(["bench", "--inference", "--small", "--device", "cpu", "--steps", "1", "--sizes", "32x64", "64X32"])
+    lines = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
+    assert [r["size"] for r in lines[1:]] == [[32, 64], [64, 32]]
+
+
+def test_bench_sizes_are_checked(capsys):
+    for size in ("384", "0x64", "32x64x2", "axb"):
+        assert run_error(capsys, ["bench", "--inference", "--sizes", size]) == (
+            "python -m msdc_ext bench: argument --sizes: expected HxW, two positive integers such as 384x1248, got "
+            f"{size!r}")
+    assert run_error(capsys, ["bench", "--small", "--sizes", "32x64", "--device", "cpu"]) == (
+        "python -m msdc_ext bench: --sizes: the image sizes of --inference, which was not given; the training step "
+        "takes --height and --width")
 
 
 def test_reduced_precision_on_the_cpu_is_refused_before_any_work(capsys, tmp_path, monkeypatch):
