@@ -114,6 +114,8 @@ class TrainConfig:
                               "step 0 down to --lr-min at --steps, half a cosine (set --steps to the run's length)",
                               ("step", "cosine"))
     lr_min: float = option(1e-5, "the cosine schedule's lr at --steps")
+    lr_warmup: int = option(0, "steps over which the lr ramps up linearly to the schedule's, from 1/N of it at step "
+                            "0 (0: none); for a fresh Adam, e.g. a run started from --init")
     betas: tuple = option((0.9, 0.999), "Adam betas")
     steps: int = option(100_000, "total training steps")
     amp: str = option("auto", "mixed precision: auto is bf16 on CUDA and none on the CPU; fp16 adds a GradScaler",
@@ -175,6 +177,7 @@ class TrainConfig:
             (0 < self.lr_decay <= 1, f"lr_decay must be in (0, 1], got {self.lr_decay}"),
             (self.lr_schedule == "step" or not self.lr_milestones,
              f"lr_milestones go with the step schedule, not lr_schedule {self.lr_schedule!r}"),
+            (self.lr_warmup >= 0, f"lr_warmup must be >= 0 steps, got {self.lr_warmup}"),
             (self.lr_schedule != "cosine" or 0 <= self.lr_min <= self.lr,
              f"lr_min must be in [0, lr] for the cosine schedule, got {self.lr_min} for lr {self.lr}"),
             (0 <= self.flip_prob <= 1 and 0 <= self.eraser_prob <= 1,

@@ -59,12 +59,14 @@ __all__ = ["TrainConfig", "train", "train_step", "training_datasets", "training_
 
 def learning_rate(config, step):
     """The lr for the update that takes the run from `step` to step + 1: the step decay, or the cosine one
-    over --steps. A function of the step alone, so a resumed run follows the schedule, and a changed --lr
-    wins over the one saved in the optimizer state."""
+    over --steps, ramped up over the first --lr-warmup steps. A function of the step alone, so a resumed run
+    follows the schedule, and a changed --lr wins over the one saved in the optimizer state."""
     if config.lr_schedule == "cosine":
         progress = min(step / config.steps, 1.0)
-        return config.lr_min + (config.lr - config.lr_min) * (1 + math.cos(math.pi * progress)) / 2
-    return config.lr * config.lr_decay ** sum(step >= m for m in config.lr_milestones)
+        lr = config.lr_min + (config.lr - config.lr_min) * (1 + math.cos(math.pi * progress)) / 2
+    else:
+        lr = config.lr * config.lr_decay ** sum(step >= m for m in config.lr_milestones)
+    return lr * min(1.0, (step + 1) / config.lr_warmup) if config.lr_warmup else lr
 
 
 class ShardedShuffle(Sampler):

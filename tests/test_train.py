@@ -147,10 +147,15 @@ def test_the_lr_schedule_follows_the_step_across_a_resume(tmp_path):
     assert logged_lrs("cosine")[2:] == pytest.approx([1e-4 + 9e-4 * (1 + math.cos(math.pi * s / 4)) / 2
                                                       for s in (2, 3)])
     assert training.learning_rate(TrainConfig(steps=4, **cosine), 4) == pytest.approx(1e-4)
+    train(small_config(tmp_path, "warmup", steps=2, lr=1e-3, lr_warmup=3))  # a fresh Adam's first steps ramp up
+    train(small_config(tmp_path, "warmup", steps=4, resume="auto", lr=1e-3, lr_warmup=3))
+    assert logged_lrs("warmup") == pytest.approx([1e-3 / 3, 2e-3 / 3, 1e-3, 1e-3])
+    assert training.learning_rate(TrainConfig(steps=4, lr_warmup=2, **cosine), 0) == pytest.approx(5e-4)
     assert TrainConfig(lr=1e-6).lr_min == 1e-5  # the step schedule takes any lr
     for bad in (dict(lr_milestones=(3, 2)), dict(lr_milestones=(0,)), dict(lr_decay=0.0),
-                dict(lr_schedule="cosine", lr_milestones=(2,)), dict(lr_schedule="cosine", lr_min=1.0)):
-        with pytest.raises(ValueError, match="lr_milestones|lr_decay|lr_min"):
+                dict(lr_schedule="cosine", lr_milestones=(2,)), dict(lr_schedule="cosine", lr_min=1.0),
+                dict(lr_warmup=-1)):
+        with pytest.raises(ValueError, match="lr_milestones|lr_decay|lr_min|lr_warmup"):
             TrainConfig(**bad)
     parser = argparse.ArgumentParser()  # the command line takes any number of milestones
     cli._train_parser(parser.add_subparsers())
