@@ -15,6 +15,7 @@ the inputs (CUDA only). Each is timed two ways (CUDA events on the GPU), as medi
 """
 import argparse
 import json
+import math
 import platform
 import statistics
 import time
@@ -35,7 +36,10 @@ from msdc_ext.arguments import POSITIVE_INT
 # (B, C_features, H, W, C, D, levels, radius), IGEV's combined geometry lookup at its training shape (1/4 of
 # 320x736, C = 8, D = 48): both pyramids built once, then IGEV_LOOKUPS lookups (22: IGEV's train_iters), against
 # IGEV's geometry.py as written (reference.CombinedGeoEncodingVolume, whose sampler syncs with the host on every
-# call) and the same grid_sample formulation without the sync (reference.volume_pyramid_lookup).
+# call) and the same grid_sample formulation without the sync (reference.volume_pyramid_lookup). Its disparities are
+# uniform over the volume, pixel by pixel (no two neighbours' windows alike: the gathers' worst case), or, with a
+# ninth entry "smooth", a random field that changes by about a bin every 4 px, as a network's estimates do away
+# from edges (neighbours' windows overlap).
 # The same 22 iterations for RAFT-Stereo: a corr_pyramid_lookup shape of seven numbers (B, C, H, W1, W2, levels,
 # radius) builds the pyramid from features [B, C, H, W] and looks it up IGEV_LOOKUPS times.
 IGEV_LOOKUPS = 22
@@ -54,6 +58,8 @@ SHAPES = {
         ("corr_lookup_on_the_fly", "middlebury B1 C256 496x720 L4 r4", (1, 256, 496, 720, 720, 4, 4)),
         ("volume_pyramid_lookup", "igev train B8 C96 80x184 G8 D48 L2 r4 x22", (8, 96, 80, 184, 8, 48, 2, 4)),
         ("corr_pyramid_lookup", "raft B4 C256 80x180 L4 r4, pyramid + x22", (4, 256, 80, 180, 180, 4, 4)),
+        ("volume_pyramid_lookup", "igev train B8 C96 80x184 G8 D48 L2 r4 x22, smooth disparities",
+         (8, 96, 80, 184, 8, 48, 2, 4, "smooth")),
     ],
     "cpu": [
         ("cost_volume", "train/4 B2 C32 D48 64x128", (2, 32, 48, 64, 128)),
@@ -189,7 +195,7 @@ class Case:
                     msdc_ext.corr_pyramid_1d(l, r, levels), d, radius),
             }
         elif op == "volume_pyramid_lookup":
-            B, F, H, W, C, D, levels, radius = shape
+            B, F, H, W, C, D, levels, radius, *field = shape
             pixels, samples = B * H * W, 2 * radius + 1
             depths, widths = [D // 2**l for l in range(levels)], [W // 2**l for l in range(levels)]
             out = pixels * levels * (C + 1) * samples * element
@@ -201,7 +207,7 @@ class Case:
             self.bytes = {"fwd": IGEV_LOOKUPS * (windows + 8 * pixels + out),
                           "bwd": IGEV_LOOKUPS * (out + 8 * pixels + levels_bytes)}
             self.input_sets = [(*self._features(B, F, H, W), torch.randn(B, C, D, H, W, device=device, dtype=dtype)
-                                .requires_grad_(), torch.rand(B, 1, H, W, device=device) * (D - 1))
+                                .requires_grad_(), self._volume_disparity(B, H, W, D, smooth=field == ["smooth"]))
                                for _ in range(n_sets)]
             self.differentiable = 3  # the features and the geometry volume; IGEV detaches the disparity
             coords = torch.arange(W, device=device, dtype=torch.float32).reshape(1, 1, W, 1).repeat(B, H, 1, 1)
@@ -275,6 +281,15 @@ class Case:
 
     def _features_of(self, B, C, H, W1, W2):
         return tuple(torch.randn(B, C, H, W, device=self.device, dtype=self.dtype).requires_grad_() for W in (W1, W2))
+
+    def _volume_disparity(self, B, H, W, D, smooth):
+        """Disparities over [0, D - 1): each pixel's own draw, or a field interpolated bilinearly between draws
+        64 px apart, which differ by a third of the range on average: at D = 48, about a bin every 4 px."""
+        if not smooth:
+            return torch.rand(B, 1, H, W, device=self.device) * (D - 1)
+        nodes = torch.rand(B, 1, math.ceil(H / 64) + 1, math.ceil(W / 64) + 1, device=self.device)
+        field = torch.nn.functional.interpolate(nodes, size=(H, W), mode="bilinear", align_corners=True)
+        return field * (D - 1)
 
     def _disparity(self, B, H, W1):
         """Disparities of 0 to a third of the row, float32 as RAFT-Stereo keeps its coordinates."""
