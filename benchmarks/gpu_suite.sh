@@ -5,10 +5,10 @@
 #                                [bench-train] [bench-data] [bench-concat] [bench-inference] [profile] [train]
 #                                [summary] | proof
 # Steps (default: build test bench sanitize):
-#   proof        every headline figure at this commit, on a bare machine, within 9 minutes: build, warm-compile,
-#                test-cuda (-n 8, one thread a worker), sanitize (memcheck on the newest kernels, a process a test
-#                file), bench-concat, bench (the lookups, float32), bench-train (configs d and k), bench-inference
-#                (384x1248), then summary; the logs are packed into $OUT/logs.tar.gz
+#   proof        every headline figure at this commit, on a bare machine, within 9 minutes: build; warm-compile
+#                and sanitize (memcheck on the newest kernels) behind test-cuda (-n 8, one thread a worker); then
+#                bench-concat, bench (the lookups, float32), bench-train (configs d and k), bench-inference
+#                (384x1248) and summary; the logs are packed into $OUT/logs.tar.gz
 #   build        compiles the extension in place (and each A/B tree, see bench-ab)
 #   warm-compile starts, in the background, untimed runs of bench-train's configs (TRAIN_CONFIGS, default d and k)
 #                and of bench-inference, one process each, so that their torch.compile work (minutes of the host's
@@ -16,7 +16,8 @@
 #                WARM_SECONDS from their start, default 300)
 #   test         the whole test suite; test-cuda only the CUDA tests (TEST_SELECT: a pytest -k filter; TEST_THREADS:
 #                each worker's OMP_NUM_THREADS, default torch's)
-#   sanitize     compute-sanitizer memcheck and racecheck over the CUDA op tests, the test files side by side
+#   sanitize     compute-sanitizer memcheck and racecheck over the CUDA op tests, the test files side by side;
+#                SANITIZE_BEHIND=1 runs it behind the steps that follow, until the first timing step
 #   bench        benchmarks/bench_ops.py in float32 and bfloat16 (BENCH_DTYPES, BENCH_ARGS)
 #   bench-ab     this tree's ops against other trees in the same run: AB_BASE names their folders
 #                (ab_* folders are git-ignored: `mkdir ab_base && git archive main | tar -x -C ab_base`)
@@ -39,12 +40,12 @@ export OUT=${OUT:-runs/gpu_suite}
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0} MAX_JOBS=${MAX_JOBS:-16}
 steps=${*:-build test bench sanitize}
 if [ "$steps" = proof ]; then  # each step's share of the 9 minutes, unless set
-  steps="build warm-compile test-cuda sanitize bench-concat bench bench-train bench-inference summary"
+  steps="build warm-compile sanitize test-cuda bench-concat bench bench-train bench-inference summary"
   # one thread a test worker: 8 workers of 16 threads each would starve the background compile of the host's cores
   export PYTEST_ARGS=${PYTEST_ARGS:-"-n 8 --durations 15"} TEST_THREADS=${TEST_THREADS:-1} TEST_SECONDS=${TEST_SECONDS:-150}
-  export SANITIZE_TOOLS=${SANITIZE_TOOLS:-memcheck} SANITIZE_SECONDS=${SANITIZE_SECONDS:-70}
+  export SANITIZE_TOOLS=${SANITIZE_TOOLS:-memcheck} SANITIZE_SECONDS=${SANITIZE_SECONDS:-150} SANITIZE_BEHIND=1
   export SANITIZE_TESTS=${SANITIZE_TESTS:-"tests/test_volume_lookup.py tests/test_concat_volume_conv3d.py"}
-  export CONCAT_SECONDS=${CONCAT_SECONDS:-60} BENCH_DTYPES=${BENCH_DTYPES:-float32} BENCH_SECONDS=${BENCH_SECONDS:-90}
+  export CONCAT_SECONDS=${CONCAT_SECONDS:-60} BENCH_DTYPES=${BENCH_DTYPES:-float32} BENCH_SECONDS=${BENCH_SECONDS:-110}
   export BENCH_ARGS=${BENCH_ARGS:-"--ops corr_pyramid_lookup volume_pyramid_lookup --no-compile --repeats 10"}
   export TRAIN_CONFIGS=${TRAIN_CONFIGS:-dk} TRAIN_BENCH_SECONDS=${TRAIN_BENCH_SECONDS:-100}
   export INFERENCE_ARGS=${INFERENCE_ARGS:-"--sizes 384x1248"} INFERENCE_SECONDS=${INFERENCE_SECONDS:-80}
@@ -68,10 +69,50 @@ seconds_until() { local left=$(($1 - SECONDS)); echo $(( left > 1 ? left : 1 ));
 budget() { seconds_until $(( SECONDS + $1 < DEADLINE ? SECONDS + $1 : DEADLINE )); }
 # timeout -k 10: SIGKILL 10 s after the SIGTERM, for a command that outlives it (train checkpoints and stops
 # cleanly on SIGTERM, so a test that trains would go on to its next step)
-warm_pid=
-settle() {  # before a timing step: the background compile is done, or stopped
-  [ -n "$warm_pid" ] || return 0
-  wait $warm_pid; note "warm-compile rc=$? (done $((SECONDS - warm_start)) s after its start)"; warm_pid=
+behind=()  # "pid step start" of the steps that run behind the others (warm-compile, sanitize with SANITIZE_BEHIND)
+run_behind() { "$@" & behind+=("$! $step $SECONDS"); }
+settle() {  # before a timing step: nothing else runs on the machine
+  local job pid name started
+  for job in "${behind[@]}"; do
+    read -r pid name started <<< "$job"
+    wait "$pid"; note "$name rc=$? (done $((SECONDS - started)) s after its start)"
+  done
+  behind=()
+}
+warm_compile() {  # a process a config and one for inference, side by side, within WARM_SECONDS
+  local end=$((SECONDS + $(budget ${WARM_SECONDS:-300}))) configs=${TRAIN_CONFIGS:-dk} pids=() pid i failed=0
+  for ((i = 0; i < ${#configs}; i++)); do
+    timeout -k 10 $(seconds_until $end) python benchmarks/bench_train.py --configs "${configs:i:1}" --steps 1 \
+      > "$LOG_DIR/warm_compile_${configs:i:1}.log" 2>&1 &
+    pids+=($!)
+  done
+  timeout -k 10 $(seconds_until $end) python -m msdc_ext bench --inference --steps 1 ${INFERENCE_ARGS:-} \
+    > "$LOG_DIR/warm_compile_inference.log" 2>&1 &
+  pids+=($!)
+  for pid in "${pids[@]}"; do wait "$pid" || failed=1; done
+  return $failed
+}
+sanitize() {  # each tool over the files, a process a file: the sanitizer's cost is the host's, per launch
+  # gradcheck and opcheck launch thousands of tiny kernels: too slow under the sanitizer.
+  # SANITIZE_SELECT narrows the tests (pytest -k) and SANITIZE_TESTS the files, for quick re-runs.
+  local select=${SANITIZE_SELECT:-"not compile and not reduce_overhead and not gradcheck and not opcheck"}
+  local files=${SANITIZE_TESTS:-"tests/test_cost_volume.py tests/test_soft_argmin.py tests/test_gwc_volume.py
+    tests/test_upsample_soft_argmin.py tests/test_concat_volume_conv3d.py tests/test_corr_lookup.py
+    tests/test_volume_lookup.py tests/test_autocast.py"}
+  local tool file pid limit pids rc=0 tool_rc begin=$SECONDS
+  for tool in ${SANITIZE_TOOLS:-memcheck racecheck}; do
+    limit=$(budget ${SANITIZE_SECONDS:-150}) pids=() tool_rc=0
+    for file in $files; do
+      env ${TEST_THREADS:+OMP_NUM_THREADS=$TEST_THREADS} timeout -k 10 $limit compute-sanitizer --tool $tool \
+        --error-exitcode 3 python -m pytest -q -x -m cuda -k "$select" "$file" \
+        > "$LOG_DIR/sanitizer_${tool}_$(basename "$file" .py).log" 2>&1 &
+      pids+=($!)
+    done
+    for pid in "${pids[@]}"; do wait "$pid" || tool_rc=$?; done
+    tail -qn 2 "$LOG_DIR"/sanitizer_${tool}_*.log
+    echo "== compute-sanitizer $tool rc=$tool_rc ($((SECONDS - begin)) s)"; rc=$((rc | tool_rc))
+  done
+  return $rc
 }
 for step in $steps; do
   case $step in bench*|timing|ncu|profile|train) settle ;; esac
@@ -93,22 +134,8 @@ for step in $steps; do
         wait ${pids[$i]} || { tail -20 "$LOG_DIR/build_${bases[$i]}.log"; note "build of ${bases[$i]} FAILED"; }
       done
       [ $rc -ne 0 ] && { tail -40 "$LOG_DIR/build.log"; note "build FAILED"; break; } ;;
-    warm-compile)  # a process a config and one for inference, side by side, within WARM_SECONDS; settle() waits
-      warm_start=$SECONDS warm_end=$((SECONDS + $(budget ${WARM_SECONDS:-300})))
-      configs=${TRAIN_CONFIGS:-dk}
-      (pids=()
-       for ((i = 0; i < ${#configs}; i++)); do
-         timeout -k 10 $(seconds_until $warm_end) python benchmarks/bench_train.py --configs "${configs:i:1}" --steps 1 \
-           > "$LOG_DIR/warm_compile_${configs:i:1}.log" 2>&1 &
-         pids+=($!)
-       done
-       timeout -k 10 $(seconds_until $warm_end) python -m msdc_ext bench --inference --steps 1 ${INFERENCE_ARGS:-} \
-         > "$LOG_DIR/warm_compile_inference.log" 2>&1 &
-       pids+=($!)
-       failed=0
-       for pid in "${pids[@]}"; do wait $pid || failed=1; done
-       exit $failed) &
-      warm_pid=$!; rc=0 ;;
+    warm-compile)
+      run_behind warm_compile; rc=behind ;;
     test)
       # PYTEST_ARGS: e.g. "-n 6" (with pytest-xdist) for a shorter run
       env ${TEST_THREADS:+OMP_NUM_THREADS=$TEST_THREADS} timeout -k 10 $(budget 240) python -m pytest -q -rs ${PYTEST_ARGS:-} tests \
@@ -118,24 +145,8 @@ for step in $steps; do
       env ${TEST_THREADS:+OMP_NUM_THREADS=$TEST_THREADS} timeout -k 10 $(budget ${TEST_SECONDS:-200}) \
         python -m pytest -q -rs ${PYTEST_ARGS:-} -m cuda -k "${TEST_SELECT:-}" tests > "$LOG_DIR/pytest.log" 2>&1
       rc=$?; tail -15 "$LOG_DIR/pytest.log" ;;
-    sanitize)
-      # gradcheck and opcheck launch thousands of tiny kernels: too slow under the sanitizer.
-      # SANITIZE_SELECT narrows the tests (pytest -k) and SANITIZE_TESTS the files, for quick re-runs.
-      select=${SANITIZE_SELECT:-"not compile and not reduce_overhead and not gradcheck and not opcheck"}
-      files=${SANITIZE_TESTS:-"tests/test_cost_volume.py tests/test_soft_argmin.py tests/test_gwc_volume.py
-        tests/test_upsample_soft_argmin.py tests/test_concat_volume_conv3d.py tests/test_corr_lookup.py
-        tests/test_volume_lookup.py tests/test_autocast.py"}
-      for tool in ${SANITIZE_TOOLS:-memcheck racecheck}; do
-        limit=$(budget ${SANITIZE_SECONDS:-150}) pids=() rc=0
-        for file in $files; do  # a process a file: the sanitizer's cost is the host's, per launch
-          log="$LOG_DIR/sanitizer_${tool}_$(basename "$file" .py).log"
-          env ${TEST_THREADS:+OMP_NUM_THREADS=$TEST_THREADS} timeout -k 10 $limit compute-sanitizer --tool $tool \
-            --error-exitcode 3 python -m pytest -q -x -m cuda -k "$select" "$file" > "$log" 2>&1 &
-          pids+=($!)
-        done
-        for pid in "${pids[@]}"; do wait $pid || rc=$?; done
-        tail -qn 2 "$LOG_DIR"/sanitizer_${tool}_*.log; note "compute-sanitizer $tool rc=$rc ($((SECONDS - start)) s)"
-      done ;;
+    sanitize)  # SANITIZE_BEHIND=1: behind the steps that follow, until the first timing step
+      if [ -n "${SANITIZE_BEHIND:-}" ]; then run_behind sanitize; rc=behind; else sanitize; rc=$?; fi ;;
     bench)  # BENCH_DTYPES narrows the dtypes, BENCH_SECONDS caps each, BENCH_ARGS adds options (--ops ...);
             # torch.compile baselines only in float32
       rc=0
@@ -197,7 +208,7 @@ for step in $steps; do
       rc=${PIPESTATUS[0]} ;;
     *) echo "unknown step $step"; rc=2 ;;
   esac
-  note "$step rc=$rc ($((SECONDS - start)) s)"
+  if [ "$rc" = behind ]; then note "$step started behind the next steps"; else note "$step rc=$rc ($((SECONDS - start)) s)"; fi
 done
 settle
 printf '%s\n' "${summary[@]}"
