@@ -102,7 +102,9 @@ class TrainConfig:
                            "cubic upsampling along D + soft-argmin (no periodic pull towards the 1/4 bins; builds the "
                            "full volume), or learned transposed convs", RECOVERIES)
     ops: str = option("ext", "the fused msdc_ext kernels or the pure-PyTorch references", ("ext", "reference"))
-    fused_stem: bool = option(False, "compute the 3D module's first conv from the features, without the cost volume")
+    fused_stem: bool = option(True, "compute the 3D module's first conv from the features, without the cost volume "
+                              "(concat_volume_conv3d: the same network, in less memory and time; --no-fused-stem "
+                              "builds the volume)")
     sync_bn: bool = option(False, "SyncBatchNorm across processes under torchrun")
     # optimisation
     batch_size: int = option(8, "pairs per step and process")
@@ -120,7 +122,8 @@ class TrainConfig:
     steps: int = option(100_000, "total training steps")
     amp: str = option("auto", "mixed precision: auto is bf16 on CUDA and none on the CPU; fp16 adds a GradScaler",
                       AMP_MODES)
-    compile: bool = option(False, "torch.compile the model")
+    compile: bool = option(True, "on CUDA, torch.compile the model: over twice the eager step rate, after a first "
+                           "step of a minute or more (the CPU runs eager)")
     channels_last: bool = option(True, "on CUDA, the 3D module's weights and so its activations in channels_last_3d, "
                                  "cuDNN's own layout for 3D convs, which saves a layout transpose around each conv "
                                  "(no effect on the CPU)")

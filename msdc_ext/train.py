@@ -376,7 +376,8 @@ def _train(config, stop):
         model.matching.to(memory_format=torch.channels_last_3d)
     if config.sync_bn and dist.is_initialized():
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, betas=config.betas)
+    # on CUDA, Adam's fused kernel: the update in one pass over the parameters, not foreach's several
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, betas=config.betas, fused=device.type == "cuda")
     scaler = torch.amp.GradScaler(device.type) if amp == "fp16" else None
     step = 0
     if initial is not None:
@@ -423,7 +424,8 @@ def _train(config, stop):
     # under torchrun even one process goes through DDP, so a 1-GPU launch tests the multi-GPU path
     net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None) \
         if dist.is_initialized() else model
-    forward = torch.compile(net) if config.compile else net
+    compiled = config.compile and device.type == "cuda"
+    forward = torch.compile(net) if compiled else net
     logger = _Logger(config, step, enabled=rank == 0)
     model.train()
     if state is not None:
@@ -475,8 +477,9 @@ def _train(config, stop):
             logger.image(step, "val/prediction", pred_v, config.max_disp)
             logger.image(step, "val/ground_truth", gt_v, config.max_disp)
 
-    if config.compile and rank == 0:
-        print("msdc_ext train: compiling the network; the first step takes a minute or more", flush=True)
+    if compiled and rank == 0:
+        print("msdc_ext train: compiling the network; the first step takes a minute or more (--no-compile: eager)",
+              flush=True)
     try:
         while step < config.steps:
             signum, out_of_time = stop_now()

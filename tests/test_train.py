@@ -503,18 +503,20 @@ def test_the_data_device_follows_the_training_device():
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_trains_the_3d_module_in_channels_last_and_its_files_load_anywhere(tmp_path):
-    """On CUDA the 3D module trains in channels_last_3d (unless --no-channels-last); its checkpoint, resumed
-    run and fp16 export load into a fresh, contiguous network on the CPU."""
+    """On CUDA the 3D module trains in channels_last_3d (unless --no-channels-last), with the fused stem and
+    Adam's fused kernel (bench_train.py's config k); its checkpoint, resumed run and fp16 export load into a
+    fresh, contiguous network on the CPU."""
     seen = {}
     for name, channels_last in (("last", True), ("contiguous", False)):
         # the pairs from the CPU: the GPU renderer's compile would take minutes
         config = small_config(tmp_path, name, device="cuda", data_device="cpu", amp="bf16", steps=2,
-                              channels_last=channels_last, ema_decay=0.5)
+                              channels_last=channels_last, ema_decay=0.5, compile=False)  # compiling: minutes
         train(config)
         state = torch.load(tmp_path / name / "checkpoint.pt", weights_only=False)
         conv = next(k for k, v in state["model"].items() if k.startswith("matching.") and v.dim() == 5)
         seen[name] = state["model"][conv].is_contiguous(memory_format=torch.channels_last_3d)
         assert state["model"][conv].is_contiguous() is not channels_last
+        assert state["config"]["fused_stem"] and state["optimizer"]["param_groups"][0]["fused"]
         train(dataclasses.replace(config, steps=4, resume="auto"))
         export_weights(str(tmp_path / name / "checkpoint.pt"), str(tmp_path / f"{name}.pt"))
         model, _ = load_checkpoint(str(tmp_path / f"{name}.pt"))
