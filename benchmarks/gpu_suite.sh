@@ -31,7 +31,8 @@
 #                INFERENCE_ARGS adds options, e.g. --sizes 384x1248)
 #   summary      benchmarks/summarize_gpu_run.py: the JSON under $OUT as one table, beside the goals
 #   profile      benchmarks/profile_step.py: where a training step's GPU time goes
-#   train        one time-boxed leg of benchmarks/gpu_train.sh, until 90 s before DEADLINE (split, two evals, demo)
+#   train        one time-boxed leg of benchmarks/gpu_train.sh, until 90 s before DEADLINE (split, fp16 export, two
+#                evals, demo unless DEMO=0)
 # JSON goes under $OUT (default runs/gpu_suite), logs under $LOG_DIR (default $OUT; for proof a
 # temporary folder, packed into $OUT/logs.tar.gz); a summary prints last.
 set -uo pipefail

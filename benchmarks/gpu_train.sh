@@ -5,9 +5,11 @@
 #      RUN/checkpoint.pt, unless that file is there already;
 #   2. trains for TRAIN_SECONDS (--resume auto: the same step, data and RNG state as an
 #      uninterrupted run);
-#   3. splits the checkpoint into parts under STATE_OUT, byte for byte, for the next leg;
-#   4. evaluates the weights on the held-out synthetic pairs (all pixels, then the visible ones) and on
-#      the Middlebury Motorcycle pair (read only; nothing is tuned on it).
+#   3. splits the checkpoint into parts under STATE_OUT, byte for byte, for the next leg, and exports its
+#      weights (the average, where the run keeps one) in fp16 to WEIGHTS_OUT (default $OUT/weights_fp16.pt);
+#   4. evaluates the weights on the held-out synthetic pairs (all pixels, then the visible ones; both
+#      also in $OUT/heldout.txt) and, unless DEMO=0, on the Middlebury Motorcycle pair (read only, once a
+#      session: DEMO=0 on every leg but the last; nothing is tuned or picked on it).
 #   RUN_ARGS: the network, data and schedule; they must be the same on every leg of a run.
 #   DATA_DEVICE: cpu (the default: WORKERS DataLoader workers render the pairs, which keeps pace with the step on
 #   a 16-core host) or cuda (rendered on the GPU between the steps, after minutes of compiling the renderer).
@@ -29,10 +31,15 @@ python -m msdc_ext train $RUN_ARGS --out-dir "$RUN" --resume auto --time-limit "
   --checkpoint-every 1000 --val-size 0 --no-progress --no-tensorboard
 rc=$?
 python tools/checkpoint_split.py split "$RUN/checkpoint.pt" "$STATE_OUT" || exit 1
+python -c "import sys; from msdc_ext.checkpoint import export_weights; export_weights(*sys.argv[1:])" \
+  "$RUN/checkpoint.pt" "${WEIGHTS_OUT:-$OUT/weights_fp16.pt}" || exit 1
 cp "$RUN/metrics.jsonl" "$OUT/metrics.jsonl"
+: > "$OUT/heldout.txt"
 for occluded in occ noc; do  # every labelled pixel, then those visible in both views
   python -m msdc_ext eval --checkpoint "$RUN/checkpoint.pt" --no-progress --limit "${EVAL_PAIRS:-64}" \
-    --occluded $occluded ${EVAL_ARGS:-}
+    --occluded $occluded ${EVAL_ARGS:-} | tee -a "$OUT/heldout.txt"
 done
-python -m msdc_ext demo --checkpoint "$RUN/checkpoint.pt" --out "${DEMO_OUT:-$RUN/demo}" --no-legend
+if [ "${DEMO:-1}" != 0 ]; then
+  python -m msdc_ext demo --checkpoint "$RUN/checkpoint.pt" --out "${DEMO_OUT:-$RUN/demo}" --no-legend
+fi
 exit $rc
