@@ -196,6 +196,8 @@ class Case:
             }
         elif op == "volume_pyramid_lookup":
             B, F, H, W, C, D, levels, radius, *field = shape
+            if field not in ([], ["smooth"]):
+                raise ValueError(f"volume_pyramid_lookup: a shape's ninth entry can be 'smooth' only, got {field}")
             pixels, samples = B * H * W, 2 * radius + 1
             depths, widths = [D // 2**l for l in range(levels)], [W // 2**l for l in range(levels)]
             out = pixels * levels * (C + 1) * samples * element
@@ -284,12 +286,14 @@ class Case:
 
     def _volume_disparity(self, B, H, W, D, smooth):
         """Disparities over [0, D - 1): each pixel's own draw, or a field interpolated bilinearly between draws
-        64 px apart, which differ by a third of the range on average: at D = 48, about a bin every 4 px."""
+        on a grid 64 px apart, which differ by a third of the range on average: at D = 48, about a bin every 4 px."""
         if not smooth:
             return torch.rand(B, 1, H, W, device=self.device) * (D - 1)
-        nodes = torch.rand(B, 1, math.ceil(H / 64) + 1, math.ceil(W / 64) + 1, device=self.device)
-        field = torch.nn.functional.interpolate(nodes, size=(H, W), mode="bilinear", align_corners=True)
-        return field * (D - 1)
+        rows, columns = math.ceil((H - 1) / 64) + 1, math.ceil((W - 1) / 64) + 1
+        nodes = torch.rand(B, 1, rows, columns, device=self.device)
+        field = torch.nn.functional.interpolate(nodes, size=(64 * (rows - 1) + 1, 64 * (columns - 1) + 1),
+                                                mode="bilinear", align_corners=True)
+        return field[..., :H, :W].contiguous() * (D - 1)
 
     def _disparity(self, B, H, W1):
         """Disparities of 0 to a third of the row, float32 as RAFT-Stereo keeps its coordinates."""

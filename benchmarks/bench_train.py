@@ -63,7 +63,7 @@ def main():
         else:
             peak = row.get("peak_memory_gb", float("nan"))
             print(f"{name:<4}{label:<42}{batch:>6}{row['step_ms']:9.1f}{row['samples_per_s']:11.2f}{peak:9.2f}"
-                  f"{row['first_step_s']:9.1f}", flush=True)
+                  + (f"{row['first_step_s']:9.1f}" if row["first_step_s"] is not None else f"{'-':>9}"), flush=True)
         if device.type == "cuda":
             torch.cuda.empty_cache()
     if not args.small:

@@ -44,13 +44,14 @@ if [ "$steps" = proof ]; then  # each step's share of the 9 minutes, unless set
   steps="build warm-compile sanitize test-cuda bench-concat bench bench-train bench-inference summary"
   # one thread a test worker: 8 workers of 16 threads each would starve the background compile of the host's cores
   export PYTEST_ARGS=${PYTEST_ARGS:-"-n 8 --durations 15"} TEST_THREADS=${TEST_THREADS:-1} TEST_SECONDS=${TEST_SECONDS:-150}
-  export SANITIZE_TOOLS=${SANITIZE_TOOLS:-memcheck} SANITIZE_SECONDS=${SANITIZE_SECONDS:-150} SANITIZE_BEHIND=1
+  export SANITIZE_TOOLS=${SANITIZE_TOOLS:-memcheck} SANITIZE_SECONDS=${SANITIZE_SECONDS:-150}
+  export SANITIZE_BEHIND=${SANITIZE_BEHIND:-1}
   export SANITIZE_TESTS=${SANITIZE_TESTS:-"tests/test_volume_lookup.py tests/test_concat_volume_conv3d.py"}
   export CONCAT_SECONDS=${CONCAT_SECONDS:-60} BENCH_DTYPES=${BENCH_DTYPES:-float32} BENCH_SECONDS=${BENCH_SECONDS:-110}
   export BENCH_ARGS=${BENCH_ARGS:-"--ops corr_pyramid_lookup volume_pyramid_lookup --no-compile --repeats 10"}
   export TRAIN_CONFIGS=${TRAIN_CONFIGS:-dk} TRAIN_BENCH_SECONDS=${TRAIN_BENCH_SECONDS:-100}
   export INFERENCE_ARGS=${INFERENCE_ARGS:-"--sizes 384x1248"} INFERENCE_SECONDS=${INFERENCE_SECONDS:-80}
-  export DEADLINE=${DEADLINE:-550}
+  export DEADLINE=${DEADLINE:-540}
   [ -n "${LOG_DIR:-}" ] || { LOG_DIR=$(mktemp -d); pack_logs=1; }  # packed into $OUT/logs.tar.gz: few files in $OUT
 fi
 LOG_DIR=${LOG_DIR:-$OUT}
@@ -58,6 +59,8 @@ mkdir -p "$OUT" "$LOG_DIR"
 AB_BASE=${AB_BASE:-ab_base}
 summary=()
 note() { summary+=("$1"); echo "== $1"; }
+# the proof's logs, packed after every step, so that a run cut short still returns those written so far
+pack() { [ -z "${pack_logs:-}" ] || tar -czf "$OUT/logs.tar.gz" --warning=no-file-changed -C "$LOG_DIR" . || true; }
 
 { nvidia-smi; python -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)"; nvcc --version; } \
   > "$LOG_DIR/build.log" 2>&1
@@ -100,18 +103,19 @@ sanitize() {  # each tool over the files, a process a file: the sanitizer's cost
   local files=${SANITIZE_TESTS:-"tests/test_cost_volume.py tests/test_soft_argmin.py tests/test_gwc_volume.py
     tests/test_upsample_soft_argmin.py tests/test_concat_volume_conv3d.py tests/test_corr_lookup.py
     tests/test_volume_lookup.py tests/test_autocast.py"}
-  local tool file pid limit pids rc=0 tool_rc begin=$SECONDS
+  local tool file log pid status limit pids logs rc=0 tool_rc begin=$SECONDS
   for tool in ${SANITIZE_TOOLS:-memcheck racecheck}; do
-    limit=$(budget ${SANITIZE_SECONDS:-150}) pids=() tool_rc=0
+    limit=$(budget ${SANITIZE_SECONDS:-150}) pids=() logs=() tool_rc=0
     for file in $files; do
+      log="$LOG_DIR/sanitizer_${tool}_$(basename "$file" .py).log"
       env ${TEST_THREADS:+OMP_NUM_THREADS=$TEST_THREADS} timeout -k 10 $limit compute-sanitizer --tool $tool \
-        --error-exitcode 3 python -m pytest -q -x -m cuda -k "$select" "$file" \
-        > "$LOG_DIR/sanitizer_${tool}_$(basename "$file" .py).log" 2>&1 &
-      pids+=($!)
+        --error-exitcode 3 python -m pytest -q -x -m cuda -k "$select" "$file" > "$log" 2>&1 &
+      pids+=($!) logs+=("$log")
     done
-    for pid in "${pids[@]}"; do wait "$pid" || tool_rc=$?; done
-    tail -qn 2 "$LOG_DIR"/sanitizer_${tool}_*.log
-    echo "== compute-sanitizer $tool rc=$tool_rc ($((SECONDS - begin)) s)"; rc=$((rc | tool_rc))
+    # the first failure's status
+    for pid in "${pids[@]}"; do wait "$pid"; status=$?; [ $tool_rc -ne 0 ] || tool_rc=$status; done
+    tail -qn 2 "${logs[@]}"
+    echo "== compute-sanitizer $tool rc=$tool_rc ($((SECONDS - begin)) s)"; [ $rc -ne 0 ] || rc=$tool_rc
   done
   return $rc
 }
@@ -210,7 +214,9 @@ for step in $steps; do
     *) echo "unknown step $step"; rc=2 ;;
   esac
   if [ "$rc" = behind ]; then note "$step started behind the next steps"; else note "$step rc=$rc ($((SECONDS - start)) s)"; fi
+  pack
 done
 settle
 printf '%s\n' "${summary[@]}"
-[ -z "${pack_logs:-}" ] || tar -czf "$OUT/logs.tar.gz" -C "$LOG_DIR" .
+pack
+[ -z "${pack_logs:-}" ] || rm -rf "$LOG_DIR"  # the temporary folder: its logs are in $OUT/logs.tar.gz

@@ -89,11 +89,10 @@ LIMITS = [
     "row lies within 0.22 px of that span. On Motorcycle, leaving out any one change but the natural-image textures "
     "gives 2.39-2.66 px, above both seeds (all but the untextured-surface row by more than the seeds' 0.15 px); "
     "leaving out natural-image textures gives 2.12 px, just below them. So every change stays on by default.",
-    "The training step sets a leg's pace only when the pairs come from the CPU's workers. On an H200 host, legs "
-    "with 14 DataLoader workers logged 67-71 pairs/s, and those workers alone measured 64.3 pairs/s; a leg with the "
-    "pairs rendered on the GPU (the renderer compiled at batch 8, between the steps) spent about 390 s on its first "
-    "100 steps (both compiles) and then logged 34-42 pairs/s, against 76.6 for (k)'s step alone. So "
-    "benchmarks/gpu_train.sh renders on the CPU unless DATA_DEVICE=cuda.",
+    "On an H200 host a training leg goes at the pace of its data: the 14 DataLoader workers alone render 64.6 "
+    "pairs/s, below the 76.6 of (k)'s step alone. msdc_ext/weights/WEIGHTS.md records the legs: 67-71 pairs/s with "
+    "the workers, and 34-42 with the pairs rendered on the GPU between the steps (after about 390 s on the first 100 "
+    "steps, the renderer's compile included), so benchmarks/gpu_train.sh renders on the CPU unless DATA_DEVICE=cuda.",
     "The bundled `msdcnet_paper.pt` (the paper-size network after 42,563 steps, 102 minutes on an H100 and an H200) "
     "is ahead of SGBM in EPE and bad-2 on Motorcycle (1.08 against 1.44 px, 7.5 % against 9.0 %) and on the held-out "
     "synthetic pairs in every band, but not yet at 1 px there: 3.93 px on all their pixels (SGBM 28.72 px) and 2.09 "

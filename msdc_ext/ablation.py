@@ -44,10 +44,12 @@ from .train import train
 
 __all__ = ["run_ablation", "markdown_table", "ranking"]
 
-# TrainConfig fields that say where a run writes, how it reports and how long it runs, not how it
-# trains: rows (and checkpoints) that differ only in these belong to one table
+# TrainConfig fields that say where a run writes, how it reports, how long it runs and how fast its same
+# arithmetic goes (compiled, the fused stem, the 3D module's memory layout), not what it trains: rows (and
+# checkpoints) that differ only in these belong to one table
 _BOOKKEEPING = {"out_dir", "resume", "extra", "steps", "time_limit", "device", "workers", "log_every", "eval_every",
-                "checkpoint_every", "image_every", "tensorboard", "progress", "val_size"}
+                "checkpoint_every", "image_every", "tensorboard", "progress", "val_size", "compile", "fused_stem",
+                "channels_last"}
 
 
 def _read_json(path):

@@ -3,6 +3,7 @@ errors are one line, and argument types that range-check numbers when the flags 
 that a bad value is refused before any work, with the flag's name."""
 import argparse
 import math
+import re
 
 __all__ = ["OneLineErrorParser", "integer", "POSITIVE_INT", "NON_NEGATIVE_INT", "MULTIPLE_OF_32", "positive_float",
            "image_size"]
@@ -50,7 +51,7 @@ def positive_float(text):
 
 def image_size(text):
     """An argparse type: HxW, two positive integers (an image's height and width), as a tuple."""
-    parts = text.lower().split("x")
-    if len(parts) != 2 or not all(part.isdigit() and int(part) > 0 for part in parts):
+    match = re.fullmatch(r"([0-9]+)[xX]([0-9]+)", text)
+    if match is None or 0 in (int(match[1]), int(match[2])):
         raise argparse.ArgumentTypeError(f"expected HxW, two positive integers such as 384x1248, got {text!r}")
-    return int(parts[0]), int(parts[1])
+    return int(match[1]), int(match[2])

@@ -496,9 +496,9 @@ def build_parser():
     sub.add_argument("--small", action="store_true", help="the small test network at 64x128, batch 2, D32: a quick "
                      "CPU run")
     sub.add_argument("--inference", action="store_true",
-                     help="B=1 prediction latency of the paper network at KITTI's 1248x384 (WxH) and Scene Flow's "
-                     "960x540: eager fp32, bf16 and fp16, compiled, CUDA graph, compiled + CUDA graph (on CUDA; "
-                     "eager fp32 alone on the CPU)")
+                     help="B=1 prediction latency of the paper network (at KITTI's 1248x384 (WxH) and Scene Flow's "
+                     "960x540 unless --sizes): eager fp32, bf16 and fp16, compiled, CUDA graph, compiled + CUDA graph "
+                     "(on CUDA; eager fp32 alone on the CPU)")
     sub.add_argument("--sizes", nargs="+", type=image_size, default=None, metavar="HxW",
                      help="--inference's image sizes (default: 384x1248 540x960, or 64x128 with --small)")
     for name, kind, help in (

@@ -390,6 +390,8 @@ def _train(config, stop):
                       f"{held_out_seed(seeds)}'s held-out pairs", flush=True)
     if state is not None:
         model.load_state_dict(state["model"])
+        for group in state["optimizer"]["param_groups"]:  # this device's Adam, not the one that wrote the checkpoint
+            group.update(fused=device.type == "cuda", foreach=None)
         optimizer.load_state_dict(state["optimizer"])
         if scaler is not None and state["scaler"] is not None:
             scaler.load_state_dict(state["scaler"])

@@ -102,6 +102,12 @@ def test_a_checkpoint_trained_otherwise_or_a_folder_in_use_is_refused(tmp_path, 
             cli.main(["ablation", *budget, *out, "--batch-size", "1"])
         message = capsys.readouterr().err
         assert error.value.code == 2 and "was trained with other options (batch_size 2 -> 1)" in message
+    # how fast the same arithmetic runs is not how a checkpoint trained: older runs resume under newer defaults
+    config = dataclasses.asdict(TrainConfig())
+    ablation._check_trained_as("x.pt", {**config, "compile": False, "fused_stem": False, "channels_last": False},
+                               config)
+    with pytest.raises(ValueError, match=r"other options \(lr 0.01 -> 0.001\)"):
+        ablation._check_trained_as("x.pt", {**config, "lr": 0.01}, config)
     with ablation._locked(str(tmp_path / "multiscale2d_multiscale3d" / "lock"), wait=False):
         with pytest.raises(SystemExit) as error:
             cli.main(["ablation", "--steps", "1", *out])

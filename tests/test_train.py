@@ -129,6 +129,19 @@ def test_the_training_loader_replays_the_stream_from_any_step_with_any_worker_co
     assert not torch.equal(straight[0][0], straight[1][0])
 
 
+def test_a_resume_takes_this_device_s_adam(tmp_path):
+    """A checkpoint written by CUDA's fused Adam resumes on the CPU with the CPU's, and the other way round."""
+    train(small_config(tmp_path, steps=1, val_size=0))
+    path = tmp_path / "run" / "checkpoint.pt"
+    state = torch.load(path, weights_only=False)
+    assert state["optimizer"]["param_groups"][0]["fused"] is False
+    for group in state["optimizer"]["param_groups"]:
+        group["fused"] = True
+    torch.save(state, path)
+    train(small_config(tmp_path, steps=2, val_size=0, resume="auto"))
+    assert torch.load(path, weights_only=False)["optimizer"]["param_groups"][0]["fused"] is False
+
+
 def test_the_lr_schedule_follows_the_step_across_a_resume(tmp_path):
     def logged_lrs(name):
         lines = [json.loads(line) for line in open(tmp_path / name / "metrics.jsonl")]
