@@ -41,13 +41,15 @@ def load_checkpoint(path, device="cpu", state=None, search_range=None):
     `search_range`, the network searches 0 to that many px instead of its training range (its 3D
     convs share their weights across disparities): `model.max_disp` is the range it searches,
     and the config stays the one it trained with. A checkpoint with a weight average (--ema-decay)
-    loads the average, the weights export_weights ships."""
+    loads the average, the weights export_weights ships. The network's first 3D conv runs fused
+    (`MSDCNet(fused_stem=True)`)."""
     state = read_checkpoint(path) if state is None else state
     config = state["config"]
     if config.get("model") not in MODEL_PRESETS:
         raise ValueError(f"checkpoint {path!r} names an unknown model {config.get('model')!r}; "
                          f"expected one of {sorted(MODEL_PRESETS)}")
-    model = build_model(config if search_range is None else {**config, "max_disp": search_range})
+    # the fused stem whatever the run trained with: the same network, without the cost volume in memory
+    model = build_model({**config, "fused_stem": True, **({} if search_range is None else {"max_disp": search_range})})
     try:
         weights = state.get("ema", state["model"])
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in weights.items()})

@@ -129,6 +129,20 @@ def test_the_training_loader_replays_the_stream_from_any_step_with_any_worker_co
     assert not torch.equal(straight[0][0], straight[1][0])
 
 
+def test_a_checkpoint_loads_with_the_fused_stem(tmp_path):
+    """However it trained, a checkpoint loads with the first 3D conv fused: the same network and disparities."""
+    from msdc_ext.models import msdcnet_small
+
+    torch.manual_seed(0)
+    model = msdcnet_small().double().eval()
+    torch.save({"model": model.state_dict(), "config": {"model": "small", "max_disp": 32, "fused_stem": False}},
+               tmp_path / "s.pt")
+    loaded, config = load_checkpoint(str(tmp_path / "s.pt"))
+    assert loaded.fused_stem and not model.fused_stem and config["fused_stem"] is False
+    left, right = torch.rand(2, 1, 3, 64, 96, dtype=torch.float64)
+    torch.testing.assert_close(predict_disparity(loaded.double(), left, right), predict_disparity(model, left, right))
+
+
 def test_a_resume_takes_this_device_s_adam(tmp_path):
     """A checkpoint written by CUDA's fused Adam resumes on the CPU with the CPU's, and the other way round."""
     train(small_config(tmp_path, steps=1, val_size=0))
