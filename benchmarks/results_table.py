@@ -118,6 +118,8 @@ NOT_MEASURED = [
     "RAFT-Stereo's own CUDA corr_sampler, which is not built here.",
     "The GPU renderer's stream alone since 14554d0 (the augmentation's row shifts and colour mixes per batch), and "
     "a leg with each stream on one machine in one command (`DATA_DEVICE=cuda` and `DATA_DEVICE=cpu`).",
+    "IGEV's 22 lookups with smooth disparities, and bench --inference's eager fp16 and compiled + CUDA graph paths "
+    "(both in `bash benchmarks/gpu_suite.sh proof`).",
     "A TensorRT engine of the exported network (`python -m msdc_ext export --onnx msdcnet.onnx --fp16`, then "
     "TensorRT's ONNX parser) against `bench --inference`.",
 ]
