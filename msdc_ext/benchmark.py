@@ -156,7 +156,7 @@ def train_step_throughput(device, batch=8, height=256, width=512, max_disp=192, 
         run()
         synchronize(device)
         first_step_s = time.perf_counter() - start
-    times = timed_runs(run, device, steps, warmup - 1 if warmup else 0)
+    times = timed_runs(run, device, steps, max(warmup - 1, 0))
     result = dict(settings, batch=batch, size=[height, width], step_ms=1e3 * statistics.median(times),
                   samples_per_s=batch / statistics.median(times), first_step_s=first_step_s)
     if device.type == "cuda":
@@ -202,7 +202,7 @@ def inference_latency(device, height, width, path, repeats=10, warmup=3, small=F
     if mode in ("graph", "reduce-overhead") and device.type != "cuda":
         raise ValueError("CUDA graphs need a CUDA device")
     torch.backends.cudnn.benchmark = True
-    model = (msdcnet_small() if small else MSDCNet()).to(device).eval()
+    model = (msdcnet_small if small else MSDCNet)(fused_stem=True).to(device).eval()  # as load_checkpoint builds it
     generator = torch.Generator(device="cpu").manual_seed(0)
     left = pad_to_multiple(torch.rand(1, 3, height, width, generator=generator).to(device))[0]
     right = pad_to_multiple(torch.rand(1, 3, height, width, generator=generator).to(device))[0]

@@ -49,7 +49,10 @@ def load_checkpoint(path, device="cpu", state=None, search_range=None):
         raise ValueError(f"checkpoint {path!r} names an unknown model {config.get('model')!r}; "
                          f"expected one of {sorted(MODEL_PRESETS)}")
     # the fused stem whatever the run trained with: the same network, without the cost volume in memory
-    model = build_model({**config, "fused_stem": True, **({} if search_range is None else {"max_disp": search_range})})
+    network = {**config, "fused_stem": True}
+    if search_range is not None:
+        network["max_disp"] = search_range
+    model = build_model(network)
     try:
         weights = state.get("ema", state["model"])
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in weights.items()})

@@ -377,7 +377,8 @@ def _train(config, stop):
     if config.sync_bn and dist.is_initialized():
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
     # on CUDA, Adam's fused kernel: the update in one pass over the parameters, not foreach's several
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, betas=config.betas, fused=device.type == "cuda")
+    fused_adam = device.type == "cuda"
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, betas=config.betas, fused=fused_adam)
     scaler = torch.amp.GradScaler(device.type) if amp == "fp16" else None
     step = 0
     if initial is not None:
@@ -391,7 +392,7 @@ def _train(config, stop):
     if state is not None:
         model.load_state_dict(state["model"])
         for group in state["optimizer"]["param_groups"]:  # this device's Adam, not the one that wrote the checkpoint
-            group.update(fused=device.type == "cuda", foreach=None)
+            group.update(fused=fused_adam, foreach=None)
         optimizer.load_state_dict(state["optimizer"])
         if scaler is not None and state["scaler"] is not None:
             scaler.load_state_dict(state["scaler"])

@@ -93,6 +93,8 @@ def test_the_cubic_head_computes_in_float32_under_autocast_and_for_bfloat16_cost
 def test_the_trilinear_and_cubic_heads_share_their_weights():
     trilinear, cubic = msdcnet_small(), msdcnet_small(recovery="cubic")
     cubic.load_state_dict(trilinear.state_dict())
+    assert cubic.state_dict().keys() == trilinear.state_dict().keys()  # its matrix is no weight
+    torch.testing.assert_close(cubic.cubic_matrix, cubic_upsampling_matrix(8, 4), rtol=0, atol=0)  # 32 px / 4
     left, right = torch.rand(1, 3, 64, 96), torch.rand(1, 3, 64, 96)
     a, b = predict_disparity(trilinear.eval(), left, right), predict_disparity(cubic.eval(), left, right)
     assert a.shape == b.shape and (a - b).abs().mean() < 1.0  # the same network up to its head

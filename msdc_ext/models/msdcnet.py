@@ -267,16 +267,17 @@ def cubic_upsampling_matrix(size, scale, dtype=torch.float32, device="cpu"):
     return matrix.to(dtype=dtype, device=device)
 
 
-def cubic_upsample_soft_argmin(cost, scale, soft_argmin):
-    """The cubic head: cost [B, D', H', W'] -> disparity [B, s H', s W'] by cubic convolution along D (see
-    cubic_upsampling_matrix), bilinear upsampling in H and W, then `soft_argmin` (the fused op or its reference).
-    In float32 for float16/bfloat16 costs and under autocast, as the fused trilinear head computes: a cost
-    rounded to bfloat16 moves the softmax's peak."""
+def cubic_upsample_soft_argmin(cost, scale, soft_argmin, matrix=None):
+    """The cubic head: cost [B, D', H', W'] -> disparity [B, s H', s W'] by cubic convolution along D (`matrix`,
+    cubic_upsampling_matrix(D', scale), built here if not given), bilinear upsampling in H and W, then
+    `soft_argmin` (the fused op or its reference). In float32 for float16/bfloat16 costs and under autocast, as
+    the fused trilinear head computes: a cost rounded to bfloat16 moves the softmax's peak."""
     if cost.dtype in (torch.float16, torch.bfloat16):
         cost = cost.float()
     with torch.autocast(cost.device.type, enabled=False):
-        matrix = cubic_upsampling_matrix(cost.shape[1], scale, cost.dtype, cost.device)
-        along_d = torch.einsum("jk,bkhw->bjhw", matrix, cost)
+        if matrix is None:
+            matrix = cubic_upsampling_matrix(cost.shape[1], scale, cost.dtype, cost.device)
+        along_d = torch.einsum("jk,bkhw->bjhw", matrix.to(cost.dtype), cost)
         return soft_argmin(F.interpolate(along_d, scale_factor=scale, mode="bilinear", align_corners=False))
 
 
@@ -316,6 +317,8 @@ class MSDCNet(nn.Module):
         self.matching = MultiScaleResidual3D(2 * width, base_3d, blocks_3d, up_blocks_3d) if matching == "multiscale" \
             else SingleScaleResidual3D(2 * width, single_3d_width, single_3d_blocks, base_3d)
         self.scale_recovery = DeconvRecovery() if recovery == "deconv" else None
+        if recovery == "cubic":  # built once, not in every forward; no weight, so not in the state dict
+            self.register_buffer("cubic_matrix", cubic_upsampling_matrix(max_disp // 4, 4), persistent=False)
         self._init_weights()
 
     def _init_weights(self):
@@ -340,7 +343,8 @@ class MSDCNet(nn.Module):
         """The soft-argmin of equation (1) over the recovered H x W x D cost."""
         ext = self.ops == "ext"
         if self.recovery == "cubic":
-            return cubic_upsample_soft_argmin(cost, 4, fused_ops.soft_argmin if ext else reference.soft_argmin)
+            return cubic_upsample_soft_argmin(cost, 4, fused_ops.soft_argmin if ext else reference.soft_argmin,
+                                              self.cubic_matrix)
         if self.scale_recovery is None:
             return (fused_ops.upsample_soft_argmin(cost, 4) if ext else reference.upsample_soft_argmin(cost, 4))
         full = self.scale_recovery(cost)
