@@ -43,7 +43,7 @@ steps=${*:-build test bench sanitize}
 if [ "$steps" = proof ]; then  # each step's share of the 9 minutes, unless set
   steps="build warm-compile sanitize test-cuda bench-concat bench bench-train bench-inference summary"
   # one thread a test worker: 8 workers of 16 threads each would starve the background compile of the host's cores
-  export PYTEST_ARGS=${PYTEST_ARGS:-"-n 8 --durations 15"} TEST_THREADS=${TEST_THREADS:-1} TEST_SECONDS=${TEST_SECONDS:-150}
+  export PYTEST_ARGS=${PYTEST_ARGS:-"-n 8 --durations 15"} TEST_THREADS=${TEST_THREADS:-1} TEST_SECONDS=${TEST_SECONDS:-240}
   export SANITIZE_TOOLS=${SANITIZE_TOOLS:-memcheck} SANITIZE_SECONDS=${SANITIZE_SECONDS:-150}
   export SANITIZE_BEHIND=${SANITIZE_BEHIND:-1}
   export SANITIZE_TESTS=${SANITIZE_TESTS:-"tests/test_volume_lookup.py tests/test_concat_volume_conv3d.py"}

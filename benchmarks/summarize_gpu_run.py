@@ -77,7 +77,11 @@ def inference_rows(rows):
         at_size = [row for row in timed if tuple(row["size"]) == size]
         fastest = min(at_size, key=lambda row: row["ms"])
         others = ", ".join(f"{row['path']} {row['ms']:.1f}" for row in at_size if row is not fastest)
-        result.append((f"B=1 inference {size[0]}x{size[1]}", f"{fastest['ms']:.1f} ms ({fastest['path']}; {others})",
+        # its disparity against the first path's (eager fp32)
+        difference = (f", mean |difference| {fastest['mean_difference_px']:.3f} px"
+                      if "mean_difference_px" in fastest else "")
+        result.append((f"B=1 inference {size[0]}x{size[1]}",
+                       f"{fastest['ms']:.1f} ms ({fastest['path']}{difference}; {others})",
                        "<= 25 ms" if size == (384, 1248) else ""))
     return result
 

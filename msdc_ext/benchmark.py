@@ -19,9 +19,8 @@ from .models import MSDCNet, msdcnet_small, pad_to_multiple
 from .runtime import autocast
 from .train import train_step
 
-__all__ = ["STEP_CONFIGS", "training_step",
-           "train_step_throughput", "op_share", "inference_latency", "INFERENCE_PATHS", "timed_runs", "median_call_ms",
-           "step_arguments", "synchronize", "top_kernels"]
+__all__ = ["STEP_CONFIGS", "training_step", "train_step_throughput", "op_share", "inference_pair", "inference_latency",
+           "INFERENCE_PATHS", "timed_runs", "median_call_ms", "step_arguments", "synchronize", "top_kernels"]
 
 
 def synchronize(device):
@@ -192,20 +191,40 @@ INFERENCE_PATHS = {"eager fp32": ("none", "eager"), "eager bf16": ("bf16", "eage
                    "CUDA graph bf16": ("bf16", "graph"), "compiled CUDA graph bf16": ("bf16", "reduce-overhead")}
 
 
-def inference_latency(device, height, width, path, repeats=10, warmup=3, small=False):
-    """Median ms and peak memory (GB, CUDA only) of the paper network's forward on one B=1 pair of
-    height x width, padded to the network's multiple as predict pads it, by one of INFERENCE_PATHS, and the row's
-    wall seconds (the compile or capture, warm-up and timing)."""
+def inference_pair(height, width, small=False):
+    """The B=1 pair inference_latency times, on the CPU, padded to the network's multiple as predict pads it: one
+    held-out synthetic pair of height x width, or with `small` random images."""
+    from .data.datasets import make_dataset
+    from .data.synthetic import SyntheticConfig
+
+    if small:
+        left, right = torch.rand(2, 1, 3, height, width, generator=torch.Generator().manual_seed(0))
+    else:
+        pairs = make_dataset("synthetic", split="val", synthetic=SyntheticConfig(height=height, width=width), size=1)
+        left, right = (view[None] for view in pairs[0][:2])
+    return pad_to_multiple(left)[0], pad_to_multiple(right)[0]
+
+
+def inference_latency(device, height, width, path, repeats=10, warmup=3, small=False, pair=None, reference=None):
+    """Median ms and peak memory (GB, CUDA only) of one B=1 forward by one of INFERENCE_PATHS, the row's wall
+    seconds (the compile or capture, warm-up and timing), and its disparity ([1, H', W'] float32, on the CPU).
+    The network is the bundled paper-size one as load_checkpoint builds it (the fused stem), or with `small` the
+    small test network with random weights; `pair` is inference_pair(height, width, small)'s, unless given. With
+    `reference` (another path's disparity of the pair), the row also gives the largest and the mean |difference|
+    from it in px."""
+    from .inference import BUNDLED_WEIGHTS, load_checkpoint
+
     start = time.perf_counter()
     device = torch.device(device)
     amp, mode = INFERENCE_PATHS[path]
     if mode in ("graph", "reduce-overhead") and device.type != "cuda":
         raise ValueError("CUDA graphs need a CUDA device")
     torch.backends.cudnn.benchmark = True
-    model = (msdcnet_small if small else MSDCNet)(fused_stem=True).to(device).eval()  # as load_checkpoint builds it
-    generator = torch.Generator(device="cpu").manual_seed(0)
-    left = pad_to_multiple(torch.rand(1, 3, height, width, generator=generator).to(device))[0]
-    right = pad_to_multiple(torch.rand(1, 3, height, width, generator=generator).to(device))[0]
+    if small:
+        model = msdcnet_small(fused_stem=True).to(device).eval()
+    else:
+        model = load_checkpoint(BUNDLED_WEIGHTS["paper"], device)[0]
+    left, right = (view.to(device) for view in (pair or inference_pair(height, width, small)))
     # reduce-overhead: Inductor's kernels replayed as CUDA graphs, so that B=1's many small launches cost no host time
     if mode in ("compiled", "reduce-overhead"):
         forward = torch.compile(model, mode=None if mode == "compiled" else mode)
@@ -225,11 +244,20 @@ def inference_latency(device, height, width, path, repeats=10, warmup=3, small=F
         torch.cuda.current_stream(device).wait_stream(side)
         graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(graph):
-            run()
-        run = graph.replay
+            output = run()
+
+        def replay():
+            graph.replay()
+            return output
+
+        run = replay
     times = timed_runs(run, device, repeats, warmup)
     result = {"path": path, "size": [height, width], "ms": 1e3 * statistics.median(times)}
     if device.type == "cuda":
         result["peak_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
+    disparity = run().float().cpu()
+    if reference is not None:
+        difference = (disparity - reference).abs()
+        result.update(max_difference_px=difference.max().item(), mean_difference_px=difference.mean().item())
     result["seconds"] = time.perf_counter() - start
-    return result
+    return result, disparity

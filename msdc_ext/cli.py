@@ -36,6 +36,7 @@ from .inference import (
     BUNDLED_WEIGHTS,
     DEFAULT_WEIGHTS,
     DISPARITY_BANDS,
+    compile_for_inference,
     evaluate,
     load_network,
     predict_disparity,
@@ -88,7 +89,8 @@ def _load(args, device):
             raise FileNotFoundError(f"the bundled weights {path} are missing from this install; pass --checkpoint")
     if args.search_range is not None:
         check_max_disp(args.search_range, "--search-range")
-    return load_network(path, device, args.search_range)
+    model, config, seeds = load_network(path, device, args.search_range)
+    return compile_for_inference(model, device, args.compile), config, seeds
 
 
 def _searching(model, config):
@@ -98,7 +100,10 @@ def _searching(model, config):
 
 def _running(args, what, device):
     """One line on stderr before work that can take a while, so that a quiet terminal is not taken for a hang."""
-    seconds = " (seconds to a minute on a CPU)" if device.type == "cpu" else ""
+    if args.compile or (args.compile is None and device.type == "cuda"):
+        seconds = " (compiled: the first pair of a size takes about a minute, --no-compile skips it)"
+    else:
+        seconds = " (seconds to a minute on a CPU)" if device.type == "cpu" else ""
     print(f"python -m msdc_ext {args.command}: running {what} on {device}{seconds}", file=sys.stderr, flush=True)
 
 
@@ -256,15 +261,18 @@ def export_command(args):
 
 
 def bench_inference(args, device):
-    from .benchmark import INFERENCE_PATHS, inference_latency
+    from .benchmark import INFERENCE_PATHS, inference_latency, inference_pair
 
     paths = list(INFERENCE_PATHS) if device.type == "cuda" else ["eager fp32"]
     sizes = args.sizes or ([(64, 128)] if args.small else [(384, 1248), (540, 960)])
     print(json.dumps({"paper_seconds": INFERENCE_SECONDS}))
     for height, width in sizes:
+        pair = inference_pair(height, width, args.small)
+        reference = None  # the first path's disparity (eager fp32): each other path's difference from it
         for path in paths:
-            row = inference_latency(device, height, width, path, repeats=args.steps or (3 if args.small else 10),
-                                    warmup=args.warmup or 1, small=args.small)
+            row, disparity = inference_latency(device, height, width, path, args.steps or (3 if args.small else 10),
+                                               args.warmup or 1, args.small, pair, reference)
+            reference = disparity if reference is None else reference
             print(json.dumps(row), flush=True)
 
 
@@ -419,6 +427,10 @@ def build_parser():
                                  "proportion (the 2D part stays) and cannot find a larger disparity; a larger one "
                                  "runs, though the network never saw it in training. eval still scores its own "
                                  "--max-disp range")
+            options.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
+                                 help="torch.compile the network: on CUDA its kernels replayed as CUDA graphs, the "
+                                 "fastest path of bench --inference, at about a minute's compile for the first pair "
+                                 "of each size (default: on CUDA, not on the CPU)")
         return options
 
     def add(name, help, parents):

@@ -12,7 +12,7 @@ from .models import MSDCNet, crop_to, msdcnet_compact, msdcnet_small, pad_to_mul
 from .runtime import autocast, progress_bar
 
 __all__ = ["MODEL_PRESETS", "DISPARITY_BANDS", "BUNDLED_WEIGHTS", "DEFAULT_WEIGHTS", "build_model", "load_checkpoint",
-           "load_network", "predict_disparity", "evaluate", "shift_test"]
+           "load_network", "compile_for_inference", "predict_disparity", "evaluate", "shift_test"]
 
 # the shipped networks by name (msdc_ext/weights/WEIGHTS.md says how each was trained), and the one
 # that predict, eval and demo load unless told otherwise
@@ -70,15 +70,29 @@ def load_network(path, device="cpu", search_range=None):
     return (*load_checkpoint(path, device, state, search_range), synthetic_seeds(state))
 
 
+def compile_for_inference(model, device, compile=None):
+    """The network as predict, eval and demo run it on `device`. `compile` None (the default) compiles on CUDA and
+    not on the CPU. On CUDA, compiling means Inductor's kernels replayed as CUDA graphs (torch.compile's
+    reduce-overhead mode), the fastest B=1 path of `bench --inference`; on the CPU, Inductor's C++ kernels. The
+    first pair of each size compiles (about a minute of the host's CPU, cached on disk by Inductor), later pairs
+    of that size replay. The result keeps the network's attributes (max_disp, train(), eval())."""
+    on_cuda = torch.device(device).type == "cuda"
+    if not (on_cuda if compile is None else compile):
+        return model
+    return torch.compile(model, mode="reduce-overhead" if on_cuda else None)
+
+
 @torch.no_grad()
 def predict_disparity(model, left, right, amp="none"):
     """Disparity [B, H, W] (float32) for images [B, 3, H, W] of any size: padded to the network's
-    multiple and cropped back. `amp` is a resolved mode ("none", "bf16" or "fp16")."""
+    multiple and cropped back. `amp` is a resolved mode ("none", "bf16" or "fp16"). `model` may be
+    compile_for_inference's."""
     left_padded, size = pad_to_multiple(left)
     right_padded, _ = pad_to_multiple(right)
     with autocast(left.device, amp):
         disparity = model(left_padded, right_padded)
-    return crop_to(disparity.float(), size)
+    # a copy: a CUDA-graph replay's output lives in the graph's memory, which the next call overwrites
+    return crop_to(disparity.float(), size).clone()
 
 
 def evaluate(model, dataset, device, max_disp, amp="none", limit=None, bands=DISPARITY_BANDS, progress=False):
