@@ -7,7 +7,7 @@
 #      uninterrupted run);
 #   3. splits the checkpoint into parts under STATE_OUT, byte for byte, for the next leg, and exports its
 #      weights (the average, where the run keeps one) in fp16 to WEIGHTS_OUT (default $OUT/weights_fp16.pt);
-#   4. evaluates the weights on the held-out synthetic pairs (all pixels, then the visible ones; both
+#   4. evaluates the weights (eager: a compile would cost more than these few pairs) on the held-out synthetic pairs (all pixels, then the visible ones; both
 #      also in $OUT/heldout.txt) and, unless DEMO=0, on the Middlebury Motorcycle pair (read only: DEMO=0 on
 #      every leg but the last of a series, so that it is read once; nothing is tuned or picked on it).
 #   RUN_ARGS: the network, data and schedule; they must be the same on every leg of a run.
@@ -37,9 +37,9 @@ cp "$RUN/metrics.jsonl" "$OUT/metrics.jsonl"
 : > "$OUT/heldout.txt"
 for occluded in occ noc; do  # every labelled pixel, then those visible in both views
   python -m msdc_ext eval --checkpoint "$RUN/checkpoint.pt" --no-progress --limit "${EVAL_PAIRS:-64}" \
-    --occluded $occluded ${EVAL_ARGS:-} | tee -a "$OUT/heldout.txt"
+    --occluded $occluded --no-compile ${EVAL_ARGS:-} | tee -a "$OUT/heldout.txt"
 done
 if [ "${DEMO:-1}" != 0 ]; then
-  python -m msdc_ext demo --checkpoint "$RUN/checkpoint.pt" --out "${DEMO_OUT:-$RUN/demo}" --no-legend
+  python -m msdc_ext demo --checkpoint "$RUN/checkpoint.pt" --out "${DEMO_OUT:-$RUN/demo}" --no-legend --no-compile
 fi
 exit $rc

@@ -187,8 +187,9 @@ def op_share(device, batch=8, height=256, width=512, max_disp=192, ops_impl="ext
 
 # path: (amp, how the forward runs)
 INFERENCE_PATHS = {"eager fp32": ("none", "eager"), "eager bf16": ("bf16", "eager"),
-                   "eager fp16": ("fp16", "eager"), "compiled bf16": ("bf16", "compiled"),
-                   "CUDA graph bf16": ("bf16", "graph"), "compiled CUDA graph bf16": ("bf16", "reduce-overhead")}
+                   "eager fp16": ("fp16", "eager"), "compiled fp16": ("fp16", "compiled"),
+                   "CUDA graph fp16": ("fp16", "graph"), "compiled CUDA graph bf16": ("bf16", "reduce-overhead"),
+                   "compiled CUDA graph fp16": ("fp16", "reduce-overhead")}
 
 
 def inference_pair(height, width, small=False):

@@ -126,7 +126,7 @@ def _pair(left, right, left_name, right_name):
 
 def predict(args):
     device = resolve_device(args.device)
-    amp = resolve_amp(args.amp, device)
+    amp = resolve_amp(args.amp, device, inference=True)
     left, right = _pair(io.image_tensor(io.read_image(args.left)), io.image_tensor(io.read_image(args.right)),
                         args.left, args.right)
     model, config, _ = _load(args, device)
@@ -153,7 +153,7 @@ def _print_metrics(name, metrics):
 
 def evaluate_command(args):
     device = resolve_device(args.device)
-    amp = resolve_amp(args.amp, device)
+    amp = resolve_amp(args.amp, device, inference=True)
     if args.dataset != "synthetic" and args.seed is not None:
         raise ValueError(f"--seed: only the synthetic pairs have a seed, not dataset {args.dataset!r}")
     if args.dataset == "synthetic" and args.split != "val":
@@ -206,7 +206,7 @@ def demo(args):
     """The bundled network on the Middlebury Motorcycle pair shipped with scikit-image (evaluation
     only: it is never used for training or tuning)."""
     device = resolve_device(args.device)
-    amp = resolve_amp(args.amp, device)
+    amp = resolve_amp(args.amp, device, inference=True)
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     model, config, _ = _load(args, device)
     left, right, gt, valid = motorcycle_pair()
@@ -411,10 +411,15 @@ def build_parser():
         if device:
             options.add_argument("--device", default="",
                                  help="cpu, cuda or cuda:N (default: cuda if available, else cpu)")
-            options.add_argument("--amp", default=amp_default, choices=AMP_MODES,
-                                 help="mixed precision; auto is bf16 on CUDA and none on the CPU" if amp_default else
-                                 "mixed precision of both paths (default: three rows, the PyTorch ops and ours in "
-                                 "fp32, ours in bf16)")
+            if not amp_default:
+                amp_help = ("mixed precision of both paths (default: three rows, the PyTorch ops and ours in fp32, "
+                            "ours in bf16)")
+            elif checkpoint:  # predict, eval, demo
+                amp_help = ("mixed precision; auto is fp16 on CUDA (its disparities closer to float32's than bf16's) "
+                            "and none on the CPU")
+            else:
+                amp_help = "mixed precision; auto is bf16 on CUDA and none on the CPU"
+            options.add_argument("--amp", default=amp_default, choices=AMP_MODES, help=amp_help)
         if checkpoint:
             options.add_argument("--weights", default=None, choices=sorted(BUNDLED_WEIGHTS),
                                  help="which bundled network to load: paper (4.7M parameters) or compact (0.37M, for "

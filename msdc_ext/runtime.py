@@ -7,7 +7,9 @@ import torch
 
 __all__ = ["AMP_MODES", "resolve_device", "resolve_amp", "autocast_dtype", "autocast", "progress_bar", "upload"]
 
-# "auto" is bf16 on CUDA and none (fp32) on the CPU. On the CPU, oneDNN's bf16 conv3d weight
+# "auto" is bf16 on CUDA for training and fp16 for inference, and none (fp32) on the CPU. bf16's 8-bit
+# mantissa suits training's range; a trained network's disparities in fp16 keep closer to fp32's
+# (bench --inference gives each path's difference). On the CPU, oneDNN's bf16 conv3d weight
 # gradient differs between identical calls and is often NaN, which stops a short training run
 # about one time in three (benchmarks/cpu_training_stability.py --kernel), and a bf16 or fp16
 # forward of the paper network takes many times fp32's: only the benchmarks may ask for them there.
@@ -32,14 +34,15 @@ def resolve_device(name=""):
     return device
 
 
-def resolve_amp(amp, device, measure_cpu_half=False):
-    """The concrete mode for `device`: "auto" becomes "bf16" on CUDA and "none" elsewhere. bf16 and
-    fp16 on the CPU are refused (they are there for the benchmarks alone: `measure_cpu_half`)."""
+def resolve_amp(amp, device, measure_cpu_half=False, inference=False):
+    """The concrete mode for `device`: "auto" becomes "bf16" on CUDA ("fp16" for `inference`) and "none"
+    elsewhere. bf16 and fp16 on the CPU are refused (they are there for the benchmarks alone:
+    `measure_cpu_half`)."""
     if amp not in AMP_MODES:
         raise ValueError(f"amp must be one of {', '.join(AMP_MODES)}, got {amp!r}")
     on_cuda = torch.device(device).type == "cuda"
     if amp == "auto":
-        return "bf16" if on_cuda else "none"
+        return ("fp16" if inference else "bf16") if on_cuda else "none"
     if amp in ("bf16", "fp16") and not on_cuda and not measure_cpu_half:
         raise ValueError(f"--amp {amp} on the CPU: PyTorch's CPU {amp} is many times slower than fp32 here, and "
                          "neither reproducible nor stable; use --amp none or auto (fp32 on the CPU)")

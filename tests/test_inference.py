@@ -6,7 +6,10 @@ from test_cli import small_checkpoint, write_pair
 
 from msdc_ext import cli
 from msdc_ext.benchmark import inference_latency, inference_pair
+from msdc_ext.data.datasets import make_dataset
+from msdc_ext.data.synthetic import SyntheticConfig
 from msdc_ext.inference import BUNDLED_WEIGHTS, compile_for_inference, load_checkpoint, predict_disparity
+from msdc_ext.runtime import resolve_amp
 
 
 @pytest.fixture
@@ -66,14 +69,22 @@ def test_bench_inference_compares_each_path_with_the_first():
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_the_compiled_cuda_graph_path_gives_eagers_disparities():
+    """predict's default on CUDA (fp16, compiled, CUDA graphs) against eager fp16 and fp32, on two held-out pairs."""
     model = load_checkpoint(BUNDLED_WEIGHTS["paper"], "cuda")[0]
     compiled = compile_for_inference(model, "cuda")
-    pairs = [inference_pair(256, 512), inference_pair(256, 512, small=True)]  # a synthetic pair, then noise
-    eager = {amp: [predict_disparity(model, left.cuda(), right.cuda(), amp) for left, right in pairs]
-             for amp in ("none", "bf16")}
+    pairs = make_dataset("synthetic", split="val", synthetic=SyntheticConfig(height=256, width=512), size=2)
+    pairs = [(left[None].cuda(), right[None].cuda()) for left, right, *_ in pairs]
+    eager = {amp: [predict_disparity(model, left, right, amp) for left, right in pairs] for amp in ("none", "fp16")}
     for _ in range(3):  # warm-up, record, replay
-        replayed = [predict_disparity(compiled, left.cuda(), right.cuda(), "bf16") for left, right in pairs]
-    for got, bf16, fp32 in zip(replayed, eager["bf16"], eager["none"]):
-        assert (got - bf16).abs().mean() < 0.05  # the same precision: Inductor's kernels against eager's
-        assert (got - fp32).abs().mean() < 0.25  # bf16 against fp32: the costs rounded to 8 bits of mantissa
-    assert not torch.equal(replayed[0], replayed[1])  # each call's output is its own, not the graph's buffer
+        replayed = [predict_disparity(compiled, left, right, "fp16") for left, right in pairs]
+    for got, fp16, fp32 in zip(replayed, eager["fp16"], eager["none"]):
+        assert (got - fp16).abs().mean() < 0.05  # Inductor's fp16 kernels against eager's
+        assert (got - fp32).abs().mean() < 0.05
+    assert (replayed[0] - replayed[1]).abs().mean() > 1  # each call's output is its own, not the graph's buffer
+
+
+def test_auto_precision_is_fp16_for_inference_and_bf16_for_training_on_cuda():
+    cuda = torch.device("cuda", 0)  # resolve_amp only names the mode: no GPU needed
+    assert resolve_amp("auto", cuda, inference=True) == "fp16" and resolve_amp("auto", cuda) == "bf16"
+    assert resolve_amp("auto", "cpu", inference=True) == resolve_amp("auto", "cpu") == "none"
+    assert "auto is fp16 on CUDA" in cli.build_parser()._subparsers._group_actions[0].choices["predict"].format_help()
