@@ -16,7 +16,7 @@ import torch
 from . import ops, reference
 from .arguments import MULTIPLE_OF_32, POSITIVE_INT
 from .models import MSDCNet, msdcnet_small, pad_to_multiple
-from .runtime import autocast
+from .runtime import Autocast, autocast
 from .train import train_step
 
 __all__ = ["STEP_CONFIGS", "training_step", "train_step_throughput", "op_share", "inference_pair", "inference_latency",
@@ -120,7 +120,7 @@ def training_step(device, batch=8, height=256, width=512, max_disp=192, ops_impl
     if channels_last_features:
         model.features.to(memory_format=torch.channels_last)
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3, fused=fused_adam or None)
-    forward = torch.compile(model, mode=compile_mode) if compile else model
+    forward = torch.compile(Autocast(model, device, amp), mode=compile_mode) if compile else model
     generator = torch.Generator(device="cpu").manual_seed(0)
     left = torch.rand(batch, 3, height, width, generator=generator).to(device)
     right = torch.rand(batch, 3, height, width, generator=generator).to(device)
@@ -228,7 +228,8 @@ def inference_latency(device, height, width, path, repeats=10, warmup=3, small=F
     left, right = (view.to(device) for view in (pair or inference_pair(height, width, small)))
     # reduce-overhead: Inductor's kernels replayed as CUDA graphs, so that B=1's many small launches cost no host time
     if mode in ("compiled", "reduce-overhead"):
-        forward = torch.compile(model, mode=None if mode == "compiled" else mode)
+        torch._dynamo.reset()  # each path compiles afresh, as in a process of its own
+        forward = torch.compile(Autocast(model, device, amp), mode=None if mode == "compiled" else mode)
     else:
         forward = model
 

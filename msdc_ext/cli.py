@@ -73,9 +73,9 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
         return text
 
 
-def _load(args, device):
-    """The network of --checkpoint, or else the bundled one that --weights names: (model, config,
-    the seeds of the synthetic pairs it trained on)."""
+def _load(args, device, amp="none", compile=False):
+    """The network of --checkpoint, or else the bundled one that --weights names, to run in `amp`, compiled as
+    compile_for_inference's `compile` says: (model, config, the seeds of the synthetic pairs it trained on)."""
     if args.checkpoint is not None:
         if not args.checkpoint:
             raise ValueError("--checkpoint: expected the path of a checkpoint or weights file, got ''")
@@ -90,7 +90,7 @@ def _load(args, device):
     if args.search_range is not None:
         check_max_disp(args.search_range, "--search-range")
     model, config, seeds = load_network(path, device, args.search_range)
-    return compile_for_inference(model, device, args.compile), config, seeds
+    return compile_for_inference(model, device, amp, compile), config, seeds
 
 
 def _searching(model, config):
@@ -129,7 +129,7 @@ def predict(args):
     amp = resolve_amp(args.amp, device, inference=True)
     left, right = _pair(io.image_tensor(io.read_image(args.left)), io.image_tensor(io.read_image(args.right)),
                         args.left, args.right)
-    model, config, _ = _load(args, device)
+    model, config, _ = _load(args, device, amp, args.compile)
     io.writable_folder(args.out, "--out")
     _running(args, f"the network on {left.shape[3]}x{left.shape[2]}", device)
     start = time.perf_counter()
@@ -163,7 +163,7 @@ def evaluate_command(args):
         return _shift_test(args, device, amp)
     if args.shifts is not None:
         raise ValueError("--shifts: the disparities of --shift-test, which was not given")
-    model, config, trained_seeds = _load(args, device)
+    model, config, trained_seeds = _load(args, device, amp, args.compile)
     seed = held_out_seed(trained_seeds, args.seed) if args.dataset == "synthetic" else 0
     synthetic = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp)
     dataset = make_dataset(args.dataset, args.data_root, args.split, synthetic=synthetic, size=args.limit or 64,
@@ -190,7 +190,7 @@ def _shift_test(args, device, amp):
     shifts = args.shifts or SHIFT_TEST_DISPARITIES
     if any(not (0 < d < 400) for d in shifts):
         raise ValueError(f"--shifts: expected disparities between 0 and 400 px, got {shifts}")
-    model, config, _ = _load(args, device)
+    model, config, _ = _load(args, device, amp, args.compile)
     if max(shifts) >= model.max_disp:
         raise ValueError(f"--shifts: {max(shifts):g} px is beyond the 0-{model.max_disp} px the network searches")
     metrics = shift_test(model, device, amp, shifts, progress=args.progress)
@@ -208,7 +208,7 @@ def demo(args):
     device = resolve_device(args.device)
     amp = resolve_amp(args.amp, device, inference=True)
     torch.set_num_threads(max(1, os.cpu_count() or 1))
-    model, config, _ = _load(args, device)
+    model, config, _ = _load(args, device, amp, args.compile)
     left, right, gt, valid = motorcycle_pair()
     io.writable_folder(args.out, "--out")
     _running(args, f"the network on Middlebury Motorcycle ({left.shape[2]}x{left.shape[1]})", device)
@@ -432,6 +432,7 @@ def build_parser():
                                  "proportion (the 2D part stays) and cannot find a larger disparity; a larger one "
                                  "runs, though the network never saw it in training. eval still scores its own "
                                  "--max-disp range")
+        if checkpoint and device:  # predict, eval, demo
             options.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                                  help="torch.compile the network: on CUDA its kernels replayed as CUDA graphs, the "
                                  "fastest path of bench --inference, at about a minute's compile for the first pair "

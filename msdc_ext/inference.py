@@ -9,7 +9,7 @@ from .checkpoint import describe_model, read_checkpoint, synthetic_seeds
 from .data.datasets import SHIFT_TEST_DISPARITIES, shift_test_photographs, shifted_pair
 from .metrics import PooledMetrics
 from .models import MSDCNet, crop_to, msdcnet_compact, msdcnet_small, pad_to_multiple
-from .runtime import autocast, progress_bar
+from .runtime import Autocast, autocast, progress_bar
 
 __all__ = ["MODEL_PRESETS", "DISPARITY_BANDS", "BUNDLED_WEIGHTS", "DEFAULT_WEIGHTS", "build_model", "load_checkpoint",
            "load_network", "compile_for_inference", "predict_disparity", "evaluate", "shift_test"]
@@ -70,16 +70,17 @@ def load_network(path, device="cpu", search_range=None):
     return (*load_checkpoint(path, device, state, search_range), synthetic_seeds(state))
 
 
-def compile_for_inference(model, device, compile=None):
-    """The network as predict, eval and demo run it on `device`. `compile` None (the default) compiles on CUDA and
-    not on the CPU. On CUDA, compiling means Inductor's kernels replayed as CUDA graphs (torch.compile's
-    reduce-overhead mode), the fastest B=1 path of `bench --inference`; on the CPU, Inductor's C++ kernels. The
-    first pair of each size compiles (about a minute of the host's CPU, cached on disk by Inductor), later pairs
-    of that size replay. The result keeps the network's attributes (max_disp, train(), eval())."""
+def compile_for_inference(model, device, amp="none", compile=None):
+    """The network as predict, eval and demo run it on `device` in `amp` (a resolved mode). `compile` None (the
+    default) compiles on CUDA and not on the CPU. On CUDA, compiling means Inductor's kernels replayed as CUDA
+    graphs (torch.compile's reduce-overhead mode), the fastest B=1 path of `bench --inference`; on the CPU,
+    Inductor's C++ kernels. The compiled network enters its autocast itself (runtime.Autocast). The first pair of
+    each size compiles (about a minute of the host's CPU, cached on disk by Inductor), later pairs of that size
+    replay. The result keeps the network's attributes (max_disp, train(), eval())."""
     on_cuda = torch.device(device).type == "cuda"
     if not (on_cuda if compile is None else compile):
         return model
-    return torch.compile(model, mode="reduce-overhead" if on_cuda else None)
+    return torch.compile(Autocast(model, device, amp), mode="reduce-overhead" if on_cuda else None)
 
 
 @torch.no_grad()

@@ -5,7 +5,8 @@ import re
 
 import torch
 
-__all__ = ["AMP_MODES", "resolve_device", "resolve_amp", "autocast_dtype", "autocast", "progress_bar", "upload"]
+__all__ = ["AMP_MODES", "resolve_device", "resolve_amp", "autocast_dtype", "autocast", "Autocast", "progress_bar",
+           "upload"]
 
 # "auto" is bf16 on CUDA for training and fp16 for inference, and none (fp32) on the CPU. bf16's 8-bit
 # mantissa suits training's range; a trained network's disparities in fp16 keep closer to fp32's
@@ -60,6 +61,27 @@ def autocast(device, amp):
     if dtype is None:
         return contextlib.nullcontext()
     return torch.autocast(torch.device(device).type, dtype=dtype)
+
+
+class Autocast(torch.nn.Module):
+    """`module` under autocast(device, amp) inside its own forward: what torch.compile should compile. With the
+    autocast around a compiled call instead, a graph compiled under one dtype can be served under another: Dynamo
+    does not guard the ambient autocast dtype, and torch 2.11's AOTAutograd cache keys only whether autocast is on.
+    Attributes that are not the wrapper's are the module's (max_disp, ...)."""
+
+    def __init__(self, module, device, amp):
+        super().__init__()
+        self.module, self.device_type, self.amp = module, torch.device(device).type, amp
+
+    def forward(self, *args, **kwargs):
+        with autocast(self.device_type, self.amp):
+            return self.module(*args, **kwargs)
+
+    def __getattr__(self, name):
+        try:
+            return super().__getattr__(name)
+        except AttributeError:
+            return getattr(super().__getattr__("module"), name)
 
 
 def upload(tensor, device):

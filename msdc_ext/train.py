@@ -50,7 +50,7 @@ from .data.io import colorize_disparity, writable_folder
 from .data.transforms import StereoTransform
 from .inference import build_model, evaluate, predict_disparity
 from .losses import msdc_smooth_l1
-from .runtime import autocast, progress_bar, resolve_amp, resolve_device
+from .runtime import Autocast, autocast, progress_bar, resolve_amp, resolve_device
 from .stopping import TrainingStopped, ignore_stop_signals, stop_requests
 
 __all__ = ["TrainConfig", "train", "train_step", "training_datasets", "training_loader", "device_batches",
@@ -424,10 +424,12 @@ def _train(config, stop):
         batches = device_batches(train_set, config, step, render_on, rank, world_size)
     else:
         batches = iter(training_loader(train_set, config, step, rank, world_size, pin_memory=device.type == "cuda"))
-    # under torchrun even one process goes through DDP, so a 1-GPU launch tests the multi-GPU path
-    net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None) \
-        if dist.is_initialized() else model
     compiled = config.compile and device.type == "cuda"
+    # compiled, the network enters its autocast itself (runtime.Autocast), inside DDP as torch.compile expects DDP
+    network = Autocast(model, device, amp) if compiled else model
+    # under torchrun even one process goes through DDP, so a 1-GPU launch tests the multi-GPU path
+    net = DistributedDataParallel(network, device_ids=[device.index] if device.type == "cuda" else None) \
+        if dist.is_initialized() else network
     forward = torch.compile(net) if compiled else net
     logger = _Logger(config, step, enabled=rank == 0)
     model.train()

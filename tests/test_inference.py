@@ -9,7 +9,8 @@ from msdc_ext.benchmark import inference_latency, inference_pair
 from msdc_ext.data.datasets import make_dataset
 from msdc_ext.data.synthetic import SyntheticConfig
 from msdc_ext.inference import BUNDLED_WEIGHTS, compile_for_inference, load_checkpoint, predict_disparity
-from msdc_ext.runtime import resolve_amp
+from msdc_ext.models import msdcnet_small
+from msdc_ext.runtime import Autocast, resolve_amp
 
 
 @pytest.fixture
@@ -26,12 +27,29 @@ def compiles(monkeypatch):
 
 
 def test_the_network_compiles_on_cuda_by_default_and_on_the_cpu_only_when_asked(compiles):
-    model = torch.nn.Identity()
-    assert compile_for_inference(model, "cpu") is model and compile_for_inference(model, "cpu", False) is model
+    model = msdcnet_small()
+    assert compile_for_inference(model, "cpu") is model and compile_for_inference(model, "cpu", "none", False) is model
     assert compiles == []
-    assert compile_for_inference(model, "cpu", True) is model and compiles == [None]  # Inductor's C++ kernels
-    assert compile_for_inference(model, torch.device("cuda", 0), False) is model and compiles == [None]
-    assert compile_for_inference(model, "cuda") is model and compiles == [None, "reduce-overhead"]
+    compiled = compile_for_inference(model, "cpu", "none", True)
+    assert compiles == [None] and compiled.module is model  # Inductor's C++ kernels, the autocast inside
+    assert compiled.max_disp == model.max_disp  # the network's attributes
+    assert compile_for_inference(model, torch.device("cuda", 0), "fp16", False) is model and compiles == [None]
+    compiled = compile_for_inference(model, "cuda", "fp16")
+    assert compiles == [None, "reduce-overhead"] and (compiled.device_type, compiled.amp) == ("cuda", "fp16")
+
+
+def test_a_compiled_network_keeps_the_precision_it_was_compiled_for():
+    """The autocast is inside the compiled graph: a compile under bf16 is not served for fp16 (torch 2.11's cache
+    keyed only whether autocast was on), nor the other way round."""
+    layer = torch.nn.Linear(8, 8)
+    x = torch.randn(4, 8)
+    for amp, dtype in (("bf16", torch.bfloat16), ("fp16", torch.float16), ("none", torch.float32)):
+        eager = Autocast(layer, "cpu", amp)
+        assert eager(x).dtype == dtype and eager.in_features == 8
+        torch._dynamo.reset()
+        compiled = torch.compile(Autocast(layer, "cpu", amp), fullgraph=True)
+        assert compiled(x).dtype == dtype
+        torch.testing.assert_close(compiled(x), eager(x))
 
 
 def test_predict_and_eval_take_the_compile_flag(compiles, capsys, tmp_path):
@@ -69,16 +87,18 @@ def test_bench_inference_compares_each_path_with_the_first():
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_the_compiled_cuda_graph_path_gives_eagers_disparities():
-    """predict's default on CUDA (fp16, compiled, CUDA graphs) against eager fp16 and fp32, on two held-out pairs."""
+    """predict's default on CUDA (fp16, compiled, CUDA graphs) against eager fp16 and fp32, on two held-out pairs,
+    after a compile of the same network in bf16: each keeps its own precision."""
     model = load_checkpoint(BUNDLED_WEIGHTS["paper"], "cuda")[0]
-    compiled = compile_for_inference(model, "cuda")
     pairs = make_dataset("synthetic", split="val", synthetic=SyntheticConfig(height=256, width=512), size=2)
     pairs = [(left[None].cuda(), right[None].cuda()) for left, right, *_ in pairs]
     eager = {amp: [predict_disparity(model, left, right, amp) for left, right in pairs] for amp in ("none", "fp16")}
-    for _ in range(3):  # warm-up, record, replay
-        replayed = [predict_disparity(compiled, left, right, "fp16") for left, right in pairs]
+    for amp in ("bf16", "fp16"):
+        compiled = compile_for_inference(model, "cuda", amp)
+        for _ in range(3):  # warm-up, record, replay
+            replayed = [predict_disparity(compiled, left, right, amp) for left, right in pairs]
     for got, fp16, fp32 in zip(replayed, eager["fp16"], eager["none"]):
-        assert (got - fp16).abs().mean() < 0.05  # Inductor's fp16 kernels against eager's
+        assert (got - fp16).abs().mean() < 0.05  # Inductor's fp16 kernels against eager's, not bf16's
         assert (got - fp32).abs().mean() < 0.05
     assert (replayed[0] - replayed[1]).abs().mean() > 1  # each call's output is its own, not the graph's buffer
 
