@@ -63,15 +63,33 @@ LIMITS = [
     "gwc_volume through autograd at GwcNet's size takes 0.502 ms back to back on the H200, against 0.436 ms for "
     "the same kernels as raw ops: that path is bound by the host's autograd and launch overhead, not by the GPU.",
     "corr_pyramid_lookup's backward writes every level's dense gradient, as any lookup's must: at RAFT-Stereo's "
-    "training shape in float32 it takes 0.3874 ms on the H100, against 0.9355 ms for CorrBlock1D's, and forward + "
-    "backward 1.073 ms (3.9x CorrBlock1D's), although the forward alone takes 0.04333 ms.",
+    "training shape in float32 it takes 0.2207 ms on the H100, against 0.722 ms for CorrBlock1D's, and forward + "
+    "backward 0.3468 ms (5.8x CorrBlock1D's), although the forward alone takes 0.04302 ms.",
     "corr_lookup_on_the_fly trades time for memory: in bfloat16 on the H100 its forward + backward takes 6.863 ms at "
     "the training shape, against 1.671 ms for the stored pyramid built and looked up by msdc_ext, and 19.26 ms "
     "against 8.344 ms at Middlebury's, where its peak is 753 MB against 1864 MB.",
-    "concat_volume_conv3d at the bf16 stem shape, forward + backward: 2.984 ms against 5.429 ms for cost_volume + "
-    "conv3d on the H200 (1.8x, 26.3 % of its peak memory; float32 6.5x), and 5.473 ms against 5.998 ms on the H100 "
-    "(1.1x, not yet profiled there). The same kernel code took 2.36 ms on another H200, where the profile put 1.45 ms "
-    "of it in our two gather kernels at about a tenth of the card's bandwidth: the gathers are the gap to 3x.",
+    "concat_volume_conv3d at the bf16 stem shape, forward + backward: 2.492 ms against 6.033 ms for cost_volume + "
+    "conv3d on the H100 (2.4x, 26.3 % of its peak memory; float32 6.9x), and 2.984 ms against 5.429 ms on the H200 "
+    "(1.8x). In bf16 its forward takes longer than in float32 (0.8269 against 0.7149 ms on the H100); the H200 "
+    "profile put 1.45 of 2.36 ms in our two gather kernels at about a tenth of the card's bandwidth: the gathers are "
+    "the gap to 3x.",
+    "The training step by default, (k), takes 102.8 ms against (d)'s 128.7 ms on the H100 (77.8 against 62.2 "
+    "samples/s) and 104.4 against 137.6 ms on the H200: not half. Its profile on the H100 (106.4 ms a step) puts 47.8 "
+    "of its 95.3 ms of kernel time in the 3D convs and 24.5 ms in BatchNorm, ReLU and the adds; each 3D conv alone "
+    "already runs faster than a bf16 matrix product of its implicit-GEMM size, which at 32-64 output channels is "
+    "bound by memory. With no time between kernels and none of cuDNN's remaining layout transposes, the step would "
+    "still take about two thirds of (d)'s: a step at half of (d)'s needs faster 3D convs themselves (a weight "
+    "gradient other than cuDNN's sm80 kernel, BatchNorm fused into the convs), not another layout or launch path.",
+    "B=1 inference at 384x1248 takes 16.8 ms on the H100 and 19.02 ms on the H200 compiled with CUDA graphs in bf16, "
+    "against 52.15 and 59.13 ms eager in float32; the default on CUDA is the same path in fp16 (bf16 moves the "
+    "disparities by 0.134 px on average, fp16 by 0.015 px), whose time is not yet measured with the autocast inside "
+    "the compiled network.",
+    "volume_pyramid_lookup at IGEV's training shape (x22, float32), forward + backward: 22.6 ms on the H100, 3.0x "
+    "IGEV's grid_sample formulation without its host syncs and 2.5x geometry.py as written (57.28 ms there, "
+    "against 4.0x on the H200), at 2682 MB against 11372 and 3321 MB. Its forward reaches 19.3 % of copy with "
+    "disparities uniform over the volume and 23.6 % with smooth ones, not 50 %: each pixel's 2r + 1 taps of each "
+    "channel and level are gathers along D, whose stride in the volume is H x W, so neighbouring pixels share cache "
+    "lines only where their disparities agree.",
     "The GPU renderer at e7cbf93 gave 628.8 pairs/s fused at batch 128 on the H100 (187.0 eager), with 0.86 ms of "
     "GPU time a pair: the training process's own work per batch takes the rest.",
     "Data-parallel scaling is measured only on the 2-core CPU with gloo (2 processes at 90.4 % efficiency); "
@@ -111,15 +129,16 @@ NOT_MEASURED = [
     "(`python benchmarks/bench_ddp.py --nprocs 1 2 4 8 --json ddp.json`).",
     "Table 1 at the paper width, or from a longer budget (on a GPU: `python -m msdc_ext ablation --width paper "
     "--time-limit 3600`).",
-    "The training step's profile of (d) and (k) on one card in one run, (m)'s, and the 3D convs against GEMMs in "
-    "both layouts (`PROFILE_SECONDS=400 bash benchmarks/gpu_suite.sh build profile`), and (m)'s step beside (d) "
-    "and (k) (`python benchmarks/bench_train.py --configs dkm`, whose compiles take about two minutes each).",
+    "The training step's profile of (d) and (k) on the H200 in one run, (m)'s on either card "
+    "(`PROFILE_SECONDS=400 PROFILE_ARGS=\"--configs dkm\" bash benchmarks/gpu_suite.sh build profile`), and (m)'s "
+    "step beside (d) and (k) (`python benchmarks/bench_train.py --configs dkm`, whose compiles take about two "
+    "minutes each).",
     "torch.compile of CorrBlock1D at the current commit, corr_lookup_on_the_fly in float32 on a GPU, and "
     "RAFT-Stereo's own CUDA corr_sampler, which is not built here.",
     "The GPU renderer's stream alone since 14554d0 (the augmentation's row shifts and colour mixes per batch), and "
     "a leg with each stream on one machine in one command (`DATA_DEVICE=cuda` and `DATA_DEVICE=cpu`).",
-    "IGEV's 22 lookups with smooth disparities, and bench --inference's eager fp16 and compiled + CUDA graph paths "
-    "(both in `bash benchmarks/gpu_suite.sh proof`).",
+    "bench --inference's compiled + CUDA graph fp16 path, the default of predict, eval and demo on CUDA, with the "
+    "autocast inside the compiled network (`bash benchmarks/gpu_suite.sh proof`).",
     "A TensorRT engine of the exported network (`python -m msdc_ext export --onnx msdcnet.onnx --fp16`, then "
     "TensorRT's ONNX parser) against `bench --inference`.",
 ]
@@ -258,12 +277,24 @@ def step_profile_detail(src):
         out += table(["kernel", "ms a step", "launches a step"],
                      [[f"`{k['kernel'][:90]}`", f"{k['ms']:.2f}", num(k["launches"])]
                       for k in r["top_kernels_per_step"]])
+    if src.get("conv3d"):
+        out += ["", "Each distinct 3D conv alone in bf16 (input [B, C, D, H, W]), against a bf16 matrix product of "
+                "its implicit-GEMM size (M output positions, N output channels, K input channels x 27) timed in the "
+                "same run:", ""]
+        out += table(["layer", "input", "GEMM M x N x K", "fwd ms", "fwd TFLOP/s", "fwd+bwd ms",
+                      "fwd+bwd ms, channels_last_3d", "GEMM ms", "GEMM TFLOP/s", "fwd / GEMM"],
+                     [[r["kind"], "x".join(map(str, r["input"])), " x ".join(map(str, r["gemm_mnk"])),
+                       num(r["forward_ms"]), f"{r['forward_tflops']:.1f}", num(r["fwd_bwd_ms"]),
+                       num(r["fwd_bwd_channels_last_ms"]), num(r["gemm_ms"]), f"{r['gemm_tflops']:.1f}",
+                       f"{r['forward_over_gemm']:.2f}"] for r in src["conv3d"]])
     return out
 
 
 def inference_detail(src):
-    return table(["size", "path", "ms", "peak GB"], [[f"{r['size'][0]}x{r['size'][1]}", r["path"], num(r["ms"]),
-                                                      num(r.get("peak_memory_gb"))] for r in src["results"]])
+    return table(["size", "path", "ms", "peak GB", "mean / largest difference from eager fp32, px"],
+                 [[f"{r['size'][0]}x{r['size'][1]}", r["path"], num(r["ms"]), num(r.get("peak_memory_gb")),
+                   f"{r['mean_difference_px']:.3f} / {r['max_difference_px']:.2f}" if "mean_difference_px" in r
+                   else NONE] for r in src["results"]])
 
 
 def accuracy_detail(src):
