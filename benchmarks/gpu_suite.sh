@@ -2,7 +2,8 @@
 # The GPU test and benchmark suite in one command, for an NVIDIA GPU with nvcc (built for sm_90,
 # H100/H200, unless TORCH_CUDA_ARCH_LIST says otherwise). Run it from the repository root:
 #   bash benchmarks/gpu_suite.sh [build] [warm-compile] [test|test-cuda] [sanitize] [bench] [bench-ab] [timing] [ncu]
-#                                [bench-train] [bench-data] [bench-concat] [bench-inference] [profile] [train]
+#                                [bench-train] [bench-data] [bench-legs] [bench-concat] [bench-inference] [profile]
+#                                [train]
 #                                [summary] | proof
 # Steps (default: build test bench sanitize):
 #   proof        every headline figure at this commit, on a bare machine, within 9 minutes: build; warm-compile
@@ -26,6 +27,9 @@
 #   bench-data   benchmarks/bench_synthetic.py: the synthetic training stream's pairs/s with WORKERS
 #                (default 14, as benchmarks/gpu_train.sh) and rendered on the GPU in batches of
 #                RENDER_BATCHES (default 64 128; eager and fused, the scenes drawn by WORKERS): set them beside the step's rate
+#   bench-legs   the training loop end to end: two LEG_SECONDS legs (default 90, the compile included) of the paper
+#                recipe from scratch, (d)'s path with the pairs from WORKERS CPU workers, then train's default ((k))
+#                with the pairs rendered on the GPU; each leg's metrics go to $OUT/leg_<d|k>.jsonl
 #   bench-concat benchmarks/bench_concat_conv.py: concat_volume_conv3d against cost_volume + conv3d
 #   bench-inference  python -m msdc_ext bench --inference: B=1 latency of each inference path (inference.jsonl;
 #                INFERENCE_ARGS adds options, e.g. --sizes 384x1248)
@@ -195,6 +199,19 @@ for step in $steps; do
       timeout -k 10 $(budget 240) python benchmarks/bench_synthetic.py --workers --render-batches ${RENDER_BATCHES:-64 128} \
         --draw-workers ${WORKERS:-14} --batches 20 --json "$OUT/data_stream_gpu.json" 2>&1
       rc=$((rc | $?)) ;;
+    bench-legs)  # a leg's run folder (its checkpoint) is temporary: only its metrics come back
+      rc=0
+      for leg in "d cpu --no-fused-stem --no-channels-last" "k cuda"; do
+        read -r name data extra <<< "$leg"
+        run=$(mktemp -d)
+        timeout -k 10 $(budget $((${LEG_SECONDS:-90} + 60))) python -m msdc_ext train --model paper --max-disp 192 \
+          --crop 256 512 --batch-size 8 --amp bf16 --data-device $data --workers ${WORKERS:-14} $extra \
+          --time-limit ${LEG_SECONDS:-90} --log-every 20 --eval-every 1000000 --checkpoint-every 1000000 --val-size 0 \
+          --no-progress --no-tensorboard --out-dir "$run" > "$LOG_DIR/leg_$name.log" 2>&1
+        rc=$((rc | $?))
+        cp "$run/metrics.jsonl" "$OUT/leg_$name.jsonl"; rm -rf "$run"
+        tail -3 "$LOG_DIR/leg_$name.log"
+      done ;;
     bench-concat)
       timeout -k 10 $(budget ${CONCAT_SECONDS:-200}) python benchmarks/bench_concat_conv.py --json "$OUT/concat_conv.json" 2>&1
       rc=$? ;;

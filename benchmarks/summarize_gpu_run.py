@@ -1,6 +1,7 @@
 """The headline figures of a GPU suite run, beside their goals, as one Markdown table: read from the JSON files that
 `bash benchmarks/gpu_suite.sh proof` writes under a folder (concat_conv.json, ops_cuda_float32.json, train_cuda.json,
-inference.jsonl; ops_cuda_bfloat16.json too where BENCH_DTYPES adds bfloat16). A file that is missing gives a row
+inference.jsonl; ops_cuda_bfloat16.json too where BENCH_DTYPES adds bfloat16, leg_d.jsonl and leg_k.jsonl where the
+bench-legs step ran). A file that is missing gives a row
 that says so.
 
     python benchmarks/summarize_gpu_run.py runs/gpu_suite
@@ -86,12 +87,29 @@ def inference_rows(rows):
     return result
 
 
+def leg_rows(legs):
+    """bench-legs' two legs: the loop's own pairs/s (the median of its logged windows but the first, which holds the
+    compile), and the steps each reached in its time."""
+    measured = {}
+    for name, rows in legs.items():
+        windows = [row["samples_per_s"] for row in rows or [] if "samples_per_s" in row][1:]
+        if windows:
+            measured[name] = (sorted(windows)[len(windows) // 2], max(row["step"] for row in rows))
+    if len(measured) < 2:
+        return [("end to end: a leg of (d) with CPU workers, one of (k) with GPU data", "not run", "(k) >= 2x (d)")]
+    (d_rate, d_steps), (k_rate, k_steps) = measured["d"], measured["k"]
+    return [("end to end: a leg of (d) with CPU workers, one of (k) with GPU data",
+             f"{d_rate:.1f} and {k_rate:.1f} pairs/s = {k_rate / d_rate:.2f}x; {d_steps} and {k_steps} steps",
+             "(k) >= 2x (d)")]
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("folder", type=Path)
     folder = parser.parse_args().folder
     rows = [*train_rows(load(folder, "train_cuda.json")), *inference_rows(load(folder, "inference.jsonl")),
             *concat_rows(load(folder, "concat_conv.json")),
+            *leg_rows({name: load(folder, f"leg_{name}.jsonl") for name in "dk"}),
             *lookup_rows(load(folder, "ops_cuda_float32.json"), "float32"),
             *lookup_rows(load(folder, "ops_cuda_bfloat16.json"), "bfloat16")]
     print("| what | measured | goal |\n|---|---|---|")
