@@ -2,9 +2,8 @@
 # The GPU test and benchmark suite in one command, for an NVIDIA GPU with nvcc (built for sm_90,
 # H100/H200, unless TORCH_CUDA_ARCH_LIST says otherwise). Run it from the repository root:
 #   bash benchmarks/gpu_suite.sh [build] [warm-compile] [test|test-cuda] [sanitize] [bench] [bench-ab] [timing] [ncu]
-#                                [bench-train] [bench-data] [bench-legs] [bench-concat] [bench-inference] [profile]
-#                                [train]
-#                                [summary] | proof
+#                                [ncu-ops] [bench-train] [bench-data] [bench-legs] [bench-concat] [bench-inference]
+#                                [profile] [train] [summary] | proof
 # Steps (default: build test bench sanitize):
 #   proof        every headline figure at this commit, on a bare machine, within 9 minutes: build; warm-compile
 #                and sanitize (memcheck on the newest kernels) behind test-cuda (-n 8, one thread a worker); then
@@ -23,6 +22,9 @@
 #   bench-ab     this tree's ops against other trees in the same run: AB_BASE names their folders
 #                (ab_* folders are git-ignored: `mkdir ab_base && git archive main | tar -x -C ab_base`)
 #   timing, ncu  gwc_volume's time split (bench_gwc_timing.py), plain or under Nsight Compute
+#   ncu-ops      Nsight Compute (speed of light, memory, warp stalls, occupancy) on the kernels the gaps to the
+#                goals lie in: concat_volume_conv3d's two gathers in bfloat16 at the stem shape, and the IGEV lookup's
+#                kernels at its training shape (logs ncu_concat.log and ncu_lookup.log)
 #   bench-train  benchmarks/bench_train.py: training-step throughput of each path
 #   bench-data   benchmarks/bench_synthetic.py: the synthetic training stream's pairs/s with WORKERS
 #                (default 14, as benchmarks/gpu_train.sh) and rendered on the GPU in batches of
@@ -188,6 +190,19 @@ for step in $steps; do
         tree_rc=$?; rc=$((rc | tree_rc))
         echo "-- $step $name rc=$tree_rc"; tail -12 "$LOG_DIR/${step}_$name.log"
       done ;;
+    ncu-ops)  # the kernels at the card's own clocks, a few launches each after the first ones (warm-up)
+      sections="--section SpeedOfLight --section MemoryWorkloadAnalysis --section WarpStateStats --section Occupancy
+                --section LaunchStats"
+      timeout -k 10 $(budget 150) ncu --clock-control none --kernel-name-base demangled -k regex:gather_ \
+        --launch-skip 4 --launch-count 4 $sections python benchmarks/bench_concat_conv.py --dtypes bfloat16 \
+        --repeats 1 > "$LOG_DIR/ncu_concat.log" 2>&1
+      rc=$?
+      timeout -k 10 $(budget 150) ncu --clock-control none --kernel-name-base demangled -k regex:"lookup|gradient" \
+        --launch-skip 10 --launch-count 8 $sections python benchmarks/bench_ops.py --device cuda \
+        --ops volume_pyramid_lookup --ext-only --no-compile --repeats 1 > "$LOG_DIR/ncu_lookup.log" 2>&1
+      rc=$((rc | $?))
+      grep -hE "^  [^ ].*\(|Duration|DRAM Throughput|Memory Throughput|L1/TEX Hit|L2 Hit|Achieved Occupancy|Registers" \
+        "$LOG_DIR/ncu_concat.log" "$LOG_DIR/ncu_lookup.log" | cut -c1-160 | head -100 ;;
     bench-train)  # TRAIN_CONFIGS: which of bench_train.py's configs (default all)
       timeout -k 10 $(budget ${TRAIN_BENCH_SECONDS:-300}) python benchmarks/bench_train.py --configs "${TRAIN_CONFIGS:-abcdefghijklm}" \
         --json "$OUT/train_cuda.json" 2>&1
