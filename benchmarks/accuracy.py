@@ -107,7 +107,7 @@ def main():
     parser.add_argument("--out", default="accuracy")
     args = parser.parse_args()
     device = resolve_device(args.device)
-    amp = resolve_amp(args.amp, device)
+    amp = resolve_amp(args.amp, device, inference=True)
     model, config, trained_seeds = load_network(args.checkpoint, device)
     os.makedirs(args.out, exist_ok=True)
     left, right, gt, valid = motorcycle_pair()

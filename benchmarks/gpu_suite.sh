@@ -126,7 +126,7 @@ sanitize() {  # each tool over the files, a process a file: the sanitizer's cost
   return $rc
 }
 for step in $steps; do
-  case $step in bench*|timing|ncu|profile|train) settle ;; esac
+  case $step in bench*|timing|ncu*|profile|train) settle ;; esac
   start=$SECONDS
   if [ $((DEADLINE - SECONDS)) -lt 20 ]; then note "$step skipped: deadline"; continue; fi
   case $step in

@@ -7,9 +7,10 @@
 #      uninterrupted run);
 #   3. splits the checkpoint into parts under STATE_OUT, byte for byte, for the next leg, and exports its
 #      weights (the average, where the run keeps one) in fp16 to WEIGHTS_OUT (default $OUT/weights_fp16.pt);
-#   4. evaluates the weights (eager: a compile would cost more than these few pairs) on the held-out synthetic pairs (all pixels, then the visible ones; both
-#      also in $OUT/heldout.txt) and, unless DEMO=0, on the Middlebury Motorcycle pair (read only: DEMO=0 on
-#      every leg but the last of a series, so that it is read once; nothing is tuned or picked on it).
+#   4. evaluates the weights (in fp16, eager: a compile would cost more than these few pairs) on the held-out
+#      synthetic pairs (all pixels, then the visible ones; both also in $OUT/heldout.txt) and, unless DEMO=0, on
+#      the Middlebury Motorcycle pair (read only: DEMO=0 on every leg but the last of a series, so that it is
+#      read once; nothing is tuned or picked on it).
 #   RUN_ARGS: the network, data and schedule; they must be the same on every leg of a run.
 #   DATA_DEVICE: cpu (the default: WORKERS DataLoader workers render the pairs, which keeps pace with the step on
 #   a 16-core host) or cuda (rendered on the GPU between the steps, after minutes of compiling the renderer).
@@ -40,6 +41,6 @@ for occluded in occ noc; do  # every labelled pixel, then those visible in both 
     --occluded $occluded --no-compile ${EVAL_ARGS:-} | tee -a "$OUT/heldout.txt"
 done
 if [ "${DEMO:-1}" != 0 ]; then
-  python -m msdc_ext demo --checkpoint "$RUN/checkpoint.pt" --out "${DEMO_OUT:-$RUN/demo}" --no-legend --no-compile
+  python -m msdc_ext demo --checkpoint "$RUN/checkpoint.pt" --out "${DEMO_OUT:-$RUN/demo}" --no-legend
 fi
 exit $rc

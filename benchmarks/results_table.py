@@ -75,11 +75,13 @@ LIMITS = [
     "the gap to 3x.",
     "The training step by default, (k), takes 102.8 ms against (d)'s 128.7 ms on the H100 (77.8 against 62.2 "
     "samples/s) and 104.4 against 137.6 ms on the H200: not half. Its profile on the H100 (106.4 ms a step) puts 47.8 "
-    "of its 95.3 ms of kernel time in the 3D convs and 24.5 ms in BatchNorm, ReLU and the adds; each 3D conv alone "
-    "already runs faster than a bf16 matrix product of its implicit-GEMM size, which at 32-64 output channels is "
-    "bound by memory. With no time between kernels and none of cuDNN's remaining layout transposes, the step would "
-    "still take about two thirds of (d)'s: a step at half of (d)'s needs faster 3D convs themselves (a weight "
-    "gradient other than cuDNN's sm80 kernel, BatchNorm fused into the convs), not another layout or launch path.",
+    "of its 95.3 ms of kernel time in the 3D convs and 24.5 ms in BatchNorm, ReLU and the adds. The stride-1 3D "
+    "convs, which take most of that, already run forward in 0.53-0.86 of the time of a bf16 matrix product of their "
+    "implicit-GEMM size (at 32-128 output channels bound by memory); the strided and transposed ones take 1.4-2.1 "
+    "times theirs, but a fraction of a millisecond each. With no time between kernels and none of cuDNN's remaining "
+    "layout transposes, the step would still take about two thirds of (d)'s: a step at half of (d)'s needs faster "
+    "3D convs themselves (a weight gradient other than cuDNN's sm80 kernel, BatchNorm fused into the convs) more "
+    "than another layout or launch path.",
     "B=1 inference at 384x1248 takes 16.8 ms on the H100 and 19.02 ms on the H200 compiled with CUDA graphs in bf16, "
     "against 52.15 and 59.13 ms eager in float32; the default on CUDA is the same path in fp16 (bf16 moves the "
     "disparities by 0.134 px on average, fp16 by 0.015 px), whose time is not yet measured with the autocast inside "

@@ -1,8 +1,7 @@
 """The headline figures of a GPU suite run, beside their goals, as one Markdown table: read from the JSON files that
 `bash benchmarks/gpu_suite.sh proof` writes under a folder (concat_conv.json, ops_cuda_float32.json, train_cuda.json,
 inference.jsonl; ops_cuda_bfloat16.json too where BENCH_DTYPES adds bfloat16, leg_d.jsonl and leg_k.jsonl where the
-bench-legs step ran). A file that is missing gives a row
-that says so.
+bench-legs step ran). A file that is missing gives a row that says so.
 
     python benchmarks/summarize_gpu_run.py runs/gpu_suite
 """

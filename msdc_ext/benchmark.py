@@ -228,7 +228,7 @@ def inference_latency(device, height, width, path, repeats=10, warmup=3, small=F
     left, right = (view.to(device) for view in (pair or inference_pair(height, width, small)))
     # reduce-overhead: Inductor's kernels replayed as CUDA graphs, so that B=1's many small launches cost no host time
     if mode in ("compiled", "reduce-overhead"):
-        torch._dynamo.reset()  # each path compiles afresh, as in a process of its own
+        torch._dynamo.reset()  # no Dynamo cache entry of another path (Inductor's on-disk caches stay)
         forward = torch.compile(Autocast(model, device, amp), mode=None if mode == "compiled" else mode)
     else:
         forward = model

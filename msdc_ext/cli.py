@@ -98,10 +98,10 @@ def _searching(model, config):
     return "" if model.max_disp == config["max_disp"] else f", searching 0-{model.max_disp} px"
 
 
-def _running(args, what, device):
+def _running(args, what, device, compiled):
     """One line on stderr before work that can take a while, so that a quiet terminal is not taken for a hang."""
-    if args.compile or (args.compile is None and device.type == "cuda"):
-        seconds = " (compiled: the first pair of a size takes about a minute, --no-compile skips it)"
+    if compiled:
+        seconds = " (compiled: the first pair of a size takes about a minute)"
     else:
         seconds = " (seconds to a minute on a CPU)" if device.type == "cpu" else ""
     print(f"python -m msdc_ext {args.command}: running {what} on {device}{seconds}", file=sys.stderr, flush=True)
@@ -129,9 +129,9 @@ def predict(args):
     amp = resolve_amp(args.amp, device, inference=True)
     left, right = _pair(io.image_tensor(io.read_image(args.left)), io.image_tensor(io.read_image(args.right)),
                         args.left, args.right)
-    model, config, _ = _load(args, device, amp, args.compile)
+    model, config, _ = _load(args, device, amp, bool(args.compile))  # one pair: a compile would not pay
     io.writable_folder(args.out, "--out")
-    _running(args, f"the network on {left.shape[3]}x{left.shape[2]}", device)
+    _running(args, f"the network on {left.shape[3]}x{left.shape[2]}", device, bool(args.compile))
     start = time.perf_counter()
     disparity = predict_disparity(model, left.to(device), right.to(device), amp)[0].cpu().numpy()
     elapsed = time.perf_counter() - start
@@ -163,11 +163,14 @@ def evaluate_command(args):
         return _shift_test(args, device, amp)
     if args.shifts is not None:
         raise ValueError("--shifts: the disparities of --shift-test, which was not given")
-    model, config, trained_seeds = _load(args, device, amp, args.compile)
+    compiled = device.type == "cuda" if args.compile is None else args.compile  # many pairs: a compile pays
+    model, config, trained_seeds = _load(args, device, amp, compiled)
     seed = held_out_seed(trained_seeds, args.seed) if args.dataset == "synthetic" else 0
     synthetic = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp)
     dataset = make_dataset(args.dataset, args.data_root, args.split, synthetic=synthetic, size=args.limit or 64,
                            seed=seed, occluded=args.occluded)
+    if compiled:
+        _running(args, f"the network on {min(len(dataset), args.limit or len(dataset))} pairs", device, compiled)
     start = time.perf_counter()
     metrics = evaluate(model, dataset, device, args.max_disp, amp, args.limit, DISPARITY_BANDS, progress=args.progress)
     if not metrics:
@@ -208,10 +211,11 @@ def demo(args):
     device = resolve_device(args.device)
     amp = resolve_amp(args.amp, device, inference=True)
     torch.set_num_threads(max(1, os.cpu_count() or 1))
-    model, config, _ = _load(args, device, amp, args.compile)
+    model, config, _ = _load(args, device, amp, bool(args.compile))  # one pair: a compile would not pay
     left, right, gt, valid = motorcycle_pair()
     io.writable_folder(args.out, "--out")
-    _running(args, f"the network on Middlebury Motorcycle ({left.shape[2]}x{left.shape[1]})", device)
+    _running(args, f"the network on Middlebury Motorcycle ({left.shape[2]}x{left.shape[1]})", device,
+             bool(args.compile))
     start = time.perf_counter()
     disparity = predict_disparity(model, left[None].to(device), right[None].to(device), amp)[0].cpu().numpy()
     elapsed = time.perf_counter() - start
@@ -434,9 +438,10 @@ def build_parser():
                                  "--max-disp range")
         if checkpoint and device:  # predict, eval, demo
             options.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
-                                 help="torch.compile the network: on CUDA its kernels replayed as CUDA graphs, the "
-                                 "fastest path of bench --inference, at about a minute's compile for the first pair "
-                                 "of each size (default: on CUDA, not on the CPU)")
+                                 help="torch.compile the network, on CUDA with its kernels replayed as CUDA graphs "
+                                 "(in bf16 the fastest path bench --inference timed), at about a minute's compile for "
+                                 "the first pair of each size, which pays off over many pairs (default: eval compiles "
+                                 "on CUDA; predict and demo, one pair each, run eager)")
         return options
 
     def add(name, help, parents):
@@ -514,9 +519,10 @@ def build_parser():
     sub.add_argument("--small", action="store_true", help="the small test network at 64x128, batch 2, D32: a quick "
                      "CPU run")
     sub.add_argument("--inference", action="store_true",
-                     help="B=1 prediction latency of the paper network (at KITTI's 1248x384 (WxH) and Scene Flow's "
-                     "960x540 unless --sizes): eager fp32, bf16 and fp16, compiled, CUDA graph, compiled + CUDA graph "
-                     "(on CUDA; eager fp32 alone on the CPU)")
+                     help="B=1 prediction latency of the bundled paper-size weights on a held-out synthetic pair (at "
+                     "KITTI's 1248x384 (WxH) and Scene Flow's 960x540 unless --sizes): eager fp32, bf16 and fp16, "
+                     "compiled fp16, CUDA graph fp16, compiled + CUDA graph bf16 and fp16 (on CUDA; eager fp32 alone "
+                     "on the CPU), with each path's mean and largest difference from eager fp32's disparity")
     sub.add_argument("--sizes", nargs="+", type=image_size, default=None, metavar="HxW",
                      help="--inference's image sizes (default: 384x1248 540x960, or 64x128 with --small)")
     for name, kind, help in (

@@ -73,10 +73,11 @@ def load_network(path, device="cpu", search_range=None):
 def compile_for_inference(model, device, amp="none", compile=None):
     """The network as predict, eval and demo run it on `device` in `amp` (a resolved mode). `compile` None (the
     default) compiles on CUDA and not on the CPU. On CUDA, compiling means Inductor's kernels replayed as CUDA
-    graphs (torch.compile's reduce-overhead mode), the fastest B=1 path of `bench --inference`; on the CPU,
-    Inductor's C++ kernels. The compiled network enters its autocast itself (runtime.Autocast). The first pair of
-    each size compiles (about a minute of the host's CPU, cached on disk by Inductor), later pairs of that size
-    replay. The result keeps the network's attributes (max_disp, train(), eval())."""
+    graphs (torch.compile's reduce-overhead mode: in bf16 the fastest B=1 path that `bench --inference` timed); on
+    the CPU, Inductor's C++ kernels. The compiled network enters its autocast itself (runtime.Autocast). The first
+    pair of each size compiles (about a minute of the host's CPU, cached on disk by Inductor) and the second records
+    the graphs, which later pairs of that size replay. The result keeps the network's attributes (max_disp, train(),
+    eval())."""
     on_cuda = torch.device(device).type == "cuda"
     if not (on_cuda if compile is None else compile):
         return model
@@ -93,7 +94,7 @@ def predict_disparity(model, left, right, amp="none"):
     with autocast(left.device, amp):
         disparity = model(left_padded, right_padded)
     # a copy: a CUDA-graph replay's output lives in the graph's memory, which the next call overwrites
-    return crop_to(disparity.float(), size).clone()
+    return crop_to(disparity, size).to(torch.float32, copy=True)
 
 
 def evaluate(model, dataset, device, max_disp, amp="none", limit=None, bands=DISPARITY_BANDS, progress=False):

@@ -9,8 +9,8 @@ __all__ = ["AMP_MODES", "resolve_device", "resolve_amp", "autocast_dtype", "auto
            "upload"]
 
 # "auto" is bf16 on CUDA for training and fp16 for inference, and none (fp32) on the CPU. bf16's 8-bit
-# mantissa suits training's range; a trained network's disparities in fp16 keep closer to fp32's
-# (bench --inference gives each path's difference). On the CPU, oneDNN's bf16 conv3d weight
+# exponent (fp32's range) suits training; a trained network's disparities in fp16, with 3 more mantissa bits,
+# keep closer to fp32's (bench --inference gives each path's difference). On the CPU, oneDNN's bf16 conv3d weight
 # gradient differs between identical calls and is often NaN, which stops a short training run
 # about one time in three (benchmarks/cpu_training_stability.py --kernel), and a bf16 or fp16
 # forward of the paper network takes many times fp32's: only the benchmarks may ask for them there.

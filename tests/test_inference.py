@@ -1,5 +1,7 @@
 """How predict, eval and demo run the network: compiled with CUDA graphs on CUDA by default, eager on the CPU,
 and the same disparities either way."""
+import argparse
+
 import pytest
 import torch
 from test_cli import small_checkpoint, write_pair
@@ -38,9 +40,10 @@ def test_the_network_compiles_on_cuda_by_default_and_on_the_cpu_only_when_asked(
     assert compiles == [None, "reduce-overhead"] and (compiled.device_type, compiled.amp) == ("cuda", "fp16")
 
 
-def test_a_compiled_network_keeps_the_precision_it_was_compiled_for():
-    """The autocast is inside the compiled graph: a compile under bf16 is not served for fp16 (torch 2.11's cache
-    keyed only whether autocast was on), nor the other way round."""
+def test_the_autocast_wrapper_gives_each_precision_eager_and_compiled():
+    """runtime.Autocast: the module's output in the wrapper's dtype, eager and compiled, and the module's attributes
+    through it. (That a compile under bf16 is not served for fp16, as torch 2.11's AOTAutograd cache did with the
+    autocast around the call, shows only on CUDA with that torch: the CUDA test below.)"""
     layer = torch.nn.Linear(8, 8)
     x = torch.randn(4, 8)
     for amp, dtype in (("bf16", torch.bfloat16), ("fp16", torch.float16), ("none", torch.float32)):
@@ -61,10 +64,34 @@ def test_predict_and_eval_take_the_compile_flag(compiles, capsys, tmp_path):
     cli.main([*predict, "--compile"])
     assert compiles == [None]
     assert "the first pair of a size takes about a minute" in capsys.readouterr().err
-    cli.main(["eval", "--checkpoint", checkpoint, "--limit", "1", "--height", "64", "--width", "128",
-              "--device", "cpu", "--compile", "--no-progress"])
+    evaluate = ["eval", "--checkpoint", checkpoint, "--limit", "1", "--height", "64", "--width", "128",
+                "--device", "cpu", "--no-progress"]
+    cli.main(evaluate)
+    assert compiles == [None]  # eval compiles by default on CUDA only
+    cli.main([*evaluate, "--compile"])
     assert compiles == [None, None]
-    assert cli.build_parser().parse_args(["demo", "--no-compile"]).compile is False  # the same _load as predict's
+    assert "running the network on 1 pairs on cpu (compiled" in capsys.readouterr().err
+
+
+def test_one_pair_runs_eager_on_cuda_unless_asked_and_many_compile(monkeypatch, tmp_path):
+    """On CUDA, predict and demo run one pair, where a compile would not pay, eager; eval's many pairs compile.
+    Each command stops where it would compile (no GPU needed)."""
+    asked = []
+
+    def stop(model, device, amp, compile):
+        asked.append((compile, amp))
+        raise RuntimeError("stopped at the compile")
+
+    monkeypatch.setattr(cli, "resolve_device", lambda name: torch.device("cuda", 0))
+    monkeypatch.setattr(cli, "load_network", lambda *args: (torch.nn.Identity(), {}, []))
+    monkeypatch.setattr(cli, "compile_for_inference", stop)
+    left, right = write_pair(tmp_path)
+    for argv in (["predict", left, right, "--out", str(tmp_path / "o")], ["demo", "--out", str(tmp_path / "d")],
+                 ["eval"], ["predict", left, right, "--out", str(tmp_path / "o"), "--compile"],
+                 ["eval", "--no-compile"]):
+        with pytest.raises(SystemExit):
+            cli.main(argv)
+    assert asked == [(False, "fp16"), (False, "fp16"), (True, "fp16"), (True, "fp16"), (False, "fp16")]
 
 
 def test_a_prediction_is_the_callers_own_tensor():
@@ -93,18 +120,32 @@ def test_the_compiled_cuda_graph_path_gives_eagers_disparities():
     pairs = make_dataset("synthetic", split="val", synthetic=SyntheticConfig(height=256, width=512), size=2)
     pairs = [(left[None].cuda(), right[None].cuda()) for left, right, *_ in pairs]
     eager = {amp: [predict_disparity(model, left, right, amp) for left, right in pairs] for amp in ("none", "fp16")}
+    replayed = {}
     for amp in ("bf16", "fp16"):
         compiled = compile_for_inference(model, "cuda", amp)
         for _ in range(3):  # warm-up, record, replay
-            replayed = [predict_disparity(compiled, left, right, amp) for left, right in pairs]
-    for got, fp16, fp32 in zip(replayed, eager["fp16"], eager["none"]):
+            replayed[amp] = [predict_disparity(compiled, left, right, amp) for left, right in pairs]
+    for got, bf16, fp16, fp32 in zip(replayed["fp16"], replayed["bf16"], eager["fp16"], eager["none"]):
         assert (got - fp16).abs().mean() < 0.05  # Inductor's fp16 kernels against eager's, not bf16's
         assert (got - fp32).abs().mean() < 0.05
-    assert (replayed[0] - replayed[1]).abs().mean() > 1  # each call's output is its own, not the graph's buffer
+        assert (bf16 - fp16).abs().mean() > 0.01  # bf16's own graph: its 8-bit mantissa moves the disparities
+    assert (replayed["fp16"][0] - replayed["fp16"][1]).abs().mean() > 1  # each call's output is its own
 
 
 def test_auto_precision_is_fp16_for_inference_and_bf16_for_training_on_cuda():
     cuda = torch.device("cuda", 0)  # resolve_amp only names the mode: no GPU needed
     assert resolve_amp("auto", cuda, inference=True) == "fp16" and resolve_amp("auto", cuda) == "bf16"
     assert resolve_amp("auto", "cpu", inference=True) == resolve_amp("auto", "cpu") == "none"
-    assert "auto is fp16 on CUDA" in cli.build_parser()._subparsers._group_actions[0].choices["predict"].format_help()
+    for command in ("predict", "eval", "demo"):
+        amp = cli.build_parser().parse_args([command, "x", "y", "--out", "o"] if command == "predict" else [command])
+        assert amp.amp == "auto"
+    parser = cli.build_parser()
+    for command, expected in (("predict", "auto is fp16 on CUDA"), ("train", "auto is bf16 on CUDA")):
+        helps = [action.help for action in _subcommand(parser, command)._actions if "--amp" in action.option_strings]
+        assert len(helps) == 1 and expected in helps[0], (command, helps)
+
+
+def _subcommand(parser, name):
+    """The argparse parser of one subcommand of python -m msdc_ext."""
+    commands = next(action for action in parser._actions if isinstance(action, argparse._SubParsersAction))
+    return commands.choices[name]
