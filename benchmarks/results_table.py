@@ -313,10 +313,20 @@ def accuracy_detail(src):
 
 def shift_test_detail(src):
     names = list(src["results"][0]["photographs"])
-    return table(["shift d px", "median signed error px", "mean signed error px", ">1 px",
-                  *(f"median, {name}" for name in names)],
-                 [[f"{r['d']:g}", f"{r['median']:+.3f}", f"{r['mean']:+.3f}", f"{r['bad_1']:.2f} %",
-                   *(f"{r['photographs'][name]['median']:+.3f}" for name in names)] for r in src["results"]])
+    out = table(["shift d px", "median signed error px", "mean signed error px", ">1 px",
+                 *(f"median, {name}" for name in names)],
+                [[f"{r['d']:g}", f"{r['median']:+.3f}", f"{r['mean']:+.3f}", f"{r['bad_1']:.2f} %",
+                  *(f"{r['photographs'][name]['median']:+.3f}" for name in names)] for r in src["results"]])
+    shifts = [r["d"] for r in src["results"]]
+    if len(shifts) >= 8 and shifts == list(range(int(shifts[0]), int(shifts[0]) + len(shifts))):
+        # whole shifts in a row: the error's part that repeats with the 4-px grid of the network's cost
+        phases = {m: [r["median"] for r in src["results"] if r["d"] % 4 == m] for m in range(4)}
+        out += ["", "The same medians by d mod 4 (the network's cost has one bin every 4 px), their mean over the "
+                "shifts of each phase, and over all shifts:", ""]
+        out += table(["d mod 4", "0", "1", "2", "3", "all"],
+                     [["mean of the medians, px", *(f"{statistics.mean(phases[m]):+.3f}" for m in range(4)),
+                       f"{statistics.mean(r['median'] for r in src['results']):+.3f}"]])
+    return out
 
 
 def shift_bias_detail(src):
