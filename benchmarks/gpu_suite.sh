@@ -56,7 +56,7 @@ if [ "$steps" = proof ]; then  # each step's share of the 9 minutes, unless set
   export CONCAT_SECONDS=${CONCAT_SECONDS:-60} BENCH_DTYPES=${BENCH_DTYPES:-float32} BENCH_SECONDS=${BENCH_SECONDS:-110}
   export BENCH_ARGS=${BENCH_ARGS:-"--ops corr_pyramid_lookup volume_pyramid_lookup --no-compile --repeats 10"}
   export TRAIN_CONFIGS=${TRAIN_CONFIGS:-dk} TRAIN_BENCH_SECONDS=${TRAIN_BENCH_SECONDS:-100}
-  export INFERENCE_ARGS=${INFERENCE_ARGS:-"--sizes 384x1248"} INFERENCE_SECONDS=${INFERENCE_SECONDS:-80}
+  export INFERENCE_ARGS=${INFERENCE_ARGS:-"--sizes 384x1248"} INFERENCE_SECONDS=${INFERENCE_SECONDS:-120}
   export DEADLINE=${DEADLINE:-540}
   [ -n "${LOG_DIR:-}" ] || { LOG_DIR=$(mktemp -d); pack_logs=1; }  # packed into $OUT/logs.tar.gz: few files in $OUT
 fi
