@@ -29,7 +29,8 @@ from msdc_ext.train import device_batches, training_datasets, training_loader
 
 
 def device_pairs_per_second(config, batches, device, fused):
-    """The GPU stream: render_scenes and the batched augmentation, a batch at a time in this process."""
+    """The GPU stream: render_scenes and the batched augmentation in this process, as train renders it
+    (device_batches: RENDER_AHEAD_PAIRS at a time, whole batches)."""
     train_set, _ = training_datasets(config)
     stream = device_batches(train_set, config, 0, device, fused=fused)
     for _ in range(2):  # the natural textures' loading, the compilation, the kernels' first launches

@@ -24,6 +24,7 @@ A CPU-trainable recipe (the compact network at the paper's range, about 2 pairs/
 """
 import copy
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -159,22 +160,33 @@ class _DrawnItems(Dataset):
         return self.dataset.draw_item(item)
 
 
-def device_batches(train_set, config, step, device, rank=0, world_size=1, fused=None):
-    """The batches of training_loader's stream from `step` on, rendered and augmented on `device` in this process,
-    a batch at a time (synthetic pairs only): the same pairs, flips and augmentation, but for the sensor noise,
-    which is drawn on the device. config.workers DataLoader workers draw the scenes (on the CPU) meanwhile.
-    `fused`: render_scenes' (None: on CUDA)."""
+# device_batches renders this many pairs in one call on a GPU: at a training batch of 8 the renderer's launches,
+# not its kernels, would set its pace
+RENDER_AHEAD_PAIRS = 128
+
+
+def device_batches(train_set, config, step, device, rank=0, world_size=1, fused=None, ahead=None):
+    """The batches of training_loader's stream from `step` on, rendered and augmented on `device` in this process
+    (synthetic pairs only), `ahead` pairs (whole batches, at least one; by default RENDER_AHEAD_PAIRS on CUDA, a
+    batch elsewhere) in one call: the same pairs, flips and augmentation, but for the sensor noise, which is drawn
+    on the device. config.workers DataLoader workers draw the scenes (on the CPU) meanwhile. `fused`:
+    render_scenes' (None: on CUDA)."""
     stream = _SeededStream(ShardedShuffle(len(train_set), config.seed, rank, world_size,
                                           start=step * config.batch_size))
     # a generator of its own: the loader draws its workers' base seed when the first batch is asked for, which must
     # not take a number from the global RNG that a resumed run has just restored
-    drawn = DataLoader(_DrawnItems(train_set), batch_size=config.batch_size, sampler=stream, collate_fn=list,
-                       num_workers=config.workers, persistent_workers=config.workers > 0,
-                       prefetch_factor=2 if config.workers > 0 else None, drop_last=True,
-                       worker_init_fn=ignore_stop_signals if config.workers > 0 else None,
-                       generator=torch.Generator().manual_seed(config.seed))
-    for items in drawn:
-        yield train_set.render_items(items, device, fused)
+    drawn = iter(DataLoader(_DrawnItems(train_set), batch_size=config.batch_size, sampler=stream, collate_fn=list,
+                            num_workers=config.workers, persistent_workers=config.workers > 0,
+                            prefetch_factor=2 if config.workers > 0 else None, drop_last=True,
+                            worker_init_fn=ignore_stop_signals if config.workers > 0 else None,
+                            generator=torch.Generator().manual_seed(config.seed)))
+    if ahead is None:
+        ahead = RENDER_AHEAD_PAIRS if torch.device(device).type == "cuda" else config.batch_size
+    batches_per_render = max(1, ahead // config.batch_size)
+    while batches := list(itertools.islice(drawn, batches_per_render)):
+        rendered = train_set.render_items([item for batch in batches for item in batch], device, fused)
+        for first in range(0, len(batches) * config.batch_size, config.batch_size):
+            yield tuple(tensor[first:first + config.batch_size] for tensor in rendered)
 
 
 def data_device(config, device):

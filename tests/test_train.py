@@ -2,6 +2,7 @@
 runs under torchrun with two gloo processes; and the eval / predict command lines."""
 import argparse
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -491,6 +492,31 @@ def test_the_batched_stream_gives_the_training_loaders_pairs(tmp_path, monkeypat
     for i, item in enumerate(items):
         for got, want in zip(batch, training._SeededItems(train_set)[item]):
             torch.testing.assert_close(got[i], want, rtol=0, atol=1e-5)
+
+
+def test_the_batched_stream_renders_ahead_in_one_call_and_yields_each_batch_alike(tmp_path, monkeypatch):
+    """device_batches renders several batches' pairs in one call (fewer, larger launches on a GPU) and yields them a
+    batch at a time: the same batches as one render a batch, from any step."""
+    from msdc_ext.data import synthetic
+
+    original = synthetic._draw_camera
+    monkeypatch.setattr(synthetic, "_draw_camera", lambda g: (*original(g)[:3], 0.0, 0.0))  # no sensor noise
+    config = small_config(tmp_path, flip_prob=0.5, batch_size=2)
+    train_set, _ = training_datasets(config)
+    calls = []
+    render_items = train_set.render_items
+    monkeypatch.setattr(train_set, "render_items", lambda items, *args: calls.append(len(items)) or
+                        render_items(items, *args))
+    one = list(itertools.islice(training.device_batches(train_set, config, 1, torch.device("cpu"), ahead=2), 6))
+    assert calls == [2] * 6
+    ahead = training.device_batches(train_set, config, 1, torch.device("cpu"), ahead=7)  # 3 batches a call
+    ahead = list(itertools.islice(ahead, 6))
+    assert calls[6:] == [6, 6]
+    for got, want in zip(ahead, one):
+        assert len(got) == len(want) == 4
+        for a, b in zip(got, want):
+            assert a.shape[0] == 2 and a.is_contiguous()
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-5)
 
 
 def test_the_batched_stream_draws_the_same_scenes_in_workers(tmp_path):
