@@ -29,10 +29,10 @@ from msdc_ext.train import device_batches, training_datasets, training_loader
 
 
 def device_pairs_per_second(config, batches, device, fused):
-    """The GPU stream: render_scenes and the batched augmentation in this process, as train renders it
-    (device_batches: RENDER_AHEAD_PAIRS at a time, whole batches)."""
+    """The GPU stream: render_scenes and the batched augmentation in this process, a batch of config's at a time
+    (train renders device_batches' RENDER_AHEAD_PAIRS at a time: time that batch size for its pace)."""
     train_set, _ = training_datasets(config)
-    stream = device_batches(train_set, config, 0, device, fused=fused)
+    stream = device_batches(train_set, config, 0, device, fused=fused, ahead=config.batch_size)
     for _ in range(2):  # the natural textures' loading, the compilation, the kernels' first launches
         next(stream)
     torch.cuda.synchronize(device)
@@ -46,7 +46,7 @@ def device_pairs_per_second(config, batches, device, fused):
 def profile_device_stream(config, batches, device):
     """Where the GPU stream's time goes: the Python functions by their own CPU time, then the ops by GPU time."""
     train_set, _ = training_datasets(config)
-    stream = device_batches(train_set, config, 0, device)
+    stream = device_batches(train_set, config, 0, device, ahead=config.batch_size)
     next(stream)
     python = cProfile.Profile()
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU,

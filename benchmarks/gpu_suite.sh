@@ -46,7 +46,7 @@ export OUT=${OUT:-runs/gpu_suite}
 # The in-place build is imported from the repo root (benchmarks/ scripts need it on the path).
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0} MAX_JOBS=${MAX_JOBS:-16}
 steps=${*:-build test bench sanitize}
-if [ "$steps" = proof ]; then  # each step's share of the 9 minutes, unless set
+if [ "$steps" = proof ]; then  # each step's cap, unless set; DEADLINE keeps their sum within the 9 minutes
   steps="build warm-compile sanitize test-cuda bench-concat bench bench-train bench-inference summary"
   # one thread a test worker: 8 workers of 16 threads each would starve the background compile of the host's cores
   export PYTEST_ARGS=${PYTEST_ARGS:-"-n 8 --durations 15"} TEST_THREADS=${TEST_THREADS:-1} TEST_SECONDS=${TEST_SECONDS:-240}

@@ -137,10 +137,11 @@ class TrainConfig:
                        "synthetic pairs")
     workers: int = option(4, "DataLoader worker processes (0: load in the training process); when the pairs are "
                           "rendered on the GPU, they draw the scenes")
-    data_device: str = option("", "where the synthetic training pairs are rendered and augmented: cuda, a batch at a "
-                              "time in the training process (the pairs and augmentation of cpu, the sensor noise "
-                              "drawn on the GPU), or cpu, in the DataLoader workers (bitwise reproducible); empty: "
-                              "cuda when training on CUDA, else cpu", ("", "cpu", "cuda"))
+    data_device: str = option("", "where the synthetic training pairs are rendered and augmented: cuda, up to 128 "
+                              "pairs (whole batches) at a time in the training process (the pairs and augmentation "
+                              "of cpu, the sensor noise drawn on the GPU), or cpu, in the DataLoader workers "
+                              "(bitwise reproducible); empty: cuda when training on CUDA, else cpu",
+                              ("", "cpu", "cuda"))
     device: str = option("", "cpu, cuda or cuda:N (empty: cuda if available)")
     log_every: int = option(20, "steps between log lines")
     eval_every: int = option(1000, "steps between validations")

@@ -496,12 +496,10 @@ def test_the_batched_stream_gives_the_training_loaders_pairs(tmp_path, monkeypat
 
 def test_the_batched_stream_renders_ahead_in_one_call_and_yields_each_batch_alike(tmp_path, monkeypatch):
     """device_batches renders several batches' pairs in one call (fewer, larger launches on a GPU) and yields them a
-    batch at a time: the same batches as one render a batch, from any step."""
-    from msdc_ext.data import synthetic
-
-    original = synthetic._draw_camera
-    monkeypatch.setattr(synthetic, "_draw_camera", lambda g: (*original(g)[:3], 0.0, 0.0))  # no sensor noise
+    batch at a time: the same batches as one render a batch, from any step, sensor noise included (it is seeded
+    by the pair, not by its place in a render)."""
     config = small_config(tmp_path, flip_prob=0.5, batch_size=2)
+    assert config.photometric
     train_set, _ = training_datasets(config)
     calls = []
     render_items = train_set.render_items
