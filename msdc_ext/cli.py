@@ -74,8 +74,8 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
 
 
 def _load(args, device, amp="none", compile=False):
-    """The network of --checkpoint, or else the bundled one that --weights names, to run in `amp`, compiled as
-    compile_for_inference's `compile` says: (model, config, the seeds of the synthetic pairs it trained on)."""
+    """The network of --checkpoint, or else the bundled one that --weights names, to run in `amp`, compiled with
+    `compile` (compile_for_inference): (model, config, the seeds of the synthetic pairs it trained on)."""
     if args.checkpoint is not None:
         if not args.checkpoint:
             raise ValueError("--checkpoint: expected the path of a checkpoint or weights file, got ''")
@@ -96,6 +96,14 @@ def _load(args, device, amp="none", compile=False):
 def _searching(model, config):
     """", searching 0-N px" where --search-range set the network's range, else ""."""
     return "" if model.max_disp == config["max_disp"] else f", searching 0-{model.max_disp} px"
+
+
+def _compiles(args, device, many_pairs):
+    """--compile, or by default whether a compile pays: on CUDA over many pairs (eval), never for one (predict,
+    demo), whose CUDA graphs would be recorded on the second call and replayed from the third."""
+    if args.compile is not None:
+        return args.compile
+    return device.type == "cuda" and many_pairs
 
 
 def _running(args, what, device, compiled):
@@ -129,9 +137,10 @@ def predict(args):
     amp = resolve_amp(args.amp, device, inference=True)
     left, right = _pair(io.image_tensor(io.read_image(args.left)), io.image_tensor(io.read_image(args.right)),
                         args.left, args.right)
-    model, config, _ = _load(args, device, amp, bool(args.compile))  # one pair: a compile would not pay
+    compiled = _compiles(args, device, many_pairs=False)
+    model, config, _ = _load(args, device, amp, compiled)
     io.writable_folder(args.out, "--out")
-    _running(args, f"the network on {left.shape[3]}x{left.shape[2]}", device, bool(args.compile))
+    _running(args, f"the network on {left.shape[3]}x{left.shape[2]}", device, compiled)
     start = time.perf_counter()
     disparity = predict_disparity(model, left.to(device), right.to(device), amp)[0].cpu().numpy()
     elapsed = time.perf_counter() - start
@@ -163,7 +172,7 @@ def evaluate_command(args):
         return _shift_test(args, device, amp)
     if args.shifts is not None:
         raise ValueError("--shifts: the disparities of --shift-test, which was not given")
-    compiled = device.type == "cuda" if args.compile is None else args.compile  # many pairs: a compile pays
+    compiled = _compiles(args, device, many_pairs=True)
     model, config, trained_seeds = _load(args, device, amp, compiled)
     seed = held_out_seed(trained_seeds, args.seed) if args.dataset == "synthetic" else 0
     synthetic = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp)
@@ -193,7 +202,7 @@ def _shift_test(args, device, amp):
     shifts = args.shifts or SHIFT_TEST_DISPARITIES
     if any(not (0 < d < 400) for d in shifts):
         raise ValueError(f"--shifts: expected disparities between 0 and 400 px, got {shifts}")
-    model, config, _ = _load(args, device, amp, args.compile)
+    model, config, _ = _load(args, device, amp, _compiles(args, device, many_pairs=True))
     if max(shifts) >= model.max_disp:
         raise ValueError(f"--shifts: {max(shifts):g} px is beyond the 0-{model.max_disp} px the network searches")
     metrics = shift_test(model, device, amp, shifts, progress=args.progress)
@@ -211,11 +220,11 @@ def demo(args):
     device = resolve_device(args.device)
     amp = resolve_amp(args.amp, device, inference=True)
     torch.set_num_threads(max(1, os.cpu_count() or 1))
-    model, config, _ = _load(args, device, amp, bool(args.compile))  # one pair: a compile would not pay
+    compiled = _compiles(args, device, many_pairs=False)
+    model, config, _ = _load(args, device, amp, compiled)
     left, right, gt, valid = motorcycle_pair()
     io.writable_folder(args.out, "--out")
-    _running(args, f"the network on Middlebury Motorcycle ({left.shape[2]}x{left.shape[1]})", device,
-             bool(args.compile))
+    _running(args, f"the network on Middlebury Motorcycle ({left.shape[2]}x{left.shape[1]})", device, compiled)
     start = time.perf_counter()
     disparity = predict_disparity(model, left[None].to(device), right[None].to(device), amp)[0].cpu().numpy()
     elapsed = time.perf_counter() - start

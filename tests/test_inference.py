@@ -28,15 +28,15 @@ def compiles(monkeypatch):
     return modes
 
 
-def test_the_network_compiles_on_cuda_by_default_and_on_the_cpu_only_when_asked(compiles):
+def test_the_network_compiles_when_asked_with_cuda_graphs_on_cuda(compiles):
     model = msdcnet_small()
-    assert compile_for_inference(model, "cpu") is model and compile_for_inference(model, "cpu", "none", False) is model
+    assert compile_for_inference(model, "cpu", "none", False) is model
     assert compiles == []
     compiled = compile_for_inference(model, "cpu", "none", True)
     assert compiles == [None] and compiled.module is model  # Inductor's C++ kernels, the autocast inside
     assert compiled.max_disp == model.max_disp  # the network's attributes
     assert compile_for_inference(model, torch.device("cuda", 0), "fp16", False) is model and compiles == [None]
-    compiled = compile_for_inference(model, "cuda", "fp16")
+    compiled = compile_for_inference(model, "cuda", "fp16", True)
     assert compiles == [None, "reduce-overhead"] and (compiled.device_type, compiled.amp) == ("cuda", "fp16")
 
 
@@ -88,10 +88,11 @@ def test_one_pair_runs_eager_on_cuda_unless_asked_and_many_compile(monkeypatch, 
     left, right = write_pair(tmp_path)
     for argv in (["predict", left, right, "--out", str(tmp_path / "o")], ["demo", "--out", str(tmp_path / "d")],
                  ["eval"], ["predict", left, right, "--out", str(tmp_path / "o"), "--compile"],
-                 ["eval", "--no-compile"]):
+                 ["eval", "--no-compile"], ["eval", "--shift-test"]):
         with pytest.raises(SystemExit):
             cli.main(argv)
-    assert asked == [(False, "fp16"), (False, "fp16"), (True, "fp16"), (True, "fp16"), (False, "fp16")]
+    assert asked == [(False, "fp16"), (False, "fp16"), (True, "fp16"), (True, "fp16"), (False, "fp16"),
+                     (True, "fp16")]
 
 
 def test_a_prediction_is_the_callers_own_tensor():
@@ -122,7 +123,7 @@ def test_the_compiled_cuda_graph_path_gives_eagers_disparities():
     eager = {amp: [predict_disparity(model, left, right, amp) for left, right in pairs] for amp in ("none", "fp16")}
     replayed = {}
     for amp in ("bf16", "fp16"):
-        compiled = compile_for_inference(model, "cuda", amp)
+        compiled = compile_for_inference(model, "cuda", amp, True)
         for _ in range(3):  # warm-up, record, replay
             replayed[amp] = [predict_disparity(compiled, left, right, amp) for left, right in pairs]
     for got, bf16, fp16, fp32 in zip(replayed["fp16"], replayed["bf16"], eager["fp16"], eager["none"]):
