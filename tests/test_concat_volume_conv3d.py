@@ -6,7 +6,8 @@ from conftest import assert_cuda_graphs_match_eager
 import msdc_ext
 from msdc_ext import reference
 
-# (B, C, H, W, F, D, stride), edge shapes included: D > W, D = 1, W = 1, H = 1, B = 1, strides 2 and 3.
+# (B, C, H, W, F, D, stride), edge shapes included: D > W, D = 1, W = 1, H = 1, B = 1, strides 2 and 3, and
+# rows wider than a CUDA block's 128 columns with D over several of the stride-1 kernels' 16-disparity stages.
 SHAPES = [
     (2, 3, 5, 7, 4, 6, 1),
     (1, 4, 6, 9, 3, 9, 1),
@@ -18,6 +19,8 @@ SHAPES = [
     (1, 3, 8, 12, 4, 8, 2),
     (2, 2, 7, 10, 3, 9, 2),  # odd sizes, stride 2
     (1, 2, 6, 11, 2, 7, 3),
+    (1, 2, 3, 300, 2, 40, 1),  # three column tiles, three stages
+    (1, 1, 2, 140, 1, 150, 1),  # D > W over two column tiles
 ]
 
 
@@ -176,7 +179,8 @@ def test_autocast_runs_in_the_lower_precision_like_conv3d():
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
-@pytest.mark.parametrize("shape", [(2, 16, 16, 64, 16, 24, 1), (1, 8, 9, 37, 8, 40, 1), (2, 8, 12, 48, 16, 24, 2)])
+@pytest.mark.parametrize(
+    "shape", [(2, 16, 16, 64, 16, 24, 1), (1, 8, 9, 37, 8, 40, 1), (1, 8, 4, 200, 8, 40, 1), (2, 8, 12, 48, 16, 24, 2)])
 @pytest.mark.parametrize("mask_left", [True, False])
 def test_cuda_error_within_twice_pytorchs(dtype, shape, mask_left):
     """As flash-attention tests: against a float64 reference, our error in `dtype` is at most twice
