@@ -68,13 +68,15 @@ LIMITS = [
     "corr_lookup_on_the_fly trades time for memory: in bfloat16 on the H100 its forward + backward takes 6.863 ms at "
     "the training shape, against 1.671 ms for the stored pyramid built and looked up by msdc_ext, and 19.26 ms "
     "against 8.344 ms at Middlebury's, where its peak is 753 MB against 1864 MB.",
-    "concat_volume_conv3d at the bf16 stem shape, forward + backward: 2.492 ms against 6.033 ms for cost_volume + "
-    "conv3d on the H100 (2.4x, 26.3 % of its peak memory; float32 6.9x), and 2.984 ms against 5.429 ms on the H200 "
-    "(1.8x). In bf16 its forward takes longer than in float32 (0.8269 against 0.7149 ms on the H100); the H200 "
-    "profile put 1.45 of 2.36 ms in our two gather kernels at about a tenth of the card's bandwidth: the gathers are "
-    "the gap to 3x.",
+    "concat_volume_conv3d at the bf16 stem shape, forward + backward: 2.513 ms against 5.376 ms for cost_volume + "
+    "conv3d on the H200 (2.1x, 26.3 % of its peak memory; float32 6.8x), with the stride-1 gathers reading shared "
+    "memory; on the H100, before them, 2.492 ms against 6.033 ms (2.4x; float32 6.9x). The H200 profile puts 0.815 "
+    "of the op's 2.371 ms in the two gathers (where those reading global memory took 0.95 and 0.51 ms), 0.419 ms in "
+    "cuDNN's NCHW/NHWC transposes around the fp32 tap convs and 0.42 ms in the tap convs themselves; the kernels sum "
+    "to about 1.8 ms, the launches between them take the rest. So the gap to 3x is no longer one kernel's: it is "
+    "the gathers, the transposes and the launches of two passes, together.",
     "The training step by default, (k), takes 102.8 ms against (d)'s 128.7 ms on the H100 (77.8 against 62.2 "
-    "samples/s) and 104.4 against 137.6 ms on the H200: not half. Its profile on the H100 (106.4 ms a step) puts 47.8 "
+    "samples/s) and 103.6 against 132.3 ms on the H200: not half. Its profile on the H100 (106.4 ms a step) puts 47.8 "
     "of its 95.3 ms of kernel time in the 3D convs and 24.5 ms in BatchNorm, ReLU and the adds. The stride-1 3D "
     "convs, which take most of that, already run forward in 0.53-0.86 of the time of a bf16 matrix product of their "
     "implicit-GEMM size (at 32-128 output channels bound by memory); the strided and transposed ones take 1.4-2.1 "
@@ -82,13 +84,13 @@ LIMITS = [
     "layout transposes, the step would still take about two thirds of (d)'s: a step at half of (d)'s needs faster "
     "3D convs themselves (a weight gradient other than cuDNN's sm80 kernel, BatchNorm fused into the convs) more "
     "than another layout or launch path.",
-    "B=1 inference at 384x1248 takes 16.8 ms on the H100 and 19.02 ms on the H200 compiled with CUDA graphs in bf16, "
-    "against 52.15 and 59.13 ms eager in float32; the default on CUDA is the same path in fp16 (bf16 moves the "
-    "disparities by 0.134 px on average, fp16 by 0.015 px), whose time is not yet measured with the autocast inside "
-    "the compiled network.",
+    "B=1 inference at 384x1248 on the default path of predict, eval and demo on CUDA, compiled with CUDA graphs in "
+    "fp16, takes 14.72 ms on the H200 against 51.36 ms eager in float32, and moves the disparities by 0.015 px on "
+    "average (in bf16 16.12 ms and 0.133 px). On the H100 the bf16 path takes 16.8 ms against 52.15 ms eager in "
+    "float32; its fp16 path is not yet measured there.",
     "volume_pyramid_lookup at IGEV's training shape (x22, float32), forward + backward: 22.6 ms on the H100, 3.0x "
     "IGEV's grid_sample formulation without its host syncs and 2.5x geometry.py as written (57.28 ms there, "
-    "against 4.0x on the H200), at 2682 MB against 11372 and 3321 MB. Its forward reaches 19.3 % of copy with "
+    "against 3.9x on the H200), at 2682 MB against 11372 and 3321 MB. Its forward reaches 19.3 % of copy with "
     "disparities uniform over the volume and 23.6 % with smooth ones, not 50 %: each pixel's 2r + 1 taps of each "
     "channel and level are gathers along D, whose stride in the volume is H x W, so neighbouring pixels share cache "
     "lines only where their disparities agree.",
@@ -110,7 +112,7 @@ LIMITS = [
     "gives 2.39-2.66 px, above both seeds (all but the untextured-surface row by more than the seeds' 0.15 px); "
     "leaving out natural-image textures gives 2.12 px, just below them. So every change stays on by default.",
     "On an H200 host a training leg goes at the pace of its data: the 14 DataLoader workers alone render 64.6 "
-    "pairs/s, below the 76.6 of (k)'s step alone. msdc_ext/weights/WEIGHTS.md records the legs: 67-71 pairs/s with "
+    "pairs/s, below the 77.2 of (k)'s step alone. msdc_ext/weights/WEIGHTS.md records the legs: 67-71 pairs/s with "
     "the workers, and 34-42 with the pairs rendered on the GPU between the steps (after about 390 s on the first 100 "
     "steps, the renderer's compile included), so benchmarks/gpu_train.sh renders on the CPU unless DATA_DEVICE=cuda.",
     "The bundled `msdcnet_paper.pt` (the paper-size network after 42,563 steps, 102 minutes on an H100 and an H200) "
@@ -139,8 +141,8 @@ NOT_MEASURED = [
     "RAFT-Stereo's own CUDA corr_sampler, which is not built here.",
     "The GPU renderer's stream alone since 14554d0 (the augmentation's row shifts and colour mixes per batch), and "
     "a leg with each stream on one machine in one command (`DATA_DEVICE=cuda` and `DATA_DEVICE=cpu`).",
-    "bench --inference's compiled + CUDA graph fp16 path, the default of predict, eval and demo on CUDA, with the "
-    "autocast inside the compiled network (`bash benchmarks/gpu_suite.sh proof`).",
+    "bench --inference's compiled + CUDA graph fp16 path, the default of predict, eval and demo on CUDA, on the H100 "
+    "(`bash benchmarks/gpu_suite.sh proof`).",
     "A TensorRT engine of the exported network (`python -m msdc_ext export --onnx msdcnet.onnx --fp16`, then "
     "TensorRT's ONNX parser) against `bench --inference`.",
 ]
