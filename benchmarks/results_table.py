@@ -115,9 +115,9 @@ LIMITS = [
     "pairs/s, below the 77.2 of (k)'s step alone. msdc_ext/weights/WEIGHTS.md records the legs: 67-71 pairs/s with "
     "the workers, and 34-42 with the pairs rendered on the GPU between the steps (after about 390 s on the first 100 "
     "steps, the renderer's compile included), so benchmarks/gpu_train.sh renders on the CPU unless DATA_DEVICE=cuda.",
-    "The bundled `msdcnet_paper.pt` (the paper-size network after 42,563 steps, 102 minutes on an H100 and an H200) "
-    "is ahead of SGBM in EPE and bad-2 on Motorcycle (1.08 against 1.44 px, 7.5 % against 9.0 %) and on the held-out "
-    "synthetic pairs in every band, but not yet at 1 px there: 3.93 px on all their pixels (SGBM 28.72 px) and 2.09 "
+    "The bundled `msdcnet_paper.pt` (the paper-size network after 45,213 steps, 108 minutes on an H100 and an H200) "
+    "is ahead of SGBM in EPE and bad-2 on Motorcycle (1.04 against 1.44 px, 7.2 % against 9.0 %) and on the held-out "
+    "synthetic pairs in every band, but not yet at 1 px there: 3.88 px on all their pixels (SGBM 28.72 px) and 2.07 "
     "px on those visible in both views (SGBM 21.36 px). "
     "`msdcnet_compact.pt` (the compact preset, trained on two CPU cores) is behind it on both (15.65 and 2.02 px).",
 ]

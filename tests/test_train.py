@@ -415,7 +415,7 @@ def test_torchrun_two_gloo_processes(tmp_path):
     assert [line["step"] for line in lines if line["kind"] == "val"] == [3]
 
 
-@pytest.mark.parametrize("weights, model, motorcycle_epe", [(None, "paper", 1.083), ("compact", "compact", 2.016)],
+@pytest.mark.parametrize("weights, model, motorcycle_epe", [(None, "paper", 1.039), ("compact", "compact", 2.016)],
                          ids=["default", "compact"])
 def test_demo_runs_the_bundled_weights(tmp_path, capsys, weights, model, motorcycle_epe):
     cli.main(["demo", "--out", str(tmp_path), "--device", "cpu", *([] if weights is None else ["--weights", weights])])
