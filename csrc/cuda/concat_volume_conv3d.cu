@@ -168,6 +168,21 @@ __global__ void __launch_bounds__(kThreads)
   }
 }
 
+// The nine left and nine right tap gradients of tap column x of the block's row.
+template <typename acc_t>
+__device__ __forceinline__ void store_tap_gradients(
+    acc_t* grad_taps, const acc_t (&left)[3][3], const acc_t (&right)[3][3], const RowColumn& at, int x,
+    const Dims& s) {
+#pragma unroll
+  for (int kd = 0; kd < 3; ++kd) {
+#pragma unroll
+    for (int kx = 0; kx < 3; ++kx) {
+      grad_taps[tap_row(at.b, 0, kd, kx, at.f, at.yo, s) + x] = left[kd][kx];
+      grad_taps[tap_row(at.b, 1, kd, kx, at.f, at.yo, s) + x] = right[kd][kx];
+    }
+  }
+}
+
 // The output column that reads tap column x through kx: stride * xo + kx - 1 = x, or -1.
 __device__ __forceinline__ int reading_column(int x, int kx, const Dims& s) {
   const int shifted = x - kx + 1;
@@ -207,14 +222,7 @@ __global__ void __launch_bounds__(kThreads)
       }
     }
   }
-#pragma unroll
-  for (int kd = 0; kd < 3; ++kd) {
-#pragma unroll
-    for (int kx = 0; kx < 3; ++kx) {
-      grad_taps[tap_row(at.b, 0, kd, kx, at.f, at.yo, s) + x] = left[kd][kx];
-      grad_taps[tap_row(at.b, 1, kd, kx, at.f, at.yo, s) + x] = right[kd][kx];
-    }
-  }
+  store_tap_gradients(grad_taps, left, right, at, x, s);
 }
 
 // Stride 1: a chunk of rows of the output gradient is staged in shared memory twice, as the columns x - 1 .. x + 1
@@ -266,14 +274,7 @@ __global__ void __launch_bounds__(kThreads) gather_grad_stride1_kernel(
     }
   }
   if (x >= s.W) return;
-#pragma unroll
-  for (int kd = 0; kd < 3; ++kd) {
-#pragma unroll
-    for (int kx = 0; kx < 3; ++kx) {
-      grad_taps[tap_row(at.b, 0, kd, kx, at.f, at.yo, s) + x] = left[kd][kx];
-      grad_taps[tap_row(at.b, 1, kd, kx, at.f, at.yo, s) + x] = right[kd][kx];
-    }
-  }
+  store_tap_gradients(grad_taps, left, right, at, x, s);
 }
 
 at::Tensor concat_volume_conv3d_forward_kernel(
