@@ -69,12 +69,14 @@ LIMITS = [
     "the training shape, against 1.671 ms for the stored pyramid built and looked up by msdc_ext, and 19.26 ms "
     "against 8.344 ms at Middlebury's, where its peak is 753 MB against 1864 MB.",
     "concat_volume_conv3d at the bf16 stem shape, forward + backward: 2.513 ms against 5.376 ms for cost_volume + "
-    "conv3d on the H200 (2.1x, 26.3 % of its peak memory; float32 6.8x), with the stride-1 gathers reading shared "
-    "memory; on the H100, before them, 2.492 ms against 6.033 ms (2.4x; float32 6.9x). The H200 profile puts 0.815 "
-    "of the op's 2.371 ms in the two gathers (where those reading global memory took 0.95 and 0.51 ms), 0.419 ms in "
-    "cuDNN's NCHW/NHWC transposes around the fp32 tap convs and 0.42 ms in the tap convs themselves; the kernels sum "
-    "to about 1.8 ms, the launches between them take the rest. So the gap to 3x is no longer one kernel's: it is "
-    "the gathers, the transposes and the launches of two passes, together.",
+    "conv3d on the H200 (2.1x, 26.3 % of its peak memory; float32 6.8x), with the stride-1 gathers that read shared "
+    "memory and a forward of 0.5473 ms; on the H100, before them, 2.492 ms against 6.033 ms (2.4x; float32 6.9x). In "
+    "the H200 profile the two gathers take 0.815 ms (those reading global memory took 0.95 and 0.51 ms), cuDNN's "
+    "NCHW/NHWC transposes around the fp32 tap convs 0.419 ms and the tap convs 0.42 ms: all of the op's kernels take "
+    "1.72 ms of its 2.371 ms, which is no shorter than the earlier profile's forward + backward with the old gathers "
+    "(2.358, at 25e5d85 on another H200). So the GPU now waits between the op's kernels, on the host's launches of "
+    "two passes each way and the backward's autograd: the gap to 3x is those launches and the transposes, not one "
+    "kernel.",
     "The training step by default, (k), takes 102.8 ms against (d)'s 128.7 ms on the H100 (77.8 against 62.2 "
     "samples/s) and 103.6 against 132.3 ms on the H200: not half. Its profile on the H100 (106.4 ms a step) puts 47.8 "
     "of its 95.3 ms of kernel time in the 3D convs and 24.5 ms in BatchNorm, ReLU and the adds. The stride-1 3D "

@@ -21,6 +21,8 @@ SHAPES = [
     (1, 2, 6, 11, 2, 7, 3),
     (1, 2, 3, 300, 2, 40, 1),  # three column tiles, three stages
     (1, 1, 2, 140, 1, 150, 1),  # D > W over two column tiles
+    (1, 1, 2, 129, 1, 16, 1),  # the last column alone in its tile; D one whole stage
+    (1, 1, 2, 129, 1, 17, 1),  # and one disparity into the next stage
 ]
 
 
