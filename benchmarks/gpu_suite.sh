@@ -13,7 +13,8 @@
 #   warm-compile starts, in the background, untimed runs of bench-train's configs (TRAIN_CONFIGS, default d and k)
 #                and of bench-inference, one process each, so that their torch.compile work (minutes of the host's
 #                CPU) fills Inductor's caches while the tests run; the first timing step waits for them (at most
-#                WARM_SECONDS from their start, default 300)
+#                WARM_SECONDS from their start, default 300); WARM_COMPILE_THREADS caps each one's Inductor compile
+#                workers (default all the host's; the proof gives 4)
 #   test         the whole test suite; test-cuda only the CUDA tests (TEST_SELECT: a pytest -k filter; TEST_THREADS:
 #                each worker's OMP_NUM_THREADS, default torch's)
 #   sanitize     compute-sanitizer memcheck and racecheck over the CUDA op tests, the test files side by side;
@@ -48,13 +49,15 @@ export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH
 steps=${*:-build test bench sanitize}
 if [ "$steps" = proof ]; then  # each step's cap, unless set; DEADLINE keeps their sum within the 9 minutes
   steps="build warm-compile sanitize test-cuda bench-concat bench bench-train bench-inference summary"
-  # one thread a test worker: 8 workers of 16 threads each would starve the background compile of the host's cores
-  export PYTEST_ARGS=${PYTEST_ARGS:-"-n 8 --durations 15"} TEST_THREADS=${TEST_THREADS:-1} TEST_SECONDS=${TEST_SECONDS:-240}
+  # one thread a test worker: 8 workers of 16 threads each would starve the background compile of the host's cores,
+  # and WARM_COMPILE_THREADS Inductor workers a compile, so that the three compiles leave cores to the tests
+  export PYTEST_ARGS=${PYTEST_ARGS:-"-n 8 --durations 15"} TEST_THREADS=${TEST_THREADS:-1} TEST_SECONDS=${TEST_SECONDS:-270}
+  export WARM_COMPILE_THREADS=${WARM_COMPILE_THREADS:-4}
   export SANITIZE_TOOLS=${SANITIZE_TOOLS:-memcheck} SANITIZE_SECONDS=${SANITIZE_SECONDS:-150}
   export SANITIZE_BEHIND=${SANITIZE_BEHIND:-1}
   export SANITIZE_TESTS=${SANITIZE_TESTS:-"tests/test_volume_lookup.py tests/test_concat_volume_conv3d.py"}
   export CONCAT_SECONDS=${CONCAT_SECONDS:-60} BENCH_DTYPES=${BENCH_DTYPES:-float32} BENCH_SECONDS=${BENCH_SECONDS:-110}
-  export BENCH_ARGS=${BENCH_ARGS:-"--ops corr_pyramid_lookup volume_pyramid_lookup --no-compile --repeats 10"}
+  export BENCH_ARGS=${BENCH_ARGS:-"--ops corr_pyramid_lookup volume_pyramid_lookup --no-compile --repeats 6"}
   export TRAIN_CONFIGS=${TRAIN_CONFIGS:-dk} TRAIN_BENCH_SECONDS=${TRAIN_BENCH_SECONDS:-100}
   export INFERENCE_ARGS=${INFERENCE_ARGS:-"--sizes 384x1248"} INFERENCE_SECONDS=${INFERENCE_SECONDS:-120}
   export DEADLINE=${DEADLINE:-540}
@@ -92,11 +95,13 @@ settle() {  # before a timing step: nothing else runs on the machine
 warm_compile() {  # a process a config and one for inference, side by side, within WARM_SECONDS
   local end=$((SECONDS + $(budget ${WARM_SECONDS:-300}))) configs=${TRAIN_CONFIGS:-dk} pids=() pid i failed=0
   for ((i = 0; i < ${#configs}; i++)); do
-    timeout -k 10 $(seconds_until $end) python benchmarks/bench_train.py --configs "${configs:i:1}" --steps 1 \
+    env ${WARM_COMPILE_THREADS:+TORCHINDUCTOR_COMPILE_THREADS=$WARM_COMPILE_THREADS} \
+      timeout -k 10 $(seconds_until $end) python benchmarks/bench_train.py --configs "${configs:i:1}" --steps 1 \
       > "$LOG_DIR/warm_compile_${configs:i:1}.log" 2>&1 &
     pids+=($!)
   done
-  timeout -k 10 $(seconds_until $end) python -m msdc_ext bench --inference --steps 1 ${INFERENCE_ARGS:-} \
+  env ${WARM_COMPILE_THREADS:+TORCHINDUCTOR_COMPILE_THREADS=$WARM_COMPILE_THREADS} \
+    timeout -k 10 $(seconds_until $end) python -m msdc_ext bench --inference --steps 1 ${INFERENCE_ARGS:-} \
     > "$LOG_DIR/warm_compile_inference.log" 2>&1 &
   pids+=($!)
   for pid in "${pids[@]}"; do wait "$pid" || failed=1; done
