@@ -33,7 +33,8 @@
 #   bench-legs   the training loop end to end: two LEG_SECONDS legs (default 90, the compile included) of the paper
 #                recipe from scratch, (d)'s path with the pairs from WORKERS CPU workers, then train's default ((k))
 #                with the pairs rendered on the GPU; each leg's metrics go to $OUT/leg_<d|k>.jsonl
-#   bench-concat benchmarks/bench_concat_conv.py: concat_volume_conv3d against cost_volume + conv3d
+#   bench-concat benchmarks/bench_concat_conv.py: concat_volume_conv3d against cost_volume + conv3d (and on each
+#                AB_BASE tree's msdc_ext, in the same run: concat_conv_<base>.json)
 #   bench-inference  python -m msdc_ext bench --inference: B=1 latency of each inference path (inference.jsonl;
 #                INFERENCE_ARGS adds options, e.g. --sizes 384x1248)
 #   summary      benchmarks/summarize_gpu_run.py: the JSON under $OUT as one table, beside the goals
@@ -44,6 +45,7 @@
 # temporary folder, packed into $OUT/logs.tar.gz); a summary prints last.
 set -uo pipefail
 export OUT=${OUT:-runs/gpu_suite}
+ROOT=$PWD
 # The in-place build is imported from the repo root (benchmarks/ scripts need it on the path).
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0} MAX_JOBS=${MAX_JOBS:-16}
 steps=${*:-build test bench sanitize}
@@ -232,9 +234,16 @@ for step in $steps; do
         cp "$run/metrics.jsonl" "$OUT/leg_$name.jsonl"; rm -rf "$run"
         tail -3 "$LOG_DIR/leg_$name.log"
       done ;;
-    bench-concat)
-      timeout -k 10 $(budget ${CONCAT_SECONDS:-200}) python benchmarks/bench_concat_conv.py --json "$OUT/concat_conv.json" 2>&1
-      rc=$? ;;
+    bench-concat)  # this tree's script on this tree's msdc_ext, then on each AB_BASE tree's (concat_conv_<base>.json)
+      rc=0 out=$(cd "$OUT" && pwd)
+      for tree in . $AB_BASE; do
+        [ -d "$tree" ] || continue
+        name=concat_conv$([ "$tree" = . ] || echo "_$(basename "$tree")")
+        [ "$tree" = . ] || echo "-- bench-concat on $tree"
+        (cd "$tree" && PYTHONPATH=$PWD timeout -k 10 $(budget ${CONCAT_SECONDS:-200}) \
+          python "$ROOT/benchmarks/bench_concat_conv.py" --json "$out/$name.json") 2>&1
+        rc=$((rc | $?))
+      done ;;
     bench-inference)
       timeout -k 10 $(budget ${INFERENCE_SECONDS:-150}) python -m msdc_ext bench --inference ${INFERENCE_ARGS:-} > "$OUT/inference.jsonl" 2>"$LOG_DIR/inference.log"
       rc=$?; cat "$OUT/inference.jsonl" ;;
