@@ -448,7 +448,7 @@ def build_parser():
         if checkpoint and device:  # predict, eval, demo
             options.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                                  help="torch.compile the network, on CUDA with its kernels replayed as CUDA graphs "
-                                 "(in bf16 the fastest path bench --inference timed), at about a minute's compile for "
+                                 "(the fastest path bench --inference timed), at about a minute's compile for "
                                  "the first pair of each size, which pays off over many pairs (default: eval compiles "
                                  "on CUDA; predict and demo, one pair each, run eager)")
         return options

@@ -73,7 +73,7 @@ def load_network(path, device="cpu", search_range=None):
 def compile_for_inference(model, device, amp, compile):
     """The network as predict, eval and demo run it on `device` in `amp` (a resolved mode): as it is, or with
     `compile` compiled. On CUDA, compiling means Inductor's kernels replayed as CUDA graphs (torch.compile's
-    reduce-overhead mode: in bf16 the fastest B=1 path that `bench --inference` timed); on the CPU, Inductor's C++
+    reduce-overhead mode: the fastest B=1 path that `bench --inference` timed); on the CPU, Inductor's C++
     kernels. The compiled network enters its autocast itself (runtime.Autocast). The first pair of each size
     compiles (about a minute of the host's CPU, cached on disk by Inductor) and the second records the graphs, which
     later pairs of that size replay. The result keeps the network's attributes (max_disp, train(), eval())."""
