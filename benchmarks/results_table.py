@@ -334,29 +334,45 @@ def shift_test_detail(src):
 
 
 def shift_bias_detail(src):
-    textures = [r for r in src["results"] if r["part"] == "texture"]
-    heads = [r for r in src["results"] if r["part"] == "head"]
-    images = len(textures[0]["median_per_image"])
-    out = [f"Median signed error (px) of the network on band-limited noise shifted by d px, pooled over {images} "
-           "noise images, and below it the range of the images' own medians:", ""]
-    rows = []
-    for r in textures:
-        rows.append([f"{r['frequency']:g}", *(f"{m:+.3f}" for m in r["median"])])
-        spans = zip(*r["median_per_image"])
-        rows.append(["", *(f"{min(span):+.2f} to {max(span):+.2f}" for span in spans)])
-    out += table(["noise frequency, cycles/px", *(f"d {d:g}" for d in textures[0]["d"])], rows)
-    shown = [i for i, d in enumerate(heads[0]["d"]) if d == int(d) or d in (1.5, 8.5)]
-    out += ["", "The head alone (upsample_soft_argmin) on a quadratic cost a (k - k0)^2 whose minimum lies at d, "
-            "error in px:", ""]
-    out += table(["sharpness a", *(f"d {heads[0]['d'][i]:g}" for i in shown), "smallest", "largest"],
-                 [[f"{r['sharpness']:g}", *(f"{r['error'][i]:+.3f}" for i in shown), f"{min(r['error']):+.3f}",
-                   f"{max(r['error']):+.3f}"] for r in heads])
-    for r in (r for r in src["results"] if r["part"] == "sampling"):
+    parts = {part: [r for r in src["results"] if r["part"] == part]
+             for part in ("texture", "head", "sampling", "phase")}
+    blocks = []  # one per part that the file holds, in this order
+    if parts["texture"]:
+        textures = parts["texture"]
+        rows = []
+        for r in textures:
+            rows.append([f"{r['frequency']:g}", *(f"{m:+.3f}" for m in r["median"])])
+            spans = zip(*r["median_per_image"])
+            rows.append(["", *(f"{min(span):+.2f} to {max(span):+.2f}" for span in spans)])
+        blocks.append([f"Median signed error (px) of the network on band-limited noise shifted by d px, pooled over "
+                       f"{len(textures[0]['median_per_image'])} noise images, and below it the range of the images' "
+                       "own medians:", "",
+                       *table(["noise frequency, cycles/px", *(f"d {d:g}" for d in textures[0]["d"])], rows)])
+    if parts["head"]:
+        heads = parts["head"]
+        shown = [i for i, d in enumerate(heads[0]["d"]) if d == int(d) or d in (1.5, 8.5)]
+        blocks.append(["The head alone (upsample_soft_argmin) on a quadratic cost a (k - k0)^2 whose minimum lies at "
+                       "d, error in px:", "",
+                       *table(["sharpness a", *(f"d {heads[0]['d'][i]:g}" for i in shown), "smallest", "largest"],
+                              [[f"{r['sharpness']:g}", *(f"{r['error'][i]:+.3f}" for i in shown),
+                                f"{min(r['error']):+.3f}", f"{max(r['error']):+.3f}"] for r in heads])])
+    for r in parts["sampling"]:
         median = {view: statistics.median(r[view]) for view in ("left", "right")}
-        out += ["", f"The generator's point samples against a 4x4 box filter over each pixel, RMS difference over "
-                f"the texture's contrast, median over the backgrounds of {r['scenes']} scenes: "
-                f"{median['left']:.4f} in the left view, {median['right']:.4f} in the right view."]
-    return out
+        blocks.append([f"The generator's point samples against a 4x4 box filter over each pixel, RMS difference over "
+                       f"the texture's contrast, median over the backgrounds of {r['scenes']} scenes: "
+                       f"{median['left']:.4f} in the left view, {median['right']:.4f} in the right view."])
+    if parts["phase"]:
+        phases = parts["phase"]
+        shifts, names = phases[0]["d"], list(phases[0]["median_per_image"])
+        blocks.append(["Median signed error (px) of the network on the shift test's photographs shifted by d px, "
+                       "with both views moved by s px against the network's 4-px grid (the left view at phase s, "
+                       "the right at s + d), pooled and per photograph:", "",
+                       *table(["s px", *(f"d {d:g}" for d in shifts),
+                               *(f"{name}, d {d:g}" for name in names for d in shifts)],
+                              [[f"{r['offset']}", *(f"{m:+.3f}" for m in r["median"]),
+                                *(f"{m:+.3f}" for name in names for m in r["median_per_image"][name])]
+                               for r in phases])])
+    return [line for i, block in enumerate(blocks) for line in ([""] if i else []) + block]
 
 
 def ablation_detail(src):

@@ -13,8 +13,13 @@ disparity head alone on synthetic costs.
    continuous texture). For the background layer of --scenes scenes, the RMS difference between that and the
    mean of 4x4 samples over the pixel (a box filter, as a sensor integrates), over the texture's contrast, in the
    left view and in the right view: aliasing if large, and one view blurred more than the other if they differ.
+4. The grid's phase: `eval --shift-test` on its photographs at --phase-shifts whole d, with both views moved
+   together by s = --phase-offsets px against the network's stride-4 grid. An error set by d mod 4 alone, the
+   same for every s, lies in the cost along D and the head; one that changes with s comes from the features'
+   strided sampling of the image (which sees the left view at phase s and the right at s + d).
 
     python benchmarks/shift_bias.py --json shift_bias.json        # the shipped paper weights, on the CPU
+    python benchmarks/shift_bias.py --parts phase --json phase.json
 """
 import argparse
 import json
@@ -25,11 +30,12 @@ import torch
 
 import msdc_ext
 from msdc_ext.arguments import POSITIVE_INT
-from msdc_ext.data.datasets import band_limited_noise
+from msdc_ext.data.datasets import band_limited_noise, shift_test_photographs
 from msdc_ext.data.synthetic import SyntheticConfig, _make_layers
 from msdc_ext.inference import BUNDLED_WEIGHTS, load_network, shift_test
 
 DISPARITIES = (2, 3, 4, 5, 6, 7, 8, 9, 20, 21, 22, 23, 48.5, 90)
+PARTS = ("head", "sampling", "texture", "phase")
 HEAD_DISPARITIES = tuple(1.5 + 0.25 * i for i in range(31))  # 1.5 to 9 px: the range's start and two periods
 
 
@@ -57,6 +63,12 @@ def point_against_box(seed, height=64, width=256, supersampling=4):
     return layer.tex_scale, *ratios
 
 
+def offset_photographs(offset, height=384, width=640, widest=4):
+    """shift_test_photographs' crops moved right by `offset` px (0 <= offset < widest), from one wider crop."""
+    wide = shift_test_photographs(height, width + widest - 1)
+    return {name: image[:, :, offset:offset + width] for name, image in wide.items()}
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", default=BUNDLED_WEIGHTS["paper"])
@@ -67,6 +79,11 @@ def main():
     parser.add_argument("--images", type=POSITIVE_INT, default=3,
                         help="noise images (seeds) per frequency: the median pools them, the range spans theirs")
     parser.add_argument("--scenes", type=POSITIVE_INT, default=40, help="scenes whose sampling part 3 measures")
+    parser.add_argument("--phase-shifts", type=float, nargs="+", default=[20, 21, 22, 23],
+                        help="whole shifts d of part 4")
+    parser.add_argument("--phase-offsets", type=int, nargs="+", default=[0, 1, 2, 3], choices=range(4),
+                        help="px by which part 4 moves both views against the 4-px grid")
+    parser.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS, help="which parts to run")
     parser.add_argument("--threads", type=POSITIVE_INT, default=None)
     parser.add_argument("--json")
     args = parser.parse_args()
@@ -78,18 +95,21 @@ def main():
     if args.threads:
         torch.set_num_threads(args.threads)
     results = []
-    for a in args.sharpness:
-        errors = [head_error(a, d) for d in HEAD_DISPARITIES]
-        results.append({"part": "head", "sharpness": a, "d": list(HEAD_DISPARITIES), "error": errors})
-        print(f"head, a = {a:g}: error {min(errors):+.3f} to {max(errors):+.3f} px over d = 1.5-9 px", flush=True)
-    sampling = [point_against_box(seed) for seed in range(args.scenes)]
-    results.append({"part": "sampling", "scenes": args.scenes, "tex_scale": [r[0] for r in sampling],
-                    "left": [r[1] for r in sampling], "right": [r[2] for r in sampling]})
-    print(f"point against 4x4 box samples, RMS over contrast, median of {args.scenes} backgrounds: left "
-          f"{statistics.median(r[1] for r in sampling):.4f}, right {statistics.median(r[2] for r in sampling):.4f}",
-          flush=True)
-    model, *_ = load_network(args.checkpoint, "cpu")
-    for frequency in args.frequencies:
+    if "head" in args.parts:
+        for a in args.sharpness:
+            errors = [head_error(a, d) for d in HEAD_DISPARITIES]
+            results.append({"part": "head", "sharpness": a, "d": list(HEAD_DISPARITIES), "error": errors})
+            print(f"head, a = {a:g}: error {min(errors):+.3f} to {max(errors):+.3f} px over d = 1.5-9 px", flush=True)
+    if "sampling" in args.parts:
+        sampling = [point_against_box(seed) for seed in range(args.scenes)]
+        results.append({"part": "sampling", "scenes": args.scenes, "tex_scale": [r[0] for r in sampling],
+                        "left": [r[1] for r in sampling], "right": [r[2] for r in sampling]})
+        print(f"point against 4x4 box samples, RMS over contrast, median of {args.scenes} backgrounds: left "
+              f"{statistics.median(r[1] for r in sampling):.4f}, right "
+              f"{statistics.median(r[2] for r in sampling):.4f}", flush=True)
+    if "texture" in args.parts or "phase" in args.parts:
+        model, *_ = load_network(args.checkpoint, "cpu")
+    for frequency in args.frequencies if "texture" in args.parts else ():
         images = {f"seed {seed}": band_limited_noise(frequency, *args.size, seed=seed) for seed in range(args.images)}
         rows = shift_test(model, "cpu", disparities=args.disparities, images=images)
         per_image = [[r["photographs"][name]["median"] for r in rows] for name in images]
@@ -97,6 +117,14 @@ def main():
                         "median": [r["median"] for r in rows], "bad_1": [r["bad_1"] for r in rows],
                         "median_per_image": per_image})
         print(f"noise at {frequency:g} cycles/px: median " + " ".join(f"{r['d']:g}:{r['median']:+.3f}" for r in rows),
+              flush=True)
+    for offset in args.phase_offsets if "phase" in args.parts else ():
+        rows = shift_test(model, "cpu", disparities=args.phase_shifts, images=offset_photographs(offset))
+        results.append({"part": "phase", "offset": offset, "d": [r["d"] for r in rows],
+                        "median": [r["median"] for r in rows], "bad_1": [r["bad_1"] for r in rows],
+                        "median_per_image": {name: [r["photographs"][name]["median"] for r in rows]
+                                             for name in rows[0]["photographs"]}})
+        print(f"photographs moved by {offset} px: median " + " ".join(f"{r['d']:g}:{r['median']:+.3f}" for r in rows),
               flush=True)
     if args.json:
         env = {"torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "checkpoint": args.checkpoint,
