@@ -33,7 +33,7 @@ bash benchmarks/gpu_suite.sh build test bench sanitize            # on a GPU mac
 bash benchmarks/gpu_suite.sh build timing                         # gwc_volume's time split (bench_gwc_timing.py)
 python benchmarks/bench_train.py --json train.json                # the MSDC-Net training step, configs a-m
 python benchmarks/profile_step.py --json profile.json             # where (d)'s and (k)'s step time goes
-python benchmarks/shift_bias.py --json shift_bias.json            # the sub-pixel bias by texture, and the head's
+python benchmarks/shift_bias.py --json shift_bias.json            # the sub-pixel bias by texture, head and grid
 python benchmarks/bench_synthetic.py --workers 0 2                # the synthetic training stream, pairs/s
 python -m msdc_ext eval --shift-test                              # the weights' sub-pixel bias
 python -m msdc_ext ablation --width compact --time-limit 3600 --crop 128 256 --batch-size 4 --workers 0  # Table 1

@@ -127,8 +127,9 @@ def main():
         print(f"photographs moved by {offset} px: median " + " ".join(f"{r['d']:g}:{r['median']:+.3f}" for r in rows),
               flush=True)
     if args.json:
-        env = {"torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "checkpoint": args.checkpoint,
-               "size": args.size}
+        env = {"torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "checkpoint": args.checkpoint}
+        if "texture" in args.parts:
+            env["size"] = args.size  # the noise images'
         with open(args.json, "w") as f:
             json.dump({"env": env, "results": results}, f, indent=1)
 
