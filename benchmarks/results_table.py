@@ -5,7 +5,8 @@
 
 Each JSON file holds one run: {"card", "torch", "cuda", "date", "commit", "command", "note" (optional), "kind",
 "results"}. "results" is a list of rows: bench_ops.py's for kind "ops", benchmarks/accuracy.py's for "accuracy", `eval
---shift-test`'s for "shift_test", benchmarks/shift_bias.py's for "shift_bias", and
+--shift-test`'s for "shift_test", benchmarks/shift_bias.py's for "shift_bias",
+benchmarks/subpixel_readout.py's whole JSON (env and results) for "subpixel_readout", and
 for "gwc_timing", "train_step", "step_profile" (profile_step.py's configs), "op_share", "ddp", "data_stream",
 "concat_conv" (bench_concat_conv.py's) and "training_stability" the small rows the
 renderers below read. For kinds "ablation" and "data_ablation" it is the table.json that `python -m msdc_ext
@@ -34,6 +35,7 @@ bash benchmarks/gpu_suite.sh build timing                         # gwc_volume's
 python benchmarks/bench_train.py --json train.json                # the MSDC-Net training step, configs a-m
 python benchmarks/profile_step.py --json profile.json             # where (d)'s and (k)'s step time goes
 python benchmarks/shift_bias.py --json shift_bias.json            # the sub-pixel bias by texture, head and grid
+python benchmarks/subpixel_readout.py --json readout.json         # does the cost hold the sub-pixel position?
 python benchmarks/bench_synthetic.py --workers 0 2                # the synthetic training stream, pairs/s
 python -m msdc_ext eval --shift-test                              # the weights' sub-pixel bias
 python -m msdc_ext ablation --width compact --time-limit 3600 --crop 128 256 --batch-size 4 --workers 0  # Table 1
@@ -335,7 +337,7 @@ def shift_test_detail(src):
 
 def shift_bias_detail(src):
     parts = {part: [r for r in src["results"] if r["part"] == part]
-             for part in ("texture", "head", "sampling", "phase")}
+             for part in ("texture", "head", "sampling", "phase", "synthetic")}
     blocks = []  # one per part that the file holds, in this order
     if parts["texture"]:
         textures = parts["texture"]
@@ -372,7 +374,44 @@ def shift_bias_detail(src):
                               [[f"{r['offset']}", *(f"{m:+.3f}" for m in r["median"]),
                                 *(f"{m:+.3f}" for name in names for m in r["median_per_image"][name])]
                                for r in phases])])
+    for r in parts["synthetic"]:
+        blocks.append([f"Signed error (px) of the network on {r['pairs']} of its held-out synthetic pairs (seed "
+                       f"{r['seed']}'s), over the labelled pixels within {r['near']:g} px of the truth, by gt mod 4 "
+                       "(half-pixel bins):", "", *phase_table(r)])
     return [line for i, block in enumerate(blocks) for line in ([""] if i else []) + block]
+
+
+def phase_table(by_phase):
+    """shift_bias.by_phase's figures as rows."""
+    return table(["gt mod 4 px", *(f"{c:g}" for c in by_phase["centre"])],
+                 [["median", *(f"{m:+.3f}" for m in by_phase["median"])],
+                  ["mean", *(f"{m:+.3f}" for m in by_phase["mean"])],
+                  ["pixels", *(f"{n:,}" for n in by_phase["pixels"])]])
+
+
+def subpixel_readout_detail(src):
+    shifts = {r["network"]: r for r in src["results"] if r["part"] == "shift_test"}
+    held_out = {r["network"]: r for r in src["results"] if r["part"] == "held_out"}
+    env = src["env"]
+    d = next(iter(shifts.values()))["d"]
+    rows = []
+    for name, r in shifts.items():
+        phases = [statistics.mean(m for x, m in zip(d, r["median"]) if x % 4 == phase) for phase in range(4)]
+        h = held_out.get(name)
+        rows.append([name, *(f"{m:+.3f}" for m in r["median"]), *(f"{m:+.3f}" for m in phases),
+                     f"{max(phases) - min(phases):.3f}",
+                     *((f"{h['epe']:.3f}", f"{h['bad_1']:.2f} %", f"{h['bad_3']:.2f} %") if h else (NONE,) * 3)])
+    pairs = next(iter(held_out.values()))["pairs"] if held_out else 0
+    return [f"Readout on {env['evidence']}, fitted on {env['pixels']:,} pixels of {env['pairs']} training pairs (seed "
+            f"{env['pair_seed']}) where p is within {env['near']:g} px of the truth: L1 there "
+            f"{env['fit_l1_before']:.3f} px with p alone, {env['fit_l1_after']:.3f} px with the readout. Shift-test "
+            f"medians (px) by d, their means by d mod 4 and the spread of those, then {pairs} held-out pairs (all "
+            "pixels):", "",
+            *table(["network", *(f"d {x:g}" for x in d), *(f"mod 4 = {m}" for m in range(4)), "spread", "EPE px",
+                    ">1 px", ">3 px"], rows),
+            *(line for name, h in held_out.items() for line in
+              ["", f"{name}: signed error on the held-out pairs' pixels where p is within {env['near']:g} px of the "
+               "truth, by gt mod 4:", "", *phase_table(h["by_phase"])])]
 
 
 def ablation_detail(src):
@@ -384,6 +423,8 @@ def ablation_detail(src):
 SECTIONS = [("accuracy", "Accuracy against classical stereo", accuracy_detail),
             ("shift_test", "Sub-pixel bias: photographs shifted by d px (eval --shift-test)", shift_test_detail),
             ("shift_bias", "Where the sub-pixel bias comes from (shift_bias.py)", shift_bias_detail),
+            ("subpixel_readout", "Does the cost hold the sub-pixel position? (subpixel_readout.py)",
+             subpixel_readout_detail),
             ("ablation", "The paper's Table 1: the four variants trained alike", ablation_detail),
             ("data_ablation", "Training data: each realism and augmentation change left out", ablation_detail),
             ("ops", "Every implementation", ops_detail), ("gwc_timing", "gwc_volume's time split", gwc_detail),

@@ -17,6 +17,10 @@ disparity head alone on synthetic costs.
    together by s = --phase-offsets px against the network's stride-4 grid. An error set by d mod 4 alone, the
    same for every s, lies in the cost along D and the head; one that changes with s comes from the features'
    strided sampling of the image (which sees the left view at phase s and the right at s + d).
+5. The training textures: the network on --held-out of its own held-out synthetic pairs (as `eval` picks them),
+   the signed error pred - gt over the labelled pixels within --near px of the truth, by gt mod 4 in half-pixel
+   bins centred on 0, 0.5, ..., 3.5. A pattern there as on the photographs is the head's on any texture; none there
+   means the network reads the sub-pixel position right on the textures it trained on.
 
     python benchmarks/shift_bias.py --json shift_bias.json        # the shipped paper weights, on the CPU
     python benchmarks/shift_bias.py --parts phase --json phase.json
@@ -29,13 +33,14 @@ import time
 import torch
 
 import msdc_ext
-from msdc_ext.arguments import POSITIVE_INT
-from msdc_ext.data.datasets import band_limited_noise, shift_test_photographs
+from msdc_ext.arguments import POSITIVE_INT, positive_float
+from msdc_ext.data.datasets import band_limited_noise, held_out_seed, make_dataset, shift_test_photographs
 from msdc_ext.data.synthetic import SyntheticConfig, _make_layers
-from msdc_ext.inference import BUNDLED_WEIGHTS, load_network, shift_test
+from msdc_ext.inference import BUNDLED_WEIGHTS, load_network, predict_disparity, shift_test
+from msdc_ext.metrics import labelled_mask
 
 DISPARITIES = (2, 3, 4, 5, 6, 7, 8, 9, 20, 21, 22, 23, 48.5, 90)
-PARTS = ("head", "sampling", "texture", "phase")
+PARTS = ("head", "sampling", "texture", "phase", "synthetic")
 HEAD_DISPARITIES = tuple(1.5 + 0.25 * i for i in range(31))  # 1.5 to 9 px: the range's start and two periods
 
 
@@ -69,6 +74,31 @@ def offset_photographs(offset, height=384, width=640, widest=4):
     return {name: image[:, :, offset:offset + width] for name, image in wide.items()}
 
 
+def by_phase(errors, gt, bins=8):
+    """{"centre", "median", "mean", "pixels"} of the signed `errors` by gt mod 4 (the cost's bins are 4 px apart) in
+    `bins` bins centred on 0, 4 / bins, ...."""
+    phases = ((gt + 2 / bins) % 4 * bins / 4).long().clamp_max(bins - 1)
+    rows = [errors[phases == b].double() for b in range(bins)]
+    return {"centre": [4 * b / bins for b in range(bins)], "median": [r.median().item() for r in rows],
+            "mean": [r.mean().item() for r in rows], "pixels": [r.numel() for r in rows]}
+
+
+def held_out_by_phase(model, max_disp, trained_seeds, pairs, near):
+    """by_phase of `model`'s signed error on `pairs` held-out synthetic pairs (768x384, as `eval` picks them) over
+    their labelled pixels within `near` px of the truth, and the pairs' seed."""
+    seed = held_out_seed(trained_seeds)
+    dataset = make_dataset("synthetic", split="val", seed=seed, size=pairs,
+                           synthetic=SyntheticConfig(height=384, width=768, max_disp=max_disp))
+    errors, truths = [], []
+    for index in range(pairs):
+        left, right, gt, valid = dataset[index]
+        error = predict_disparity(model, left[None], right[None])[0] - gt
+        keep = labelled_mask(gt, max_disp, valid) & (error.abs() < near)
+        errors.append(error[keep])
+        truths.append(gt[keep])
+    return {"seed": seed, **by_phase(torch.cat(errors), torch.cat(truths))}
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", default=BUNDLED_WEIGHTS["paper"])
@@ -83,6 +113,9 @@ def main():
                         help="whole shifts d of part 4")
     parser.add_argument("--phase-offsets", type=int, nargs="+", default=[0, 1, 2, 3], choices=range(4),
                         help="px by which part 4 moves both views against the 4-px grid")
+    parser.add_argument("--held-out", type=POSITIVE_INT, default=16, help="held-out synthetic pairs of part 5")
+    parser.add_argument("--near", type=positive_float, default=2.0,
+                        help="px: part 5 keeps the pixels this close to the truth")
     parser.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS, help="which parts to run")
     parser.add_argument("--threads", type=POSITIVE_INT, default=None)
     parser.add_argument("--json")
@@ -107,8 +140,8 @@ def main():
         print(f"point against 4x4 box samples, RMS over contrast, median of {args.scenes} backgrounds: left "
               f"{statistics.median(r[1] for r in sampling):.4f}, right "
               f"{statistics.median(r[2] for r in sampling):.4f}", flush=True)
-    if "texture" in args.parts or "phase" in args.parts:
-        model, *_ = load_network(args.checkpoint, "cpu")
+    if {"texture", "phase", "synthetic"} & set(args.parts):
+        model, config, trained_seeds = load_network(args.checkpoint, "cpu")
     for frequency in args.frequencies if "texture" in args.parts else ():
         images = {f"seed {seed}": band_limited_noise(frequency, *args.size, seed=seed) for seed in range(args.images)}
         rows = shift_test(model, "cpu", disparities=args.disparities, images=images)
@@ -126,6 +159,11 @@ def main():
                                              for name in rows[0]["photographs"]}})
         print(f"photographs moved by {offset} px: median " + " ".join(f"{r['d']:g}:{r['median']:+.3f}" for r in rows),
               flush=True)
+    if "synthetic" in args.parts:
+        row = held_out_by_phase(model, config["max_disp"], trained_seeds, args.held_out, args.near)
+        results.append({"part": "synthetic", "pairs": args.held_out, "near": args.near, **row})
+        print("held-out synthetic pairs, median by gt mod 4: " +
+              " ".join(f"{c:g}:{m:+.3f}" for c, m in zip(row["centre"], row["median"])), flush=True)
     if args.json:
         env = {"torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "checkpoint": args.checkpoint}
         if "texture" in args.parts:

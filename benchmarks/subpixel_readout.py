@@ -1,0 +1,248 @@
+"""Does the network's 1/4-resolution cost hold the sub-pixel position that its head loses?
+
+The head (upsample_soft_argmin) turns the cost into a disparity p. A small readout sees, at each pixel, the five cost
+bins around p's bin (the cost interpolated to the pixel as the head interpolates it, less its smallest value) and
+p's position within its bin, and adds a correction of at most 1 px to p. It is fitted (L1, Adam) on pixels of the
+project's synthetic training pairs where p is within --near px of the truth, with the network frozen, and scored
+against p alone:
+
+- on `eval --shift-test`'s photographs at --shifts whole d, the median signed error: if the readout takes out the
+  error that repeats with d mod 4, the cost holds the sub-pixel position and the head is what loses it;
+- on --held-out held-out synthetic pairs (the network's own, as `eval` picks them), EPE, >1 px and >3 px.
+
+    python benchmarks/subpixel_readout.py --threads 2 --json subpixel_readout.json
+"""
+import argparse
+import json
+import time
+
+import torch
+import torch.nn.functional as F
+from shift_bias import by_phase
+from torch import nn
+
+from msdc_ext.arguments import NON_NEGATIVE_INT, POSITIVE_INT, positive_float
+from msdc_ext.data.datasets import held_out_seed, make_dataset
+from msdc_ext.data.synthetic import SyntheticConfig
+from msdc_ext.inference import BUNDLED_WEIGHTS, load_network, shift_test
+from msdc_ext.metrics import PooledMetrics, labelled_mask
+
+WINDOW = 2  # bins each side of the prediction's bin
+IMAGE_OFFSETS = (-1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5)  # px around p where image_features compares the views
+EVIDENCE = ("cost", "cost+images")
+SCALE = 4  # the cost's bins are 4 px apart; bin k is d = 4k + 1.5 on the head's align_corners=False grid
+
+
+def network_with_cost(model, left, right):
+    """(p [B, H, W], the cost [B, D/4, H/4, W/4] that the head made it from)."""
+    captured = []
+    regress = model._regress
+    model._regress = lambda cost: captured.append(cost) or regress(cost)
+    try:
+        with torch.no_grad():
+            pred = model(left, right)
+    finally:
+        del model._regress
+    return pred, captured[0]
+
+
+def cost_features(pred, cost):
+    """[B, H, W, 2 * WINDOW + 4] per pixel: the cost bins around p's bin, interpolated to the pixel and less their
+    smallest, then p's position within its bin, as it is and as one period's sine and cosine."""
+    full = F.interpolate(cost, size=pred.shape[-2:], mode="bilinear", align_corners=False)  # [B, D/4, H, W]
+    position = (pred - 1.5) / SCALE
+    centre = position.round().clamp(WINDOW, cost.shape[1] - 1 - WINDOW).long()
+    bins = centre[:, None] + torch.arange(-WINDOW, WINDOW + 1).view(1, -1, 1, 1)
+    window = full.gather(1, bins)
+    window = window - window.amin(1, keepdim=True)
+    phase = position - centre
+    angle = 2 * torch.pi * phase
+    return torch.cat([window, phase[:, None], angle.sin()[:, None], angle.cos()[:, None]], 1).permute(0, 2, 3, 1)
+
+
+def blurred(image, sigma=1.0):
+    """A separable Gaussian blur of [B, 3, H, W]: linear interpolation of the blurred image is then close to exact,
+    so that the warps below do not favour whole-pixel positions."""
+    radius = int(3 * sigma)
+    taps = torch.exp(-0.5 * (torch.arange(-radius, radius + 1, dtype=image.dtype) / sigma).square())
+    taps = (taps / taps.sum()).repeat(3, 1)
+    image = F.conv2d(F.pad(image, (radius, radius, 0, 0), mode="replicate"), taps.view(3, 1, 1, -1), groups=3)
+    return F.conv2d(F.pad(image, (0, 0, radius, radius), mode="replicate"), taps.view(3, 1, -1, 1), groups=3)
+
+
+def image_features(pred, left, right, window=5):
+    """[B, H, W, len(IMAGE_OFFSETS)] per pixel: the mean absolute difference over a window x window patch between the
+    (blurred) left view and the right view warped to it at p + offset, over its mean across the offsets."""
+    left, right = blurred(left), blurred(right)
+    batch, _, height, width = left.shape
+    x = torch.arange(width, dtype=pred.dtype).view(1, 1, -1).expand_as(pred)
+    y = torch.arange(height, dtype=pred.dtype).view(1, -1, 1).expand_as(pred)
+    costs = []
+    for offset in IMAGE_OFFSETS:
+        grid = torch.stack([2 * (x - pred - offset) / (width - 1) - 1, 2 * y / (height - 1) - 1], -1)
+        warped = F.grid_sample(right, grid, mode="bilinear", padding_mode="border", align_corners=True)
+        difference = (left - warped).abs().mean(1, keepdim=True)
+        costs.append(F.avg_pool2d(difference, window, stride=1, padding=window // 2, count_include_pad=False))
+    costs = torch.cat(costs, 1)
+    return (costs / (costs.mean(1, keepdim=True) + 1e-3)).permute(0, 2, 3, 1)
+
+
+def readout_features(pred, cost, left, right, evidence):
+    """The readout's inputs: cost_features, and with evidence "cost+images" image_features after them."""
+    features = cost_features(pred, cost)
+    return torch.cat([features, image_features(pred, left, right)], -1) if evidence == "cost+images" else features
+
+
+class Readout(nn.Module):
+    def __init__(self, features, hidden=64):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(features, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, 1))
+
+    def forward(self, pred, features):
+        return pred + torch.tanh(self.net(features)[..., 0])
+
+
+def training_samples(model, dataset, pairs, per_pair, near, max_disp, evidence, generator):
+    """(features [N, F], p [N], truth [N]) at up to `per_pair` random labelled pixels of each pair where |p - truth|
+    < near."""
+    features, preds, truths = [], [], []
+    for index in range(pairs):
+        left, right, gt, valid = dataset[index]
+        pred, cost = network_with_cost(model, left[None], right[None])
+        f = readout_features(pred, cost, left[None], right[None], evidence)[0].flatten(0, 1)
+        pred, gt, labelled = pred[0].flatten(), gt.flatten(), labelled_mask(gt, max_disp, valid).flatten()
+        keep = (labelled & ((pred - gt).abs() < near)).nonzero()[:, 0]
+        keep = keep[torch.randperm(keep.numel(), generator=generator)[:per_pair]]
+        features.append(f[keep])
+        preds.append(pred[keep])
+        truths.append(gt[keep])
+    return torch.cat(features), torch.cat(preds), torch.cat(truths)
+
+
+def mean_of_last_tenth(losses):
+    tail = losses[-max(1, len(losses) // 10):]
+    return sum(tail) / len(tail)
+
+
+def fit(readout, features, preds, truths, steps, batch, generator):
+    optimizer = torch.optim.Adam(readout.parameters(), lr=1e-3)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, steps)
+    losses = []
+    for _ in range(steps):
+        pick = torch.randint(preds.numel(), (batch,), generator=generator)
+        loss = (readout(preds[pick], features[pick]) - truths[pick]).abs().mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        schedule.step()
+        losses.append(loss.item())
+    return losses
+
+
+class WithReadout(nn.Module):
+    """The network with the readout after its head: what shift_test and the held-out scores run."""
+
+    def __init__(self, model, readout, evidence):
+        super().__init__()
+        self.model, self.readout, self.evidence, self.max_disp = model, readout, evidence, model.max_disp
+
+    def forward(self, left, right):
+        pred, cost = network_with_cost(self.model, left, right)
+        with torch.no_grad():
+            return self.readout(pred, readout_features(pred, cost, left, right, self.evidence))
+
+
+def held_out_scores(model, readout, evidence, dataset, pairs, max_disp, near):
+    """{network: PooledMetrics' figures and the signed error by gt mod 4 (shift_bias.by_phase) over the labelled
+    pixels where p is within `near` px of the truth} for p ("head") and the readout's correction of it, from one
+    forward a pair."""
+    networks = ("head", "head + readout")
+    pooled = {name: PooledMetrics(max_disp) for name in networks}
+    errors, truths = {name: [] for name in networks}, []
+    for index in range(pairs):
+        left, right, gt, valid = dataset[index]
+        pred, cost = network_with_cost(model, left[None], right[None])
+        with torch.no_grad():
+            corrected = readout(pred, readout_features(pred, cost, left[None], right[None], evidence))
+        near_pixels = labelled_mask(gt, max_disp, valid) & ((pred[0] - gt).abs() < near)
+        truths.append(gt[near_pixels])
+        for name, disparity in zip(networks, (pred[0], corrected[0])):
+            pooled[name].update(disparity, gt, valid)
+            errors[name].append((disparity - gt)[near_pixels])
+    return {name: {**pooled[name].compute(), "by_phase": by_phase(torch.cat(errors[name]), torch.cat(truths))}
+            for name in networks}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", default=BUNDLED_WEIGHTS["paper"])
+    parser.add_argument("--pairs", type=POSITIVE_INT, default=48, help="synthetic training pairs to fit on")
+    parser.add_argument("--pair-seed", type=int, default=None,
+                        help="the training pairs' seed (default: the last the network trained on)")
+    parser.add_argument("--crop", type=POSITIVE_INT, nargs=2, default=[256, 512], metavar=("H", "W"))
+    parser.add_argument("--per-pair", type=POSITIVE_INT, default=20000, help="pixels taken from each pair")
+    parser.add_argument("--near", type=positive_float, default=2.0,
+                        help="px: fit only where p is this close to the truth")
+    parser.add_argument("--steps", type=POSITIVE_INT, default=3000)
+    parser.add_argument("--batch", type=POSITIVE_INT, default=4096)
+    parser.add_argument("--shifts", type=float, nargs="+", default=list(range(16, 28)))
+    parser.add_argument("--held-out", type=NON_NEGATIVE_INT, default=16,
+                        help="held-out synthetic pairs to score (768x384)")
+    parser.add_argument("--evidence", default="cost", choices=EVIDENCE,
+                        help="the readout's inputs: the cost around p, or also the views compared around p")
+    parser.add_argument("--threads", type=POSITIVE_INT, default=None)
+    parser.add_argument("--json")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    generator = torch.Generator().manual_seed(0)
+    model, config, seeds = load_network(args.checkpoint, "cpu")
+    max_disp = config["max_disp"]
+    pair_seed = seeds[-1] if args.pair_seed is None else args.pair_seed
+    held_seed = held_out_seed(seeds)
+    if pair_seed == held_seed + 1:
+        parser.error(f"--pair-seed {pair_seed}: those are the held-out pairs that the readout is scored on")
+    start = time.perf_counter()
+    train_pairs = make_dataset("synthetic", split="train", seed=pair_seed, size=args.pairs,
+                               synthetic=SyntheticConfig(height=args.crop[0], width=args.crop[1], max_disp=max_disp))
+    samples = training_samples(model, train_pairs, args.pairs, args.per_pair, args.near, max_disp, args.evidence,
+                               generator)
+    print(f"{samples[1].numel():,} pixels of {args.pairs} pairs (seed {pair_seed}) in "
+          f"{time.perf_counter() - start:.0f} s", flush=True)
+    readout = Readout(samples[0].shape[1])
+    losses = fit(readout, *samples, args.steps, args.batch, generator)
+    before = (samples[1] - samples[2]).abs().mean().item()
+    print(f"fitted: L1 on those pixels {before:.4f} px with p alone, {mean_of_last_tenth(losses):.4f} with the "
+          f"readout (the last 10 % of {args.steps} steps)", flush=True)
+    readout.eval()
+    networks = {"head": model, "head + readout": WithReadout(model, readout, args.evidence)}
+    results = []
+    for name, network in networks.items():
+        rows = shift_test(network, "cpu", disparities=args.shifts)
+        results.append({"part": "shift_test", "network": name, "d": [r["d"] for r in rows],
+                        "median": [r["median"] for r in rows], "bad_1": [r["bad_1"] for r in rows]})
+        print(f"{name}: shift test median " + " ".join(f"{r['d']:g}:{r['median']:+.3f}" for r in rows), flush=True)
+    if args.held_out > 0:
+        held_out = make_dataset("synthetic", split="val", seed=held_seed, size=args.held_out,
+                                synthetic=SyntheticConfig(height=384, width=768, max_disp=max_disp))
+        for name, metrics in held_out_scores(model, readout, args.evidence, held_out, args.held_out, max_disp,
+                                                args.near).items():
+            results.append({"part": "held_out", "network": name, "seed": held_seed, "pairs": args.held_out,
+                            **{k: metrics[k] for k in ("epe", "bad_1", "bad_2", "bad_3", "by_phase")}})
+            print(f"{name}: held-out EPE {metrics['epe']:.3f} px, >1 px {metrics['bad_1']:.2f} %, >3 px "
+                  f"{metrics['bad_3']:.2f} %; median error by gt mod 4 within {args.near:g} px of it: "
+                  + " ".join(f"{c:g}:{m:+.3f}" for c, m in zip(metrics["by_phase"]["centre"],
+                                                               metrics["by_phase"]["median"])), flush=True)
+    if args.json:
+        env = {"torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "checkpoint": args.checkpoint,
+               "evidence": args.evidence, "near": args.near, "pairs": args.pairs, "pair_seed": pair_seed,
+               "pixels": samples[1].numel(), "steps": args.steps,
+               "fit_l1_before": before, "fit_l1_after": mean_of_last_tenth(losses)}
+        with open(args.json, "w") as f:
+            json.dump({"env": env, "results": results}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
