@@ -402,8 +402,9 @@ def subpixel_readout_detail(src):
                      f"{max(phases) - min(phases):.3f}",
                      *((f"{h['epe']:.3f}", f"{h['bad_1']:.2f} %", f"{h['bad_3']:.2f} %") if h else (NONE,) * 3)])
     pairs = next(iter(held_out.values()))["pairs"] if held_out else 0
-    return [f"Readout on {env['evidence']}, fitted on {env['pixels']:,} pixels of {env['pairs']} training pairs (seed "
-            f"{env['pair_seed']}) where p is within {env['near']:g} px of the truth: L1 there "
+    evidence = {"cost": "the cost around p", "cost+images": "the cost and the views compared around p"}
+    return [f"A readout on {evidence[env['evidence']]}, fitted on {env['pixels']:,} pixels of {env['pairs']} "
+            f"training pairs (seed {env['pair_seed']}) where p is within {env['near']:g} px of the truth: L1 there "
             f"{env['fit_l1_before']:.3f} px with p alone, {env['fit_l1_after']:.3f} px with the readout. Shift-test "
             f"medians (px) by d, their means by d mod 4 and the spread of those, then {pairs} held-out pairs (all "
             "pixels):", "",

@@ -27,6 +27,7 @@ disparity head alone on synthetic costs.
 """
 import argparse
 import json
+import os
 import statistics
 import time
 
@@ -165,7 +166,8 @@ def main():
         print("held-out synthetic pairs, median by gt mod 4: " +
               " ".join(f"{c:g}:{m:+.3f}" for c, m in zip(row["centre"], row["median"])), flush=True)
     if args.json:
-        env = {"torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "checkpoint": args.checkpoint}
+        env = {"torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
+               "checkpoint": os.path.relpath(args.checkpoint)}
         if "texture" in args.parts:
             env["size"] = args.size  # the noise images'
         with open(args.json, "w") as f:

@@ -14,6 +14,7 @@ against p alone:
 """
 import argparse
 import json
+import os
 import time
 
 import torch
@@ -236,7 +237,8 @@ def main():
                   + " ".join(f"{c:g}:{m:+.3f}" for c, m in zip(metrics["by_phase"]["centre"],
                                                                metrics["by_phase"]["median"])), flush=True)
     if args.json:
-        env = {"torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "checkpoint": args.checkpoint,
+        env = {"torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
+               "checkpoint": os.path.relpath(args.checkpoint),
                "evidence": args.evidence, "near": args.near, "pairs": args.pairs, "pair_seed": pair_seed,
                "pixels": samples[1].numel(), "steps": args.steps,
                "fit_l1_before": before, "fit_l1_after": mean_of_last_tenth(losses)}
