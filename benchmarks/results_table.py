@@ -337,7 +337,7 @@ def shift_test_detail(src):
 
 def shift_bias_detail(src):
     parts = {part: [r for r in src["results"] if r["part"] == part]
-             for part in ("texture", "head", "sampling", "phase", "synthetic")}
+             for part in ("texture", "head", "sampling", "synthetic")}
     blocks = []  # one per part that the file holds, in this order
     if parts["texture"]:
         textures = parts["texture"]
@@ -363,17 +363,6 @@ def shift_bias_detail(src):
         blocks.append([f"The generator's point samples against a 4x4 box filter over each pixel, RMS difference over "
                        f"the texture's contrast, median over the backgrounds of {r['scenes']} scenes: "
                        f"{median['left']:.4f} in the left view, {median['right']:.4f} in the right view."])
-    if parts["phase"]:
-        phases = parts["phase"]
-        shifts, names = phases[0]["d"], list(phases[0]["median_per_image"])
-        blocks.append(["Median signed error (px) of the network on the shift test's photographs shifted by d px, "
-                       "with both views moved by s px against the network's 4-px grid (the left view at phase s, "
-                       "the right at s + d), pooled and per photograph:", "",
-                       *table(["s px", *(f"d {d:g}" for d in shifts),
-                               *(f"{name}, d {d:g}" for name in names for d in shifts)],
-                              [[f"{r['offset']}", *(f"{m:+.3f}" for m in r["median"]),
-                                *(f"{m:+.3f}" for name in names for m in r["median_per_image"][name])]
-                               for r in phases])])
     for r in parts["synthetic"]:
         blocks.append([f"Signed error (px) of the network on {r['pairs']} of its held-out synthetic pairs (seed "
                        f"{r['seed']}'s), over the labelled pixels within {r['near']:g} px of the truth, by gt mod 4 "
@@ -397,12 +386,14 @@ def subpixel_readout_detail(src):
     rows = []
     for name, r in shifts.items():
         phases = [statistics.mean(m for x, m in zip(d, r["median"]) if x % 4 == phase) for phase in range(4)]
-        h = held_out.get(name)
+        scores = held_out.get(name)
         rows.append([name, *(f"{m:+.3f}" for m in r["median"]), *(f"{m:+.3f}" for m in phases),
                      f"{max(phases) - min(phases):.3f}",
-                     *((f"{h['epe']:.3f}", f"{h['bad_1']:.2f} %", f"{h['bad_3']:.2f} %") if h else (NONE,) * 3)])
+                     *((f"{scores['epe']:.3f}", f"{scores['bad_1']:.2f} %", f"{scores['bad_3']:.2f} %") if scores
+                       else (NONE,) * 3)])
     pairs = next(iter(held_out.values()))["pairs"] if held_out else 0
-    evidence = {"cost": "the cost around p", "cost+images": "the cost and the views compared around p"}
+    evidence = {"phase": "p's place in its bin alone", "cost": "the cost around p",
+                "cost+images": "the cost and the views compared around p"}
     return [f"A readout on {evidence[env['evidence']]}, fitted on {env['pixels']:,} pixels of {env['pairs']} "
             f"training pairs (seed {env['pair_seed']}) where p is within {env['near']:g} px of the truth: L1 there "
             f"{env['fit_l1_before']:.3f} px with p alone, {env['fit_l1_after']:.3f} px with the readout. Shift-test "
@@ -410,9 +401,9 @@ def subpixel_readout_detail(src):
             "pixels):", "",
             *table(["network", *(f"d {x:g}" for x in d), *(f"mod 4 = {m}" for m in range(4)), "spread", "EPE px",
                     ">1 px", ">3 px"], rows),
-            *(line for name, h in held_out.items() for line in
+            *(line for name, scores in held_out.items() for line in
               ["", f"{name}: signed error on the held-out pairs' pixels where p is within {env['near']:g} px of the "
-               "truth, by gt mod 4:", "", *phase_table(h["by_phase"])])]
+               "truth, by gt mod 4:", "", *phase_table(scores["by_phase"])])]
 
 
 def ablation_detail(src):

@@ -13,17 +13,13 @@ disparity head alone on synthetic costs.
    continuous texture). For the background layer of --scenes scenes, the RMS difference between that and the
    mean of 4x4 samples over the pixel (a box filter, as a sensor integrates), over the texture's contrast, in the
    left view and in the right view: aliasing if large, and one view blurred more than the other if they differ.
-4. The grid's phase: `eval --shift-test` on its photographs at --phase-shifts whole d, with both views moved
-   together by s = --phase-offsets px against the network's stride-4 grid. An error set by d mod 4 alone, the
-   same for every s, lies in the cost along D and the head; one that changes with s comes from the features'
-   strided sampling of the image (which sees the left view at phase s and the right at s + d).
-5. The training textures: the network on --held-out of its own held-out synthetic pairs (as `eval` picks them),
+4. The training textures: the network on --held-out of its own held-out synthetic pairs (as `eval` picks them),
    the signed error pred - gt over the labelled pixels within --near px of the truth, by gt mod 4 in half-pixel
    bins centred on 0, 0.5, ..., 3.5. A pattern there as on the photographs is the head's on any texture; none there
    means the network reads the sub-pixel position right on the textures it trained on.
 
     python benchmarks/shift_bias.py --json shift_bias.json        # the shipped paper weights, on the CPU
-    python benchmarks/shift_bias.py --parts phase --json phase.json
+    python benchmarks/shift_bias.py --parts synthetic --json synthetic.json
 """
 import argparse
 import json
@@ -35,13 +31,13 @@ import torch
 
 import msdc_ext
 from msdc_ext.arguments import POSITIVE_INT, positive_float
-from msdc_ext.data.datasets import band_limited_noise, held_out_seed, make_dataset, shift_test_photographs
+from msdc_ext.data.datasets import band_limited_noise, held_out_seed, make_dataset
 from msdc_ext.data.synthetic import SyntheticConfig, _make_layers
 from msdc_ext.inference import BUNDLED_WEIGHTS, load_network, predict_disparity, shift_test
 from msdc_ext.metrics import labelled_mask
 
 DISPARITIES = (2, 3, 4, 5, 6, 7, 8, 9, 20, 21, 22, 23, 48.5, 90)
-PARTS = ("head", "sampling", "texture", "phase", "synthetic")
+PARTS = ("head", "sampling", "texture", "synthetic")
 HEAD_DISPARITIES = tuple(1.5 + 0.25 * i for i in range(31))  # 1.5 to 9 px: the range's start and two periods
 
 
@@ -69,12 +65,6 @@ def point_against_box(seed, height=64, width=256, supersampling=4):
     return layer.tex_scale, *ratios
 
 
-def offset_photographs(offset, height=384, width=640, widest=4):
-    """shift_test_photographs' crops moved right by `offset` px (0 <= offset < widest), from one wider crop."""
-    wide = shift_test_photographs(height, width + widest - 1)
-    return {name: image[:, :, offset:offset + width] for name, image in wide.items()}
-
-
 def by_phase(errors, gt, bins=8):
     """{"centre", "median", "mean", "pixels"} of the signed `errors` by gt mod 4 (the cost's bins are 4 px apart) in
     `bins` bins centred on 0, 4 / bins, ...."""
@@ -84,17 +74,27 @@ def by_phase(errors, gt, bins=8):
             "mean": [r.mean().item() for r in rows], "pixels": [r.numel() for r in rows]}
 
 
-def held_out_by_phase(model, max_disp, trained_seeds, pairs, near):
-    """by_phase of `model`'s signed error on `pairs` held-out synthetic pairs (768x384, as `eval` picks them) over
-    their labelled pixels within `near` px of the truth, and the pairs' seed."""
+def held_out_pairs(trained_seeds, pairs, max_disp):
+    """(seed, dataset): the first `pairs` of the held-out synthetic pairs that `eval` scores a network trained on the
+    pairs of `trained_seeds` on, at eval's 768x384."""
     seed = held_out_seed(trained_seeds)
-    dataset = make_dataset("synthetic", split="val", seed=seed, size=pairs,
-                           synthetic=SyntheticConfig(height=384, width=768, max_disp=max_disp))
+    return seed, make_dataset("synthetic", split="val", seed=seed, size=pairs,
+                              synthetic=SyntheticConfig(height=384, width=768, max_disp=max_disp))
+
+
+def near_pixels(pred, gt, valid, max_disp, near):
+    """The labelled pixels (metrics.labelled_mask) where `pred` is within `near` px of the truth."""
+    return labelled_mask(gt, max_disp, valid) & ((pred - gt).abs() < near)
+
+
+def held_out_by_phase(model, max_disp, trained_seeds, pairs, near):
+    """by_phase of `model`'s signed error on `pairs` held-out_pairs over their near_pixels, and the pairs' seed."""
+    seed, dataset = held_out_pairs(trained_seeds, pairs, max_disp)
     errors, truths = [], []
     for index in range(pairs):
         left, right, gt, valid = dataset[index]
-        error = predict_disparity(model, left[None], right[None])[0] - gt
-        keep = labelled_mask(gt, max_disp, valid) & (error.abs() < near)
+        pred = predict_disparity(model, left[None], right[None])[0]
+        error, keep = pred - gt, near_pixels(pred, gt, valid, max_disp, near)
         errors.append(error[keep])
         truths.append(gt[keep])
     return {"seed": seed, **by_phase(torch.cat(errors), torch.cat(truths))}
@@ -110,13 +110,9 @@ def main():
     parser.add_argument("--images", type=POSITIVE_INT, default=3,
                         help="noise images (seeds) per frequency: the median pools them, the range spans theirs")
     parser.add_argument("--scenes", type=POSITIVE_INT, default=40, help="scenes whose sampling part 3 measures")
-    parser.add_argument("--phase-shifts", type=float, nargs="+", default=[20, 21, 22, 23],
-                        help="whole shifts d of part 4")
-    parser.add_argument("--phase-offsets", type=int, nargs="+", default=[0, 1, 2, 3], choices=range(4),
-                        help="px by which part 4 moves both views against the 4-px grid")
-    parser.add_argument("--held-out", type=POSITIVE_INT, default=16, help="held-out synthetic pairs of part 5")
+    parser.add_argument("--held-out", type=POSITIVE_INT, default=16, help="held-out synthetic pairs of part 4")
     parser.add_argument("--near", type=positive_float, default=2.0,
-                        help="px: part 5 keeps the pixels this close to the truth")
+                        help="px: part 4 keeps the pixels this close to the truth")
     parser.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS, help="which parts to run")
     parser.add_argument("--threads", type=POSITIVE_INT, default=None)
     parser.add_argument("--json")
@@ -141,7 +137,7 @@ def main():
         print(f"point against 4x4 box samples, RMS over contrast, median of {args.scenes} backgrounds: left "
               f"{statistics.median(r[1] for r in sampling):.4f}, right "
               f"{statistics.median(r[2] for r in sampling):.4f}", flush=True)
-    if {"texture", "phase", "synthetic"} & set(args.parts):
+    if {"texture", "synthetic"} & set(args.parts):
         model, config, trained_seeds = load_network(args.checkpoint, "cpu")
     for frequency in args.frequencies if "texture" in args.parts else ():
         images = {f"seed {seed}": band_limited_noise(frequency, *args.size, seed=seed) for seed in range(args.images)}
@@ -151,14 +147,6 @@ def main():
                         "median": [r["median"] for r in rows], "bad_1": [r["bad_1"] for r in rows],
                         "median_per_image": per_image})
         print(f"noise at {frequency:g} cycles/px: median " + " ".join(f"{r['d']:g}:{r['median']:+.3f}" for r in rows),
-              flush=True)
-    for offset in args.phase_offsets if "phase" in args.parts else ():
-        rows = shift_test(model, "cpu", disparities=args.phase_shifts, images=offset_photographs(offset))
-        results.append({"part": "phase", "offset": offset, "d": [r["d"] for r in rows],
-                        "median": [r["median"] for r in rows], "bad_1": [r["bad_1"] for r in rows],
-                        "median_per_image": {name: [r["photographs"][name]["median"] for r in rows]
-                                             for name in rows[0]["photographs"]}})
-        print(f"photographs moved by {offset} px: median " + " ".join(f"{r['d']:g}:{r['median']:+.3f}" for r in rows),
               flush=True)
     if "synthetic" in args.parts:
         row = held_out_by_phase(model, config["max_disp"], trained_seeds, args.held_out, args.near)

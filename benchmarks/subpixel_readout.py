@@ -19,18 +19,18 @@ import time
 
 import torch
 import torch.nn.functional as F
-from shift_bias import by_phase
+from shift_bias import by_phase, held_out_pairs, near_pixels
 from torch import nn
 
-from msdc_ext.arguments import NON_NEGATIVE_INT, POSITIVE_INT, positive_float
+from msdc_ext.arguments import MULTIPLE_OF_32, NON_NEGATIVE_INT, POSITIVE_INT, positive_float
 from msdc_ext.data.datasets import held_out_seed, make_dataset
 from msdc_ext.data.synthetic import SyntheticConfig
 from msdc_ext.inference import BUNDLED_WEIGHTS, load_network, shift_test
-from msdc_ext.metrics import PooledMetrics, labelled_mask
+from msdc_ext.metrics import PooledMetrics
 
 WINDOW = 2  # bins each side of the prediction's bin
 IMAGE_OFFSETS = (-1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5)  # px around p where image_features compares the views
-EVIDENCE = ("cost", "cost+images")
+EVIDENCE = ("phase", "cost", "cost+images")
 SCALE = 4  # the cost's bins are 4 px apart; bin k is d = 4k + 1.5 on the head's align_corners=False grid
 
 
@@ -38,7 +38,12 @@ def network_with_cost(model, left, right):
     """(p [B, H, W], the cost [B, D/4, H/4, W/4] that the head made it from)."""
     captured = []
     regress = model._regress
-    model._regress = lambda cost: captured.append(cost) or regress(cost)
+
+    def capture_then_regress(cost):
+        captured.append(cost)
+        return regress(cost)
+
+    model._regress = capture_then_regress
     try:
         with torch.no_grad():
             pred = model(left, right)
@@ -89,12 +94,19 @@ def image_features(pred, left, right, window=5):
 
 
 def readout_features(pred, cost, left, right, evidence):
-    """The readout's inputs: cost_features, and with evidence "cost+images" image_features after them."""
+    """The readout's inputs for `evidence`: "phase" p's place in its bin alone (a correction by phase, the control
+    for the others), "cost" cost_features, "cost+images" cost_features then image_features."""
     features = cost_features(pred, cost)
-    return torch.cat([features, image_features(pred, left, right)], -1) if evidence == "cost+images" else features
+    if evidence == "phase":
+        return features[..., 2 * WINDOW + 1:]
+    if evidence == "cost+images":
+        return torch.cat([features, image_features(pred, left, right)], -1)
+    return features
 
 
 class Readout(nn.Module):
+    """p plus a correction of at most 1 px from readout_features, by a two-hidden-layer MLP."""
+
     def __init__(self, features, hidden=64):
         super().__init__()
         self.net = nn.Sequential(nn.Linear(features, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
@@ -111,11 +123,11 @@ def training_samples(model, dataset, pairs, per_pair, near, max_disp, evidence, 
     for index in range(pairs):
         left, right, gt, valid = dataset[index]
         pred, cost = network_with_cost(model, left[None], right[None])
-        f = readout_features(pred, cost, left[None], right[None], evidence)[0].flatten(0, 1)
-        pred, gt, labelled = pred[0].flatten(), gt.flatten(), labelled_mask(gt, max_disp, valid).flatten()
-        keep = (labelled & ((pred - gt).abs() < near)).nonzero()[:, 0]
+        pixel_features = readout_features(pred, cost, left[None], right[None], evidence)[0].flatten(0, 1)
+        keep = near_pixels(pred[0], gt, valid, max_disp, near).flatten().nonzero()[:, 0]
+        pred, gt = pred[0].flatten(), gt.flatten()
         keep = keep[torch.randperm(keep.numel(), generator=generator)[:per_pair]]
-        features.append(f[keep])
+        features.append(pixel_features[keep])
         preds.append(pred[keep])
         truths.append(gt[keep])
     return torch.cat(features), torch.cat(preds), torch.cat(truths)
@@ -127,6 +139,7 @@ def mean_of_last_tenth(losses):
 
 
 def fit(readout, features, preds, truths, steps, batch, generator):
+    """L1 on `batch` random samples a step, Adam under a cosine decay; returns the losses."""
     optimizer = torch.optim.Adam(readout.parameters(), lr=1e-3)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, steps)
     losses = []
@@ -166,11 +179,11 @@ def held_out_scores(model, readout, evidence, dataset, pairs, max_disp, near):
         pred, cost = network_with_cost(model, left[None], right[None])
         with torch.no_grad():
             corrected = readout(pred, readout_features(pred, cost, left[None], right[None], evidence))
-        near_pixels = labelled_mask(gt, max_disp, valid) & ((pred[0] - gt).abs() < near)
-        truths.append(gt[near_pixels])
+        kept = near_pixels(pred[0], gt, valid, max_disp, near)
+        truths.append(gt[kept])
         for name, disparity in zip(networks, (pred[0], corrected[0])):
             pooled[name].update(disparity, gt, valid)
-            errors[name].append((disparity - gt)[near_pixels])
+            errors[name].append((disparity - gt)[kept])
     return {name: {**pooled[name].compute(), "by_phase": by_phase(torch.cat(errors[name]), torch.cat(truths))}
             for name in networks}
 
@@ -181,20 +194,24 @@ def main():
     parser.add_argument("--pairs", type=POSITIVE_INT, default=48, help="synthetic training pairs to fit on")
     parser.add_argument("--pair-seed", type=int, default=None,
                         help="the training pairs' seed (default: the last the network trained on)")
-    parser.add_argument("--crop", type=POSITIVE_INT, nargs=2, default=[256, 512], metavar=("H", "W"))
+    parser.add_argument("--crop", type=MULTIPLE_OF_32, nargs=2, default=[256, 512], metavar=("H", "W"))
     parser.add_argument("--per-pair", type=POSITIVE_INT, default=20000, help="pixels taken from each pair")
     parser.add_argument("--near", type=positive_float, default=2.0,
                         help="px: fit only where p is this close to the truth")
     parser.add_argument("--steps", type=POSITIVE_INT, default=3000)
     parser.add_argument("--batch", type=POSITIVE_INT, default=4096)
-    parser.add_argument("--shifts", type=float, nargs="+", default=list(range(16, 28)))
+    parser.add_argument("--shifts", type=NON_NEGATIVE_INT, nargs="+", default=list(range(16, 28)),
+                        help="whole shifts of the shift test, at least one of each residue mod 4")
     parser.add_argument("--held-out", type=NON_NEGATIVE_INT, default=16,
                         help="held-out synthetic pairs to score (768x384)")
     parser.add_argument("--evidence", default="cost", choices=EVIDENCE,
-                        help="the readout's inputs: the cost around p, or also the views compared around p")
+                        help="the readout's inputs: p's place in its bin alone (the control), also the cost around "
+                        "p, or also the views compared around p")
     parser.add_argument("--threads", type=POSITIVE_INT, default=None)
     parser.add_argument("--json")
     args = parser.parse_args()
+    if {d % SCALE for d in args.shifts} != set(range(SCALE)):
+        parser.error(f"--shifts: give at least one shift of each residue mod {SCALE}, got {args.shifts}")
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -226,8 +243,7 @@ def main():
                         "median": [r["median"] for r in rows], "bad_1": [r["bad_1"] for r in rows]})
         print(f"{name}: shift test median " + " ".join(f"{r['d']:g}:{r['median']:+.3f}" for r in rows), flush=True)
     if args.held_out > 0:
-        held_out = make_dataset("synthetic", split="val", seed=held_seed, size=args.held_out,
-                                synthetic=SyntheticConfig(height=384, width=768, max_disp=max_disp))
+        _, held_out = held_out_pairs(seeds, args.held_out, max_disp)
         for name, metrics in held_out_scores(model, readout, args.evidence, held_out, args.held_out, max_disp,
                                                 args.near).items():
             results.append({"part": "held_out", "network": name, "seed": held_seed, "pairs": args.held_out,
