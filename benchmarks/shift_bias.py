@@ -1,5 +1,5 @@
-"""Where a network's sub-pixel bias comes from: the shift test on textures of one spatial frequency, and the
-disparity head alone on synthetic costs.
+"""Where a network's sub-pixel bias comes from: the shift test on textures of one spatial frequency, the disparity
+head alone on synthetic costs, the generator's sampling, and the error on the network's own held-out pairs.
 
 1. Texture frequency: `eval --shift-test`'s measurement (median of pred - d over the interior of a pure
    horizontal shift) on --images band-limited noise images (data.datasets.band_limited_noise) at each of

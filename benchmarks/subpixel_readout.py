@@ -1,16 +1,18 @@
 """Does the network's 1/4-resolution cost hold the sub-pixel position that its head loses?
 
-The head (upsample_soft_argmin) turns the cost into a disparity p. A small readout sees, at each pixel, the five cost
-bins around p's bin (the cost interpolated to the pixel as the head interpolates it, less its smallest value) and
-p's position within its bin, and adds a correction of at most 1 px to p. It is fitted (L1, Adam) on pixels of the
-project's synthetic training pairs where p is within --near px of the truth, with the network frozen, and scored
-against p alone:
+The head (upsample_soft_argmin) turns the cost into a disparity p. A small readout sees, at each pixel, p's position
+within its bin and, by --evidence, the five cost bins around it (the cost interpolated to the pixel as the head
+interpolates it, less its smallest value) and the two views compared around p, and adds a correction of at most 1 px
+to p. It is fitted (L1, Adam) on pixels of the project's synthetic training pairs where p is within --near px of the
+truth, with the network frozen, and scored against p alone:
 
-- on `eval --shift-test`'s photographs at --shifts whole d, the median signed error: if the readout takes out the
-  error that repeats with d mod 4, the cost holds the sub-pixel position and the head is what loses it;
-- on --held-out held-out synthetic pairs (the network's own, as `eval` picks them), EPE, >1 px and >3 px.
+- on `eval --shift-test`'s photographs at --shifts whole d, the median signed error: what a readout takes out of
+  the error that repeats with d mod 4 beyond the phase-only control (--evidence phase) is what the cost (or the
+  views) held and the head lost;
+- on --held-out held-out synthetic pairs (the network's own, as `eval` picks them), EPE, >1 px and >3 px, and the
+  signed error by gt mod 4 near the truth.
 
-    python benchmarks/subpixel_readout.py --threads 2 --json subpixel_readout.json
+    python benchmarks/subpixel_readout.py --threads 2 --json readout.json     # and --evidence phase, cost+images
 """
 import argparse
 import json
