@@ -75,8 +75,8 @@ def by_phase(errors, gt, bins=8):
 
 
 def held_out_pairs(trained_seeds, pairs, max_disp):
-    """(seed, dataset): the first `pairs` of the held-out synthetic pairs that `eval` scores a network trained on the
-    pairs of `trained_seeds` on, at eval's 768x384."""
+    """(seed, dataset): the first `pairs` held-out synthetic pairs, at eval's 768x384, that `eval` picks for a
+    network trained on the pairs of `trained_seeds`."""
     seed = held_out_seed(trained_seeds)
     return seed, make_dataset("synthetic", split="val", seed=seed, size=pairs,
                               synthetic=SyntheticConfig(height=384, width=768, max_disp=max_disp))
@@ -88,7 +88,8 @@ def near_pixels(pred, gt, valid, max_disp, near):
 
 
 def held_out_by_phase(model, max_disp, trained_seeds, pairs, near):
-    """by_phase of `model`'s signed error on `pairs` held-out_pairs over their near_pixels, and the pairs' seed."""
+    """by_phase of `model`'s signed error on the first `pairs` held-out pairs (held_out_pairs), over the pixels of
+    near_pixels, and the pairs' seed."""
     seed, dataset = held_out_pairs(trained_seeds, pairs, max_disp)
     errors, truths = [], []
     for index in range(pairs):

@@ -54,18 +54,28 @@ def network_with_cost(model, left, right):
     return pred, captured[0]
 
 
+def centre_bin(pred, bins):
+    """(p's bin, p's place against it in bins) per pixel. The bin is kept WINDOW bins inside the cost, so the place
+    lies within +-0.5 except for p under 7.5 px or past the last WINDOW bins' centres (183.5 px of 192)."""
+    position = (pred - 1.5) / SCALE
+    centre = position.round().clamp(WINDOW, bins - 1 - WINDOW).long()
+    return centre, position - centre
+
+
+def phase_features(phase):
+    """[B, H, W, 3]: p's place in its bin, as it is and as one period's sine and cosine."""
+    angle = 2 * torch.pi * phase
+    return torch.stack([phase, angle.sin(), angle.cos()], -1)
+
+
 def cost_features(pred, cost):
     """[B, H, W, 2 * WINDOW + 4] per pixel: the cost bins around p's bin, interpolated to the pixel and less their
-    smallest, then p's position within its bin, as it is and as one period's sine and cosine."""
+    smallest, then phase_features."""
     full = F.interpolate(cost, size=pred.shape[-2:], mode="bilinear", align_corners=False)  # [B, D/4, H, W]
-    position = (pred - 1.5) / SCALE
-    centre = position.round().clamp(WINDOW, cost.shape[1] - 1 - WINDOW).long()
-    bins = centre[:, None] + torch.arange(-WINDOW, WINDOW + 1).view(1, -1, 1, 1)
-    window = full.gather(1, bins)
+    centre, phase = centre_bin(pred, cost.shape[1])
+    window = full.gather(1, centre[:, None] + torch.arange(-WINDOW, WINDOW + 1).view(1, -1, 1, 1))
     window = window - window.amin(1, keepdim=True)
-    phase = position - centre
-    angle = 2 * torch.pi * phase
-    return torch.cat([window, phase[:, None], angle.sin()[:, None], angle.cos()[:, None]], 1).permute(0, 2, 3, 1)
+    return torch.cat([window.permute(0, 2, 3, 1), phase_features(phase)], -1)
 
 
 def blurred(image, sigma=1.0):
@@ -98,12 +108,13 @@ def image_features(pred, left, right, window=5):
 def readout_features(pred, cost, left, right, evidence):
     """The readout's inputs for `evidence`: "phase" p's place in its bin alone (a correction by phase, the control
     for the others), "cost" cost_features, "cost+images" cost_features then image_features."""
-    features = cost_features(pred, cost)
     if evidence == "phase":
-        return features[..., 2 * WINDOW + 1:]
+        return phase_features(centre_bin(pred, cost.shape[1])[1])
+    if evidence == "cost":
+        return cost_features(pred, cost)
     if evidence == "cost+images":
-        return torch.cat([features, image_features(pred, left, right)], -1)
-    return features
+        return torch.cat([cost_features(pred, cost), image_features(pred, left, right)], -1)
+    raise ValueError(f"evidence must be one of {', '.join(EVIDENCE)}, got {evidence!r}")
 
 
 class Readout(nn.Module):
@@ -212,8 +223,9 @@ def main():
     parser.add_argument("--threads", type=POSITIVE_INT, default=None)
     parser.add_argument("--json")
     args = parser.parse_args()
-    if {d % SCALE for d in args.shifts} != set(range(SCALE)):
-        parser.error(f"--shifts: give at least one shift of each residue mod {SCALE}, got {args.shifts}")
+    missing = sorted(set(range(SCALE)) - {d % SCALE for d in args.shifts})
+    if missing:
+        parser.error(f"--shifts: give at least one shift of each residue mod {SCALE}; none is {missing} mod {SCALE}")
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
