@@ -245,8 +245,8 @@ def main():
           f"{time.perf_counter() - start:.0f} s", flush=True)
     readout = Readout(samples[0].shape[1])
     losses = fit(readout, *samples, args.steps, args.batch, generator)
-    before = (samples[1] - samples[2]).abs().mean().item()
-    print(f"fitted: L1 on those pixels {before:.4f} px with p alone, {mean_of_last_tenth(losses):.4f} with the "
+    before, after = (samples[1] - samples[2]).abs().mean().item(), mean_of_last_tenth(losses)
+    print(f"fitted: L1 on those pixels {before:.4f} px with p alone, {after:.4f} with the "
           f"readout (the last 10 % of {args.steps} steps)", flush=True)
     readout.eval()
     networks = {"head": model, "head + readout": WithReadout(model, readout, args.evidence)}
@@ -271,7 +271,7 @@ def main():
                "checkpoint": os.path.relpath(args.checkpoint),
                "evidence": args.evidence, "near": args.near, "pairs": args.pairs, "pair_seed": pair_seed,
                "pixels": samples[1].numel(), "steps": args.steps,
-               "fit_l1_before": before, "fit_l1_after": mean_of_last_tenth(losses)}
+               "fit_l1_before": before, "fit_l1_after": after}
         with open(args.json, "w") as f:
             json.dump({"env": env, "results": results}, f, indent=1)
 
