@@ -3,17 +3,19 @@
 // The volume's left half is left[c, y, x'] at every disparity d' (masked where x' < d'), and its right half
 // is right[c, y, x' - d']. So each 3x3x3 tap (kd, ky, kx) of the conv reads the same 2-D plane at every
 // d', shifted by d' in the right half. Summing over c and ky first gives, per (kd, kx), a 3x1 conv of each
-// view (one grouped conv of both), the "taps" [B, 2, 9F, H_out, W], which cost a factor D fewer operations than
-// the conv3d. The output is then a gather of 18 tap planes per element (9 left, 9 right shifted by d'), with the
-// volume's zero padding in d and x and its mask applied exactly:
+// view, the "taps" [B, 2, 9F, H_out, W], which cost a factor D fewer operations than the conv3d: per view one
+// batched matrix product of the weight [9F, 3C] and the view's rows s*yo + ky - 1 [3C, H_out * W], which writes
+// the taps in the layout the gathers read. The output is then a gather of 18 tap planes per element (9 left, 9 right
+// shifted by d'), with the volume's zero padding in d and x and its mask applied exactly:
 //   out[b, f, do, yo, xo] = sum over kd, kx with d' = s*do + kd - 1 in [0, D) and x' = s*xo + kx - 1 in [0, W) of
 //       taps_left[b, kd, kx, f, yo, x']        where x' >= d' (or everywhere if !mask_left)
 //     + taps_right[b, kd, kx, f, yo, x' - d']  where x' >= d'.
 // The backward gathers the output gradient back onto the taps (a sum over do per tap element, no atomics)
-// and hands them to the 3x1 conv's own backward for the gradients of left, right and weight.
+// and takes the gradients of left, right and weight from them through the products' transposes.
 // Both run over the output channels in passes (concat_conv_channels_per_pass), so that the taps held at once
 // take at most half the output's bytes.
-// The taps are computed and gathered in float32 for float16/bfloat16 inputs (float64 for float64).
+// The taps are computed and gathered in float32 for float16/bfloat16 inputs (float64 for float64); on CUDA their
+// products take float16/bfloat16 operands and accumulate and write float32.
 #pragma once
 #include <ATen/ATen.h>
 #include <c10/macros/Macros.h>
@@ -67,21 +69,55 @@ inline at::ScalarType concat_conv_compute_type(at::ScalarType type) {
   return type == at::kDouble ? at::kDouble : at::kFloat;
 }
 
-// An nn.Conv3d weight [F, 2C, kd, ky, kx] as the weight of the grouped 3x1 taps conv of both views: group 0
-// (left) then group 1 (right), each [kd, kx, F, C, ky] -> [9F, C, 3, 1].
-inline at::Tensor taps_weight(const at::Tensor& weight, int64_t C) {
+// An nn.Conv3d weight [F, 2C, kd, ky, kx] as the taps' matrices, left then right: [2, 9F, 3C], rows (kd, kx, f),
+// columns (c, ky).
+inline at::Tensor taps_matrices(const at::Tensor& weight, int64_t C) {
   const int64_t F = weight.size(0);
-  return weight.reshape({F, 2, C, 3, 3, 3}).permute({1, 3, 5, 0, 2, 4}).reshape({18 * F, C, 3, 1});
+  return weight.reshape({F, 2, C, 3, 3, 3}).permute({1, 3, 5, 0, 2, 4}).reshape({2, 9 * F, 3 * C});
 }
 
-// The taps conv's weight gradient [18F, C, 3, 1] back in nn.Conv3d's layout [F, 2C, kd, ky, kx].
-inline at::Tensor conv3d_weight(const at::Tensor& taps_grad, int64_t F, int64_t C) {
-  return taps_grad.reshape({2, 3, 3, F, C, 3}).permute({3, 0, 4, 1, 5, 2}).reshape({F, 2 * C, 3, 3, 3});
+// The taps matrices' gradient [2, 9F, 3C] back in nn.Conv3d's layout [F, 2C, kd, ky, kx].
+inline at::Tensor conv3d_weight(const at::Tensor& matrices_grad, int64_t F, int64_t C) {
+  return matrices_grad.reshape({2, 3, 3, F, C, 3}).permute({3, 0, 4, 1, 5, 2}).reshape({F, 2 * C, 3, 3, 3});
 }
 
-// Both views' taps [B, 2, 3, 3, count, H_out, W] in one grouped conv of the views stacked [B, 2C, H, W].
-inline at::Tensor views_taps(const at::Tensor& views, const at::Tensor& weight_taps, int64_t stride) {
-  return at::conv2d(views, weight_taps, {}, {stride, 1}, {1, 0}, {1, 1}, 2);
+// Rows s*yo + ky - 1 of the views stacked [B, 2C, H, W], zero outside: [B, 2, 3C, H_out * W], rows (c, ky).
+inline at::Tensor view_rows(const at::Tensor& views, int64_t stride, int64_t H_out) {
+  const int64_t B = views.size(0), C = views.size(1) / 2, W = views.size(3);
+  const auto padded = at::constant_pad_nd(views, {0, 0, 1, 1});
+  std::vector<at::Tensor> rows;
+  for (int64_t ky = 0; ky < 3; ++ky) rows.push_back(padded.slice(2, ky, ky + (H_out - 1) * stride + 1, stride));
+  return at::stack(rows, 2).reshape({B, 2, 3 * C, H_out * W});
+}
+
+// view_rows' adjoint: the rows' gradient [B, 2, 3C, H_out * W] summed back onto the views [B, 2C, H, W].
+inline at::Tensor view_rows_backward(const at::Tensor& grad_rows, int64_t stride, int64_t H, int64_t H_out, int64_t W) {
+  const int64_t B = grad_rows.size(0), C = grad_rows.size(2) / 3;
+  const auto grad = grad_rows.view({B, 2 * C, 3, H_out, W});
+  auto padded = at::zeros({B, 2 * C, H + 2, W}, grad_rows.options());
+  for (int64_t ky = 0; ky < 3; ++ky) {
+    padded.slice(2, ky, ky + (H_out - 1) * stride + 1, stride).add_(grad.select(2, ky));
+  }
+  return padded.narrow(2, 1, H);
+}
+
+// The type the taps' products take their operands in: the inputs' on CUDA, whose float16/bfloat16 products
+// accumulate in float32 (bmm's out_dtype); else the compute type.
+inline at::ScalarType concat_conv_operand_type(const at::Tensor& left) {
+  const auto type = left.scalar_type();
+  return left.is_cuda() && (type == at::kHalf || type == at::kBFloat16) ? type : concat_conv_compute_type(type);
+}
+
+// a [B2, M, K] times b [B2, K, N], accumulated and written in type `out`.
+inline at::Tensor product_in(const at::Tensor& a, const at::Tensor& b, at::ScalarType out) {
+  return a.scalar_type() == out ? at::bmm(a, b) : at::bmm(a, b, out);
+}
+
+// matrices [2, M, K], one a view, times each batch's operands [B, 2, K, N]: [B, 2, M, N] of type `out`.
+inline at::Tensor per_view_product(const at::Tensor& matrices, const at::Tensor& operands, at::ScalarType out) {
+  const int64_t B = operands.size(0), M = matrices.size(1), K = matrices.size(2), N = operands.size(3);
+  const auto a = matrices.unsqueeze(0).expand({B, 2, M, K}).reshape({B * 2, M, K});
+  return product_in(a, operands.reshape({B * 2, K, N}), out).view({B, 2, M, N});
 }
 
 // The offset of row yo of view `half`'s tap (kd, kx) for (b, f) in a pass's taps [B, 2, 3, 3, count, H_out, W].
@@ -124,13 +160,14 @@ at::Tensor concat_volume_conv3d_forward(
   auto out = at::empty({shape.B, shape.F, shape.D_out, shape.H_out, shape.W_out}, left.options());
   if (out.numel() == 0) return out;
   const auto compute = concat_conv_compute_type(left.scalar_type());
-  const auto views = at::cat({left, right}, 1).to(compute);
-  const auto weight_c = weight.to(compute);
+  const auto operand = concat_conv_operand_type(left);
+  const auto rows = view_rows(at::cat({left, right}, 1).to(operand), stride, shape.H_out);
+  const auto weight_o = weight.to(operand);
   const int64_t per_pass = concat_conv_channels_per_pass(shape, out.element_size(), int64_t(c10::elementSize(compute)));
   for (int64_t f0 = 0; f0 < shape.F; f0 += per_pass) {
     const ConcatConvChunk chunk{f0, std::min(per_pass, shape.F - f0)};
-    const auto taps = views_taps(views, taps_weight(weight_c.narrow(0, chunk.f0, chunk.count), shape.C), stride);
-    gather(taps.contiguous(), out, shape, chunk, mask_left);
+    const auto matrices = taps_matrices(weight_o.narrow(0, chunk.f0, chunk.count), shape.C);
+    gather(per_view_product(matrices, rows, compute), out, shape, chunk, mask_left);
   }
   return out;
 }
@@ -155,23 +192,29 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> concat_volume_conv3d_backward(
       grad_in.scalar_type(), " on ", grad_in.device());
   if (shape.B == 0) return {at::zeros_like(left), at::zeros_like(right), at::zeros_like(weight)};
   const auto compute = concat_conv_compute_type(left.scalar_type());
+  const auto operand = concat_conv_operand_type(left);
   const auto grad = grad_in.contiguous();
-  const auto views = at::cat({left, right}, 1).to(compute);
-  const auto weight_c = weight.to(compute);
-  at::Tensor grad_views;
+  const auto rows = view_rows(at::cat({left, right}, 1).to(operand), stride, shape.H_out);
+  const auto weight_o = weight.to(operand);
+  const int64_t M_all = 3 * shape.C, N = shape.H_out * shape.W;
+  const auto rows_transposed = rows.reshape({shape.B * 2, M_all, N}).transpose(1, 2);  // [B2, N, 3C]
+  at::Tensor grad_rows;
   std::vector<at::Tensor> weight_grads;
   const int64_t per_pass =
       concat_conv_channels_per_pass(shape, grad.element_size(), int64_t(c10::elementSize(compute)));
   for (int64_t f0 = 0; f0 < shape.F; f0 += per_pass) {
     const ConcatConvChunk chunk{f0, std::min(per_pass, shape.F - f0)};
-    auto grad_taps = at::empty({shape.B, 18 * chunk.count, shape.H_out, shape.W}, views.options());
+    auto grad_taps = at::empty({shape.B, 18 * chunk.count, shape.H_out, shape.W}, grad.options().dtype(compute));
     gather(grad, grad_taps, shape, chunk, mask_left);
-    auto [grad_pass, grad_weight_taps, grad_bias] = at::convolution_backward(
-        grad_taps, views, taps_weight(weight_c.narrow(0, chunk.f0, chunk.count), shape.C), c10::nullopt, {stride, 1},
-        {1, 0}, {1, 1}, false, {0, 0}, 2, {true, true, false});
-    grad_views = grad_views.defined() ? grad_views.add_(grad_pass) : grad_pass;
-    weight_grads.push_back(conv3d_weight(grad_weight_taps, chunk.count, shape.C));
+    const int64_t M = 9 * chunk.count;
+    const auto grad_products = grad_taps.view({shape.B, 2, M, N}).to(operand);
+    const auto matrices = taps_matrices(weight_o.narrow(0, chunk.f0, chunk.count), shape.C);
+    const auto grad_pass = per_view_product(matrices.transpose(1, 2), grad_products, compute);
+    grad_rows = grad_rows.defined() ? grad_rows.add_(grad_pass) : grad_pass;
+    const auto grad_matrices = product_in(grad_products.reshape({shape.B * 2, M, N}), rows_transposed, compute);
+    weight_grads.push_back(conv3d_weight(grad_matrices.view({shape.B, 2, M, M_all}).sum(0), chunk.count, shape.C));
   }
+  const auto grad_views = view_rows_backward(grad_rows, stride, shape.H, shape.H_out, shape.W);
   return {
       grad_views.narrow(1, 0, shape.C).to(left.scalar_type()).contiguous(),
       grad_views.narrow(1, shape.C, shape.C).to(right.scalar_type()).contiguous(),
