@@ -129,10 +129,12 @@ def concat_volume_conv3d(left: Tensor, right: Tensor, weight: Tensor, max_disp: 
     padding=1)``, the volume's zero padding at d < 0 and d >= D and its mask included, but never
     builds the ``[B, 2C, D, H, W]`` volume: each 3x3x3 tap reads the same left plane at every
     disparity and the same right plane shifted by it, so the op runs 3x1 convs of each view once
-    (a factor D fewer operations than the conv3d) and gathers their 18 shifted planes into each
-    output element. The backward gathers too (no float atomics), then takes the 3x1 convs'
-    gradients from ATen: on CUDA that is cuDNN, which is bitwise deterministic only under
-    ``torch.backends.cudnn.deterministic = True``, as conv3d is.
+    (a factor D fewer operations than the conv3d), as batched matrix products of the weight and the
+    view's rows, and gathers their 18 shifted planes into each output element. The backward gathers
+    too (no float atomics), then takes the gradients of the views and the weight through the
+    products' transposes (cuBLAS on CUDA, bitwise repeatable on one card and stream). On CUDA the
+    products of float16/bfloat16 inputs accumulate in float32, and those of float32 inputs follow
+    ``torch.backends.cuda.matmul.allow_tf32`` (off by default), where conv3d follows cuDNN's flag.
 
     Args:
         left, right: features ``[B, C, H, W]``.

@@ -125,12 +125,11 @@ def test_torch_compile_fullgraph_matches_eager(device):
 
 
 def test_backward_is_bitwise_deterministic(device):
-    """Our gathers are; the 3x1 convs' gradients are cuDNN's on CUDA, deterministic in its deterministic mode."""
+    """Our gathers are, and the products' gradients are cuBLAS's on CUDA, which repeat on one card and stream."""
     tensors = inputs((2, 4, 8, 24, 8, 12, 1), device, torch.float32, requires_grad=True)
     grad = torch.randn(2, 8, 12, 8, 24, device=device)
-    with torch.backends.cudnn.flags(enabled=True, benchmark=False, deterministic=True):
-        first = torch.autograd.grad(msdc_ext.concat_volume_conv3d(*tensors, 12), tensors, grad)
-        second = torch.autograd.grad(msdc_ext.concat_volume_conv3d(*tensors, 12), tensors, grad)
+    first = torch.autograd.grad(msdc_ext.concat_volume_conv3d(*tensors, 12), tensors, grad)
+    second = torch.autograd.grad(msdc_ext.concat_volume_conv3d(*tensors, 12), tensors, grad)
     assert all(torch.equal(a, b) for a, b in zip(first, second))
 
 
