@@ -8,9 +8,9 @@ Each JSON file holds one run: {"card", "torch", "cuda", "date", "commit", "comma
 --shift-test`'s for "shift_test", benchmarks/shift_bias.py's for "shift_bias",
 benchmarks/subpixel_readout.py's whole JSON (env and results) for "subpixel_readout", and
 for "gwc_timing", "train_step", "step_profile" (profile_step.py's configs), "op_share", "ddp", "data_stream",
-"concat_conv" (bench_concat_conv.py's) and "training_stability" the small rows the
-renderers below read. For kinds "ablation" and "data_ablation" it is the table.json that `python -m msdc_ext
-ablation` writes (the architecture study and the data study), rendered by that command's own
+"concat_conv" (bench_concat_conv.py's), "training_legs" (gpu_suite.sh bench-legs') and "training_stability" the
+small rows the renderers below read. For kinds "ablation" and "data_ablation" it is the table.json that
+`python -m msdc_ext ablation` writes (the architecture study and the data study), rendered by that command's own
 `msdc_ext.ablation.markdown_table` (so rendering needs the package installed). Output depends only on the files,
 read in sorted order, and on that table format.
 """
@@ -70,17 +70,17 @@ LIMITS = [
     "corr_lookup_on_the_fly trades time for memory: in bfloat16 on the H100 its forward + backward takes 6.863 ms at "
     "the training shape, against 1.671 ms for the stored pyramid built and looked up by msdc_ext, and 19.26 ms "
     "against 8.344 ms at Middlebury's, where its peak is 753 MB against 1864 MB.",
-    "concat_volume_conv3d at the bf16 stem shape, forward + backward: 2.513 ms against 5.376 ms for cost_volume + "
-    "conv3d on the H200 (2.1x, 26.3 % of its peak memory; float32 6.8x), with the stride-1 gathers that read shared "
-    "memory and a forward of 0.5473 ms; on the H100, before them, 2.492 ms against 6.033 ms (2.4x; float32 6.9x). In "
-    "the H200 profile the two gathers take 0.815 ms (those reading global memory took 0.95 and 0.51 ms), cuDNN's "
-    "NCHW/NHWC transposes around the fp32 tap convs 0.419 ms and the tap convs 0.42 ms: all of the op's kernels take "
-    "1.72 ms of its 2.371 ms, which is no shorter than the earlier profile's forward + backward with the old gathers "
-    "(2.358, at 25e5d85 on another H200). So the GPU now waits between the op's kernels, on the host's launches of "
-    "two passes each way and the backward's autograd: the gap to 3x is those launches and the transposes, not one "
-    "kernel.",
+    "concat_volume_conv3d at the bf16 stem shape, forward + backward: 2.054 ms against 5.372 ms for cost_volume + "
+    "conv3d on the H200 (2.6x, 27.4 % of its peak memory; float32 7.6x), its taps batched matrix products and a "
+    "forward of 0.4151 ms; on the H100, with cuDNN's tap convs, 2.492 ms against 6.033 ms (2.4x; float32 6.9x). The "
+    "H200 profile of the op with cuDNN's tap convs put today's two gathers at 0.548 and 0.267 ms of its 2.371 ms "
+    "(those reading global memory took 0.95 and 0.51 ms), cuDNN's NCHW/NHWC transposes around the tap convs at "
+    "0.419 ms and the tap convs at 0.42 ms: all of the op's kernels took 1.72 ms, the rest the GPU waiting on the "
+    "host's launches of two passes each way and the backward's autograd. The matrix products replace both the "
+    "transposes and the tap convs; where the op's time goes now is not yet profiled. In float32 the products run "
+    "without TF32 (matmul's default, where cuDNN's convs take TF32), and the op takes 1.88 ms.",
     "The training step by default, (k), takes 102.8 ms against (d)'s 128.7 ms on the H100 (77.8 against 62.2 "
-    "samples/s) and 103.6 against 132.3 ms on the H200: not half. Its profile on the H100 (106.4 ms a step) puts 47.8 "
+    "samples/s) and 97.6 against 123.0 ms on the H200: not half. Its profile on the H100 (106.4 ms a step) puts 47.8 "
     "of its 95.3 ms of kernel time in the 3D convs and 24.5 ms in BatchNorm, ReLU and the adds. The stride-1 3D "
     "convs, which take most of that, already run forward in 0.53-0.86 of the time of a bf16 matrix product of their "
     "implicit-GEMM size (at 32-128 output channels bound by memory); the strided and transposed ones take 1.4-2.1 "
@@ -89,12 +89,12 @@ LIMITS = [
     "3D convs themselves (a weight gradient other than cuDNN's sm80 kernel, BatchNorm fused into the convs) more "
     "than another layout or launch path.",
     "B=1 inference at 384x1248 on the default path of predict, eval and demo on CUDA, compiled with CUDA graphs in "
-    "fp16, takes 14.72 ms on the H200 against 51.36 ms eager in float32, and moves the disparities by 0.015 px on "
-    "average (in bf16 16.12 ms and 0.133 px). On the H100 the bf16 path takes 16.8 ms against 52.15 ms eager in "
+    "fp16, takes 16.11 ms on the H200 against 47.7 ms eager in float32, and moves the disparities by 0.015 px on "
+    "average (in bf16 17.42 ms and 0.138 px). On the H100 the bf16 path takes 16.8 ms against 52.15 ms eager in "
     "float32; its fp16 path is not yet measured there.",
     "volume_pyramid_lookup at IGEV's training shape (x22, float32), forward + backward: 22.6 ms on the H100, 3.0x "
     "IGEV's grid_sample formulation without its host syncs and 2.5x geometry.py as written (57.28 ms there, "
-    "against 3.9x on the H200), at 2682 MB against 11372 and 3321 MB. Its forward reaches 19.3 % of copy with "
+    "against 3.1x on the H200), at 2682 MB against 11372 and 3321 MB. Its forward reaches 19.3 % of copy with "
     "disparities uniform over the volume and 23.6 % with smooth ones, not 50 %: each pixel's 2r + 1 taps of each "
     "channel and level are gathers along D, whose stride in the volume is H x W, so neighbouring pixels share cache "
     "lines only where their disparities agree.",
@@ -116,7 +116,8 @@ LIMITS = [
     "gives 2.39-2.66 px, above both seeds (all but the untextured-surface row by more than the seeds' 0.15 px); "
     "leaving out natural-image textures gives 2.12 px, just below them. So every change stays on by default.",
     "On an H200 host a training leg goes at the pace of its data: the 14 DataLoader workers alone render 64.6 "
-    "pairs/s, below the 77.2 of (k)'s step alone. msdc_ext/weights/WEIGHTS.md records the legs: 67-71 pairs/s with "
+    "pairs/s, below the 81.9 of (k)'s step alone, and a 90 s leg of (d) with them trains at 64.6 pairs/s once "
+    "compiled. msdc_ext/weights/WEIGHTS.md records the legs: 67-71 pairs/s with "
     "the workers, and 34-42 with the pairs rendered on the GPU between the steps (after about 390 s on the first 100 "
     "steps, the renderer's compile included), so benchmarks/gpu_train.sh renders on the CPU unless DATA_DEVICE=cuda.",
     "The bundled `msdcnet_paper.pt` (the paper-size network after 45,213 steps, 108 minutes on an H100 and an H200) "
@@ -147,6 +148,8 @@ NOT_MEASURED = [
     "a leg with each stream on one machine in one command (`DATA_DEVICE=cuda` and `DATA_DEVICE=cpu`).",
     "bench --inference's compiled + CUDA graph fp16 path, the default of predict, eval and demo on CUDA, on the H100 "
     "(`bash benchmarks/gpu_suite.sh proof`).",
+    "concat_volume_conv3d's kernels with its taps as matrix products, on either card (`python "
+    "benchmarks/bench_concat_conv.py --profile --dtypes bfloat16`), and the op with them on the H100.",
     "A TensorRT engine of the exported network (`python -m msdc_ext export --onnx msdcnet.onnx --fp16`, then "
     "TensorRT's ONNX parser) against `bench --inference`.",
 ]
@@ -263,6 +266,15 @@ def data_stream_detail(src):
     return table(["crop", "max_disp", "batch", "rendered", "pairs/s"],
                  [[r["size"], num(r["max_disp"]), num(r["batch"]), source(r), f"{r['pairs_per_s']:.1f}"]
                   for r in src["results"]])
+
+
+def training_legs_detail(src):
+    def rate(value):
+        return NONE if value is None else f"{value:.1f}"
+
+    return table(["config", "pairs from", "time limit s", "steps", "pairs/s once compiled", "first 20 steps' pairs/s"],
+                 [[f"({r['config']})", r["data"], num(r["time_limit_s"]), num(r["steps"]),
+                   rate(r["pairs_per_s"]), rate(r["first_window_pairs_per_s"])] for r in src["results"]])
 
 
 def concat_conv_detail(src):
@@ -425,6 +437,7 @@ SECTIONS = [("accuracy", "Accuracy against classical stereo", accuracy_detail),
             ("op_share", "op_share: the two fused ops alone at the model's shapes", op_share_detail),
             ("ddp", "Data-parallel smoke run", ddp_detail),
             ("data_stream", "The synthetic training stream", data_stream_detail),
+            ("training_legs", "The training loop end to end (gpu_suite.sh bench-legs)", training_legs_detail),
             ("concat_conv", "concat_volume_conv3d against cost_volume + conv3d", concat_conv_detail),
             ("inference", "B=1 inference latency (bench --inference)", inference_detail),
             ("training_stability", "Short CPU trainings: finite and reproducible?", stability_detail)]
