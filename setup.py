@@ -73,7 +73,7 @@ setup(
     package_data={"msdc_ext": ["weights/*.pt", "weights/*.md"]},
     python_requires=">=3.9",
     license="BSD-3-Clause",
-    install_requires=["torch>=2.4", "numpy"],
+    install_requires=["torch>=2.8", "numpy"],  # at::bmm with out_dtype (concat_volume_conv3d)
     extras_require={
         "data": ["opencv-python-headless", "scikit-image"],  # image files, the synthetic textures, the demo pair
         "train": ["pyyaml", "tqdm", "tensorboard"],  # config files, progress bars, logging (with [data])

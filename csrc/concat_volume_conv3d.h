@@ -13,9 +13,11 @@
 // The backward gathers the output gradient back onto the taps (a sum over do per tap element, no atomics)
 // and takes the gradients of left, right and weight from them through the products' transposes.
 // Both run over the output channels in passes (concat_conv_channels_per_pass), so that the taps held at once
-// take at most half the output's bytes.
+// take at most half the output's bytes (on CUDA the backward's copy of them in float16/bfloat16, made before its
+// products, a quarter more while both are held).
 // The taps are computed and gathered in float32 for float16/bfloat16 inputs (float64 for float64); on CUDA their
-// products take float16/bfloat16 operands and accumulate and write float32.
+// products take float16/bfloat16 operands and accumulate and write float32, so the backward's gathered tap
+// gradients are rounded to the inputs' type before its products.
 #pragma once
 #include <ATen/ATen.h>
 #include <c10/macros/Macros.h>
@@ -196,8 +198,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> concat_volume_conv3d_backward(
   const auto grad = grad_in.contiguous();
   const auto rows = view_rows(at::cat({left, right}, 1).to(operand), stride, shape.H_out);
   const auto weight_o = weight.to(operand);
-  const int64_t M_all = 3 * shape.C, N = shape.H_out * shape.W;
-  const auto rows_transposed = rows.reshape({shape.B * 2, M_all, N}).transpose(1, 2);  // [B2, N, 3C]
+  const int64_t matrix_columns = 3 * shape.C, N = shape.H_out * shape.W;
+  const auto rows_transposed = rows.reshape({shape.B * 2, matrix_columns, N}).transpose(1, 2);  // [B2, N, 3C]
   at::Tensor grad_rows;
   std::vector<at::Tensor> weight_grads;
   const int64_t per_pass =
@@ -208,11 +210,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> concat_volume_conv3d_backward(
     gather(grad, grad_taps, shape, chunk, mask_left);
     const int64_t M = 9 * chunk.count;
     const auto grad_products = grad_taps.view({shape.B, 2, M, N}).to(operand);
+    grad_taps.reset();  // copied into the operand type: the float32 gather is not held through the products
     const auto matrices = taps_matrices(weight_o.narrow(0, chunk.f0, chunk.count), shape.C);
     const auto grad_pass = per_view_product(matrices.transpose(1, 2), grad_products, compute);
     grad_rows = grad_rows.defined() ? grad_rows.add_(grad_pass) : grad_pass;
     const auto grad_matrices = product_in(grad_products.reshape({shape.B * 2, M, N}), rows_transposed, compute);
-    weight_grads.push_back(conv3d_weight(grad_matrices.view({shape.B, 2, M, M_all}).sum(0), chunk.count, shape.C));
+    weight_grads.push_back(
+        conv3d_weight(grad_matrices.view({shape.B, 2, M, matrix_columns}).sum(0), chunk.count, shape.C));
   }
   const auto grad_views = view_rows_backward(grad_rows, stride, shape.H, shape.H_out, shape.W);
   return {

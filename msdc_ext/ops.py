@@ -132,9 +132,12 @@ def concat_volume_conv3d(left: Tensor, right: Tensor, weight: Tensor, max_disp: 
     (a factor D fewer operations than the conv3d), as batched matrix products of the weight and the
     view's rows, and gathers their 18 shifted planes into each output element. The backward gathers
     too (no float atomics), then takes the gradients of the views and the weight through the
-    products' transposes (cuBLAS on CUDA, bitwise repeatable on one card and stream). On CUDA the
-    products of float16/bfloat16 inputs accumulate in float32, and those of float32 inputs follow
-    ``torch.backends.cuda.matmul.allow_tf32`` (off by default), where conv3d follows cuDNN's flag.
+    products' transposes (cuBLAS on CUDA, bitwise repeatable on one card and stream; under
+    ``torch.use_deterministic_algorithms(True)`` it needs ``CUBLAS_WORKSPACE_CONFIG``, as torch's own
+    matrix products do). On CUDA the products of float16/bfloat16 inputs take them in that type and
+    accumulate in float32 (the backward rounds its gathered tap gradients to that type first), and
+    those of float32 inputs follow ``torch.backends.cuda.matmul.allow_tf32`` (off by default), where
+    conv3d follows cuDNN's flag.
 
     Args:
         left, right: features ``[B, C, H, W]``.
