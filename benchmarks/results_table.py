@@ -72,13 +72,14 @@ LIMITS = [
     "against 8.344 ms at Middlebury's, where its peak is 753 MB against 1864 MB.",
     "concat_volume_conv3d at the bf16 stem shape, forward + backward: 2.054 ms against 5.372 ms for cost_volume + "
     "conv3d on the H200 (2.6x, 27.4 % of its peak memory; float32 7.6x), its taps batched matrix products and a "
-    "forward of 0.4151 ms; on the H100, with cuDNN's tap convs, 2.492 ms against 6.033 ms (2.4x; float32 6.9x). The "
-    "H200 profile of the op with cuDNN's tap convs put today's two gathers at 0.548 and 0.267 ms of its 2.371 ms "
-    "(those reading global memory took 0.95 and 0.51 ms), cuDNN's NCHW/NHWC transposes around the tap convs at "
-    "0.419 ms and the tap convs at 0.42 ms: all of the op's kernels took 1.72 ms, the rest the GPU waiting on the "
-    "host's launches of two passes each way and the backward's autograd. The matrix products replace both the "
-    "transposes and the tap convs; where the op's time goes now is not yet profiled. In float32 the products run "
-    "without TF32 (matmul's default, where cuDNN's convs take TF32), and the op takes 1.88 ms.",
+    "forward of 0.4151 ms. In the same run the implementation before them, whose taps were cuDNN's convs, took "
+    "2.101 ms (2.6x) with a forward of 0.5503 ms, and in float32 1.472 ms against the products' 1.88 ms: the "
+    "products gain 2 % in bf16 and lose in float32, where they run without TF32 (matmul's default; cuDNN's convs "
+    "take TF32), a difference not yet timed apart from the rest. The H200 profile of the op with cuDNN's tap convs "
+    "put the two gathers, today's, at 0.548 and 0.267 ms of its 2.371 ms (those reading global memory took 0.95 "
+    "and 0.51 ms), cuDNN's NCHW/NHWC transposes around the tap convs at 0.419 ms and the tap convs at 0.42 ms: all "
+    "of the op's kernels took 1.72 ms, the rest the GPU waiting on the host's launches of two passes each way and "
+    "the backward's autograd. Where the op's time goes with the products is not yet profiled.",
     "The training step by default, (k), takes 102.8 ms against (d)'s 128.7 ms on the H100 (77.8 against 62.2 "
     "samples/s) and 97.6 against 123.0 ms on the H200: not half. Its profile on the H100 (106.4 ms a step) puts 47.8 "
     "of its 95.3 ms of kernel time in the 3D convs and 24.5 ms in BatchNorm, ReLU and the adds. The stride-1 3D "
@@ -116,10 +117,13 @@ LIMITS = [
     "gives 2.39-2.66 px, above both seeds (all but the untextured-surface row by more than the seeds' 0.15 px); "
     "leaving out natural-image textures gives 2.12 px, just below them. So every change stays on by default.",
     "On an H200 host a training leg goes at the pace of its data: the 14 DataLoader workers alone render 64.6 "
-    "pairs/s, below the 81.9 of (k)'s step alone, and a 90 s leg of (d) with them trains at 64.6 pairs/s once "
-    "compiled. msdc_ext/weights/WEIGHTS.md records the legs: 67-71 pairs/s with "
+    "pairs/s, below the 81.9 of (k)'s step alone. msdc_ext/weights/WEIGHTS.md records the legs: 67-71 pairs/s with "
     "the workers, and 34-42 with the pairs rendered on the GPU between the steps (after about 390 s on the first 100 "
     "steps, the renderer's compile included), so benchmarks/gpu_train.sh renders on the CPU unless DATA_DEVICE=cuda.",
+    "End to end on the H200 (gpu_suite.sh bench-legs), a 90 s leg of (d)'s network (with train's fused Adam) and "
+    "the 14 workers trains at 64.6 pairs/s once compiled, as fast as (d)'s step alone (65.0), so it does not tell "
+    "which of the two sets its pace; the leg of (k) with the pairs rendered on the GPU logged no 20-step window "
+    "within its 150 s, so the loop's own rate with GPU data is not measured.",
     "The bundled `msdcnet_paper.pt` (the paper-size network after 45,213 steps, 108 minutes on an H100 and an H200) "
     "is ahead of SGBM in EPE and bad-2 on Motorcycle (1.04 against 1.44 px, 7.2 % against 9.0 %) and on the held-out "
     "synthetic pairs in every band, but not yet at 1 px there: 3.88 px on all their pixels (SGBM 28.72 px) and 2.07 "
