@@ -88,7 +88,7 @@ def test_the_lookups_export_with_their_pyramids(tmp_path, on_the_fly):
         disparity[0, 0, 0, :2] = torch.tensor([float("nan"), 1e9])
         return torch.randn(batch, 8, height, width), torch.randn(batch, 8, height, width), disparity
 
-    model = Lookup(on_the_fly)
+    model = Lookup(on_the_fly).eval()  # the exporter warns about a module in training mode
     example = inputs(2, 5, 40)
     assert_standard(msdc_ext.onnx.export(model, example, tmp_path / "lookup.onnx"))
     for args in (example, inputs(3, 4, 57), inputs(1, 2, 4)):  # at W = 4 the last level has width 0
@@ -117,7 +117,7 @@ def test_the_geometry_lookup_exports_with_its_pyramids(tmp_path):
         return (torch.randn(batch, 8, height, width), torch.randn(batch, 8, height, width),
                 torch.randn(batch, 4, depth, height, width), disparity)
 
-    model = GeometryLookup()
+    model = GeometryLookup().eval()
     example = inputs(2, 5, 24, 12)
     assert_standard(msdc_ext.onnx.export(model, example, tmp_path / "geometry.onnx"))
     for args in (example, inputs(1, 3, 17, 9), inputs(1, 2, 5, 1)):  # depth 1: level 1 has depth 0
@@ -143,7 +143,7 @@ def test_each_op_exports_and_matches_at_any_size(tmp_path, name):
 def test_the_graph_does_not_grow_with_the_disparities(tmp_path):
     sizes = []
     for max_disp in (4, 48, 192):
-        model = Binary(lambda l, r, max_disp=max_disp: msdc_ext.cost_volume(l, r, max_disp))
+        model = Binary(lambda l, r, max_disp=max_disp: msdc_ext.cost_volume(l, r, max_disp)).eval()
         sizes.append(len(msdc_onnx.export(model, (torch.randn(2, 4, 6, 8),) * 2, tmp_path / "cv.onnx").graph.node))
     assert sizes[0] == sizes[1] == sizes[2] <= 20, sizes
 
