@@ -8,11 +8,9 @@ only inputs of hundreds of GB reach.
 """
 import torch
 
-from .ops import _accumulation_dtype
+from .ops import MAX_LOOKUP_LEVELS, MAX_LOOKUP_RADIUS, _accumulation_dtype
 
 _INT_MAX = 2**31 - 1
-_MAX_LOOKUP_LEVELS = 8
-_MAX_LOOKUP_RADIUS = 64
 _SOFT_ARGMIN_BACKWARD_DISPARITY_CHUNK = 16  # kBackwardDisparityChunk of csrc/cuda/soft_argmin.cu
 
 # c10's names, as the C++ messages print dtypes
@@ -162,10 +160,10 @@ def _check_concat_volume_conv3d(left, right, weight, max_disp, stride):
 # csrc/corr_lookup.h
 
 def _check_lookup_radius_and_levels(radius, levels, name):
-    torch._check(0 <= radius <= _MAX_LOOKUP_RADIUS,
-                 lambda: f"radius must be an integer in [0, {_MAX_LOOKUP_RADIUS}], got {radius}")
-    torch._check(1 <= levels <= _MAX_LOOKUP_LEVELS,
-                 lambda: f"{name} must have 1 to {_MAX_LOOKUP_LEVELS} levels, got {levels}")
+    torch._check(0 <= radius <= MAX_LOOKUP_RADIUS,
+                 lambda: f"radius must be an integer in [0, {MAX_LOOKUP_RADIUS}], got {radius}")
+    torch._check(1 <= levels <= MAX_LOOKUP_LEVELS,
+                 lambda: f"{name} must have 1 to {MAX_LOOKUP_LEVELS} levels, got {levels}")
 
 
 def _check_lookup_disparity(disparity, like, B, H, W1, name="disparity", width="W1"):

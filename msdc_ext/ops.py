@@ -31,6 +31,13 @@ def _check_not_bool(**values):
             raise TypeError(f"{name} must be an int, got the bool {value}")
 
 
+def _check_int_in(name, value, low, high):
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{name} must be an int, got {value!r}")
+    if not low <= value <= high:
+        raise ValueError(f"{name} must be an int from {low} to {high}, got {value}")
+
+
 def _check_positive_int(name, value):
     """The nn.Module forms check their arguments when they are built."""
     if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
@@ -175,6 +182,11 @@ def _pooled_pyramid(tensor: Tensor, levels: int, dim: int) -> list[Tensor]:
 def _check_levels(levels: int) -> None:
     if isinstance(levels, bool) or not isinstance(levels, int) or levels < 1:
         raise ValueError(f"levels must be a positive int, got {levels!r}")
+
+
+# The lookups' limits (kMaxLookupLevels and kMaxLookupRadius of csrc/corr_lookup.h)
+MAX_LOOKUP_LEVELS = 8
+MAX_LOOKUP_RADIUS = 64
 
 
 def corr_pyramid_1d(left: Tensor, right: Tensor, levels: int, *, scaled: bool = True) -> list[Tensor]:
@@ -365,7 +377,19 @@ class CombinedGeoEncodingLookup:
     def __init__(self, init_fmap1: Tensor, init_fmap2: Tensor, geo_volume: Tensor, num_levels: int = 2,
                  radius: int = 4):
         _check_tensors(init_fmap1=init_fmap1, init_fmap2=init_fmap2, geo_volume=geo_volume)
-        _check_not_bool(radius=radius)
+        # checked here, under the names given, rather than inside the pyramids and the first call
+        _check_int_in("num_levels", num_levels, 1, MAX_LOOKUP_LEVELS)
+        _check_int_in("radius", radius, 0, MAX_LOOKUP_RADIUS)
+        if init_fmap1.dim() != 4 or init_fmap2.dim() != 4 or init_fmap1.shape[:3] != init_fmap2.shape[:3]:
+            raise ValueError(f"init_fmap1 and init_fmap2 must be [B, C_f, H, W] and [B, C_f, H, W2], got "
+                             f"{tuple(init_fmap1.shape)} and {tuple(init_fmap2.shape)}")
+        if geo_volume.dim() != 5 or (geo_volume.shape[0], *geo_volume.shape[3:]) != (
+                init_fmap1.shape[0], *init_fmap1.shape[2:]):
+            raise ValueError(f"geo_volume must be [B, C, D, H, W] with init_fmap1's B, H and W, got "
+                             f"{tuple(geo_volume.shape)} for init_fmap1 {tuple(init_fmap1.shape)}")
+        if not init_fmap1.device == init_fmap2.device == geo_volume.device:
+            raise ValueError(f"init_fmap1, init_fmap2 and geo_volume must be on one device, got {init_fmap1.device}, "
+                             f"{init_fmap2.device} and {geo_volume.device}")
         self.num_levels, self.radius = num_levels, radius
         self.geo_volume_pyramid = volume_pyramid_1d(geo_volume, num_levels)
         corr_pyramid = corr_pyramid_1d(init_fmap1, init_fmap2, num_levels, scaled=False)
@@ -373,9 +397,11 @@ class CombinedGeoEncodingLookup:
 
     def __call__(self, disp: Tensor, coords: Tensor) -> Tensor:
         _check_tensors(disp=disp, coords=coords)
-        if disp.dim() != 4 or tuple(coords.shape) != (disp.shape[0], *disp.shape[2:], 1):
-            raise ValueError(f"disp must be [B, 1, H, W] and coords [B, H, W, 1], got {tuple(disp.shape)} and "
-                             f"{tuple(coords.shape)}")
+        level = self.geo_volume_pyramid[0]
+        B, H, W = level.shape[0], *level.shape[3:]
+        if tuple(disp.shape) != (B, 1, H, W) or tuple(coords.shape) != (B, H, W, 1):
+            raise ValueError(f"disp must be [B, 1, H, W] and coords [B, H, W, 1] with geo_volume's B = {B}, H = {H} "
+                             f"and W = {W}, got {tuple(disp.shape)} and {tuple(coords.shape)}")
         # the correlation's column coords - disp, as the disparity x - corr_disparity that the kernel reads
         columns = torch.arange(disp.shape[-1], dtype=disp.dtype, device=disp.device)
         corr_disparity = disp + (columns - coords.to(disp.dtype).permute(0, 3, 1, 2))

@@ -278,6 +278,37 @@ def test_bad_inputs(device):
     block = msdc_ext.CombinedGeoEncodingLookup(fmap, fmap, pyramid[0], num_levels=2, radius=1)
     with pytest.raises(ValueError, match=r"disp must be \[B, 1, H, W\] and coords \[B, H, W, 1\]"):
         block(disparity, disparity)
+    coords = torch.zeros(1, 2, 4, 1, device=device, dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"with geo_volume's B = 1, H = 2 and W = 5, got \(1, 1, 2, 4\)"):
+        block(disparity[..., :4], coords)
+
+
+def test_geometry_block_checks_its_arguments_by_their_names(device):
+    """The errors name CombinedGeoEncodingLookup's own arguments, not the pyramids it builds from them."""
+    fmap = torch.randn(2, 4, 3, 5, device=device)
+    geometry = torch.randn(2, 2, 6, 3, 5, device=device)
+    block = msdc_ext.CombinedGeoEncodingLookup
+    with pytest.raises(ValueError, match="num_levels must be an int from 1 to 8, got 9"):
+        block(fmap, fmap, geometry, num_levels=9)
+    with pytest.raises(ValueError, match="num_levels must be an int from 1 to 8, got 0"):
+        block(fmap, fmap, geometry, num_levels=0)
+    with pytest.raises(TypeError, match="num_levels must be an int, got 2.0"):
+        block(fmap, fmap, geometry, num_levels=2.0)
+    with pytest.raises(ValueError, match="radius must be an int from 0 to 64, got -1"):
+        block(fmap, fmap, geometry, radius=-1)
+    with pytest.raises(TypeError, match="radius must be an int, got True"):
+        block(fmap, fmap, geometry, radius=True)
+    with pytest.raises(ValueError, match=r"init_fmap1 and init_fmap2 must be .* got \(2, 4, 3, 5\) and \(2, 3, 3, 5\)"):
+        block(fmap, fmap[:, :3], geometry)
+    with pytest.raises(ValueError, match=r"geo_volume must be \[B, C, D, H, W\] with init_fmap1's B, H and W, got "
+                                         r"\(1, 2, 6, 3, 5\) for init_fmap1 \(2, 4, 3, 5\)"):
+        block(fmap, fmap, geometry[:1])
+    with pytest.raises(ValueError, match=r"geo_volume must be .* got \(2, 6, 3, 5\)"):
+        block(fmap, fmap, geometry[0])
+    with pytest.raises(ValueError, match=r"geo_volume must be .* got \(2, 2, 6, 3, 4\)"):
+        block(fmap, fmap, geometry[..., :4])
+    with pytest.raises(ValueError, match=f"must be on one device, got meta, {fmap.device} and {geometry.device}"):
+        block(fmap.to("meta"), fmap, geometry)
 
 
 @pytest.mark.cuda
