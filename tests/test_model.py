@@ -123,6 +123,32 @@ def test_bad_inputs():
         MSDCNet(recovery="nearest")
     with pytest.raises(ValueError, match="ops"):
         MSDCNet(ops="cuda")
+    with pytest.raises(TypeError, match="left and right must be floating-point images in \\[0, 1\\], got torch.uint8"):
+        model(torch.zeros(1, 3, 64, 64, dtype=torch.uint8), torch.zeros(1, 3, 64, 64, dtype=torch.uint8))
+
+
+@pytest.mark.parametrize("size, message", [
+    (dict(width=0), "width must be an int >= 1, got 0"),
+    (dict(fusion_channels=-8), "fusion_channels must be an int >= 1, got -8"),
+    (dict(dense_layers=0), "dense_layers must be an int >= 1, got 0"),
+    (dict(unit_layers=0), "unit_layers must be an int >= 1, got 0"),
+    (dict(base_3d=16.0), "base_3d must be an int >= 1, got 16.0"),
+    (dict(single_2d_blocks=-1), "single_2d_blocks must be an int >= 0, got -1"),
+    (dict(single_3d_width=True), "single_3d_width must be an int >= 1, got True"),
+    (dict(blocks_3d=(3, 1)), r"blocks_3d must be 3 ints >= 0, .* got \(3, 1\)"),
+    (dict(blocks_3d=(3, -1, 1)), r"blocks_3d must be 3 ints >= 0, .* got \(3, -1, 1\)"),
+    (dict(up_blocks_3d=(1, 1, 1, 1)), r"up_blocks_3d must be 0 to 3 ints >= 0, .* got \(1, 1, 1, 1\)"),
+    (dict(up_blocks_3d=3), "up_blocks_3d must be 0 to 3 ints >= 0, .* got 3"),
+])
+def test_structure_sizes_are_checked_when_built(size, message):
+    with pytest.raises(ValueError, match=message):
+        MSDCNet(**size)
+
+
+def test_every_decoder_level_can_take_blocks():
+    model = msdcnet_small(up_blocks_3d=(1, 0, 2), blocks_3d=(0, 1, 0)).eval()
+    with torch.no_grad():
+        assert model(torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64)).shape == (1, 64, 64)
 
 
 def test_loss_matches_the_paper():

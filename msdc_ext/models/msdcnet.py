@@ -281,6 +281,10 @@ def cubic_upsample_soft_argmin(cost, scale, soft_argmin, matrix=None):
         return soft_argmin(F.interpolate(along_d, scale_factor=scale, mode="bilinear", align_corners=False))
 
 
+def _is_int_from(value, least):
+    return isinstance(value, int) and not isinstance(value, bool) and value >= least
+
+
 def check_max_disp(max_disp, name="max_disp"):
     """Refuses a disparity range the network can't search, naming the argument `name`."""
     if not isinstance(max_disp, int) or max_disp <= 0 or max_disp % 32:
@@ -310,6 +314,20 @@ class MSDCNet(nn.Module):
             raise ValueError(f"recovery must be one of {', '.join(map(repr, RECOVERIES))}, got {recovery!r}")
         if ops not in ("ext", "reference"):
             raise ValueError(f"ops must be 'ext' or 'reference', got {ops!r}")
+        for name, value, least in (("width", width, 1), ("fusion_channels", fusion_channels, 1),
+                                   ("dense_layers", dense_layers, 1), ("unit_layers", unit_layers, 1),
+                                   ("base_3d", base_3d, 1), ("single_2d_blocks", single_2d_blocks, 0),
+                                   ("single_3d_width", single_3d_width, 1), ("single_3d_blocks", single_3d_blocks, 0)):
+            if not _is_int_from(value, least):
+                raise ValueError(f"{name} must be an int >= {least}, got {value!r}")
+        for name, value, sizes, meaning in (
+                ("blocks_3d", blocks_3d, (3,), "3 ints >= 0, the residual blocks at the encoder's three levels, "
+                                               "finest first"),
+                ("up_blocks_3d", up_blocks_3d, (0, 1, 2, 3), "0 to 3 ints >= 0, the residual blocks after the "
+                                                             "decoder's merges, finest first")):
+            if not isinstance(value, (tuple, list)) or len(value) not in sizes or not all(
+                    _is_int_from(n, 0) for n in value):
+                raise ValueError(f"{name} must be {meaning}, got {value!r}")
         self.max_disp, self.recovery, self.ops, self.fused_stem = max_disp, recovery, ops, fused_stem
         self.variant = (features, matching)
         self.features = MultiScaleFusion2D(width, fusion_channels, dense_layers, unit_layers) \
@@ -354,6 +372,9 @@ class MSDCNet(nn.Module):
         if left.shape != right.shape or left.dim() != 4 or left.shape[1] != 3:
             raise ValueError(f"left and right must both be [B, 3, H, W], got {tuple(left.shape)} and "
                              f"{tuple(right.shape)}")
+        if not (left.is_floating_point() and right.is_floating_point()):
+            raise TypeError(f"left and right must be floating-point images in [0, 1], got {left.dtype} and "
+                            f"{right.dtype}")
         H, W = left.shape[-2:]
         if H % self.multiple or W % self.multiple:
             raise ValueError(f"image height and width must be multiples of {self.multiple}, got {W}x{H} (WxH); "
