@@ -36,6 +36,12 @@ def test_pfm_errors_name_the_file(tmp_path):
     short.write_bytes(b"Pf\n3 2\n-1\n" + bytes(8))
     with pytest.raises(ValueError, match="short.pfm: truncated"):
         io.read_pfm(str(short))
+    ragged = tmp_path / "ragged.pfm"  # ends inside a value
+    ragged.write_bytes(b"Pf\n3 2\n-1\n" + bytes(10))
+    with pytest.raises(ValueError, match="ragged.pfm: truncated PFM, 2 of 6 values"):
+        io.read_pfm(str(ragged))
+    with pytest.raises(IsADirectoryError, match="is a folder, not a file"):
+        io.read_pfm(str(tmp_path))
 
 
 def test_kitti_png_round_trip_and_invalid_pixels(tmp_path):
@@ -48,6 +54,9 @@ def test_kitti_png_round_trip_and_invalid_pixels(tmp_path):
     read, read_valid = io.read_kitti_disparity(path)
     np.testing.assert_array_equal(read_valid, valid)
     np.testing.assert_allclose(read[valid], np.maximum(disparity[valid], 1 / 256), atol=1 / 512)
+    io.write_kitti_disparity(path, np.array([[300.0, -2.0, np.nan]]))  # beyond the format: its largest, smallest
+    raw = io._cv2().imread(path, io._cv2().IMREAD_UNCHANGED)
+    assert raw.tolist() == [[65535, 1, 0]]
 
 
 def test_kitti_png_rejects_8_bit(tmp_path):

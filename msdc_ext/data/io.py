@@ -78,6 +78,8 @@ def _imread(path):
 
 
 def _require_file(path):
+    if os.path.isdir(path):
+        raise IsADirectoryError(f"{path} is a folder, not a file")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no such file: {path}")
 
@@ -103,13 +105,13 @@ def read_pfm(path):
             raise ValueError(f"{path}: bad PFM dimensions line {dims!r}")
         width, height = int(match.group(1)), int(match.group(2))
         channels = 3 if kind == b"PF" else 1
-        dtype = "<f4" if scale < 0 else ">f4"
-        data = np.frombuffer(f.read(), dtype=dtype)
-    expected = width * height * channels
-    if data.size < expected:
-        raise ValueError(f"{path}: truncated PFM, {data.size} of {expected} values")
+        expected = width * height * channels
+        raw = f.read(4 * expected)
+    if len(raw) < 4 * expected:
+        raise ValueError(f"{path}: truncated PFM, {len(raw) // 4} of {expected} values")
+    data = np.frombuffer(raw, dtype="<f4" if scale < 0 else ">f4")
     shape = (height, width, 3) if channels == 3 else (height, width)
-    return np.ascontiguousarray(np.flipud(data[:expected].reshape(shape))).astype(np.float32)
+    return np.ascontiguousarray(np.flipud(data.reshape(shape))).astype(np.float32)
 
 
 def write_pfm(path, array):
@@ -140,7 +142,8 @@ def read_kitti_disparity(path):
 
 def write_kitti_disparity(path, disparity, valid=None):
     """Write a KITTI submission PNG. Valid pixels are stored as max(1, round(d * 256)) so that a
-    valid 0 px disparity is not read back as missing; pixels outside ``valid`` are stored as 0."""
+    valid 0 px disparity is not read back as missing, and at most 65535 (255.996 px, the format's largest);
+    pixels outside ``valid`` and non-finite ones are stored as 0."""
     disparity = np.asarray(disparity, dtype=np.float64)
     if disparity.ndim != 2:
         raise ValueError(f"write_kitti_disparity: disparity must be [H, W], got shape {disparity.shape}")
