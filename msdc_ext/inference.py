@@ -7,7 +7,7 @@ import torch
 
 from .checkpoint import describe_model, read_checkpoint, synthetic_seeds
 from .data.datasets import SHIFT_TEST_DISPARITIES, shift_test_photographs, shifted_pair
-from .metrics import PooledMetrics
+from .metrics import PooledMetrics, beyond
 from .models import MSDCNet, crop_to, msdcnet_compact, msdcnet_small, pad_to_multiple
 from .runtime import Autocast, autocast, progress_bar
 
@@ -154,4 +154,4 @@ def shift_test(model, device, amp="none", disparities=SHIFT_TEST_DISPARITIES, ma
 
 def _signed_error(error):
     return {"median": error.median().item(), "mean": error.mean().item(),
-            "bad_1": 100 * (error.abs() > 1).double().mean().item(), "pixels": error.numel()}
+            "bad_1": 100 * beyond(error.abs(), 1).double().mean().item(), "pixels": error.numel()}

@@ -40,11 +40,17 @@ def _errors(pred, gt, valid):
     return (pred - gt).abs()[valid], gt[valid]
 
 
+def beyond(error, limit):
+    """error > limit, where a NaN error (a NaN prediction) counts as beyond any limit, not within it."""
+    return ~(error <= limit)
+
+
 def disparity_metrics(pred, gt, valid=None, thresholds=(1, 2, 3, 5)):
     """EPE (= MAE for disparities), RMS and the percentage of pixels with error > t px.
 
     Returns a dict of floats: ``epe``, ``mae``, ``rms``, ``bad_<t>`` (in %), ``pixels``. With no
-    labelled pixel the errors are NaN and ``pixels`` is 0.
+    labelled pixel the errors are NaN and ``pixels`` is 0. A NaN prediction makes the mean errors NaN and counts as
+    bad at every threshold.
     """
     error, _ = _errors(pred, gt, valid)
     n = error.numel()
@@ -52,7 +58,7 @@ def disparity_metrics(pred, gt, valid=None, thresholds=(1, 2, 3, 5)):
     result = {"epe": error.mean().item() if n else nan, "rms": error.square().mean().sqrt().item() if n else nan}
     result["mae"] = result["epe"]
     for t in thresholds:
-        result[f"bad_{t:g}"] = (error > t).double().mean().item() * 100 if n else nan
+        result[f"bad_{t:g}"] = beyond(error, t).double().mean().item() * 100 if n else nan
     result["pixels"] = n
     return result
 
@@ -71,7 +77,7 @@ class KITTI2015Metrics:
         fg = torch.zeros_like(valid_t) if foreground is None else _as_tensor(foreground).bool()
         for region, mask in (("bg", valid_t & ~fg), ("fg", valid_t & fg)):
             error, truth = _errors(pred, gt_t, mask)
-            self.outliers[region] += int(((error > 3) & (error > 0.05 * truth)).sum())
+            self.outliers[region] += int((beyond(error, 3) & beyond(error, 0.05 * truth)).sum())
             self.pixels[region] += error.numel()
 
     def compute(self):
@@ -101,7 +107,7 @@ class KITTI2012Metrics:
             error, _ = _errors(pred, gt, valid)
             n = error.numel()
             for t in self.THRESHOLDS:
-                row[f"out_{name}_{t}"] = (error > t).double().mean().item() * 100 if n else float("nan")
+                row[f"out_{name}_{t}"] = beyond(error, t).double().mean().item() * 100 if n else float("nan")
             row[f"avg_{name}"] = error.mean().item() if n else float("nan")
         self.per_image.append(row)
         return row

@@ -31,6 +31,17 @@ def test_empty_valid_gives_nan_not_error():
     assert m["pixels"] == 0 and math.isnan(m["epe"])
 
 
+def test_a_nan_prediction_is_bad_at_every_threshold():
+    gt = torch.tensor([[10.0, 20.0, 30.0, 40.0]])
+    pred = torch.tensor([[10.0, float("nan"), 30.0, 40.0]])
+    m = metrics.disparity_metrics(pred, gt)
+    assert math.isnan(m["epe"]) and m["bad_1"] == m["bad_5"] == pytest.approx(25.0)
+    kitti2015 = metrics.KITTI2015Metrics()
+    kitti2015.update(pred, gt)
+    assert kitti2015.compute()["d1_all"] == pytest.approx(25.0)
+    assert metrics.KITTI2012Metrics().update(pred, gt, gt)["out_all_5"] == pytest.approx(25.0)
+
+
 def test_shape_mismatch_is_a_clear_error():
     with pytest.raises(ValueError, match="same shape"):
         metrics.disparity_metrics(torch.ones(2, 2), torch.ones(2, 3))
