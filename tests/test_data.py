@@ -240,6 +240,21 @@ def test_synthetic_is_deterministic_by_seed():
     assert not torch.equal(a["left"], c["left"])
 
 
+def test_a_seed_is_a_whole_number_in_range():
+    """A float would be truncated onto another pair's seed, and a negative one would wrap onto a large one."""
+    assert torch.equal(render_stereo_pair(np.int64(7), SMALL)["left"], render_stereo_pair(7, SMALL)["left"])
+    for seed, error, message in ((7.5, TypeError, "seed must be an int, got float 7.5"),
+                                 (True, TypeError, "seed must be an int, got bool True"),
+                                 (-1, ValueError, r"seed must lie in \[0, 2\*\*63\), got -1"),
+                                 (2**63, ValueError, r"seed must lie in \[0, 2\*\*63\)")):
+        for render, seeds in ((render_stereo_pair, seed), (draw_scene, seed), (render_stereo_pairs, [3, seed])):
+            with pytest.raises(error, match=message):
+                render(seeds, SMALL)
+    for seed in (-1, 0.5):
+        with pytest.raises(ValueError, match=f"seed must be a non-negative int .* got {seed}"):
+            datasets.Synthetic(3, SMALL, seed=seed)
+
+
 def test_synthetic_dataset_cache_and_flip(tmp_path):
     fresh = datasets.Synthetic(3, SMALL, seed=1)
     cached = datasets.Synthetic(3, SMALL, seed=1, cache_dir=str(tmp_path))

@@ -222,6 +222,8 @@ class Synthetic(Dataset):
         if not 0 < length < PAIRS_PER_SEED:
             raise ValueError(f"length must be positive and below {PAIRS_PER_SEED:,} (where the next seed's pairs "
                              f"start), got {length}")
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ValueError(f"seed must be a non-negative int (pair i is seed * {PAIRS_PER_SEED:,} + i), got {seed!r}")
         check_occluded(occluded)
         self.length, self.config, self.seed, self.occluded = length, config or SyntheticConfig(), seed, occluded
         self.transform, self.flip_prob, self.cache_dir = transform, flip_prob, cache_dir

@@ -22,6 +22,7 @@ specular highlight that moves between the views and a per-view shading gain, and
 its own gain, gamma, blur and signal-dependent sensor noise.
 """
 import math
+import operator
 from dataclasses import dataclass
 
 import torch
@@ -506,6 +507,20 @@ def _photometric(g, image):
     return (image + sigma * torch.randn(image.shape, generator=g)).clamp(0, 1)
 
 
+def _pair_seed(seed):
+    """A pair's seed as an int: whole (a float is refused, not truncated onto another pair) and in [0, 2^63), so that
+    the sensor noise's 2 * seed + 1 still seeds a generator."""
+    try:
+        value = operator.index(seed)
+    except TypeError:
+        value = None
+    if value is None or isinstance(seed, bool):
+        raise TypeError(f"seed must be an int, got {type(seed).__name__} {seed!r}")
+    if not 0 <= value < 2**63:
+        raise ValueError(f"seed must lie in [0, 2**63), got {value}")
+    return value
+
+
 def render_stereo_pair(seed, config=None):
     """Render the pair for ``seed`` (the same seed always gives the same pair).
 
@@ -515,7 +530,7 @@ def render_stereo_pair(seed, config=None):
     view's ``right_disparity`` and ``right_valid``, which a view-swapping flip needs.
     """
     config = config or SyntheticConfig()
-    g = torch.Generator().manual_seed(int(seed))
+    g = torch.Generator().manual_seed(_pair_seed(seed))
     layers = _make_layers(g, config)
     H, W = config.height, config.width
     y, x = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
@@ -735,7 +750,8 @@ class DrawnScene:
 
     def __init__(self, seed, config):
         H, W = config.height, config.width
-        g = torch.Generator().manual_seed(int(seed))
+        seed = _pair_seed(seed)
+        g = torch.Generator().manual_seed(seed)
         layers = _make_layers(g, config, paint=False)
         left = _draw_camera(g)
         # past the left view's sensor noise, which render_stereo_pair draws here: the same numbers for 32 k
@@ -744,7 +760,7 @@ class DrawnScene:
             torch.empty(3 * H * W // 2, dtype=torch.float64).uniform_(generator=g)
         else:
             torch.randn(3 * H * W, generator=g)
-        self.seed, self.config, self.cameras = int(seed), config, (left, _draw_camera(g))
+        self.seed, self.config, self.cameras = seed, config, (left, _draw_camera(g))
         self.fields = [_layer_fields(layer, H, W) for layer in layers]
         self.polygons = [[(math.cos(normal), math.sin(normal), offset)
                           for normal, offset in zip(layer.normals.tolist(), layer.offsets.tolist())]
@@ -906,7 +922,7 @@ class _Scenes:
         sigma = read + shot * images.clamp(min=0).sqrt()
         offset = 0 if view == "left" else 1
         noise = torch.stack([torch.randn(3, H, W, device=self.device,
-                                         generator=torch.Generator(self.device).manual_seed(2 * int(seed) + offset))
+                                         generator=torch.Generator(self.device).manual_seed(2 * seed + offset))
                              for seed in seeds])
         return (images + sigma * noise).clamp(0, 1)
 
@@ -917,7 +933,7 @@ def render_stereo_pairs(seeds, config=None, device="cpu"):
     disparities and masks agree with it to float rounding on any device, and the images up to the sensor noise,
     which is drawn on the device (and the rounding of its functions)."""
     config = config or SyntheticConfig()
-    seeds = [int(seed) for seed in seeds]
+    seeds = list(seeds)
     if not seeds:
         raise ValueError("seeds must name at least one pair")
     return render_scenes([DrawnScene(seed, config) for seed in seeds], config, device)
