@@ -357,6 +357,10 @@ def _train(config, stop):
     resume_path = checkpoint_path if config.resume == "auto" else config.resume
     if config.resume and config.resume != "auto" and not os.path.isfile(resume_path):
         raise FileNotFoundError(f"resume: checkpoint {config.resume!r} does not exist")
+    if os.path.isfile(checkpoint_path) and not (resume_path and os.path.samefile(resume_path, checkpoint_path)):
+        # the run would write over it: another run's state, lost if --resume auto was forgotten
+        raise FileExistsError(f"--out-dir {config.out_dir!r} already holds a run's checkpoint.pt; --resume auto goes "
+                              "on from it, or give another --out-dir")
     state = read_checkpoint(resume_path) if resume_path and os.path.isfile(resume_path) else None
     run_config = dataclasses.asdict(config)
     if state is not None:

@@ -66,6 +66,12 @@ def test_resume_repeats_the_uninterrupted_run(tmp_path):
         assert torch.equal(straight[key], split[key]), key
     with pytest.raises(FileNotFoundError, match="does not exist"):
         train(small_config(tmp_path, "other", steps=2, resume=str(tmp_path / "missing.pt")))
+    # a run started into a folder that holds another's checkpoint, without --resume auto, would write over it
+    before = (tmp_path / "split/checkpoint.pt").read_bytes()
+    for resume in ("", str(tmp_path / "straight/checkpoint.pt")):
+        with pytest.raises(FileExistsError, match="already holds a run's checkpoint.pt; --resume auto goes on"):
+            train(small_config(tmp_path, "split", steps=6, resume=resume))
+    assert (tmp_path / "split/checkpoint.pt").read_bytes() == before
 
 
 def test_the_weight_average_follows_each_step_and_resumes_bitwise(tmp_path):
