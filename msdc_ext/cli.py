@@ -19,7 +19,15 @@ import warnings
 import numpy as np
 import torch
 
-from .arguments import MULTIPLE_OF_32, NON_NEGATIVE_INT, POSITIVE_INT, OneLineErrorParser, image_size, positive_float
+from .arguments import (
+    MULTIPLE_OF_32,
+    NON_NEGATIVE_INT,
+    POSITIVE_INT,
+    OneLineErrorParser,
+    image_size,
+    integer,
+    positive_float,
+)
 from .checkpoint import describe_model
 from .config import TrainConfig, field_help
 from .data import io
@@ -256,6 +264,10 @@ def export_command(args):
         from . import onnx as msdc_onnx  # the [onnx] extra
     except ImportError as error:
         raise ValueError(str(error)) from None
+    if not args.onnx or os.path.isdir(args.onnx):
+        raise ValueError(f"--onnx {args.onnx!r}: expected the path of a file to write")
+    if args.checkpoint and os.path.exists(args.onnx) and os.path.samefile(args.onnx, args.checkpoint):
+        raise ValueError(f"--onnx {args.onnx!r} is the --checkpoint it exports; give another path")
     model, config, _ = _load(args, torch.device("cpu"))
     io.writable_folder(os.path.dirname(args.onnx) or ".", "--onnx")
     precision = "float16" if args.fp16 else "float32"
@@ -511,10 +523,12 @@ def build_parser():
               "and right [B, 3, H, W] in [0, 1], output disparity [B, H, W], with B, H and W dynamic (H and W "
               "multiples of 32)", [runtime_options(device=False)])
     sub.add_argument("--onnx", required=True, metavar="PATH", help="the ONNX file to write (required)")
-    sub.add_argument("--height", type=MULTIPLE_OF_32, default=384,
-                     help="the image height the graph is traced at, a multiple of 32; the file takes any")
-    sub.add_argument("--width", type=MULTIPLE_OF_32, default=1248,
-                     help="the image width the graph is traced at, a multiple of 32; the file takes any")
+    # torch.export fixes a dimension traced at one multiple: the sizes that stay dynamic start at two
+    trace_size = integer(64, 32, expected="a multiple of 32 from 64")
+    sub.add_argument("--height", type=trace_size, default=384,
+                     help="the image height the graph is traced at, a multiple of 32 from 64; the file takes any")
+    sub.add_argument("--width", type=trace_size, default=1248,
+                     help="the image width the graph is traced at, a multiple of 32 from 64; the file takes any")
     sub.add_argument("--fp16", action="store_true",
                      help="the network in float16, its inputs and disparity in float32 (default: float32)")
     sub.add_argument("--check", action=argparse.BooleanOptionalAction, default=True,

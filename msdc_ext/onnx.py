@@ -229,9 +229,10 @@ def export(model, args, path, dynamic=True, multiple=None, **options):
     if dynamic is True:
         multiple = multiple or getattr(model, "multiple", 1)
         bad = [tuple(arg.shape) for arg in args if isinstance(arg, torch.Tensor) and arg.dim() == 4
-               and (arg.shape[2] % multiple or arg.shape[3] % multiple)]
-        if bad:
-            raise ValueError(f"args: the example height and width must be multiples of {multiple}, got {bad}")
+               and (arg.shape[2] % multiple or arg.shape[3] % multiple or min(arg.shape[2:]) < 2 * multiple)]
+        if bad:  # torch.export fixes a dimension traced at one multiple
+            raise ValueError(f"args: the example height and width must be multiples of {multiple} from "
+                             f"{2 * multiple}, got {bad}")
         dynamic_shapes = _dynamic_shapes(args, multiple)
         # torch.export fixes a dimension of size 1 in the example: trace a batch of 1 as 2
         args = tuple(arg.expand(2, *arg.shape[1:]) if isinstance(arg, torch.Tensor) and arg.dim() == 4

@@ -44,6 +44,25 @@ def test_pfm_errors_name_the_file(tmp_path):
         io.read_pfm(str(tmp_path))
 
 
+def test_a_failed_atomic_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
+    path = tmp_path / "kept.txt"
+    path.write_text("old")
+
+    def half_then_fail(temporary):
+        with open(temporary, "w") as f:
+            f.write("half")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        io.write_atomically(str(path), half_then_fail)
+    assert path.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["kept.txt"]
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    with pytest.raises(IsADirectoryError):  # the rename fails: the written temporary goes too
+        io.write_atomically(str(folder), lambda temporary: open(temporary, "w").close())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["folder", "kept.txt"]
+
+
 def test_kitti_png_round_trip_and_invalid_pixels(tmp_path):
     disparity = np.array([[0.0, 1.5, 100.25], [255.99, 7.0, 3.0]], dtype=np.float32)
     valid = np.array([[True, True, True], [True, False, True]])

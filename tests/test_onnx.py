@@ -185,9 +185,11 @@ def test_the_ported_psmnet_and_gwcnet_nets_still_export(tmp_path, volume):
 
 def test_export_refuses_an_example_off_the_size_multiple(tmp_path):
     model, _, _ = load_network(BUNDLED_WEIGHTS["compact"])
-    with pytest.raises(ValueError, match=r"args: the example height and width must be multiples of 32, got "
-                                         r"\[\(1, 3, 64, 90\), \(1, 3, 64, 90\)\]"):
-        msdc_onnx.export(model, (torch.rand(1, 3, 64, 90),) * 2, tmp_path / "net.onnx")
+    for h, w in ((64, 90), (32, 96)):  # off the multiple, and one multiple, which torch.export would fix
+        with pytest.raises(ValueError, match=r"args: the example height and width must be multiples of 32 from 64, "
+                                             rf"got \[\(1, 3, {h}, {w}\), \(1, 3, {h}, {w}\)\]"):
+            msdc_onnx.export(model, (torch.rand(1, 3, h, w),) * 2, tmp_path / "net.onnx")
+    assert not list(tmp_path.iterdir())
     with pytest.raises(TypeError, match="args must be a tuple"):
         msdc_onnx.export(model, torch.rand(1, 3, 64, 96), tmp_path / "net.onnx")
 
@@ -229,3 +231,18 @@ def test_export_command_errors(tmp_path, capsys):
     assert exit_info.value.code == 2
     assert capsys.readouterr().err.strip() == \
         f"python -m msdc_ext export: --onnx {blocker}: cannot write a file there (File exists)"
+    for bad, message in ((str(tmp_path), f"--onnx {str(tmp_path)!r}: expected the path of a file to write"),
+                         ("", "--onnx '': expected the path of a file to write")):
+        with pytest.raises(SystemExit) as exit_info:
+            cli.main(["export", "--onnx", bad, "--weights", "compact"])
+        assert exit_info.value.code == 2 and capsys.readouterr().err.strip() == f"python -m msdc_ext export: {message}"
+    checkpoint = tmp_path / "weights.pt"
+    checkpoint.write_bytes(open(BUNDLED_WEIGHTS["compact"], "rb").read())
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["export", "--onnx", str(checkpoint), "--checkpoint", str(checkpoint)])
+    assert exit_info.value.code == 2 and "is the --checkpoint it exports; give another path" in capsys.readouterr().err
+    assert checkpoint.read_bytes() == open(BUNDLED_WEIGHTS["compact"], "rb").read()
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["export", "--onnx", str(tmp_path / "net.onnx"), "--weights", "compact", "--height", "32"])
+    assert exit_info.value.code == 2
+    assert "argument --height: expected a multiple of 32 from 64, got 32" in capsys.readouterr().err

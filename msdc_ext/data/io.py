@@ -27,8 +27,13 @@ def write_atomically(path, write, suffix=""):
     leaves the previous file intact, and a reader never sees half a file. `suffix` ends the
     temporary name, for writers that add their own extension (np.savez's .npz)."""
     temporary = f"{path}.{os.getpid()}.tmp{suffix}"
-    write(temporary)
-    os.replace(temporary, path)
+    try:
+        write(temporary)
+        os.replace(temporary, path)
+    except BaseException:  # a failed write, a failed check or a stop leaves no temporary behind
+        if os.path.exists(temporary):
+            os.remove(temporary)
+        raise
 
 
 def writable_folder(path, name):
