@@ -93,6 +93,13 @@ def test_middlebury_inf_is_invalid(tmp_path):
     assert read[0, 1] == 0 and read[1, 0] == 60.0
 
 
+def test_read_image_refuses_a_float_image(tmp_path):
+    path = str(tmp_path / "float.tiff")
+    assert io._cv2().imwrite(path, np.full((4, 4, 3), 0.5, np.float32))
+    with pytest.raises(ValueError, match="float.tiff: a float32 image; expected an 8- or 16-bit one"):
+        io.read_image(path)
+
+
 def test_read_image_rgb_in_unit_range(tmp_path):
     bgr = np.zeros((2, 3, 3), np.uint8)
     bgr[..., 0] = 255  # blue in OpenCV's order

@@ -176,6 +176,8 @@ def read_image(path):
     image = _imread(path)
     if image is None:
         raise ValueError(f"{path}: not a readable image")
+    if image.dtype not in (np.uint8, np.uint16):  # a float image has no range that its type fixes
+        raise ValueError(f"{path}: a {image.dtype} image; expected an 8- or 16-bit one")
     cv2 = _cv2()
     scale = 65535.0 if image.dtype == np.uint16 else 255.0
     if image.ndim == 2:
