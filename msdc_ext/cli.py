@@ -168,14 +168,23 @@ def _print_metrics(name, metrics):
             print(f"  gt {lo}-{hi} px: EPE {band['epe']:.3f} px  >3px {band['bad_3']:.2f} %  ({band['pixels']} px)")
 
 
+# the splits with ground truth that eval scores, its default first
+EVAL_SPLITS = {"synthetic": ("val",), "sceneflow": ("test", "train"), "kitti2015": ("val", "train", "all"),
+               "kitti2012": ("val", "train", "all"), "middlebury": ()}
+_NOT_SCORED = {"test": " (its test split has no ground truth)", "train": " (train is the pairs it trains on)"}
+
+
 def evaluate_command(args):
     device = resolve_device(args.device)
     amp = resolve_amp(args.amp, device, inference=True)
     if args.dataset != "synthetic" and args.seed is not None:
         raise ValueError(f"--seed: only the synthetic pairs have a seed, not dataset {args.dataset!r}")
-    if args.dataset == "synthetic" and args.split != "val":
-        raise ValueError(f"--split: the synthetic pairs' split must be val (held out; train is the training pairs), "
-                         f"got {args.split!r}")
+    splits = EVAL_SPLITS[args.dataset]
+    split = args.split if args.split is not None else (splits[0] if splits else None)
+    if split is not None and split not in splits:
+        raise ValueError(f"--split {split!r}: eval scores {args.dataset} on "
+                         f"{', '.join(splits) if splits else 'every scene, with no --split'}"
+                         f"{_NOT_SCORED.get(split, '') if splits else ''}")
     if args.shift_test:
         return _shift_test(args, device, amp)
     if args.shifts is not None:
@@ -184,7 +193,7 @@ def evaluate_command(args):
     model, config, trained_seeds = _load(args, device, amp, compiled)
     seed = held_out_seed(trained_seeds, args.seed) if args.dataset == "synthetic" else 0
     synthetic = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp)
-    dataset = make_dataset(args.dataset, args.data_root, args.split, synthetic=synthetic, size=args.limit or 64,
+    dataset = make_dataset(args.dataset, args.data_root, split or "train", synthetic=synthetic, size=args.limit or 64,
                            seed=seed, occluded=args.occluded)
     if compiled:
         _running(args, f"the network on {min(len(dataset), args.limit or len(dataset))} pairs", device, compiled)
@@ -481,8 +490,8 @@ def build_parser():
                      help="synthetic: held-out procedural pairs (never trained on); the others read --data-root")
     sub.add_argument("--data-root", "--root", dest="data_root", default="",
                      help="dataset folder, not needed for synthetic (--root is a deprecated alias)")
-    sub.add_argument("--split", default="val", help="KITTI split: train, val or all; Scene Flow: test; synthetic: "
-                     "val, the held-out pairs")
+    sub.add_argument("--split", default=None, help="KITTI: val (the default), train or all; Scene Flow: test; "
+                     "synthetic: val, the held-out pairs; none for Middlebury")
     sub.add_argument("--limit", type=POSITIVE_INT, default=None,
                      help="evaluate the first N items (synthetic: 64 pairs)")
     sub.add_argument("--seed", type=NON_NEGATIVE_INT, default=None,

@@ -161,8 +161,8 @@ def test_eval_takes_the_held_out_pairs_of_the_checkpoint_seed(capsys, tmp_path, 
     assert line == ("python -m msdc_ext eval: --seed 0: its held-out pairs are the training pairs of seed 1, which "
                     "this network trained on; leave --seed out to take seed 1's held-out pairs")
     line = run_error(capsys, ["eval", "--checkpoint", str(path), "--split", "train"])
-    assert line == ("python -m msdc_ext eval: --split: the synthetic pairs' split must be val (held out; train is "
-                    "the training pairs), got 'train'")
+    assert line == ("python -m msdc_ext eval: --split 'train': eval scores synthetic on val (train is the pairs it "
+                    "trains on)")
     seeds = []
     make_dataset = cli.make_dataset
     monkeypatch.setattr(cli, "make_dataset", lambda *args, **kwargs: seeds.append((kwargs["seed"], kwargs["occluded"]))

@@ -469,6 +469,26 @@ def test_eval_on_kitti2015_reports_d1_with_the_object_maps(tmp_path, capsys):
     cli.main(["eval", "--checkpoint", str(checkpoint), "--dataset", "kitti2015", "--root", str(tmp_path / "kitti")])
     metrics = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert all(np.isfinite(metrics[k]) for k in ("d1_bg", "d1_fg", "d1_all", "epe"))
+    kitti = ["eval", "--checkpoint", str(checkpoint), "--dataset", "kitti2015", "--root", str(tmp_path / "kitti")]
+    for split, message in (("test", "--split 'test': eval scores kitti2015 on val, train, all (its test split has no "
+                                    "ground truth)"),
+                           ("nope", "--split 'nope': eval scores kitti2015 on val, train, all")):
+        with pytest.raises(SystemExit):
+            cli.main([*kitti, "--split", split])
+        assert capsys.readouterr().err.strip() == f"python -m msdc_ext eval: {message}"
+    with pytest.raises(SystemExit):
+        cli.main(["eval", "--checkpoint", str(checkpoint), "--dataset", "middlebury", "--root", str(tmp_path),
+                  "--split", "val"])
+    assert capsys.readouterr().err.strip() == ("python -m msdc_ext eval: --split 'val': eval scores middlebury on "
+                                               "every scene, with no --split")
+    # a ground truth of another size than its images names the frame's files
+    disparity = tmp_path / "kitti/training/disp_occ_0/000004_10.png"
+    write_kitti_disparity(str(disparity), np.full((30, 70), 4.0, np.float32))
+    with pytest.raises(SystemExit):
+        cli.main([*kitti, "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("python -m msdc_ext eval: ") and str(disparity) in err
+    assert err.endswith("the views and the disparity must share one size, got 70x40, 70x40, 70x30 (WxH)")
 
 
 def test_the_batched_stream_gives_the_training_loaders_pairs(tmp_path, monkeypatch):

@@ -75,6 +75,11 @@ class _StereoFiles(Dataset):
 
     def __getitem__(self, index):
         sample = self.load(index)
+        left, right, disparity = sample[:3]
+        if left.shape != right.shape or disparity.shape != left.shape[1:]:
+            sizes = ", ".join(f"{t.shape[-1]}x{t.shape[-2]}" for t in (left, right, disparity))
+            files = ", ".join(path for path in self.items[index] if path)
+            raise ValueError(f"{files}: the views and the disparity must share one size, got {sizes} (WxH)")
         return self.transform(sample) if self.transform is not None else sample
 
 
