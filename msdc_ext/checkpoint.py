@@ -96,6 +96,14 @@ def read_checkpoint(path):
             or not isinstance(config.get("max_disp"), int) or not isinstance(state["model"], dict):
         raise ValueError(f"{path!r} is not an msdc_ext checkpoint (its config must name the 'model' and its "
                          "'max_disp')")
+    for entry in ("model", "ema"):
+        weights = state.get(entry, {})
+        if not isinstance(weights, dict) or not all(isinstance(name, str) and isinstance(value, torch.Tensor)
+                                                    for name, value in weights.items()):
+            raise ValueError(f"{path!r} is not an msdc_ext checkpoint (its {entry!r} entry must map names to tensors)")
+    seeds = state.get("synthetic_seeds", [])
+    if not isinstance(seeds, list) or not all(isinstance(seed, int) and not isinstance(seed, bool) for seed in seeds):
+        raise ValueError(f"{path!r} is not an msdc_ext checkpoint (its 'synthetic_seeds' must be a list of ints)")
     return state
 
 

@@ -52,13 +52,18 @@ def load_checkpoint(path, device="cpu", state=None, search_range=None):
     network = {**config, "fused_stem": True}
     if search_range is not None:
         network["max_disp"] = search_range
-    model = build_model(network)
+    try:
+        model = build_model(network)
+    except ValueError as error:  # a value of its config that no network takes
+        raise ValueError(f"checkpoint {path!r}: {error}") from None
     try:
         weights = state.get("ema", state["model"])
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in weights.items()})
-    except RuntimeError as error:
+    except RuntimeError as error:  # the first line only says that there are errors: the next says which
+        lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+        detail = lines[1] if len(lines) > 1 else lines[0]
         raise ValueError(f"checkpoint {path!r}: its weights do not fit {describe_model(config)} "
-                         f"({str(error).splitlines()[0]})") from None
+                         f"({detail[:300]}{'...' if len(detail) > 300 else ''})") from None
     return model.to(device).eval(), config
 
 

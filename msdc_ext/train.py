@@ -363,6 +363,9 @@ def _train(config, stop):
                               "on from it, or give another --out-dir")
     state = read_checkpoint(resume_path) if resume_path and os.path.isfile(resume_path) else None
     run_config = dataclasses.asdict(config)
+    if state is not None and not {"optimizer", "scaler", "step", "rng"} <= set(state):
+        raise ValueError(f"resume: {resume_path!r} is a weights file, without the training state to resume; --init "
+                         "starts a run from its weights")
     if state is not None:
         check_same_model(resume_path, state["config"], run_config)
         _check_same_data_stream(resume_path, state["config"], run_config)

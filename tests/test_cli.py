@@ -131,7 +131,26 @@ def test_corrupt_and_foreign_checkpoints_name_the_file(capsys, tmp_path):
     torch.save({"model": msdcnet_small().state_dict(), "config": {"model": "compact", "max_disp": 96}}, misfit)
     line = run_error(capsys, ["demo", "--checkpoint", str(misfit), "--out", str(tmp_path / "o")])
     assert line.startswith(f"python -m msdc_ext demo: checkpoint '{misfit}': its weights do not fit model "
-                           "'compact', max_disp 96")
+                           "'compact', max_disp 96 (")
+    assert "Missing key(s)" in line or "size mismatch" in line or "Unexpected key(s)" in line
+    config = {"model": "small", "max_disp": 32}
+    weights = msdcnet_small().state_dict()
+    for name, state, message in (
+            ("nontensor", {"model": {"x": 1}, "config": config}, "its 'model' entry must map names to tensors"),
+            ("ema", {"model": weights, "config": config, "ema": 5}, "its 'ema' entry must map names to tensors"),
+            ("seeds", {"model": weights, "config": config, "synthetic_seeds": 5},
+             "its 'synthetic_seeds' must be a list of ints"),
+            ("seed_names", {"model": weights, "config": config, "synthetic_seeds": ["abc"]},
+             "its 'synthetic_seeds' must be a list of ints")):
+        path = tmp_path / f"{name}.pt"
+        torch.save(state, path)
+        assert run_error(capsys, ["eval", "--checkpoint", str(path)]) == \
+            f"python -m msdc_ext eval: '{path}' is not an msdc_ext checkpoint ({message})"
+    odd_range = tmp_path / "odd_range.pt"
+    torch.save({"model": weights, "config": {"model": "small", "max_disp": 100}}, odd_range)
+    assert run_error(capsys, ["demo", "--checkpoint", str(odd_range), "--out", str(tmp_path / "o")]) == \
+        (f"python -m msdc_ext demo: checkpoint '{odd_range}': max_disp must be a positive multiple of 32 (D/4 is "
+         "subsampled 3 times), got 100")
 
 
 def test_bundled_weights_by_name(capsys, tmp_path, monkeypatch):

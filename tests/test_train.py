@@ -66,6 +66,10 @@ def test_resume_repeats_the_uninterrupted_run(tmp_path):
         assert torch.equal(straight[key], split[key]), key
     with pytest.raises(FileNotFoundError, match="does not exist"):
         train(small_config(tmp_path, "other", steps=2, resume=str(tmp_path / "missing.pt")))
+    weights_file = tmp_path / "weights.pt"
+    export_weights(str(tmp_path / "straight/checkpoint.pt"), str(weights_file))
+    with pytest.raises(ValueError, match="is a weights file, without the training state to resume; --init starts"):
+        train(small_config(tmp_path, "from_weights", steps=6, resume=str(weights_file)))
     # a run started into a folder that holds another's checkpoint, without --resume auto, would write over it
     before = (tmp_path / "split/checkpoint.pt").read_bytes()
     for resume in ("", str(tmp_path / "straight/checkpoint.pt")):
