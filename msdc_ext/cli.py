@@ -2,7 +2,8 @@
 
 Each command parses its flags and calls the library. A bad request (a flag, a file, a device, a
 checkpoint) ends with one line on stderr, `python -m msdc_ext <command>: <what is wrong>`, and
-exit code 2; `--debug` shows the traceback instead.
+exit code 2; a training run whose loss is no longer finite ends the same way with exit code 1; `--debug` shows
+the traceback instead.
 """
 import argparse
 import contextlib
@@ -626,6 +627,11 @@ def main(argv=None):
     except KeyboardInterrupt:  # the commands that only read: nothing to save
         print(f"python -m msdc_ext {args.command}: interrupted", file=sys.stderr)
         sys.exit(130)
+    except FloatingPointError as error:  # a run that diverged: its message says what is kept; not a usage error
+        if args.debug:
+            raise
+        print(f"python -m msdc_ext {args.command}: {error}", file=sys.stderr)
+        sys.exit(1)
     except (ValueError, OSError, RuntimeError) as error:
         if args.debug:
             raise

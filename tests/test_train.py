@@ -214,6 +214,17 @@ def test_a_non_finite_loss_stops_before_any_checkpoint(tmp_path, monkeypatch):
         assert not os.path.exists(tmp_path / name / "checkpoint.pt")
 
 
+def test_the_train_command_reports_a_non_finite_loss_in_one_line(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(training, "msdc_smooth_l1", lambda pred, *args: pred.sum() * float("nan"))
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["train", "--model", "small", "--max-disp", "32", "--crop", "64", "96", "--batch-size", "1",
+                  "--workers", "0", "--val-size", "0", "--steps", "3", "--log-every", "1", "--no-progress",
+                  "--no-tensorboard", "--out-dir", str(tmp_path / "run")])
+    assert exit_info.value.code == 1
+    assert capsys.readouterr().err.strip().splitlines()[-1] == \
+        "python -m msdc_ext train: loss is nan by step 1; stopping (last checkpoint kept)"
+
+
 def test_sampler_resumes_and_shards():
     stream = ShardedShuffle(10, seed=3)
     first = [i for _, i in zip(range(25), stream)]
