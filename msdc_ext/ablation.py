@@ -105,6 +105,18 @@ def _check_trained_as(path, saved_config, config):
                          "options it was trained with, or give another --out-dir")
 
 
+def _check_within_budget(name, folder, step, steps, time_limit):
+    """A variant trained past this run's budget would enter its table as if trained within it."""
+    if steps is not None and step > steps:
+        raise ValueError(f"variant {name} is at step {step} in {folder}, past --steps {steps}; give --steps {step} "
+                         "or more, or another --out-dir")
+    trained_within = (_read_json(os.path.join(folder, "budget.json")) or {}).get("time_limit")
+    if time_limit is not None and trained_within is not None and trained_within > time_limit:
+        raise ValueError(f"variant {name} has trained within --time-limit {trained_within:g} in {folder}, past "
+                         f"--time-limit {time_limit:g}; give --time-limit {trained_within:g} or more, or another "
+                         "--out-dir")
+
+
 def _setup(study, base, budget, evaluation, device):
     """What a row of the table depends on: the study, the training options of its recipe (the
     config before a variant's changes), the budget, the evaluation and the kind of device."""
@@ -131,7 +143,7 @@ def _train_variant(config, time_limit):
         train(config)
     finally:  # a run cut short (an exception, Ctrl-C) is charged its seconds, lost steps included
         spent += time.perf_counter() - start
-        _write_json(os.path.join(config.out_dir, "budget.json"), {"seconds": spent})
+        _write_json(os.path.join(config.out_dir, "budget.json"), {"seconds": spent, "time_limit": time_limit})
     return spent
 
 
@@ -205,7 +217,9 @@ def run_ablation(width="compact", out_dir="runs/ablation", steps=None, time_limi
             with _locked(os.path.join(folder, "lock"), wait=False):
                 checkpoint = os.path.join(folder, "checkpoint.pt")
                 if os.path.isfile(checkpoint):  # before --time-limit skips a spent budget, and train's own checks
-                    _check_trained_as(checkpoint, read_checkpoint(checkpoint)["config"], dataclasses.asdict(config))
+                    saved = read_checkpoint(checkpoint)
+                    _check_trained_as(checkpoint, saved["config"], dataclasses.asdict(config))
+                    _check_within_budget(name, folder, saved["step"], steps, time_limit)
                 try:
                     seconds = _train_variant(config, time_limit)
                 except TrainingStopped as stopped:  # its state is saved; the rows finished so far are in the table

@@ -102,6 +102,17 @@ def test_a_checkpoint_trained_otherwise_or_a_folder_in_use_is_refused(tmp_path, 
             cli.main(["ablation", *budget, *out, "--batch-size", "1"])
         message = capsys.readouterr().err
         assert error.value.code == 2 and "was trained with other options (batch_size 2 -> 1)" in message
+    # a variant trained past this run's budget would be tabled as if trained within it
+    with pytest.raises(SystemExit) as error:
+        cli.main(["ablation", "--time-limit", "0.005", *out])
+    assert error.value.code == 2 and "has trained within --time-limit 0.01 in" in capsys.readouterr().err
+    steps_out = [*TINY, "--no-motorcycle", "--out-dir", str(tmp_path / "steps"), "--variants", "single2d_single3d"]
+    cli.main(["ablation", "--steps", "2", *steps_out])
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as error:
+        cli.main(["ablation", "--steps", "1", *steps_out])
+    assert error.value.code == 2 and "variant single2d_single3d is at step 2 in" in capsys.readouterr().err
+    assert table(tmp_path / "steps")["budget"]["steps"] == 2
     # how fast the same arithmetic runs is not how a checkpoint trained: older runs resume under newer defaults
     config = dataclasses.asdict(TrainConfig())
     ablation._check_trained_as("x.pt", {**config, "compile": False, "fused_stem": False, "channels_last": False},
