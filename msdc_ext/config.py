@@ -194,10 +194,20 @@ class TrainConfig:
             (self.workers >= 0, f"workers must be >= 0, got {self.workers}"),
             (min(self.log_every, self.eval_every, self.checkpoint_every, self.image_every) > 0,
              "log_every, eval_every, checkpoint_every and image_every must be positive"),
+            (self.time_limit >= 0 and self.grad_clip >= 0,
+             f"time_limit and grad_clip must be >= 0 (0: off), got {self.time_limit} and {self.grad_clip}"),
+            (0 <= self.seed < 2**31, f"seed must be in [0, 2**31), got {self.seed}"),
         ]
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
+        # the multi-scale 3D module's coarsest level, 1/32 of the crop and of the range: batch norm in training needs
+        # two values of each channel there
+        coarsest = self.batch_size * (self.crop[0] // 32) * (self.crop[1] // 32) * (self.max_disp // 32)
+        if self.matching == "multiscale" and coarsest < 2:
+            raise ValueError(f"batch_size {self.batch_size} with crop {self.crop} and max_disp {self.max_disp} leaves "
+                             "one value of each channel at the 3D module's coarsest level (1/32 of each), where batch "
+                             "norm needs two; a larger batch_size, crop or max_disp")
         if self.data_device == "cuda" and self.dataset != "synthetic":
             raise ValueError(f"data_device: only the synthetic pairs are rendered on the GPU, not dataset "
                              f"{self.dataset!r}")

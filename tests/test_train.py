@@ -251,9 +251,16 @@ def test_config_files_and_bad_values(tmp_path):
                          (dict(dataset="kitti2015"), "data_root"), (dict(batch_size=0), "batch_size"),
                          (dict(occluded="all"), "occluded must be one of occ, noc"),
                          (dict(dataset="sceneflow", data_root="/data", occluded="noc"),
-                          "occluded: dataset 'sceneflow' has no ground truth of visible pixels alone")]:
+                          "occluded: dataset 'sceneflow' has no ground truth of visible pixels alone"),
+                         (dict(time_limit=-5.0), "time_limit and grad_clip must be >= 0"),
+                         (dict(grad_clip=-1.0), "time_limit and grad_clip must be >= 0"),
+                         (dict(seed=-1), r"seed must be in \[0, 2\*\*31\), got -1"),
+                         (dict(seed=2**32), r"seed must be in \[0, 2\*\*31\)"),
+                         (dict(crop=(32, 32), batch_size=1, max_disp=32),
+                          r"batch_size 1 with crop \(32, 32\) and max_disp 32 leaves one value of each channel")]:
         with pytest.raises(ValueError, match=message):
             TrainConfig(**bad)
+    TrainConfig(crop=(32, 32), batch_size=2, max_disp=32)  # two values at the coarsest level train
 
 
 def test_the_loss_sees_occluded_pixels_unless_told_noc(tmp_path, capsys):
