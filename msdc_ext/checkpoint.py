@@ -79,6 +79,8 @@ _NUMPY_ARRAY_GLOBALS = [_MULTIARRAY._reconstruct, np.ndarray, np.dtype, type(np.
 def read_checkpoint(path):
     """The dict saved at `path`. A missing file is a FileNotFoundError; a truncated, corrupt or
     foreign file a ValueError; both name the file."""
+    if os.path.isdir(path):
+        raise IsADirectoryError(f"checkpoint {path!r} is a folder, not a file")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"checkpoint {path!r} does not exist")
     try:

@@ -237,7 +237,8 @@ def demo(args):
     only: it is never used for training or tuning)."""
     device = resolve_device(args.device)
     amp = resolve_amp(args.amp, device, inference=True)
-    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    if "OMP_NUM_THREADS" not in os.environ:  # every core for the one pair, unless the user chose a number
+        torch.set_num_threads(max(1, os.cpu_count() or 1))
     compiled = _compiles(args, device, many_pairs=False)
     model, config, _ = _load(args, device, amp, compiled)
     left, right, gt, valid = motorcycle_pair()

@@ -239,10 +239,12 @@ class TrainConfig:
     def from_file(cls, path, **overrides):
         """A YAML (.yaml/.yml) or JSON file of TrainConfig fields, with `overrides` on top."""
         try:
-            with open(path) as f:
+            with open(path, encoding="utf-8") as f:
                 text = f.read()
         except OSError as error:
             raise ValueError(f"config file {path!r} cannot be read ({error.strerror})") from None
+        except UnicodeDecodeError:
+            raise ValueError(f"config file {path!r} is not text; expected YAML or JSON") from None
         if path.endswith((".yaml", ".yml")):
             try:
                 import yaml

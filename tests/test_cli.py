@@ -103,6 +103,8 @@ def test_corrupt_and_foreign_checkpoints_name_the_file(capsys, tmp_path):
         line = run_error(capsys, ["predict", left, right, "--out", str(tmp_path / "o"), "--checkpoint", str(path)])
         assert line.startswith(f"python -m msdc_ext predict: checkpoint '{path}' is corrupt, truncated or not an "
                                "msdc_ext file")
+    line = run_error(capsys, ["eval", "--checkpoint", str(tmp_path)])
+    assert line == f"python -m msdc_ext eval: checkpoint '{tmp_path}' is a folder, not a file"
     foreign = tmp_path / "foreign.pt"
     torch.save({"weights": 1}, foreign)
     line = run_error(capsys, ["eval", "--checkpoint", str(foreign)])

@@ -247,6 +247,10 @@ def test_config_files_and_bad_values(tmp_path):
     json_path.write_text(json.dumps({"modle": "small"}))
     with pytest.raises(ValueError, match="unknown TrainConfig fields"):
         TrainConfig.from_file(str(json_path))
+    binary = tmp_path / "weights.json"
+    binary.write_bytes(b"\xe9\x00\xff" * 10)
+    with pytest.raises(ValueError, match=f"config file '{binary}' is not text; expected YAML or JSON"):
+        TrainConfig.from_file(str(binary))
     for bad, message in [(dict(amp="fp8"), "amp"), (dict(crop=(60, 96)), "crop"), (dict(model="big"), "model"),
                          (dict(dataset="kitti2015"), "data_root"), (dict(batch_size=0), "batch_size"),
                          (dict(occluded="all"), "occluded must be one of occ, noc"),
