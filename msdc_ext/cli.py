@@ -299,6 +299,13 @@ def export_command(args):
 def bench_inference(args, device):
     from .benchmark import INFERENCE_PATHS, inference_latency, inference_pair
 
+    training_flags = [f"--{name.replace('_', '-')}" for name in ("batch", "height", "width", "max_disp", "amp")
+                      if getattr(args, name) is not None]
+    if training_flags:
+        raise ValueError(f"{', '.join(training_flags)}: the training step's options; --inference takes --sizes and "
+                         "times each precision of its own")
+    if args.warmup == 0:
+        raise ValueError("--warmup 0: --inference needs an untimed run first (the compiled paths compile in it)")
     paths = list(INFERENCE_PATHS) if device.type == "cuda" else ["eager fp32"]
     sizes = args.sizes or ([(64, 128)] if args.small else [(384, 1248), (540, 960)])
     print(json.dumps({"paper_seconds": INFERENCE_SECONDS}))

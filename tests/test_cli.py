@@ -345,6 +345,13 @@ def test_bench_sizes_are_checked(capsys):
     assert run_error(capsys, ["bench", "--small", "--sizes", "32x64", "--device", "cpu"]) == (
         "python -m msdc_ext bench: --sizes: the image sizes of --inference, which was not given; the training step "
         "takes --height and --width")
+    assert run_error(capsys, ["bench", "--inference", "--small", "--device", "cpu", "--batch", "4", "--height", "96",
+                              "--amp", "bf16"]) == (
+        "python -m msdc_ext bench: --batch, --height, --amp: the training step's options; --inference takes --sizes "
+        "and times each precision of its own")
+    assert run_error(capsys, ["bench", "--inference", "--small", "--device", "cpu", "--warmup", "0"]) == (
+        "python -m msdc_ext bench: --warmup 0: --inference needs an untimed run first (the compiled paths compile in "
+        "it)")
 
 
 def test_reduced_precision_on_the_cpu_is_refused_before_any_work(capsys, tmp_path, monkeypatch):
