@@ -180,6 +180,12 @@ def evaluate_command(args):
     amp = resolve_amp(args.amp, device, inference=True)
     if args.dataset != "synthetic" and args.seed is not None:
         raise ValueError(f"--seed: only the synthetic pairs have a seed, not dataset {args.dataset!r}")
+    if args.dataset != "synthetic" and (args.height, args.width) != (None, None):
+        raise ValueError(f"--height and --width: the synthetic pairs' size; dataset {args.dataset!r} is scored at its "
+                         "own")
+    if args.dataset == "synthetic" and args.data_root and not args.shift_test:
+        raise ValueError("--data-root: the synthetic pairs are rendered, not read; it goes with the other --dataset "
+                         "choices")
     splits = EVAL_SPLITS[args.dataset]
     split = args.split if args.split is not None else (splits[0] if splits else None)
     if split is not None and split not in splits:
@@ -193,7 +199,7 @@ def evaluate_command(args):
     compiled = _compiles(args, device, many_pairs=True)
     model, config, trained_seeds = _load(args, device, amp, compiled)
     seed = held_out_seed(trained_seeds, args.seed) if args.dataset == "synthetic" else 0
-    synthetic = SyntheticConfig(height=args.height, width=args.width, max_disp=args.max_disp)
+    synthetic = SyntheticConfig(height=args.height or 384, width=args.width or 768, max_disp=args.max_disp)
     dataset = make_dataset(args.dataset, args.data_root, split or "train", synthetic=synthetic, size=args.limit or 64,
                            seed=seed, occluded=args.occluded)
     if compiled:
@@ -217,6 +223,9 @@ def _shift_test(args, device, amp):
         raise ValueError(f"--shift-test scores shifted photographs, not --dataset {args.dataset} or a --data-root")
     if args.limit is not None:
         raise ValueError("--limit: the shift test scores its two photographs at every shift")
+    if (args.height, args.width) != (None, None):
+        raise ValueError("--height and --width: the synthetic pairs' size; the shift test crops its photographs to "
+                         "640x384 (WxH)")
     shifts = args.shifts or SHIFT_TEST_DISPARITIES
     if any(not (0 < d < 400) for d in shifts):
         raise ValueError(f"--shifts: expected disparities between 0 and 400 px, got {shifts}")
@@ -507,8 +516,8 @@ def build_parser():
                      help="synthetic: the training seed whose held-out pairs to use, rendered from seed + 1 "
                      "(default: the first training seed of the network, counting the runs its weights started from, "
                      "whose held-out pairs it never trained on)")
-    sub.add_argument("--height", type=POSITIVE_INT, default=384, help="synthetic pair height")
-    sub.add_argument("--width", type=POSITIVE_INT, default=768, help="synthetic pair width")
+    sub.add_argument("--height", type=POSITIVE_INT, default=None, help="synthetic pair height (default: 384)")
+    sub.add_argument("--width", type=POSITIVE_INT, default=None, help="synthetic pair width (default: 768)")
     sub.add_argument("--max-disp", type=POSITIVE_INT, default=192,
                      help="the evaluated range, pixels with 0 < gt < this, whatever the network's own (a network "
                      "of a smaller range is charged for the rest)")

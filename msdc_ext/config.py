@@ -170,6 +170,8 @@ class TrainConfig:
         check_max_disp(self.max_disp)
         checks = [
             (self.dataset == "synthetic" or self.data_root, f"data_root is required for dataset {self.dataset!r}"),
+            (self.dataset != "synthetic" or not self.data_root,
+             f"data_root {self.data_root!r}: the synthetic pairs are rendered, not read; it goes with another dataset"),
             (len(self.crop) == 2 and all(c > 0 and c % MSDCNet.multiple == 0 for c in self.crop),
              f"crop must be (height, width), multiples of {MSDCNet.multiple}, got {self.crop}"),
             (self.batch_size > 0, f"batch_size must be positive, got {self.batch_size}"),

@@ -444,7 +444,12 @@ def test_the_shift_test_reports_the_signed_error_per_disparity(capsys, tmp_path)
                           (["--shift-test", "--dataset", "kitti2015"], "--shift-test scores shifted photographs"),
                           (["--shift-test", "--shifts", "500"], "--shifts: expected disparities between 0 and 400"),
                           (["--shift-test", "--shifts", "40"], "--shifts: 40 px is beyond the 0-32 px the network"),
-                          (["--shift-test", "--limit", "2"], "--limit: the shift test scores its two photographs")):
+                          (["--shift-test", "--limit", "2"], "--limit: the shift test scores its two photographs"),
+                          (["--shift-test", "--height", "64"], "--height and --width: the synthetic pairs' size; the "
+                                                               "shift test crops"),
+                          (["--data-root", "/data"], "--data-root: the synthetic pairs are rendered, not read"),
+                          (["--dataset", "kitti2015", "--data-root", "/data", "--width", "64"],
+                           "--height and --width: the synthetic pairs' size; dataset 'kitti2015' is scored")):
         assert message in run_error(capsys, ["eval", "--checkpoint", checkpoint, *argv])
 
 

@@ -256,6 +256,7 @@ def test_config_files_and_bad_values(tmp_path):
                          (dict(occluded="all"), "occluded must be one of occ, noc"),
                          (dict(dataset="sceneflow", data_root="/data", occluded="noc"),
                           "occluded: dataset 'sceneflow' has no ground truth of visible pixels alone"),
+                         (dict(data_root="/data"), "data_root '/data': the synthetic pairs are rendered, not read"),
                          (dict(time_limit=-5.0), "time_limit and grad_clip must be >= 0"),
                          (dict(grad_clip=-1.0), "time_limit and grad_clip must be >= 0"),
                          (dict(seed=-1), r"seed must be in \[0, 2\*\*31\), got -1"),
