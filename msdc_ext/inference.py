@@ -93,6 +93,9 @@ def predict_disparity(model, left, right, amp="none"):
     """Disparity [B, H, W] (float32) for images [B, 3, H, W] of any size: padded to the network's
     multiple and cropped back. `amp` is a resolved mode ("none", "bf16" or "fp16"). `model` may be
     compile_for_inference's."""
+    if left.shape != right.shape or left.dim() != 4:  # checked before the padding hides a difference
+        raise ValueError(f"left and right must both be [B, 3, H, W], got {tuple(left.shape)} and "
+                         f"{tuple(right.shape)}")
     left_padded, size = pad_to_multiple(left)
     right_padded, _ = pad_to_multiple(right)
     with autocast(left.device, amp):

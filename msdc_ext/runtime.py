@@ -52,7 +52,10 @@ def resolve_amp(amp, device, measure_cpu_half=False, inference=False):
 
 def autocast_dtype(amp):
     """torch.bfloat16, torch.float16 or None (fp32) for a resolved mode."""
-    return {"bf16": torch.bfloat16, "fp16": torch.float16, "none": None}[amp]
+    dtypes = {"bf16": torch.bfloat16, "fp16": torch.float16, "none": None}
+    if amp not in dtypes:
+        raise ValueError(f"amp must be a resolved mode, one of {', '.join(dtypes)}, got {amp!r}")
+    return dtypes[amp]
 
 
 def autocast(device, amp):

@@ -103,6 +103,17 @@ def test_a_prediction_is_the_callers_own_tensor():
     assert disparity.abs().max() == 0
 
 
+def test_predict_disparity_checks_its_inputs_before_padding():
+    """Padded to the multiple, views of 40x50 and 40x60 would look alike to the network."""
+    model = msdcnet_small().eval()
+    with pytest.raises(ValueError, match=r"got \(1, 3, 40, 50\) and \(1, 3, 40, 60\)"):
+        predict_disparity(model, torch.rand(1, 3, 40, 50), torch.rand(1, 3, 40, 60))
+    with pytest.raises(ValueError, match=r"got \(3, 40, 50\) and \(3, 40, 50\)"):
+        predict_disparity(model, torch.rand(3, 40, 50), torch.rand(3, 40, 50))
+    with pytest.raises(ValueError, match="amp must be a resolved mode, one of bf16, fp16, none, got 'auto'"):
+        predict_disparity(model, torch.rand(1, 3, 40, 50), torch.rand(1, 3, 40, 50), amp="auto")
+
+
 def test_bench_inference_compares_each_path_with_the_first():
     pair = inference_pair(64, 128)
     reference_row, reference = inference_latency("cpu", 64, 128, "eager fp32", 1, 1, pair=pair)
