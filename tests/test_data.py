@@ -325,6 +325,22 @@ def test_synthetic_labels_occluded_pixels_unless_told_noc():
         datasets.make_dataset("sceneflow", "/nowhere", occluded="noc")
 
 
+def test_crops_and_transform_options_are_checked():
+    sample = datasets.Synthetic(1, SMALL)[0]
+    for height, width in ((0, 64), (-32, 64), (32.0, 64)):
+        with pytest.raises(ValueError, match="random_crop: the crop must be a positive height and width"):
+            transforms.random_crop(sample, height, width)
+    with pytest.raises(ValueError, match=r"random_crop: the sample's tensors must share one H x W, got \(3, 64, 128\), "
+                                         r"\(3, 64, 90\)"):
+        transforms.random_crop((sample[0], sample[1][..., :90], *sample[2:]), 32, 64)
+    for options, message in ((dict(crop=(0, 64)), "crop must be a positive height and width"),
+                             (dict(crop=256), "crop must be \\(height, width\\) or None, got 256"),
+                             (dict(eraser_prob=2.0), "eraser_prob must be in \\[0, 1\\]"),
+                             (dict(vertical_shift=-1.0), "vertical_shift >= 0")):
+        with pytest.raises(ValueError, match=message):
+            transforms.StereoTransform(**options)
+
+
 def test_random_crop_and_transform():
     sample = datasets.Synthetic(1, SMALL)[0]
     out = transforms.StereoTransform(crop=(32, 64), photometric=True, seed=0)(sample)

@@ -24,6 +24,11 @@ def _uniform(generator, lo, hi):
     return lo + (hi - lo) * torch.rand((), generator=generator).item()
 
 
+def _check_crop(height, width, name):
+    if not all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in (height, width)):
+        raise ValueError(f"{name} must be a positive height and width, got {height!r} and {width!r}")
+
+
 def _draw_crop(generator, size, crop):
     (H, W), (height, width) = size, crop
     if H < height or W < width:
@@ -34,6 +39,10 @@ def _draw_crop(generator, size, crop):
 
 def random_crop(sample, height, width, generator=None):
     """The same random crop of all four tensors (the paper's 256x512 by default in StereoTransform)."""
+    _check_crop(height, width, "random_crop: the crop")
+    if len({tuple(t.shape[-2:]) for t in sample}) != 1:
+        raise ValueError(f"random_crop: the sample's tensors must share one H x W, got "
+                         f"{', '.join(str(tuple(t.shape)) for t in sample)}")
     top, col = _draw_crop(generator, sample[0].shape[-2:], (height, width))
     return tuple(t[..., top: top + height, col: col + width] for t in sample)
 
@@ -164,6 +173,14 @@ class StereoTransform:
     [N, ...] on its own device, each sample as its draws say."""
 
     def __init__(self, crop=(256, 512), photometric=False, seed=None, eraser_prob=0.0, vertical_shift=0.0):
+        if crop is not None:
+            if not isinstance(crop, (tuple, list)) or len(crop) != 2:
+                raise ValueError(f"crop must be (height, width) or None, got {crop!r}")
+            _check_crop(*crop, "crop")
+            crop = tuple(crop)
+        if not 0 <= eraser_prob <= 1 or not vertical_shift >= 0:
+            raise ValueError(f"eraser_prob must be in [0, 1] and vertical_shift >= 0, got {eraser_prob} and "
+                             f"{vertical_shift}")
         self.crop = crop
         self.photometric = photometric
         self.eraser_prob, self.vertical_shift = eraser_prob, vertical_shift
