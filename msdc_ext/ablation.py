@@ -110,11 +110,13 @@ def _check_within_budget(name, folder, step, steps, time_limit):
     if steps is not None and step > steps:
         raise ValueError(f"variant {name} is at step {step} in {folder}, past --steps {steps}; give --steps {step} "
                          "or more, or another --out-dir")
-    trained_within = (_read_json(os.path.join(folder, "budget.json")) or {}).get("time_limit")
-    if time_limit is not None and trained_within is not None and trained_within > time_limit:
-        raise ValueError(f"variant {name} has trained within --time-limit {trained_within:g} in {folder}, past "
-                         f"--time-limit {time_limit:g}; give --time-limit {trained_within:g} or more, or another "
-                         "--out-dir")
+    budget = _read_json(os.path.join(folder, "budget.json")) or {}
+    spent, trained_within = budget.get("seconds", 0.0), budget.get("time_limit")
+    # a run overshoots its limit by its last step and checkpoint: only a larger limit than this one tells
+    if time_limit is not None and trained_within is not None and spent > time_limit and trained_within > time_limit:
+        raise ValueError(f"variant {name} has trained {spent:.0f} s in {folder}, under --time-limit "
+                         f"{trained_within:g}, past this --time-limit {time_limit:g}; give --time-limit "
+                         f"{trained_within:g} or more, or another --out-dir")
 
 
 def _setup(study, base, budget, evaluation, device):
@@ -206,13 +208,15 @@ def run_ablation(width="compact", out_dir="runs/ablation", steps=None, time_limi
                             synthetic=SyntheticConfig(height=eval_size[0], width=eval_size[1], max_disp=192))
     real_pair = motorcycle_pair() if motorcycle else None
     writable_folder(out_dir, "--out-dir")
+    # every variant's config first: one that a change makes invalid fails before any trains
+    configs = {name: dataclasses.replace(base, out_dir=os.path.join(out_dir, name), **changes_of(base))
+               for name, (_, changes_of) in names.items() if name in variants}
     with stop_requests() as stop:
         for name, (label, changes_of) in names.items():
             if name not in variants:
                 continue
             folder = os.path.join(out_dir, name)
-            changes = changes_of(base)
-            config = dataclasses.replace(base, out_dir=folder, **changes)
+            changes, config = changes_of(base), configs[name]
             os.makedirs(folder, exist_ok=True)
             with _locked(os.path.join(folder, "lock"), wait=False):
                 checkpoint = os.path.join(folder, "checkpoint.pt")

@@ -39,6 +39,7 @@ from .data.datasets import (
     held_out_seed,
     make_dataset,
     motorcycle_pair,
+    scored_split,
 )
 from .data.synthetic import SyntheticConfig
 from .inference import (
@@ -82,9 +83,8 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
         return text
 
 
-def _load(args, device, amp="none", compile=False):
-    """The network of --checkpoint, or else the bundled one that --weights names, to run in `amp`, compiled with
-    `compile` (compile_for_inference): (model, config, the seeds of the synthetic pairs it trained on)."""
+def _network_path(args):
+    """The file of --checkpoint, or else of the bundled weights that --weights names."""
     if args.checkpoint is not None:
         if not args.checkpoint:
             raise ValueError("--checkpoint: expected the path of a checkpoint or weights file, got ''")
@@ -96,6 +96,13 @@ def _load(args, device, amp="none", compile=False):
         path = BUNDLED_WEIGHTS[args.weights or DEFAULT_WEIGHTS]
         if not os.path.isfile(path):
             raise FileNotFoundError(f"the bundled weights {path} are missing from this install; pass --checkpoint")
+    return path
+
+
+def _load(args, device, amp="none", compile=False):
+    """The network of --checkpoint, or else the bundled one that --weights names, to run in `amp`, compiled with
+    `compile` (compile_for_inference): (model, config, the seeds of the synthetic pairs it trained on)."""
+    path = _network_path(args)
     if args.search_range is not None:
         check_max_disp(args.search_range, "--search-range")
     model, config, seeds = load_network(path, device, args.search_range)
@@ -169,12 +176,6 @@ def _print_metrics(name, metrics):
             print(f"  gt {lo}-{hi} px: EPE {band['epe']:.3f} px  >3px {band['bad_3']:.2f} %  ({band['pixels']} px)")
 
 
-# the splits with ground truth that eval scores, its default first
-EVAL_SPLITS = {"synthetic": ("val",), "sceneflow": ("test", "train"), "kitti2015": ("val", "train", "all"),
-               "kitti2012": ("val", "train", "all"), "middlebury": ()}
-_NOT_SCORED = {"test": " (its test split has no ground truth)", "train": " (train is the pairs it trains on)"}
-
-
 def evaluate_command(args):
     device = resolve_device(args.device)
     amp = resolve_amp(args.amp, device, inference=True)
@@ -186,12 +187,7 @@ def evaluate_command(args):
     if args.dataset == "synthetic" and args.data_root and not args.shift_test:
         raise ValueError("--data-root: the synthetic pairs are rendered, not read; it goes with the other --dataset "
                          "choices")
-    splits = EVAL_SPLITS[args.dataset]
-    split = args.split if args.split is not None else (splits[0] if splits else None)
-    if split is not None and split not in splits:
-        raise ValueError(f"--split {split!r}: eval scores {args.dataset} on "
-                         f"{', '.join(splits) if splits else 'every scene, with no --split'}"
-                         f"{_NOT_SCORED.get(split, '') if splits else ''}")
+    split = scored_split(args.dataset, args.split, "--split")
     if args.shift_test:
         return _shift_test(args, device, amp)
     if args.shifts is not None:
@@ -226,6 +222,8 @@ def _shift_test(args, device, amp):
     if (args.height, args.width) != (None, None):
         raise ValueError("--height and --width: the synthetic pairs' size; the shift test crops its photographs to "
                          "640x384 (WxH)")
+    if args.split is not None:
+        raise ValueError("--split: the shift test scores its photographs, which have no splits")
     shifts = args.shifts or SHIFT_TEST_DISPARITIES
     if any(not (0 < d < 400) for d in shifts):
         raise ValueError(f"--shifts: expected disparities between 0 and 400 px, got {shifts}")
@@ -286,8 +284,9 @@ def export_command(args):
         raise ValueError(str(error)) from None
     if not args.onnx or os.path.isdir(args.onnx):
         raise ValueError(f"--onnx {args.onnx!r}: expected the path of a file to write")
-    if args.checkpoint and os.path.exists(args.onnx) and os.path.samefile(args.onnx, args.checkpoint):
-        raise ValueError(f"--onnx {args.onnx!r} is the --checkpoint it exports; give another path")
+    network = _network_path(args)
+    if os.path.exists(args.onnx) and os.path.exists(network) and os.path.samefile(args.onnx, network):
+        raise ValueError(f"--onnx {args.onnx!r} is the network file it exports; give another path")
     model, config, _ = _load(args, torch.device("cpu"))
     io.writable_folder(os.path.dirname(args.onnx) or ".", "--onnx")
     precision = "float16" if args.fp16 else "float32"
@@ -380,7 +379,11 @@ def _train_config(args):
     for name in ("init", "data_root", "out_dir"):  # an empty flag is an unset variable, not "none"
         if overrides.get(name) == "":
             raise ValueError(f"--{name.replace('_', '-')}: expected a path, got ''")
-    return TrainConfig.from_file(args.config, **overrides) if args.config else TrainConfig(**overrides)
+    config = TrainConfig.from_file(args.config, **overrides) if args.config else TrainConfig(**overrides)
+    if config.dataset == "synthetic" and overrides.get("data_root"):  # a config file's may stay, unused
+        raise ValueError("--data-root: the synthetic pairs are rendered, not read; it goes with the other --dataset "
+                         "choices")
+    return config
 
 
 def train_command(args):
@@ -507,9 +510,11 @@ def build_parser():
     sub.add_argument("--dataset", default="synthetic", choices=DATASETS,
                      help="synthetic: held-out procedural pairs (never trained on); the others read --data-root")
     sub.add_argument("--data-root", "--root", dest="data_root", default="",
-                     help="dataset folder, not needed for synthetic (--root is a deprecated alias)")
-    sub.add_argument("--split", default=None, help="KITTI: val (the default), train or all; Scene Flow: test; "
-                     "synthetic: val, the held-out pairs; none for Middlebury")
+                     help="dataset folder, refused with synthetic, whose pairs are rendered (--root is a deprecated "
+                     "alias)")
+    sub.add_argument("--split", default=None, help="the split to score, one with ground truth: KITTI val, train or "
+                     "all; Scene Flow test or train; synthetic val, the held-out pairs; none for Middlebury (default: "
+                     "the first of each)")
     sub.add_argument("--limit", type=POSITIVE_INT, default=None,
                      help="evaluate the first N items (synthetic: 64 pairs)")
     sub.add_argument("--seed", type=NON_NEGATIVE_INT, default=None,
@@ -528,7 +533,7 @@ def build_parser():
                      help="instead of a dataset, natural photographs that are not training textures (the Motorcycle "
                      "left view, scikit-image's retina), each paired with itself shifted by d px (bicubic): the median "
                      "and mean signed error and >1 px over their interiors, per d; the photographs are 640x384 crops, "
-                     "whatever --height, --width and --limit say (default: off)")
+                     "so --height, --width, --limit and --split are refused with it (default: off)")
     sub.add_argument("--shifts", type=positive_float, nargs="+", default=None, metavar="D",
                      help="the shift test's disparities (default: " + " ".join(map(str, SHIFT_TEST_DISPARITIES)) + ")")
     sub.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="show a progress bar")
@@ -576,12 +581,16 @@ def build_parser():
     sub.add_argument("--sizes", nargs="+", type=image_size, default=None, metavar="HxW",
                      help="--inference's image sizes (default: 384x1248 540x960, or 64x128 with --small)")
     for name, kind, help in (
-            ("batch", POSITIVE_INT, "pairs per step (default: 8, or 2 with --small)"),
-            ("height", MULTIPLE_OF_32, "image height, a multiple of 32 (default: 256, or 64 with --small)"),
-            ("width", MULTIPLE_OF_32, "image width, a multiple of 32 (default: 512, or 128 with --small)"),
-            ("max-disp", MULTIPLE_OF_32, "disparity range, a multiple of 32 (default: 192, or 32 with --small)"),
+            ("batch", POSITIVE_INT, "the training step's pairs per step (default: 8, or 2 with --small)"),
+            ("height", MULTIPLE_OF_32, "the training step's image height, a multiple of 32 (default: 256, or 64 "
+             "with --small)"),
+            ("width", MULTIPLE_OF_32, "the training step's image width, a multiple of 32 (default: 512, or 128 with "
+             "--small)"),
+            ("max-disp", MULTIPLE_OF_32, "the training step's disparity range, a multiple of 32 (default: 192, or 32 "
+             "with --small)"),
             ("steps", POSITIVE_INT, "timed steps (default: 10, or 3 with --small)"),
-            ("warmup", NON_NEGATIVE_INT, "untimed steps first (default: 3, or 1 with --small)")):
+            ("warmup", NON_NEGATIVE_INT, "untimed steps first (default: 3, or 1 with --small or --inference, which "
+             "needs one)")):
         sub.add_argument(f"--{name}", type=kind, default=None, help=help)
     sub.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="show a progress bar")
     sub.set_defaults(run=bench)

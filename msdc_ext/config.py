@@ -74,7 +74,7 @@ class TrainConfig:
     # data
     dataset: str = option("synthetic", "training data: synthetic renders pairs on the fly, the others read "
                           "--data-root", ("synthetic", "sceneflow", "kitti2015", "kitti2012"))
-    data_root: str = option("", "dataset folder (not needed for synthetic)")
+    data_root: str = option("", "dataset folder (not needed for synthetic; refused there on the command line)")
     train_size: int = option(200_000, "synthetic pairs in the training set, rendered on demand")
     val_size: int = option(64, "synthetic validation pairs, rendered from seed + 1 (0: no validation)")
     crop: tuple = option((256, 512), "training crop, height and width, multiples of 32")
@@ -149,7 +149,8 @@ class TrainConfig:
     image_every: int = option(1000, "steps between disparity images in TensorBoard")
     tensorboard: bool = option(True, "write TensorBoard scalars and images")
     progress: bool = option(True, "show a progress bar")
-    resume: str = option("", "auto (out_dir/checkpoint.pt if present), a checkpoint path, or empty to start fresh")
+    resume: str = option("", "auto (out_dir/checkpoint.pt if present), a checkpoint path, or empty to start fresh "
+                         "(refused where out_dir holds a checkpoint.pt, which the run would write over)")
     init: str = option("", "weights to start a fresh run from (fine-tuning): a checkpoint or weights file of the "
                        "same network at any max_disp; ignored when the run resumes")
     time_limit: float = option(0.0, "seconds after which the run stops with a checkpoint (0: none)")
@@ -170,8 +171,6 @@ class TrainConfig:
         check_max_disp(self.max_disp)
         checks = [
             (self.dataset == "synthetic" or self.data_root, f"data_root is required for dataset {self.dataset!r}"),
-            (self.dataset != "synthetic" or not self.data_root,
-             f"data_root {self.data_root!r}: the synthetic pairs are rendered, not read; it goes with another dataset"),
             (len(self.crop) == 2 and all(c > 0 and c % MSDCNet.multiple == 0 for c in self.crop),
              f"crop must be (height, width), multiples of {MSDCNet.multiple}, got {self.crop}"),
             (self.batch_size > 0, f"batch_size must be positive, got {self.batch_size}"),
@@ -198,7 +197,8 @@ class TrainConfig:
              "log_every, eval_every, checkpoint_every and image_every must be positive"),
             (self.time_limit >= 0 and self.grad_clip >= 0,
              f"time_limit and grad_clip must be >= 0 (0: off), got {self.time_limit} and {self.grad_clip}"),
-            (0 <= self.seed < 2**31, f"seed must be in [0, 2**31), got {self.seed}"),
+            # numpy takes seeds below 2**32, and each process seeds it with seed + its rank
+            (0 <= self.seed <= 2**32 - 2**16, f"seed must be in [0, 2**32 - 2**16], got {self.seed}"),
         ]
         for ok, message in checks:
             if not ok:

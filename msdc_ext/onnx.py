@@ -220,8 +220,8 @@ def export(model, args, path, dynamic=True, multiple=None, **options):
 
     dynamic: True makes batch, height and width dynamic in every 4-D tensor argument, height and
         width multiples of `multiple` (default: the model's `multiple` attribute, 32 for MSDCNet,
-        else 1); False exports the sizes of `args`; anything else is torch.onnx.export's
-        `dynamic_shapes`.
+        else 1), with the examples' at least two multiples (torch.export fixes a size of one); False
+        exports the sizes of `args`; anything else is torch.onnx.export's `dynamic_shapes`.
     options: more torch.onnx.export options, such as input_names and output_names.
     """
     if not isinstance(args, tuple):
@@ -265,8 +265,8 @@ class _Float16(nn.Module):
 def export_msdcnet(model, path, height=384, width=1248, fp16=False):
     """An MSDCNet (eval mode, on the CPU) as the ONNX file `path`, traced at height x width: inputs
     "left" and "right" [B, 3, H, W] (float32 RGB in [0, 1]), output "disparity" [B, H, W] (float32), B,
-    H and W dynamic (H and W multiples of 32). fp16 runs the network in float16 (a copy: `model` stays
-    float32). Returns the onnx.ModelProto."""
+    H and W dynamic (H and W multiples of 32; height and width multiples of 32 from 64). fp16 runs the network in
+    float16 (a copy: `model` stays float32). Returns the onnx.ModelProto."""
     generator = torch.Generator().manual_seed(0)
     left, right = (torch.rand(1, 3, height, width, generator=generator) for _ in range(2))
     network = _Float16(copy.deepcopy(model)) if fp16 else model

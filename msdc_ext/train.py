@@ -11,7 +11,8 @@ wins. A run writes into `out_dir`:
     metrics.jsonl         one JSON line per log and evaluation
     tensorboard/          scalars and colour disparity images (when tensorboard is installed)
 
-`--resume auto` continues from out_dir/checkpoint.pt (or `--resume PATH`) at the exact step. Every
+`--resume auto` continues from out_dir/checkpoint.pt (or `--resume PATH`) at the exact step; a run that does
+not resume refuses an out_dir that holds a checkpoint.pt, rather than write over it. Every
 training pair's rendering and augmentation are seeded by its place in the data stream, so a
 resumed run sees exactly the pairs an uninterrupted one would, whatever the number of workers.
 On the CPU in fp32 (the default there) the resumed run is bitwise the uninterrupted one; cuDNN's
@@ -365,7 +366,7 @@ def _train(config, stop):
     run_config = dataclasses.asdict(config)
     if state is not None and not {"optimizer", "scaler", "step", "rng"} <= set(state):
         raise ValueError(f"resume: {resume_path!r} is a weights file, without the training state to resume; --init "
-                         "starts a run from its weights")
+                         "starts a run from its weights, in an --out-dir of its own")
     if state is not None:
         check_same_model(resume_path, state["config"], run_config)
         _check_same_data_stream(resume_path, state["config"], run_config)

@@ -105,7 +105,12 @@ def test_a_checkpoint_trained_otherwise_or_a_folder_in_use_is_refused(tmp_path, 
     # a variant trained past this run's budget would be tabled as if trained within it
     with pytest.raises(SystemExit) as error:
         cli.main(["ablation", "--time-limit", "0.005", *out])
-    assert error.value.code == 2 and "has trained within --time-limit 0.01 in" in capsys.readouterr().err
+    assert error.value.code == 2 and "under --time-limit 0.01, past this --time-limit 0.005" in capsys.readouterr().err
+    # a run stopped early under a larger limit is still within a smaller one: it goes on
+    budget = tmp_path / "multiscale2d_multiscale3d" / "budget.json"
+    budget.write_text(json.dumps({"seconds": 0.001, "time_limit": 3600}))
+    cli.main(["ablation", "--time-limit", "0.005", *out])
+    assert json.loads(budget.read_text())["time_limit"] == 0.005
     steps_out = [*TINY, "--no-motorcycle", "--out-dir", str(tmp_path / "steps"), "--variants", "single2d_single3d"]
     cli.main(["ablation", "--steps", "2", *steps_out])
     capsys.readouterr()

@@ -182,8 +182,9 @@ def test_eval_takes_the_held_out_pairs_of_the_checkpoint_seed(capsys, tmp_path, 
     assert line == ("python -m msdc_ext eval: --seed 0: its held-out pairs are the training pairs of seed 1, which "
                     "this network trained on; leave --seed out to take seed 1's held-out pairs")
     line = run_error(capsys, ["eval", "--checkpoint", str(path), "--split", "train"])
-    assert line == ("python -m msdc_ext eval: --split 'train': eval scores synthetic on val (train is the pairs it "
-                    "trains on)")
+    assert line == "python -m msdc_ext eval: --split 'train': synthetic is scored on val (the pairs it trains on)"
+    assert run_error(capsys, ["eval", "--checkpoint", str(path), "--split", "test"]) == \
+        "python -m msdc_ext eval: --split 'test': synthetic is scored on val"
     seeds = []
     make_dataset = cli.make_dataset
     monkeypatch.setattr(cli, "make_dataset", lambda *args, **kwargs: seeds.append((kwargs["seed"], kwargs["occluded"]))
@@ -447,6 +448,7 @@ def test_the_shift_test_reports_the_signed_error_per_disparity(capsys, tmp_path)
                           (["--shift-test", "--limit", "2"], "--limit: the shift test scores its two photographs"),
                           (["--shift-test", "--height", "64"], "--height and --width: the synthetic pairs' size; the "
                                                                "shift test crops"),
+                          (["--shift-test", "--split", "val"], "--split: the shift test scores its photographs"),
                           (["--data-root", "/data"], "--data-root: the synthetic pairs are rendered, not read"),
                           (["--dataset", "kitti2015", "--data-root", "/data", "--width", "64"],
                            "--height and --width: the synthetic pairs' size; dataset 'kitti2015' is scored")):

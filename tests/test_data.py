@@ -276,9 +276,10 @@ def test_a_seed_is_a_whole_number_in_range():
         for render, seeds in ((render_stereo_pair, seed), (draw_scene, seed), (render_stereo_pairs, [3, seed])):
             with pytest.raises(error, match=message):
                 render(seeds, SMALL)
-    for seed in (-1, 0.5):
-        with pytest.raises(ValueError, match=f"seed must be a non-negative int .* got {seed}"):
+    for seed, error in ((-1, ValueError), (0.5, TypeError)):
+        with pytest.raises(error, match=f"seed must .* {seed}"):
             datasets.Synthetic(3, SMALL, seed=seed)
+    assert datasets.Synthetic(3, SMALL, seed=np.int64(2)).seed == 2
 
 
 def test_synthetic_dataset_cache_and_flip(tmp_path):

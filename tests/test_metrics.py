@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from msdc_ext import metrics
+from msdc_ext.inference import _signed_error
 
 
 def test_disparity_metrics_hand_computed():
@@ -40,6 +41,7 @@ def test_a_nan_prediction_is_bad_at_every_threshold():
     kitti2015.update(pred, gt)
     assert kitti2015.compute()["d1_all"] == pytest.approx(25.0)
     assert metrics.KITTI2012Metrics().update(pred, gt, gt)["out_all_5"] == pytest.approx(25.0)
+    assert _signed_error(torch.tensor([0.5, float("nan")]))["bad_1"] == pytest.approx(50.0)  # the shift test's
 
 
 def test_shape_mismatch_is_a_clear_error():

@@ -240,8 +240,15 @@ def test_export_command_errors(tmp_path, capsys):
     checkpoint.write_bytes(open(BUNDLED_WEIGHTS["compact"], "rb").read())
     with pytest.raises(SystemExit) as exit_info:
         cli.main(["export", "--onnx", str(checkpoint), "--checkpoint", str(checkpoint)])
-    assert exit_info.value.code == 2 and "is the --checkpoint it exports; give another path" in capsys.readouterr().err
+    assert exit_info.value.code == 2 and "is the network file it exports; give another path" in capsys.readouterr().err
     assert checkpoint.read_bytes() == open(BUNDLED_WEIGHTS["compact"], "rb").read()
+    with pytest.raises(SystemExit) as exit_info:  # the bundled file that --weights names, too
+        cli.main(["export", "--onnx", BUNDLED_WEIGHTS["compact"], "--weights", "compact"])
+    assert exit_info.value.code == 2 and "is the network file it exports" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["export", "--onnx", str(checkpoint), "--checkpoint", str(tmp_path / "missing.pt")])
+    assert capsys.readouterr().err.strip() == \
+        f"python -m msdc_ext export: checkpoint '{tmp_path / 'missing.pt'}' does not exist"
     with pytest.raises(SystemExit) as exit_info:
         cli.main(["export", "--onnx", str(tmp_path / "net.onnx"), "--weights", "compact", "--height", "32"])
     assert exit_info.value.code == 2

@@ -21,7 +21,7 @@ from msdc_ext import train as training
 from msdc_ext.checkpoint import export_weights, read_checkpoint, synthetic_seeds
 from msdc_ext.config import TrainConfig, as_saved_now
 from msdc_ext.data import io
-from msdc_ext.data.datasets import held_out_seed
+from msdc_ext.data.datasets import DATASETS, held_out_seed, scored_split
 from msdc_ext.data.synthetic import SyntheticConfig
 from msdc_ext.inference import load_checkpoint, load_network, predict_disparity
 from msdc_ext.train import ShardedShuffle, WeightAverage, train, training_datasets, training_loader
@@ -247,6 +247,13 @@ def test_config_files_and_bad_values(tmp_path):
     json_path.write_text(json.dumps({"modle": "small"}))
     with pytest.raises(ValueError, match="unknown TrainConfig fields"):
         TrainConfig.from_file(str(json_path))
+    kitti = tmp_path / "kitti.yaml"  # a file's data_root stays, unused, when the command line picks the synthetic pairs
+    kitti.write_text("dataset: kitti2015\ndata_root: /data/kitti\n")
+    parser = cli.build_parser()
+    assert cli._train_config(parser.parse_args(["train", "--config", str(kitti), "--dataset", "synthetic"])).dataset \
+        == "synthetic"
+    with pytest.raises(ValueError, match="--data-root: the synthetic pairs are rendered, not read"):
+        cli._train_config(parser.parse_args(["train", "--data-root", "/data"]))
     binary = tmp_path / "weights.json"
     binary.write_bytes(b"\xe9\x00\xff" * 10)
     with pytest.raises(ValueError, match=f"config file '{binary}' is not text; expected YAML or JSON"):
@@ -256,16 +263,16 @@ def test_config_files_and_bad_values(tmp_path):
                          (dict(occluded="all"), "occluded must be one of occ, noc"),
                          (dict(dataset="sceneflow", data_root="/data", occluded="noc"),
                           "occluded: dataset 'sceneflow' has no ground truth of visible pixels alone"),
-                         (dict(data_root="/data"), "data_root '/data': the synthetic pairs are rendered, not read"),
                          (dict(time_limit=-5.0), "time_limit and grad_clip must be >= 0"),
                          (dict(grad_clip=-1.0), "time_limit and grad_clip must be >= 0"),
-                         (dict(seed=-1), r"seed must be in \[0, 2\*\*31\), got -1"),
-                         (dict(seed=2**32), r"seed must be in \[0, 2\*\*31\)"),
+                         (dict(seed=-1), r"seed must be in \[0, 2\*\*32 - 2\*\*16\], got -1"),
+                         (dict(seed=2**32), r"seed must be in \[0, 2\*\*32 - 2\*\*16\]"),
                          (dict(crop=(32, 32), batch_size=1, max_disp=32),
                           r"batch_size 1 with crop \(32, 32\) and max_disp 32 leaves one value of each channel")]:
         with pytest.raises(ValueError, match=message):
             TrainConfig(**bad)
-    TrainConfig(crop=(32, 32), batch_size=2, max_disp=32)  # two values at the coarsest level train
+    # two values of each channel at the coarsest level are enough to train
+    assert train(small_config(tmp_path, "coarsest", steps=1, crop=(32, 32), val_size=0))["step"] == 1
 
 
 def test_the_loss_sees_occluded_pixels_unless_told_noc(tmp_path, capsys):
@@ -450,8 +457,15 @@ def test_torchrun_two_gloo_processes(tmp_path):
 
 @pytest.mark.parametrize("weights, model, motorcycle_epe", [(None, "paper", 1.039), ("compact", "compact", 2.016)],
                          ids=["default", "compact"])
-def test_demo_runs_the_bundled_weights(tmp_path, capsys, weights, model, motorcycle_epe):
+def test_demo_runs_the_bundled_weights(tmp_path, capsys, monkeypatch, weights, model, motorcycle_epe):
+    threads = []  # demo takes every core unless OMP_NUM_THREADS chooses
+    monkeypatch.setattr(torch, "set_num_threads", threads.append)
+    if weights is None:
+        monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    else:
+        monkeypatch.setenv("OMP_NUM_THREADS", str(torch.get_num_threads()))
     cli.main(["demo", "--out", str(tmp_path), "--device", "cpu", *([] if weights is None else ["--weights", weights])])
+    assert threads == ([max(1, os.cpu_count() or 1)] if weights is None else [])
     printed = capsys.readouterr().out
     assert printed.startswith(f"MSDC-Net (model {model!r}, max_disp 192) on Middlebury Motorcycle")
     epe = float(printed.split("EPE ")[1].split(" px")[0])
@@ -497,17 +511,18 @@ def test_eval_on_kitti2015_reports_d1_with_the_object_maps(tmp_path, capsys):
     metrics = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert all(np.isfinite(metrics[k]) for k in ("d1_bg", "d1_fg", "d1_all", "epe"))
     kitti = ["eval", "--checkpoint", str(checkpoint), "--dataset", "kitti2015", "--root", str(tmp_path / "kitti")]
-    for split, message in (("test", "--split 'test': eval scores kitti2015 on val, train, all (its test split has no "
-                                    "ground truth)"),
-                           ("nope", "--split 'nope': eval scores kitti2015 on val, train, all")):
+    for split, message in (("test", "--split 'test': kitti2015 is scored on val, train, all (it has no ground "
+                                    "truth)"),
+                           ("nope", "--split 'nope': kitti2015 is scored on val, train, all")):
         with pytest.raises(SystemExit):
             cli.main([*kitti, "--split", split])
         assert capsys.readouterr().err.strip() == f"python -m msdc_ext eval: {message}"
     with pytest.raises(SystemExit):
         cli.main(["eval", "--checkpoint", str(checkpoint), "--dataset", "middlebury", "--root", str(tmp_path),
                   "--split", "val"])
-    assert capsys.readouterr().err.strip() == ("python -m msdc_ext eval: --split 'val': eval scores middlebury on "
+    assert capsys.readouterr().err.strip() == ("python -m msdc_ext eval: --split 'val': middlebury is scored on "
                                                "every scene, with no --split")
+    assert [scored_split(name, None) for name in DATASETS] == ["val", "test", "val", "val", None]
     # a ground truth of another size than its images names the frame's files
     disparity = tmp_path / "kitti/training/disp_occ_0/000004_10.png"
     write_kitti_disparity(str(disparity), np.full((30, 70), 4.0, np.float32))

@@ -22,12 +22,13 @@ from torch.utils.data import Dataset
 
 from ..runtime import upload
 from . import io
-from .synthetic import SyntheticConfig, draw_scene, render_scenes, render_stereo_pair
+from .synthetic import SyntheticConfig, check_seed, draw_scene, render_scenes, render_stereo_pair
 from .transforms import horizontal_flip_swap
 
 __all__ = ["SceneFlow", "KITTI2012", "KITTI2015", "Middlebury2014", "Synthetic", "DATASETS", "PAIRS_PER_SEED",
-           "LABELLED_PIXELS", "check_occluded", "make_dataset", "held_out_seed", "check_held_out_is_new",
-           "motorcycle_pair", "SHIFT_TEST_DISPARITIES", "shift_test_photographs", "shifted_pair", "band_limited_noise"]
+           "LABELLED_PIXELS", "SCORED_SPLITS", "scored_split", "check_occluded", "make_dataset", "held_out_seed",
+           "check_held_out_is_new", "motorcycle_pair", "SHIFT_TEST_DISPARITIES", "shift_test_photographs",
+           "shifted_pair", "band_limited_noise"]
 
 # synthetic pair i of seed s is rendered from s * PAIRS_PER_SEED + i, and seed s's held-out pairs are
 # seed s + 1's first ones: a training set must stay below this size
@@ -56,7 +57,11 @@ def _require_root(root, expected):
         raise FileNotFoundError(f"dataset root {root!r} does not exist; expected the layout {expected}")
 
 
-def _sample(left, right, disparity, valid):
+def _sample(left, right, disparity, valid, files=()):
+    """A sample of float32 tensors; `files`, those it was read from, are named where their sizes differ."""
+    if left.shape != right.shape or tuple(disparity.shape[-2:]) != tuple(left.shape[-2:]):
+        sizes = ", ".join(f"{t.shape[-1]}x{t.shape[-2]}" for t in (left, right, disparity))
+        raise ValueError(f"{', '.join(files)}: the views and the disparity must share one size, got {sizes} (WxH)")
     return left, right, torch.as_tensor(disparity, dtype=torch.float32), torch.as_tensor(valid, dtype=torch.float32)
 
 
@@ -75,11 +80,6 @@ class _StereoFiles(Dataset):
 
     def __getitem__(self, index):
         sample = self.load(index)
-        left, right, disparity = sample[:3]
-        if left.shape != right.shape or disparity.shape != left.shape[1:]:
-            sizes = ", ".join(f"{t.shape[-1]}x{t.shape[-2]}" for t in (left, right, disparity))
-            files = ", ".join(path for path in self.items[index] if path)
-            raise ValueError(f"{files}: the views and the disparity must share one size, got {sizes} (WxH)")
         return self.transform(sample) if self.transform is not None else sample
 
 
@@ -123,8 +123,8 @@ class SceneFlow(_StereoFiles):
         disp = torch.from_numpy(io.read_pfm(disparity))
         valid = torch.isfinite(disp) & (disp > 0)
         if flip:
-            return _sample(*horizontal_flip_swap(left_image, right_image, disp, valid))
-        return _sample(left_image, right_image, disp, valid)
+            left_image, right_image, disp, valid = horizontal_flip_swap(left_image, right_image, disp, valid)
+        return _sample(left_image, right_image, disp, valid, (left, right, disparity))
 
 
 class _KITTI(_StereoFiles):
@@ -150,9 +150,10 @@ class _KITTI(_StereoFiles):
         left_image, right_image = _image(left), _image(right)
         if disparity is None:
             shape = left_image.shape[1:]
-            return _sample(left_image, right_image, torch.zeros(shape), torch.zeros(shape))
+            return _sample(left_image, right_image, torch.zeros(shape), torch.zeros(shape), (left, right))
         disp, valid = io.read_kitti_disparity(disparity)
-        return _sample(left_image, right_image, torch.from_numpy(disp), torch.from_numpy(valid))
+        return _sample(left_image, right_image, torch.from_numpy(disp), torch.from_numpy(valid),
+                       (left, right, disparity))
 
 
 class KITTI2015(_KITTI):
@@ -211,7 +212,8 @@ class Middlebury2014(_StereoFiles):
     def load(self, index):
         left, right, disparity = self.items[index]
         disp, valid = io.read_middlebury_disparity(disparity)
-        return _sample(_image(left), _image(right), torch.from_numpy(disp), torch.from_numpy(valid))
+        return _sample(_image(left), _image(right), torch.from_numpy(disp), torch.from_numpy(valid),
+                       (left, right, disparity))
 
 
 class Synthetic(Dataset):
@@ -227,8 +229,7 @@ class Synthetic(Dataset):
         if not 0 < length < PAIRS_PER_SEED:
             raise ValueError(f"length must be positive and below {PAIRS_PER_SEED:,} (where the next seed's pairs "
                              f"start), got {length}")
-        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-            raise ValueError(f"seed must be a non-negative int (pair i is seed * {PAIRS_PER_SEED:,} + i), got {seed!r}")
+        seed = check_seed(seed)  # pair i is seed * PAIRS_PER_SEED + i
         check_occluded(occluded)
         self.length, self.config, self.seed, self.occluded = length, config or SyntheticConfig(), seed, occluded
         self.transform, self.flip_prob, self.cache_dir = transform, flip_prob, cache_dir
@@ -310,6 +311,27 @@ class Synthetic(Dataset):
 
 
 DATASETS = ("synthetic", "sceneflow", "kitti2015", "kitti2012", "middlebury")
+
+
+# the splits with ground truth, on which a dataset can be scored (eval's default first), and why others are not
+SCORED_SPLITS = {"synthetic": ("val",), "sceneflow": ("test", "train"), "kitti2015": ("val", "train", "all"),
+                 "kitti2012": ("val", "train", "all"), "middlebury": ()}
+_NOT_SCORED = {("synthetic", "train"): "the pairs it trains on", ("kitti2015", "test"): "it has no ground truth",
+               ("kitti2012", "test"): "it has no ground truth"}
+
+
+def scored_split(name, split, option="split"):
+    """The split of dataset `name` to score: `split`, or the default where it is None (None for Middlebury, which
+    has no splits). A ValueError, naming `option`, where the split has no ground truth to score."""
+    splits = SCORED_SPLITS[name]
+    if split is None:
+        return splits[0] if splits else None
+    if not splits:
+        raise ValueError(f"{option} {split!r}: {name} is scored on every scene, with no {option}")
+    if split not in splits:
+        why = _NOT_SCORED.get((name, split))
+        raise ValueError(f"{option} {split!r}: {name} is scored on {', '.join(splits)}{f' ({why})' if why else ''}")
+    return split
 
 
 def make_dataset(name, root="", split="train", *, transform=None, flip_prob=0.0, synthetic=None, size=64, seed=0,

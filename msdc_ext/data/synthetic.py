@@ -30,8 +30,8 @@ import torch.nn.functional as F
 
 from ..runtime import upload
 
-__all__ = ["SyntheticConfig", "render_stereo_pair", "render_stereo_pairs", "draw_scene", "render_scenes", "DrawnScene",
-           "NATURAL_TEXTURES"]
+__all__ = ["SyntheticConfig", "check_seed", "render_stereo_pair", "render_stereo_pairs", "draw_scene", "render_scenes",
+           "DrawnScene", "NATURAL_TEXTURES"]
 
 # scikit-image's bundled photographs used as textures. The stereo_motorcycle pair is excluded: it
 # is the evaluation set.
@@ -507,9 +507,9 @@ def _photometric(g, image):
     return (image + sigma * torch.randn(image.shape, generator=g)).clamp(0, 1)
 
 
-def _pair_seed(seed):
-    """A pair's seed as an int: whole (a float is refused, not truncated onto another pair) and in [0, 2^63), so that
-    the sensor noise's 2 * seed + 1 still seeds a generator."""
+def check_seed(seed):
+    """A seed as an int: whole (a float is refused, not truncated onto another pair's) and in [0, 2^63), so that
+    a pair's sensor noise, seeded with 2 * seed + 1, still seeds a generator."""
     try:
         value = operator.index(seed)
     except TypeError:
@@ -530,7 +530,7 @@ def render_stereo_pair(seed, config=None):
     view's ``right_disparity`` and ``right_valid``, which a view-swapping flip needs.
     """
     config = config or SyntheticConfig()
-    g = torch.Generator().manual_seed(_pair_seed(seed))
+    g = torch.Generator().manual_seed(check_seed(seed))
     layers = _make_layers(g, config)
     H, W = config.height, config.width
     y, x = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
@@ -750,7 +750,7 @@ class DrawnScene:
 
     def __init__(self, seed, config):
         H, W = config.height, config.width
-        seed = _pair_seed(seed)
+        seed = check_seed(seed)
         g = torch.Generator().manual_seed(seed)
         layers = _make_layers(g, config, paint=False)
         left = _draw_camera(g)

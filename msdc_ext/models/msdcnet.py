@@ -179,7 +179,7 @@ class MultiScaleResidual3D(_Matching3D):
                                      for level, n in enumerate(blocks))
         self.down = nn.ModuleList(conv3d_bn_relu(widths[i], widths[i + 1], stride=2) for i in range(3))
         self.up = nn.ModuleList(upsample3d_bn_relu(widths[i + 1], widths[i]) for i in range(3))
-        # residual blocks after the merges at levels 1 and 2 (level 3 passes straight on)
+        # residual blocks after the merges, finest first: the default (3, 1) gives none to the coarsest merge
         self.decoder = nn.ModuleList(nn.Sequential(*(ResidualBlock3D(widths[level]) for _ in range(n)))
                                      for level, n in enumerate(up_blocks))
         self.head = matching_head(base, base)
