@@ -209,14 +209,14 @@ def run_ablation(width="compact", out_dir="runs/ablation", steps=None, time_limi
     real_pair = motorcycle_pair() if motorcycle else None
     writable_folder(out_dir, "--out-dir")
     # every variant's config first: one that a change makes invalid fails before any trains
-    configs = {name: dataclasses.replace(base, out_dir=os.path.join(out_dir, name), **changes_of(base))
-               for name, (_, changes_of) in names.items() if name in variants}
+    variant_changes = {name: changes_of(base) for name, (_, changes_of) in names.items() if name in variants}
+    configs = {name: dataclasses.replace(base, out_dir=os.path.join(out_dir, name), **changes)
+               for name, changes in variant_changes.items()}
     with stop_requests() as stop:
-        for name, (label, changes_of) in names.items():
+        for name, (label, _) in names.items():
             if name not in variants:
                 continue
-            folder = os.path.join(out_dir, name)
-            changes, config = changes_of(base), configs[name]
+            folder, changes, config = os.path.join(out_dir, name), variant_changes[name], configs[name]
             os.makedirs(folder, exist_ok=True)
             with _locked(os.path.join(folder, "lock"), wait=False):
                 checkpoint = os.path.join(folder, "checkpoint.pt")

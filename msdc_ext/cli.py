@@ -196,7 +196,7 @@ def evaluate_command(args):
     model, config, trained_seeds = _load(args, device, amp, compiled)
     seed = held_out_seed(trained_seeds, args.seed) if args.dataset == "synthetic" else 0
     synthetic = SyntheticConfig(height=args.height or 384, width=args.width or 768, max_disp=args.max_disp)
-    dataset = make_dataset(args.dataset, args.data_root, split or "train", synthetic=synthetic, size=args.limit or 64,
+    dataset = make_dataset(args.dataset, args.data_root, split, synthetic=synthetic, size=args.limit or 64,
                            seed=seed, occluded=args.occluded)
     if compiled:
         _running(args, f"the network on {min(len(dataset), args.limit or len(dataset))} pairs", device, compiled)

@@ -203,13 +203,14 @@ class TrainConfig:
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
-        # the multi-scale 3D module's coarsest level, 1/32 of the crop and of the range: batch norm in training needs
-        # two values of each channel there
-        coarsest = self.batch_size * (self.crop[0] // 32) * (self.crop[1] // 32) * (self.max_disp // 32)
+        # the multi-scale 3D module's coarsest level, 1/multiple of the crop and of the range: batch norm in
+        # training needs two values of each channel there
+        m = MSDCNet.multiple
+        coarsest = self.batch_size * (self.crop[0] // m) * (self.crop[1] // m) * (self.max_disp // m)
         if self.matching == "multiscale" and coarsest < 2:
             raise ValueError(f"batch_size {self.batch_size} with crop {self.crop} and max_disp {self.max_disp} leaves "
-                             "one value of each channel at the 3D module's coarsest level (1/32 of each), where batch "
-                             "norm needs two; a larger batch_size, crop or max_disp")
+                             f"one value of each channel at the 3D module's coarsest level (1/{m} of each), where "
+                             "batch norm needs two; a larger batch_size, crop or max_disp")
         if self.data_device == "cuda" and self.dataset != "synthetic":
             raise ValueError(f"data_device: only the synthetic pairs are rendered on the GPU, not dataset "
                              f"{self.dataset!r}")

@@ -8,7 +8,7 @@ import torch
 from .checkpoint import describe_model, read_checkpoint, synthetic_seeds
 from .data.datasets import SHIFT_TEST_DISPARITIES, shift_test_photographs, shifted_pair
 from .metrics import PooledMetrics, beyond
-from .models import MSDCNet, crop_to, msdcnet_compact, msdcnet_small, pad_to_multiple
+from .models import MSDCNet, check_image_pair, crop_to, msdcnet_compact, msdcnet_small, pad_to_multiple
 from .runtime import Autocast, autocast, progress_bar
 
 __all__ = ["MODEL_PRESETS", "DISPARITY_BANDS", "BUNDLED_WEIGHTS", "DEFAULT_WEIGHTS", "build_model", "load_checkpoint",
@@ -93,9 +93,7 @@ def predict_disparity(model, left, right, amp="none"):
     """Disparity [B, H, W] (float32) for images [B, 3, H, W] of any size: padded to the network's
     multiple and cropped back. `amp` is a resolved mode ("none", "bf16" or "fp16"). `model` may be
     compile_for_inference's."""
-    if left.shape != right.shape or left.dim() != 4:  # checked before the padding hides a difference
-        raise ValueError(f"left and right must both be [B, 3, H, W], got {tuple(left.shape)} and "
-                         f"{tuple(right.shape)}")
+    check_image_pair(left, right)  # before the padding can hide a difference
     left_padded, size = pad_to_multiple(left)
     right_padded, _ = pad_to_multiple(right)
     with autocast(left.device, amp):

@@ -2,6 +2,7 @@
 from .msdcnet import (
     RECOVERIES,
     MSDCNet,
+    check_image_pair,
     check_max_disp,
     count_parameters,
     crop_to,
@@ -13,4 +14,4 @@ from .msdcnet import (
 )
 
 __all__ = ["MSDCNet", "msdcnet_small", "msdcnet_compact", "count_parameters", "pad_to_multiple", "crop_to",
-           "check_max_disp", "RECOVERIES", "cubic_upsample_soft_argmin", "cubic_upsampling_matrix"]
+           "check_image_pair", "check_max_disp", "RECOVERIES", "cubic_upsample_soft_argmin", "cubic_upsampling_matrix"]

@@ -69,7 +69,7 @@ from .. import ops as fused_ops
 from .. import reference
 
 __all__ = ["MSDCNet", "msdcnet_small", "msdcnet_compact", "count_parameters", "pad_to_multiple", "crop_to",
-           "check_max_disp", "RECOVERIES", "cubic_upsample_soft_argmin", "cubic_upsampling_matrix"]
+           "check_image_pair", "check_max_disp", "RECOVERIES", "cubic_upsample_soft_argmin", "cubic_upsampling_matrix"]
 
 
 def conv2d_bn_relu(in_channels, out_channels, kernel_size, stride=1):
@@ -285,6 +285,16 @@ def _is_int_from(value, least):
     return isinstance(value, int) and not isinstance(value, bool) and value >= least
 
 
+def check_image_pair(left, right):
+    """Refuses a pair that is not two floating-point images [B, 3, H, W] of one size."""
+    if left.shape != right.shape or left.dim() != 4 or left.shape[1] != 3:
+        raise ValueError(f"left and right must both be [B, 3, H, W], got {tuple(left.shape)} and "
+                         f"{tuple(right.shape)}")
+    if not (left.is_floating_point() and right.is_floating_point()):
+        raise TypeError(f"left and right must be floating-point images in [0, 1], got {left.dtype} and "
+                        f"{right.dtype}")
+
+
 def check_max_disp(max_disp, name="max_disp"):
     """Refuses a disparity range the network can't search, naming the argument `name`."""
     if not isinstance(max_disp, int) or max_disp <= 0 or max_disp % 32:
@@ -369,12 +379,7 @@ class MSDCNet(nn.Module):
         return fused_ops.soft_argmin(full) if ext else reference.soft_argmin(full)
 
     def forward(self, left, right):
-        if left.shape != right.shape or left.dim() != 4 or left.shape[1] != 3:
-            raise ValueError(f"left and right must both be [B, 3, H, W], got {tuple(left.shape)} and "
-                             f"{tuple(right.shape)}")
-        if not (left.is_floating_point() and right.is_floating_point()):
-            raise TypeError(f"left and right must be floating-point images in [0, 1], got {left.dtype} and "
-                            f"{right.dtype}")
+        check_image_pair(left, right)
         H, W = left.shape[-2:]
         if H % self.multiple or W % self.multiple:
             raise ValueError(f"image height and width must be multiples of {self.multiple}, got {W}x{H} (WxH); "
